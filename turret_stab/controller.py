@@ -1,0 +1,86 @@
+"""Feedback controller C(s), discretized by Tustin and run as a difference equation.
+
+The default is the paper's lag compensator with integrator, Eq. (23):
+``C(s) = 1.509e5 (s + 103.6) / (s (s + 603.5))``, acting on ``0 - feedback`` (prefilter P(s) = 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import signal
+
+from .params import Problems, param
+
+PAPER_NUM = (1.509e5, 1.509e5 * 103.6)
+PAPER_DEN = (1.0, 603.5, 0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerSpec:
+    """C(s) as numerator and denominator polynomials in s, descending powers."""
+
+    num: tuple[float, ...] = param(PAPER_NUM, doc="numerator of C(s), descending powers of s", nonempty=True)
+    den: tuple[float, ...] = param(PAPER_DEN, doc="denominator of C(s), descending powers of s", nonempty=True)
+    feedback: str = param("measured", doc='"measured" (v_m) or "observer:<name>" (that observer\'s v_hat)')
+
+    def check(self, where: str, problems: Problems) -> None:
+        """C(s) must be proper with a nonzero leading denominator coefficient."""
+        if self.den and self.den[0] == 0.0:
+            problems.add(f"{where}.den", "leading coefficient is zero (got 0.0, expected nonzero)")
+        if len(self.num) > len(self.den):
+            problems.add(
+                f"{where}.num",
+                f"C(s) is improper (got {len(self.num)} coefficients, expected at most {len(self.den)})",
+            )
+        if not (self.feedback == "measured" or self.feedback.startswith("observer:")):
+            problems.add(
+                f"{where}.feedback",
+                f'unknown feedback (got {self.feedback!r}, expected "measured" or "observer:<name>")',
+            )
+
+    @property
+    def feedback_observer(self) -> str | None:
+        """Name of the observer whose v_hat is fed back, or None for the measured rate."""
+        return self.feedback.split(":", 1)[1] if self.feedback.startswith("observer:") else None
+
+
+def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tustin (bilinear) discretization of C(s) at sample period ``period`` in s.
+
+    Returns ``(b, a)``, coefficients in powers of z^-1 with ``a[0] = 1`` and ``len(b) == len(a)``.
+    """
+    bz, az, _ = signal.cont2discrete((list(num), list(den)), period, method="bilinear")
+    b = np.atleast_1d(np.squeeze(bz))
+    a = np.atleast_1d(np.squeeze(az))
+    b = np.concatenate([np.zeros(len(a) - len(b)), b]) if len(b) < len(a) else b
+    return b / a[0], a / a[0]
+
+
+class DiscreteController:
+    """Difference equation of a discrete transfer function, transposed direct form II.
+
+    ``update(e)`` is called once per control sample with the error e = 0 - feedback in rad/s and
+    returns the feedback torque u_f in N m, held until the next sample.
+    """
+
+    __slots__ = ("a", "b", "state")
+
+    def __init__(self, b: np.ndarray, a: np.ndarray) -> None:
+        self.b = [float(x) for x in b]
+        self.a = [float(x) for x in a]
+        self.state = [0.0] * (len(self.a) - 1)
+
+    @classmethod
+    def from_spec(cls, spec: ControllerSpec, period: float) -> DiscreteController:
+        return cls(*tustin(spec.num, spec.den, period))
+
+    def update(self, error: float) -> float:
+        b, a, z = self.b, self.a, self.state
+        y = b[0] * error + (z[0] if z else 0.0)
+        n = len(z)
+        for i in range(n):
+            nxt = z[i + 1] if i + 1 < n else 0.0
+            z[i] = nxt + b[i + 1] * error - a[i + 1] * y
+        return y

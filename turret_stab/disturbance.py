@@ -1,0 +1,81 @@
+"""Hull angular-rate profiles: the base-motion disturbance v_d(t) of the paper, in rad/s.
+
+The profile is a command to the hull's rate servo in the MJCF model; the hull is a dynamic
+body, so its motion reaches the turret only through the bearing (friction and motor torque).
+
+To add a profile: a frozen dataclass with ``param`` fields and ``rate(time) -> rad/s``,
+decorated with ``@register("kind")``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .params import Problems, param
+
+HULL_PROFILES: dict[str, type] = {}
+
+
+def register(kind: str):
+    """Class decorator: make a hull profile selectable as ``[hull] kind = <kind>``."""
+
+    def add(cls: type) -> type:
+        HULL_PROFILES[kind] = cls
+        return cls
+
+    return add
+
+
+@register("harmonics")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Harmonics:
+    """Sum of sines: ``v_d(t) = sum_i amplitude_i sin(2 pi frequency_i t + phase_i)`` in rad/s.
+
+    The paper (Sec. 5) builds its disturbance "by adding some harmonics so that the direction of
+    the friction force changes frequently"; it gives no values, so scenarios choose them.
+    """
+
+    amplitude: tuple[float, ...] = param(unit="rad/s", doc="amplitude of each harmonic", nonempty=True)
+    frequency: tuple[float, ...] = param(unit="Hz", doc="frequency of each harmonic", ge=0.0, nonempty=True)
+    phase: tuple[float, ...] = param((), unit="rad", doc="phase of each harmonic (default zeros)")
+
+    def __post_init__(self) -> None:
+        if not self.phase:
+            object.__setattr__(self, "phase", tuple(0.0 for _ in self.amplitude))
+
+    def check(self, where: str, problems: Problems) -> None:
+        """Cross-field checks: the arrays must have one entry per harmonic."""
+        n = len(self.amplitude)
+        for name in ("frequency", "phase"):
+            got = len(getattr(self, name))
+            if got != n:
+                problems.add(
+                    f"{where}.{name}",
+                    f"length differs from amplitude (got {got} values, expected {n})",
+                )
+
+    def rate(self, time: float) -> float:
+        """Commanded hull rate v_d in rad/s at ``time`` in s."""
+        total = 0.0
+        for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True):
+            total += a * math.sin(2.0 * math.pi * f * time + p)
+        return total
+
+    def rates(self, times: np.ndarray) -> np.ndarray:
+        """Vectorized :meth:`rate` over an array of times in s."""
+        out = np.zeros_like(times, dtype=float)
+        for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True):
+            out += a * np.sin(2.0 * np.pi * f * times + p)
+        return out
+
+    def rms(self) -> float:
+        """Long-run RMS of v_d in rad/s (harmonics of distinct nonzero frequencies)."""
+        return math.sqrt(
+            sum(
+                0.5 * a * a if f > 0 else a * a * math.sin(p) ** 2
+                for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True)
+            )
+        )

@@ -1,0 +1,117 @@
+"""The MuJoCo model of a turret on a hull: MJCF lookup, compilation and named access.
+
+Names the loop relies on (the MJCF contract): joints ``hull_yaw`` and ``turret_yaw``;
+actuators ``hull_drive`` (rate servo, ctrl = hull rate in rad/s) and ``traverse_motor``
+(ctrl = torque in N m); sensors ``turret_gyro`` and ``hull_gyro`` (gyros, z = azimuth rate)
+and ``traverse_rate`` (jointvel of ``turret_yaw``, the relative rate v_r).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+JOINTS = ("hull_yaw", "turret_yaw")
+ACTUATORS = ("hull_drive", "traverse_motor")
+SENSORS = ("turret_gyro", "hull_gyro", "traverse_rate")
+
+
+class ModelError(ValueError):
+    """The MJCF model is missing, malformed, or lacks a required element."""
+
+
+def mjcf_dir() -> Path:
+    """Folder of the shipped MJCF models (package data, or ``mjcf/`` in a source checkout)."""
+    packaged = resources.files("turret_stab") / "mjcf"
+    if packaged.is_dir():
+        return Path(str(packaged))
+    return Path(__file__).resolve().parent.parent / "mjcf"
+
+
+def resolve_mjcf(model: str) -> Path:
+    """Path of MJCF ``model``: a shipped model name (``turret_azimuth``) or a file path."""
+    if model.endswith(".xml") or "/" in model:
+        return Path(model)
+    return mjcf_dir() / f"{model}.xml"
+
+
+@dataclass
+class TurretModel:
+    """A compiled model with the ids and sensor addresses the loop uses, looked up once."""
+
+    model: mujoco.MjModel
+    path: Path
+    hull_dof: int
+    turret_dof: int
+    hull_qpos: int
+    turret_qpos: int
+    hull_actuator: int
+    motor_actuator: int
+    turret_gyro_z: int
+    hull_gyro_z: int
+    relative_rate: int
+
+    @classmethod
+    def load(cls, model: str, timestep: float) -> TurretModel:
+        """Compile MJCF ``model`` and set its timestep in s."""
+        path = resolve_mjcf(model)
+        if not path.is_file():
+            raise ModelError(f"MJCF model not found: {path}")
+        try:
+            m = mujoco.MjModel.from_xml_path(str(path))
+        except ValueError as exc:
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else "compile error"
+            raise ModelError(f"{path}: malformed MJCF ({first})") from None
+        m.opt.timestep = timestep
+
+        def lookup(kind: mujoco.mjtObj, name: str, what: str) -> int:
+            i = mujoco.mj_name2id(m, kind, name)
+            if i < 0:
+                raise ModelError(f"{path}: the loop needs {what} '{name}', which the MJCF does not define")
+            return i
+
+        joints = [lookup(mujoco.mjtObj.mjOBJ_JOINT, n, "joint") for n in JOINTS]
+        acts = [lookup(mujoco.mjtObj.mjOBJ_ACTUATOR, n, "actuator") for n in ACTUATORS]
+        sens = [lookup(mujoco.mjtObj.mjOBJ_SENSOR, n, "sensor") for n in SENSORS]
+        for j, n in zip(joints, JOINTS, strict=True):
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise ModelError(f"{path}: joint '{n}' must be a hinge")
+        expected = (mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL)
+        for s, n, t in zip(sens, SENSORS, expected, strict=True):
+            if m.sensor_type[s] != t:
+                raise ModelError(f"{path}: sensor '{n}' must be of type {t.name}")
+        return cls(
+            model=m,
+            path=path,
+            hull_dof=int(m.jnt_dofadr[joints[0]]),
+            turret_dof=int(m.jnt_dofadr[joints[1]]),
+            hull_qpos=int(m.jnt_qposadr[joints[0]]),
+            turret_qpos=int(m.jnt_qposadr[joints[1]]),
+            hull_actuator=acts[0],
+            motor_actuator=acts[1],
+            turret_gyro_z=int(m.sensor_adr[sens[0]]) + 2,
+            hull_gyro_z=int(m.sensor_adr[sens[1]]) + 2,
+            relative_rate=int(m.sensor_adr[sens[2]]),
+        )
+
+    def sensor_noise(self) -> dict[str, float]:
+        """The MJCF ``noise`` attributes (std, rad/s) of the three rate sensors, by channel."""
+        m = self.model
+        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n) for n in SENSORS]
+        return {
+            "turret_gyro": float(m.sensor_noise[ids[0]]),
+            "hull_gyro": float(m.sensor_noise[ids[1]]),
+            "relative_rate": float(m.sensor_noise[ids[2]]),
+        }
+
+    def turret_inertia(self) -> float:
+        """Turret inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""
+        d = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, d)
+        full = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, full, d.qM)
+        return float(full[self.turret_dof, self.turret_dof])

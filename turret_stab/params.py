@@ -1,0 +1,153 @@
+"""Typed, validated parameter tables.
+
+Every configurable component (friction model, hull profile, observer, ...) declares its
+parameters as a frozen dataclass whose fields are made with :func:`param`. :func:`build`
+turns one TOML table into such a dataclass, collecting every problem as a one-line
+``field: what is wrong (got X, expected Y)`` message instead of stopping at the first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import types
+import typing
+from typing import Any
+
+_MISSING = dataclasses.MISSING
+
+
+def param(
+    default: Any = _MISSING,
+    *,
+    unit: str = "",
+    doc: str = "",
+    gt: float | None = None,
+    ge: float | None = None,
+    choices: tuple[str, ...] | None = None,
+    nonempty: bool = False,
+) -> Any:
+    """A dataclass field with a unit, a docstring and range checks (``gt``: >, ``ge``: >=)."""
+    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "choices": choices, "nonempty": nonempty}
+    if isinstance(default, list):
+        default = tuple(default)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+class Problems:
+    """Collects validation messages, each prefixed with where it was found."""
+
+    def __init__(self) -> None:
+        self.messages: list[str] = []
+
+    def add(self, where: str, what: str) -> None:
+        self.messages.append(f"{where}: {what}" if where else what)
+
+    def __bool__(self) -> bool:
+        return bool(self.messages)
+
+
+def _describe(tp: Any) -> str:
+    if tp is float:
+        return "a number"
+    if tp is int:
+        return "an integer"
+    if tp is str:
+        return "a string"
+    if tp is bool:
+        return "true or false"
+    if typing.get_origin(tp) is tuple:
+        return "an array of numbers"
+    return getattr(tp, "__name__", str(tp))
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _convert(tp: Any, value: Any) -> tuple[bool, Any]:
+    """Convert a TOML value to ``tp``; returns (ok, converted)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return _convert(args[0], value)
+    if tp is float:
+        return (True, float(value)) if _is_number(value) else (False, None)
+    if tp is int:
+        return (True, value) if isinstance(value, int) and not isinstance(value, bool) else (False, None)
+    if tp is str or tp is bool:
+        return (True, value) if isinstance(value, tp) else (False, None)
+    if origin is tuple:
+        if isinstance(value, list) and all(_is_number(v) for v in value):
+            return True, tuple(float(v) for v in value)
+        return False, None
+    raise TypeError(f"unsupported parameter type {tp!r}")
+
+
+def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None:
+    values = value if isinstance(value, tuple) else (value,)
+    if meta.get("nonempty") and isinstance(value, tuple) and not value:
+        problems.add(where, "must not be empty (got [], expected at least one value)")
+    for v in values:
+        if isinstance(v, float) and not math.isfinite(v):
+            problems.add(where, f"must be finite (got {v!r}, expected a finite number)")
+            return
+        if meta.get("gt") is not None and not v > meta["gt"]:
+            problems.add(where, f"out of range (got {v!r}, expected > {meta['gt']})")
+            return
+        if meta.get("ge") is not None and not v >= meta["ge"]:
+            problems.add(where, f"out of range (got {v!r}, expected >= {meta['ge']})")
+            return
+    choices = meta.get("choices")
+    if choices and value not in choices:
+        problems.add(where, f"unknown value (got {value!r}, expected one of {', '.join(choices)})")
+
+
+def build(cls: type, table: Any, where: str, problems: Problems, skip: tuple[str, ...] = ()) -> Any:
+    """Build dataclass ``cls`` from TOML ``table``; returns None if anything was wrong.
+
+    ``where`` prefixes messages (``"file.toml: friction"``); keys in ``skip`` are ignored
+    (handled by the caller, e.g. ``kind``).
+    """
+    if not isinstance(table, dict):
+        problems.add(where, f"must be a table (got {type(table).__name__}, expected a table)")
+        return None
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    before = len(problems.messages)
+    for key in table:
+        if key in skip or key in fields:
+            continue
+        near = difflib.get_close_matches(key, list(fields), n=1)
+        hint = f"; did you mean '{near[0]}'?" if near else ""
+        problems.add(
+            f"{where}.{key}" if where else key,
+            f"unknown key (expected one of {', '.join(fields)}){hint}",
+        )
+    kwargs = {}
+    for name, f in fields.items():
+        at = f"{where}.{name}" if where else name
+        if name not in table:
+            if f.default is _MISSING and f.default_factory is _MISSING:
+                problems.add(at, f"missing required field (expected {_describe(hints[name])})")
+            continue
+        ok, value = _convert(hints[name], table[name])
+        if not ok:
+            got = table[name]
+            problems.add(at, f"wrong type (got {got!r}, expected {_describe(hints[name])})")
+            continue
+        _check_range(at, f.metadata, value, problems)
+        kwargs[name] = value
+    if len(problems.messages) > before:
+        return None
+    return cls(**kwargs)
+
+
+def describe_fields(cls: type) -> list[tuple[str, str, str, Any]]:
+    """(name, unit, doc, default) of each parameter: for documentation and ``--help`` text."""
+    rows = []
+    for f in dataclasses.fields(cls):
+        default = None if f.default is _MISSING else f.default
+        rows.append((f.name, f.metadata.get("unit", ""), f.metadata.get("doc", ""), default))
+    return rows

@@ -1,0 +1,228 @@
+"""Scenario files (TOML): loading and validation into a :class:`Scenario`.
+
+Every problem in a file is collected and reported as one line
+``file: field: what is wrong (got X, expected Y)``; :class:`ScenarioError` carries them all.
+The schema is documented in the README; each component's parameters live with the component
+(``friction.py``, ``disturbance.py``, ``observers.py``, ...).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .controller import ControllerSpec
+from .disturbance import HULL_PROFILES
+from .friction import FRICTION_MODELS
+from .observers import OBSERVERS
+from .params import Problems, build, param
+from .sensors import SensorSpec
+
+
+class ScenarioError(ValueError):
+    """A scenario file is invalid; ``problems`` holds one line per problem."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = list(problems)
+        super().__init__("\n".join(self.problems))
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class _Top:
+    name: str = param(doc="scenario name")
+    description: str = param("", doc="free text")
+    duration: float = param(unit="s", doc="simulated time", gt=0.0)
+    seed: int = param(0, doc="seed of the run's numpy Generator", ge=0)
+    metrics_start: float = param(0.0, unit="s", doc="start of the metrics window", ge=0.0)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimSpec:
+    """Simulation settings."""
+
+    timestep: float = param(1e-4, unit="s", doc="MuJoCo timestep", gt=0.0)
+    control_period: float | None = param(
+        None, unit="s", doc="controller/observer sample period, an integer multiple of timestep", gt=0.0
+    )
+    model: str = param("turret_azimuth", doc="MJCF file name under mjcf/ without .xml, or a path")
+
+    @property
+    def steps_per_control(self) -> int:
+        """Number of MuJoCo steps per control period."""
+        return round((self.control_period or self.timestep) / self.timestep)
+
+    @property
+    def period(self) -> float:
+        """The control period in s (defaults to the timestep)."""
+        return self.control_period or self.timestep
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class CompensationSpec:
+    """Feedforward friction compensation, Eq. (19): ``u = u_f + f_hat s(v_r)``."""
+
+    observer: str = param("", doc='name of the observer whose f_hat is compensated; "" for none')
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``friction`` and ``hull`` are component parameter objects."""
+
+    name: str
+    duration: float
+    description: str = ""
+    seed: int = 0
+    metrics_start: float = 0.0
+    sim: SimSpec = field(default_factory=SimSpec)
+    hull: Any = None
+    friction: Any = None
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    controller: ControllerSpec = field(default_factory=ControllerSpec)
+    observers: tuple = ()
+    compensation: CompensationSpec = field(default_factory=CompensationSpec)
+    source: str = ""
+    text: str = ""
+
+    def observer(self, name: str) -> Any:
+        """The observer spec called ``name``."""
+        for spec in self.observers:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+
+_SECTIONS = ("sim", "hull", "friction", "sensors", "controller", "observer", "compensation")
+
+
+def _kind_table(table: Any, where: str, registry: dict, default: str | None, problems: Problems) -> Any:
+    """Build a component chosen by ``kind`` from ``registry``."""
+    if not isinstance(table, dict):
+        problems.add(where, f"must be a table (got {type(table).__name__}, expected a table)")
+        return None
+    kind = table.get("kind", default)
+    if kind is None:
+        problems.add(f"{where}.kind", f"missing required field (expected one of {', '.join(registry)})")
+        return None
+    if kind not in registry:
+        problems.add(f"{where}.kind", f"unknown kind (got {kind!r}, expected one of {', '.join(registry)})")
+        return None
+    spec = build(registry[kind], table, where, problems, skip=("kind",))
+    if spec is not None and hasattr(spec, "check"):
+        spec.check(where, problems)
+    return spec
+
+
+def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
+    """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem."""
+    problems = Problems()
+    pre = source
+    top_table = {k: v for k, v in doc.items() if k not in _SECTIONS}
+    top = build(_Top, top_table, "", problems)
+    problems.messages = [f"{pre}: {m}" for m in problems.messages]
+
+    def at(name: str) -> str:
+        return f"{pre}: {name}"
+
+    sim = build(SimSpec, doc.get("sim", {}), at("sim"), problems)
+    hull = _kind_table(doc.get("hull", {}), at("hull"), HULL_PROFILES, "harmonics", problems)
+    if "hull" not in doc:
+        problems.add(at("hull"), "missing required table (expected [hull] with amplitude and frequency)")
+        hull = None
+    friction = _kind_table(doc.get("friction", {}), at("friction"), FRICTION_MODELS, "paper", problems)
+    sensors = build(SensorSpec, doc.get("sensors", {}), at("sensors"), problems)
+    controller = build(ControllerSpec, doc.get("controller", {}), at("controller"), problems)
+    if controller is not None:
+        controller.check(at("controller"), problems)
+    compensation = build(CompensationSpec, doc.get("compensation", {}), at("compensation"), problems)
+
+    observers = []
+    raw_observers = doc.get("observer", [])
+    if not isinstance(raw_observers, list):
+        problems.add(at("observer"), "must be an array of tables (got a table, expected [[observer]])")
+        raw_observers = []
+    for i, table in enumerate(raw_observers):
+        spec = _kind_table(table, at(f"observer[{i}]"), OBSERVERS, None, problems)
+        if spec is not None:
+            observers.append(spec)
+
+    names = [o.name for o in observers]
+    for name in sorted({n for n in names if names.count(n) > 1}):
+        problems.add(at("observer.name"), f"duplicate observer name (got {name!r} twice, expected unique names)")
+
+    if top is not None and top.metrics_start >= top.duration:
+        problems.add(
+            at("metrics_start"),
+            f"must be before the end of the run (got {top.metrics_start}, expected < duration = {top.duration})",
+        )
+    if sim is not None:
+        if sim.control_period is not None:
+            ratio = sim.control_period / sim.timestep
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                problems.add(
+                    at("sim.control_period"),
+                    f"not an integer multiple of the timestep (got {sim.control_period}, "
+                    f"expected k * {sim.timestep} for an integer k >= 1)",
+                )
+        if top is not None and sim.period > top.duration:
+            problems.add(
+                at("sim.timestep"),
+                f"longer than the run (got {sim.period}, expected <= duration = {top.duration})",
+            )
+    if compensation is not None and compensation.observer and compensation.observer not in names:
+        problems.add(
+            at("compensation.observer"),
+            f"unknown observer (got {compensation.observer!r}, expected one of: {', '.join(names) or 'none defined'})",
+        )
+    if controller is not None and controller.feedback_observer is not None:
+        fb = controller.feedback_observer
+        if fb not in names:
+            problems.add(
+                at("controller.feedback"),
+                f"unknown observer (got {fb!r}, expected one of: {', '.join(names) or 'none defined'})",
+            )
+        elif not type(observers[names.index(fb)]).provides_rate:
+            problems.add(
+                at("controller.feedback"),
+                f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
+                f"{', '.join(k for k, c in OBSERVERS.items() if c.provides_rate)})",
+            )
+
+    if problems:
+        raise ScenarioError(problems.messages)
+    return Scenario(
+        name=top.name,
+        description=top.description,
+        duration=top.duration,
+        seed=top.seed,
+        metrics_start=top.metrics_start,
+        sim=sim,
+        hull=hull,
+        friction=friction,
+        sensors=sensors,
+        controller=controller,
+        observers=tuple(observers),
+        compensation=compensation,
+        source=source,
+        text=text,
+    )
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario TOML file; raises :class:`ScenarioError`."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError([f"{path}: cannot read scenario ({exc.strerror or exc})"]) from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError([f"{path}: not valid TOML ({exc})"]) from None
+    return parse_scenario(doc, str(path), text)
+
+
+def _is_finite_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
