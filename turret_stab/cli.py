@@ -1,6 +1,7 @@
 """Command line: ``turret-stab run SCENARIO --out DIR``.
 
-Exit codes: 0 success, 2 bad input (invalid scenario or model; one line per problem on stderr).
+Exit codes: 0 success, 2 bad input (invalid scenario or model; one line per problem on stderr),
+3 the simulation became unstable (no metrics written).
 """
 
 from __future__ import annotations
@@ -11,11 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+from .loop import SimulationError
 from .model import ModelError
 from .runner import run
 from .scenario import ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
+EXIT_DIVERGED = 3
 
 
 def _progress_printer(label: str):
@@ -80,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="turret-stab",
         description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo.",
-        epilog="Exit codes: 0 success, 2 bad input (invalid scenario or MJCF model).",
+        epilog="Exit codes: 0 success, 2 bad input (invalid scenario or MJCF model), 3 unstable simulation.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p_run = sub.add_parser(
@@ -102,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         for line in str(exc).splitlines():
             print(f"turret-stab: error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except SimulationError as exc:
+        print(f"turret-stab: simulation failed: {exc}", file=sys.stderr)
+        return EXIT_DIVERGED
 
 
 if __name__ == "__main__":

@@ -51,6 +51,8 @@ def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tup
 
     Returns ``(b, a)``, coefficients in powers of z^-1 with ``a[0] = 1`` and ``len(b) == len(a)``.
     """
+    if not any(num):  # C(s) = 0: no feedback (scipy warns on an all-zero numerator)
+        return np.zeros(len(den)), np.concatenate([[1.0], np.zeros(len(den) - 1)])
     bz, az, _ = signal.cont2discrete((list(num), list(den)), period, method="bilinear")
     b = np.atleast_1d(np.squeeze(bz))
     a = np.atleast_1d(np.squeeze(az))

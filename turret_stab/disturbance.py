@@ -23,6 +23,7 @@ def register(kind: str):
     """Class decorator: make a hull profile selectable as ``[hull] kind = <kind>``."""
 
     def add(cls: type) -> type:
+        cls.kind = kind
         HULL_PROFILES[kind] = cls
         return cls
 

@@ -37,6 +37,7 @@ def register(kind: str):
     """Class decorator: make a friction model selectable as ``[friction] kind = <kind>``."""
 
     def add(cls: type) -> type:
+        cls.kind = kind
         FRICTION_MODELS[kind] = cls
         return cls
 

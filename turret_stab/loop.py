@@ -16,7 +16,6 @@ The trace holds one row per control sample at ``t_k = k * control_period``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -72,6 +71,21 @@ class Trace:
         return len(self.time)
 
 
+class SimulationError(RuntimeError):
+    """MuJoCo flagged the simulation as unstable (it then resets the state): results are invalid."""
+
+
+def check_warnings(d: mujoco.MjData) -> None:
+    """Raise :class:`SimulationError` if MuJoCo raised an instability warning during the run."""
+    for kind in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS):
+        info = d.warning[int(kind)]
+        if info.number > 0:
+            raise SimulationError(
+                f"MuJoCo warning {kind.name} at t = {d.time:.6g} s (DOF/element {info.lastinfo}): "
+                "the simulation became unstable"
+            )
+
+
 @contextmanager
 def installed_callbacks(passive: Callable, control: Callable) -> Iterator[None]:
     """Install MuJoCo's process-global passive and control callbacks; restore the previous ones."""
@@ -85,104 +99,122 @@ def installed_callbacks(passive: Callable, control: Callable) -> Iterator[None]:
         mujoco.set_mjcb_control(previous[1])
 
 
+class ClosedLoop:
+    """One run's model, components, callbacks and trace; :meth:`run` steps it to the end.
+
+    Built from a scenario; ``passive`` and ``control`` are the MuJoCo callbacks, installed only
+    inside :meth:`run` (or by a caller through :func:`installed_callbacks`).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        sim = scenario.sim
+        self.turret = tm = TurretModel.load(sim.model, sim.timestep)
+        self.model = tm.model
+        self.data = d = mujoco.MjData(tm.model)
+
+        period = sim.period
+        self.n_samples = n_samples = round(scenario.duration / period)
+        self.n_steps = n_samples * sim.steps_per_control
+        rng = np.random.default_rng(scenario.seed)
+        noise = noise_samples(scenario.sensors.resolved(tm.sensor_noise()), n_samples, rng)
+
+        friction_torque = scenario.friction.torque
+        hull_rate = scenario.hull.rate
+        self.controller = controller = DiscreteController.from_spec(scenario.controller, period)
+        self.observers = observers = [spec.build(period) for spec in scenario.observers]
+        names = [o.name for o in observers]
+        comp = observers[names.index(scenario.compensation.observer)] if scenario.compensation.observer else None
+        fb_name = scenario.controller.feedback_observer
+        fb = observers[names.index(fb_name)] if fb_name else None
+
+        self.trace = trace = Trace(*(np.full(n_samples, np.nan) for _ in range(13)))
+        trace.time[:] = np.arange(n_samples) * period
+        for name in names:
+            trace.estimate[name] = np.full(n_samples, np.nan)
+            trace.rate_estimate[name] = np.full(n_samples, np.nan)
+        estimate_rows = [trace.estimate[n] for n in names]
+        rate_rows = [trace.rate_estimate[n] for n in names]
+
+        # Cached views of MjData arrays (their memory does not move during a run).
+        qvel, qpos, qfrc_passive = d.qvel, d.qpos, d.qfrc_passive
+        ctrl, sensordata = d.ctrl, d.sensordata
+        turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
+        hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
+        gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
+        n_v, n_vd, n_vr = noise["turret_gyro"], noise["hull_gyro"], noise["relative_rate"]
+        timestep = sim.timestep
+        inv_period = 1.0 / period
+
+        # Initial state: hull at its commanded rate, turret at rest in inertial space.
+        v_d0 = hull_rate(0.0)
+        qvel[tm.hull_dof] = v_d0
+        qvel[turret_dof] = -v_d0
+
+        state = {"friction": 0.0, "last_sample": -1, "u_prev": 0.0}
+
+        def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+            f = friction_torque(float(qvel[turret_dof]))
+            qfrc_passive[turret_dof] -= f
+            state["friction"] = f
+
+        def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+            t = _d.time
+            ctrl[hull_act] = hull_rate(t + timestep)
+            k = int(t * inv_period + 1e-6)
+            if k == state["last_sample"] or k >= n_samples:
+                return
+            state["last_sample"] = k
+            v = float(sensordata[gyro_v])
+            v_d = float(sensordata[gyro_vd])
+            v_r = float(sensordata[rel_vr])
+            v_m = v + float(n_v[k])
+            v_rm = v_r + float(n_vr[k])
+            s = sign(v_rm)
+            u_prev = state["u_prev"]
+            for i, obs in enumerate(observers):
+                obs.update(u_prev, v_m, s)
+                estimate_rows[i][k] = obs.f_hat
+                rate_rows[i][k] = obs.v_hat
+            feedback = fb.v_hat if fb is not None else v_m
+            u_f = controller.update(0.0 - feedback)
+            u_c = comp.f_hat * s if comp is not None else 0.0
+            u = u_f + u_c
+            ctrl[motor_act] = u
+            state["u_prev"] = u
+            trace.rate[k] = v
+            trace.rate_measured[k] = v_m
+            trace.hull_rate_command[k] = hull_rate(t)
+            trace.hull_rate[k] = v_d
+            trace.hull_rate_measured[k] = v_d + float(n_vd[k])
+            trace.relative_rate[k] = v_r
+            trace.relative_rate_measured[k] = v_rm
+            trace.angle[k] = float(qpos[hull_qpos] + qpos[turret_qpos])
+            trace.control[k] = u
+            trace.control_feedback[k] = u_f
+            trace.control_compensation[k] = u_c
+            trace.friction[k] = state["friction"]
+
+        self.passive = passive
+        self.control = control
+
+    def run(self, progress: Progress | None = None) -> Trace:
+        """Step to the end of the scenario with the callbacks installed; returns the trace."""
+        m, d = self.model, self.data
+        timestep = self.scenario.sim.timestep
+        chunk = max(1, min(self.n_steps, round(0.5 / timestep)))
+        with installed_callbacks(self.passive, self.control):
+            done = 0
+            while done < self.n_steps:
+                nstep = min(chunk, self.n_steps - done)
+                mujoco.mj_step(m, d, nstep=nstep)
+                done += nstep
+                check_warnings(d)
+                if progress is not None:
+                    progress(done * timestep, self.scenario.duration)
+        return self.trace
+
+
 def simulate(scenario: Scenario, progress: Progress | None = None) -> Trace:
     """Run ``scenario`` in MuJoCo and return its trace."""
-    sim = scenario.sim
-    tm = TurretModel.load(sim.model, sim.timestep)
-    m = tm.model
-    d = mujoco.MjData(m)
-
-    period = sim.period
-    n_samples = round(scenario.duration / period)
-    n_steps = n_samples * sim.steps_per_control
-    rng = np.random.default_rng(scenario.seed)
-    noise = noise_samples(scenario.sensors.resolved(tm.sensor_noise()), n_samples, rng)
-
-    friction_torque = scenario.friction.torque
-    hull_rate = scenario.hull.rate
-    controller = DiscreteController.from_spec(scenario.controller, period)
-    observers = [spec.build(period) for spec in scenario.observers]
-    names = [o.name for o in observers]
-    comp = observers[names.index(scenario.compensation.observer)] if scenario.compensation.observer else None
-    fb_name = scenario.controller.feedback_observer
-    fb = observers[names.index(fb_name)] if fb_name else None
-
-    trace = Trace(*(np.full(n_samples, np.nan) for _ in range(13)))
-    trace.time[:] = np.arange(n_samples) * period
-    for name in names:
-        trace.estimate[name] = np.full(n_samples, np.nan)
-        trace.rate_estimate[name] = np.full(n_samples, np.nan)
-    estimate_rows = [trace.estimate[n] for n in names]
-    rate_rows = [trace.rate_estimate[n] for n in names]
-
-    # Cached views of MjData arrays (their memory does not move during a run).
-    qvel, qpos, qfrc_passive = d.qvel, d.qpos, d.qfrc_passive
-    ctrl, sensordata = d.ctrl, d.sensordata
-    turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
-    hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
-    gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
-    n_v, n_vd, n_vr = noise["turret_gyro"], noise["hull_gyro"], noise["relative_rate"]
-    timestep = sim.timestep
-    inv_period = 1.0 / period
-
-    # Initial state: hull at its commanded rate, turret at rest in inertial space.
-    v_d0 = hull_rate(0.0)
-    qvel[tm.hull_dof] = v_d0
-    qvel[turret_dof] = -v_d0
-
-    state = {"friction": 0.0, "last_sample": -1, "u_prev": 0.0}
-
-    def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-        f = friction_torque(float(qvel[turret_dof]))
-        qfrc_passive[turret_dof] -= f
-        state["friction"] = f
-
-    def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-        t = _d.time
-        ctrl[hull_act] = hull_rate(t + timestep)
-        k = int(t * inv_period + 1e-6)
-        if k == state["last_sample"] or k >= n_samples:
-            return
-        state["last_sample"] = k
-        v = float(sensordata[gyro_v])
-        v_d = float(sensordata[gyro_vd])
-        v_r = float(sensordata[rel_vr])
-        v_m = v + float(n_v[k])
-        v_rm = v_r + float(n_vr[k])
-        s = sign(v_rm)
-        u_prev = state["u_prev"]
-        for i, obs in enumerate(observers):
-            obs.update(u_prev, v_m, s)
-            estimate_rows[i][k] = obs.f_hat
-            rate_rows[i][k] = obs.v_hat
-        feedback = fb.v_hat if fb is not None else v_m
-        u_f = controller.update(0.0 - feedback)
-        u_c = comp.f_hat * s if comp is not None else 0.0
-        u = u_f + u_c
-        ctrl[motor_act] = u
-        state["u_prev"] = u
-        trace.rate[k] = v
-        trace.rate_measured[k] = v_m
-        trace.hull_rate_command[k] = hull_rate(t)
-        trace.hull_rate[k] = v_d
-        trace.hull_rate_measured[k] = v_d + float(n_vd[k])
-        trace.relative_rate[k] = v_r
-        trace.relative_rate_measured[k] = v_rm
-        trace.angle[k] = float(qpos[hull_qpos] + qpos[turret_qpos])
-        trace.control[k] = u
-        trace.control_feedback[k] = u_f
-        trace.control_compensation[k] = u_c
-        trace.friction[k] = state["friction"]
-
-    chunk = max(1, min(n_steps, round(0.5 / timestep)))
-    with installed_callbacks(passive, control):
-        done = 0
-        while done < n_steps:
-            nstep = min(chunk, n_steps - done)
-            mujoco.mj_step(m, d, nstep=nstep)
-            done += nstep
-            if progress is not None:
-                progress(done * timestep, scenario.duration)
-            if not math.isfinite(d.qvel[turret_dof]):
-                break
-    return trace
+    return ClosedLoop(scenario).run(progress)

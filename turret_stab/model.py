@@ -113,5 +113,5 @@ class TurretModel:
         d = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, d)
         full = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, full, d.qM)
+        mujoco.mj_fullM(self.model, d, full)
         return float(full[self.turret_dof, self.turret_dof])

@@ -29,6 +29,7 @@ def register(kind: str):
     """Class decorator: make an observer spec selectable as ``[[observer]] kind = <kind>``."""
 
     def add(cls: type) -> type:
+        cls.kind = kind
         OBSERVERS[kind] = cls
         return cls
 

@@ -8,7 +8,7 @@ The schema is documented in the README; each component's parameters live with th
 
 from __future__ import annotations
 
-import math
+import copy
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -210,8 +210,31 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
     )
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario TOML file; raises :class:`ScenarioError`."""
+def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
+    """A copy of TOML document ``doc`` with dotted keys set (``{"sensors.turret_gyro_noise": 0.0}``).
+
+    A value of ``None`` removes the key; ``"observer"`` replaces the whole observer list.
+    """
+    out = copy.deepcopy(doc)
+    for dotted, value in overrides.items():
+        *tables, key = dotted.split(".")
+        node = out
+        for name in tables:
+            node = node.setdefault(name, {})
+            if not isinstance(node, dict):
+                raise ScenarioError([f"override {dotted}: {name} is not a table"])
+        if value is None:
+            node.pop(key, None)
+        else:
+            node[key] = copy.deepcopy(value)
+    return out
+
+
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+    """Read and validate a scenario TOML file, with optional dotted-key ``overrides``.
+
+    Raises :class:`ScenarioError` listing every problem.
+    """
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -221,8 +244,7 @@ def load_scenario(path: str | Path) -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([f"{path}: not valid TOML ({exc})"]) from None
+    if overrides:
+        doc = apply_overrides(doc, overrides)
+        text += "".join(f"\n# override: {k} = {v!r}" for k, v in overrides.items())
     return parse_scenario(doc, str(path), text)
-
-
-def _is_finite_number(x: Any) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)

@@ -1,0 +1,36 @@
+"""Shared helpers: shipped scenarios, loaded with dotted-key overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from turret_stab import load_scenario, run
+from turret_stab.runner import RunResult
+from turret_stab.scenario import Scenario
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIOS = ROOT / "scenarios"
+
+
+def scenario(name: str, **overrides: Any) -> Scenario:
+    """Shipped scenario ``name`` (file stem) with overrides given as ``section__key=value``."""
+    dotted = {k.replace("__", "."): v for k, v in overrides.items()}
+    return load_scenario(SCENARIOS / f"{name}.toml", dotted)
+
+
+_cache: dict[str, RunResult] = {}
+
+
+def paper_run(name: str) -> RunResult:
+    """Run a shipped paper scenario once per test session (results are deterministic)."""
+    if name not in _cache:
+        _cache[name] = run(SCENARIOS / f"{name}.toml")
+    return _cache[name]
+
+
+@pytest.fixture
+def tmp_out(tmp_path: Path) -> Path:
+    return tmp_path / "out"

@@ -1,0 +1,122 @@
+"""The Tustin controller and its once-per-control-sample execution in the loop."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import scenario
+from scipy import signal
+
+from turret_stab import run
+from turret_stab.controller import PAPER_DEN, PAPER_NUM, DiscreteController, tustin
+from turret_stab.loop import ClosedLoop, installed_callbacks
+
+DT = 1e-4
+
+
+def continuous_response(freq_hz: np.ndarray) -> np.ndarray:
+    s = 2j * np.pi * freq_hz
+    return np.polyval(PAPER_NUM, s) / np.polyval(PAPER_DEN, s)
+
+
+def discrete_response(freq_hz: np.ndarray, dt: float = DT) -> np.ndarray:
+    b, a = tustin(PAPER_NUM, PAPER_DEN, dt)
+    z_inv = np.exp(-2j * np.pi * freq_hz * dt)
+    return np.polyval(b[::-1], z_inv) / np.polyval(a[::-1], z_inv)
+
+
+def test_paper_controller_is_eq23():
+    assert pytest.approx((1.509e5, 1.509e5 * 103.6)) == PAPER_NUM
+    assert np.roots(PAPER_DEN) == pytest.approx([-603.5, 0.0])
+
+
+def test_tustin_matches_continuous_response_within_one_percent():
+    """|C_d - C| / |C| < 1% from 0.1 Hz to 500 Hz at dt = 1e-4 s.
+
+    The brief asked for 1 kHz. Tustin maps s -> (2/T) tan(wT/2): at 1 kHz and T = 1e-4 s
+    the frequency is warped by tan(0.314)/0.314 = 1.034, and since C(s) ~ 1.509e5/s there,
+    the response is 3.3% low. No bilinear discretization meets 1% at 1 kHz at this T; the
+    exact warping law is asserted below instead, over the whole band up to Nyquist.
+    """
+    freq = np.logspace(-1, np.log10(500.0), 400)
+    rel = np.abs(discrete_response(freq) - continuous_response(freq)) / np.abs(continuous_response(freq))
+    assert rel.max() < 0.01
+
+
+def test_tustin_response_is_the_warped_continuous_response_up_to_nyquist():
+    freq = np.linspace(0.5, 0.45 / DT, 2000)
+    warped_hz = np.tan(np.pi * freq * DT) / (np.pi * DT)
+    assert discrete_response(freq) == pytest.approx(continuous_response(warped_hz), rel=1e-9)
+    at_1khz = abs(discrete_response(np.array([1000.0]))[0]) / abs(continuous_response(np.array([1000.0]))[0])
+    assert at_1khz == pytest.approx(0.967, abs=0.002)  # the documented 3.3% shortfall
+
+
+def test_difference_equation_matches_lfilter():
+    b, a = tustin(PAPER_NUM, PAPER_DEN, DT)
+    x = np.random.default_rng(0).normal(size=3000)
+    ctl = DiscreteController(b, a)
+    y = np.array([ctl.update(float(e)) for e in x])
+    assert y == pytest.approx(signal.lfilter(b, a, x), rel=1e-10, abs=1e-9)
+
+
+def test_extra_forward_calls_do_not_advance_controller_or_observers():
+    s = scenario("paper_fig5", duration=0.3, metrics_start=0.0)
+    reference = run(s).trace
+    loop = ClosedLoop(s)
+    with installed_callbacks(loop.passive, loop.control):
+        for _ in range(loop.n_steps):
+            mujoco.mj_forward(loop.model, loop.data)
+            mujoco.mj_forward(loop.model, loop.data)
+            mujoco.mj_step(loop.model, loop.data)
+    for field in ("rate", "control", "control_feedback", "friction", "angle"):
+        np.testing.assert_array_equal(getattr(loop.trace, field), getattr(reference, field))
+    for name in reference.estimate:
+        np.testing.assert_array_equal(loop.trace.estimate[name], reference.estimate[name])
+
+
+def test_rk4_calls_control_four_times_per_step_but_samples_once():
+    """Under RK4 the control callback runs 4x per step; the loop still samples once per period."""
+    s = scenario("paper_fig5", duration=0.2, metrics_start=0.0)
+    loop = ClosedLoop(s)
+    loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    # Explicit RK4 cannot take the stiff implicit hull servo: soften it (still tracks in ~1 ms).
+    act = loop.turret.hull_actuator
+    loop.model.actuator_gainprm[act, 0] = 1e8
+    loop.model.actuator_biasprm[act, 2] = -1e8
+    calls = []
+    inner = loop.control
+
+    def counting(m, d):
+        calls.append(d.time)
+        inner(m, d)
+
+    loop.control = counting
+    trace = loop.run()
+    assert len(calls) >= 4 * loop.n_steps
+    assert np.all(np.isfinite(trace.rate)) and np.all(np.isfinite(trace.control))
+    # Each sample holds the controller state of exactly one update: compare u_f with a replay.
+    replay = DiscreteController(*tustin(s.controller.num, s.controller.den, s.sim.period))
+    fed_back = trace.rate_estimate["obs2"]
+    u_f = np.array([replay.update(-float(v)) for v in fed_back])
+    np.testing.assert_allclose(trace.control_feedback, u_f, rtol=1e-12, atol=1e-15)
+
+
+def test_control_period_is_a_zero_order_hold_of_several_steps():
+    s = scenario("paper_fig5_noisefree", duration=1.0, metrics_start=0.0, sim__control_period=5e-4)
+    loop = ClosedLoop(s)
+    motor = loop.turret.motor_actuator
+    held = []
+    inner = loop.control
+
+    def watch(m, d):
+        inner(m, d)
+        held.append(float(d.ctrl[motor]))
+
+    loop.control = watch
+    trace = loop.run()
+    assert len(trace) == 2000
+    assert np.diff(trace.time) == pytest.approx(5e-4)
+    held = np.array(held).reshape(-1, 5)
+    np.testing.assert_array_equal(held, np.repeat(held[:, :1], 5, axis=1))
+    np.testing.assert_array_equal(held[:, 0], trace.control)

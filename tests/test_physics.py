@@ -1,0 +1,91 @@
+"""Physics of the MJCF model and the friction callback."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import scenario
+
+from turret_stab import run
+from turret_stab.friction import PaperFriction
+from turret_stab.loop import ClosedLoop, installed_callbacks
+from turret_stab.model import TurretModel
+
+FRICTIONLESS = {"friction__coulomb": 0.0, "friction__viscous": 0.0, "friction__stribeck": 0.0}
+NO_CONTROL = {"controller__num": [0.0], "controller__den": [1.0]}
+
+
+def test_turret_inertia_is_exactly_one():
+    tm = TurretModel.load("turret_azimuth", 1e-4)
+    assert tm.turret_inertia() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_frictionless_uncontrolled_turret_stays_still_while_hull_swings():
+    s = scenario(
+        "paper_fig3_noisefree",
+        duration=2.0,
+        metrics_start=0.0,
+        hull__amplitude=[0.3],
+        hull__frequency=[1.0],
+        hull__phase=[0.0],
+        **FRICTIONLESS,
+        **NO_CONTROL,
+    )
+    result = run(s)
+    hull = result.trace.hull_rate
+    assert np.max(np.abs(hull)) > 0.29  # the hull really swings
+    assert np.max(np.abs(result.trace.rate)) < 1e-9
+    assert np.max(np.abs(result.trace.relative_rate + hull)) < 1e-9
+
+
+@pytest.mark.parametrize("relative_rate", [-0.3, -0.01, -1e-4, 0.0, 2e-5, 0.004, 0.05, 1.0])
+def test_friction_torque_in_qfrc_passive_is_eq22(relative_rate):
+    loop = ClosedLoop(scenario("paper_fig3_noisefree"))
+    m, d = loop.model, loop.data
+    dof = loop.turret.turret_dof
+    d.qvel[:] = 0.0
+    d.qvel[dof] = relative_rate
+    with installed_callbacks(loop.passive, loop.control):
+        mujoco.mj_forward(m, d)
+    expected = (0.05 + 0.01 * abs(relative_rate) + 0.01 * math.exp(-138 * abs(relative_rate))) * np.sign(relative_rate)
+    assert d.qfrc_passive[dof] == pytest.approx(-expected, abs=1e-15)
+    assert d.qfrc_passive[loop.turret.hull_dof] == 0.0  # a joint torque: no direct hull term
+    assert PaperFriction().torque(relative_rate) == pytest.approx(expected, abs=1e-15)
+
+
+def test_friction_reaction_reaches_the_hull_and_conserves_angular_momentum():
+    """Free hull (servo off), spinning turret: friction is internal, so total L_z is conserved."""
+    loop = ClosedLoop(scenario("paper_fig3_noisefree", **NO_CONTROL))
+    m, d = loop.model, loop.data
+    act = loop.turret.hull_actuator
+    m.actuator_gainprm[act, 0] = 0.0
+    m.actuator_biasprm[act, 2] = 0.0
+    hull, turret = loop.turret.hull_dof, loop.turret.turret_dof
+    d.qvel[:] = [0.0, 0.5]
+
+    def momentum() -> float:
+        mujoco.mj_forward(m, d)
+        full = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, full)
+        return float(full[hull] @ d.qvel)  # generalized momentum of the absolute hull angle
+
+    with installed_callbacks(loop.passive, loop.control):
+        before = momentum()
+        mujoco.mj_step(m, d, nstep=5000)
+        after = momentum()
+    assert before == pytest.approx(0.5, rel=1e-12)  # I_turret * 0.5
+    assert after == pytest.approx(before, rel=1e-9)
+    assert d.qvel[turret] < 0.5 - 0.02  # friction slowed the relative motion ...
+    assert d.qvel[hull] > 1e-7  # ... and dragged the hull along
+
+
+@pytest.mark.parametrize("name", ["paper_fig3", "paper_fig4", "paper_fig5"])
+def test_hull_follows_its_command(name):
+    from conftest import paper_run
+
+    result = paper_run(name)
+    rms_vd = float(np.sqrt(np.mean(result.trace.hull_rate_command**2)))
+    assert result.metrics["hull_tracking_error"] < 0.01 * rms_vd

@@ -1,0 +1,109 @@
+"""Scenario loading, validation errors through the CLI, determinism and the metrics file."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from conftest import SCENARIOS, scenario
+
+from turret_stab import load_scenario, run
+from turret_stab.cli import main
+
+METRIC_KEYS = {
+    "scenario", "window", "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms",
+    "hull_tracking_error", "isolation_db", "gyro_noise_rms", "observers",
+}  # fmt: skip
+
+BASE = (SCENARIOS / "paper_fig5.toml").read_text()
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+def test_shipped_scenarios_load(path):
+    s = load_scenario(path)
+    assert s.name and s.duration > s.metrics_start
+
+
+def edit(old: str, new: str) -> str:
+    assert old in BASE
+    return BASE.replace(old, new, 1)
+
+
+BAD = [
+    ("unknown_key", edit("timestep = 1e-4", "timestep = 1e-4\ntimestpe = 1e-4"), "sim.timestpe",
+     "did you mean 'timestep'"),
+    ("unknown_top_key", "durration = 3.0\n" + BASE, "durration", "did you mean 'duration'"),
+    ("wrong_type", edit("duration = 10.0", 'duration = "ten"'), "duration", "wrong type"),
+    ("negative_duration", edit("duration = 10.0", "duration = -1.0"), "duration", "expected > 0"),
+    ("control_period", edit("timestep = 1e-4", "timestep = 1e-4\ncontrol_period = 2.5e-4"), "sim.control_period",
+     "integer multiple"),
+    ("unknown_comp_observer", edit('observer = "obs2"', 'observer = "obs9"'), "compensation.observer", "obs9"),
+    ("unknown_feedback_observer", edit('feedback = "observer:obs2"', 'feedback = "observer:obs7"'),
+     "controller.feedback", "obs7"),
+    ("feedback_without_rate", edit('feedback = "observer:obs2"', 'feedback = "observer:obs1"'),
+     "controller.feedback", "no rate estimate"),
+    ("missing_name", edit('name = "paper-fig5"', ""), "name", "missing required field"),
+    ("unknown_friction_kind", edit('kind = "paper"', 'kind = "lugre2"'), "friction.kind", "unknown kind"),
+    ("negative_gain", edit("gain = 20.0", "gain = -20.0"), "observer[0].gain", "expected > 0"),
+    ("hull_lengths", edit("phase = [0.0, 0.5, 1.0]", "phase = [0.0, 0.5]"), "hull.phase", "length"),
+    ("metrics_start", edit("metrics_start = 2.0", "metrics_start = 10.0"), "metrics_start", "before the end"),
+    ("not_toml", BASE + "\n[[[", "not valid TOML", "line"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("case", "text", "field", "words"), BAD, ids=[b[0] for b in BAD])
+def test_bad_scenario_exits_2_with_one_line_naming_the_field(tmp_path, capsys, case, text, field, words):
+    path = tmp_path / f"{case}.toml"
+    path.write_text(text)
+    code = main(["run", str(path), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert str(path) in lines[0] and field in lines[0] and words in lines[0]
+    assert "Traceback" not in err
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_missing_scenario_file_exits_2(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.toml"), "--out", str(tmp_path)]) == 2
+    assert "cannot read scenario" in capsys.readouterr().err
+
+
+def test_same_scenario_and_seed_give_identical_metrics():
+    s = scenario("paper_fig5", duration=1.0, metrics_start=0.5)
+    assert run(s).metrics == run(s).metrics
+
+
+def test_different_seeds_give_different_noise():
+    a = run(scenario("paper_fig5", duration=0.5, metrics_start=0.0)).metrics
+    b = run(scenario("paper_fig5", duration=0.5, metrics_start=0.0, seed=2)).metrics
+    assert a["gyro_noise_rms"] != b["gyro_noise_rms"]
+
+
+def test_cli_run_writes_metrics_json_and_prints_a_table(tmp_path, capsys):
+    path = tmp_path / "short.toml"
+    path.write_text(edit("duration = 10.0", "duration = 3.0"))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
+    metrics = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    assert set(metrics) == METRIC_KEYS
+    assert set(metrics["observers"]) == {"obs1", "obs2"}
+    assert set(metrics["observers"]["obs2"]) == {"estimate_mean", "estimate_std", "estimate_error_rms"}
+    assert metrics["window"] == [2.0, 3.0]
+    out = capsys.readouterr().out
+    assert "rate_rms" in out and "rad/s" in out
+
+
+def test_console_script_help():
+    proc = subprocess.run([sys.executable, "-m", "turret_stab", "run", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0
+    assert "--out" in proc.stdout and "scenario" in proc.stdout.lower()
+
+
+def test_scenario_text_and_source_are_kept():
+    s = load_scenario(SCENARIOS / "paper_fig3.toml")
+    assert Path(s.source).name == "paper_fig3.toml"
+    assert 'name = "paper-fig3"' in s.text
