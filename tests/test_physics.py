@@ -89,3 +89,30 @@ def test_hull_follows_its_command(name):
     result = paper_run(name)
     rms_vd = float(np.sqrt(np.mean(result.trace.hull_rate_command**2)))
     assert result.metrics["hull_tracking_error"] < 0.01 * rms_vd
+
+
+class _FailingFriction:
+    """Raises inside the passive callback after a number of calls."""
+
+    coulomb_level = 0.05
+
+    def __init__(self, calls: int) -> None:
+        self.calls = calls
+
+    def torque(self, relative_rate: float) -> float:
+        self.calls -= 1
+        if self.calls < 0:
+            raise ZeroDivisionError("injected failure")
+        return 0.0
+
+
+def test_callbacks_are_removed_after_a_run_and_after_an_exception_inside_it():
+    import dataclasses
+
+    assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
+    s = scenario("paper_fig3_noisefree", duration=0.2, metrics_start=0.0)
+    run(s)
+    assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
+    with pytest.raises(ZeroDivisionError, match="injected failure"):
+        run(dataclasses.replace(s, friction=_FailingFriction(100)))
+    assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
