@@ -14,20 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import Problems, param
+from .params import Problems, Registry, param
 
-HULL_PROFILES: dict[str, type] = {}
-
-
-def register(kind: str):
-    """Class decorator: make a hull profile selectable as ``[hull] kind = <kind>``."""
-
-    def add(cls: type) -> type:
-        cls.kind = kind
-        HULL_PROFILES[kind] = cls
-        return cls
-
-    return add
+HULL_PROFILES = Registry("hull")
+register = HULL_PROFILES.register
+"""Class decorator: make a hull profile selectable as ``[hull] kind = <kind>``."""
 
 
 @register("harmonics")

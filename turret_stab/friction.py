@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 from typing import Protocol
 
-from .params import param
+from .params import Registry, param
 
 
 class FrictionModel(Protocol):
@@ -30,18 +30,9 @@ class FrictionModel(Protocol):
         ...
 
 
-FRICTION_MODELS: dict[str, type] = {}
-
-
-def register(kind: str):
-    """Class decorator: make a friction model selectable as ``[friction] kind = <kind>``."""
-
-    def add(cls: type) -> type:
-        cls.kind = kind
-        FRICTION_MODELS[kind] = cls
-        return cls
-
-    return add
+FRICTION_MODELS = Registry("friction")
+register = FRICTION_MODELS.register
+"""Class decorator: make a friction model selectable as ``[friction] kind = <kind>``."""
 
 
 def sign(x: float) -> float:

@@ -20,20 +20,11 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
-from .params import param
+from .params import Registry, param
 
-OBSERVERS: dict[str, type] = {}
-
-
-def register(kind: str):
-    """Class decorator: make an observer spec selectable as ``[[observer]] kind = <kind>``."""
-
-    def add(cls: type) -> type:
-        cls.kind = kind
-        OBSERVERS[kind] = cls
-        return cls
-
-    return add
+OBSERVERS = Registry("observer")
+register = OBSERVERS.register
+"""Class decorator: make an observer spec selectable as ``[[observer]] kind = <kind>``."""
 
 
 class Observer(Protocol):

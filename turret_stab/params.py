@@ -18,6 +18,24 @@ from typing import Any
 _MISSING = dataclasses.MISSING
 
 
+class Registry(dict):
+    """Component classes by ``kind``, as selected in one scenario table (``[friction] kind = ...``)."""
+
+    def __init__(self, table: str) -> None:
+        super().__init__()
+        self.table = table
+
+    def register(self, kind: str):
+        """Class decorator: make ``cls`` selectable as ``kind`` (sets ``cls.kind``)."""
+
+        def add(cls: type) -> type:
+            cls.kind = kind
+            self[kind] = cls
+            return cls
+
+        return add
+
+
 def param(
     default: Any = _MISSING,
     *,
