@@ -1,4 +1,4 @@
-"""Command line: ``turret-stab run SCENARIO --out DIR``.
+"""Command line: ``turret-stab run SCENARIO --out DIR`` and ``turret-stab reproduce --out DIR``.
 
 Exit codes: 0 success, 2 bad input (invalid scenario or model; one line per problem on stderr),
 3 the simulation became unstable (no metrics written).
@@ -7,14 +7,14 @@ Exit codes: 0 success, 2 bad input (invalid scenario or model; one line per prob
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from .loop import SimulationError
 from .model import ModelError
-from .runner import run
+from .outputs import RECORDING_FILE, run_to_dir
+from .reproduce import format_summary, reproduce
 from .scenario import ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -70,13 +70,43 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
     start = time.perf_counter()
-    result = run(scenario, progress=_progress_printer(scenario.name))
+    result, written = run_to_dir(
+        scenario,
+        out,
+        recording=not args.no_recording,
+        figure=not args.no_figures,
+        progress=_progress_printer(scenario.name),
+    )
     wall = time.perf_counter() - start
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps(result.metrics, indent=2) + "\n", encoding="utf-8")
     print(format_metrics(result.metrics))
-    print(f"  wall time {wall:.2f} s; wrote {out / 'metrics.json'}")
+    print(f"  wall time {wall:.2f} s; wrote {', '.join(written)} in {out}")
+    if RECORDING_FILE in written:
+        print(f"  view: rerun {out / RECORDING_FILE}")
     return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+
+    def report(line: str) -> None:
+        print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
+
+    summary = reproduce(out, duration=args.duration, recording=not args.no_recording, report=report)
+    print(format_summary(summary))
+    print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number of seconds (got {text})")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -93,7 +123,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_run.add_argument("scenario", help="scenario TOML file (see scenarios/ and the README schema)")
     p_run.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p_run.add_argument("--no-recording", action="store_true", help="do not write DIR/recording.rrd")
+    p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
     p_run.set_defaults(func=cmd_run)
+
+    p_rep = sub.add_parser(
+        "reproduce",
+        help="run the paper's Fig. 3-5 scenarios and redraw the figures",
+        description="Run scenarios paper_fig3/4/5 and write fig3.png, fig4.png, fig5.png, comparison.png, "
+        "summary.json and, per run, metrics.json and recording.rrd into DIR.",
+    )
+    p_rep.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p_rep.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
+    p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
+    p_rep.set_defaults(func=cmd_reproduce)
     return parser
 
 

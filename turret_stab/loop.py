@@ -32,6 +32,12 @@ from .sensors import noise_samples
 Progress = Callable[[float, float], None]
 """Called as ``progress(simulated_time_s, duration_s)`` during a run."""
 
+SampleSink = Callable[["Trace", int, int], None]
+"""Called as ``sink(trace, start, stop)`` when trace rows ``start:stop`` are final."""
+
+SINK_CHUNK_S = 1.0
+"""Simulated seconds between progress reports and sink calls."""
+
 
 @dataclass
 class Trace:
@@ -54,6 +60,8 @@ class Trace:
     """Measured relative rate, the source of s(v_r), rad/s."""
     angle: np.ndarray
     """Absolute turret azimuth (the integral of v), rad."""
+    hull_angle: np.ndarray
+    """Hull yaw angle, rad."""
     control: np.ndarray
     """Total motor torque u = u_f + compensation, N m."""
     control_feedback: np.ndarray
@@ -128,7 +136,7 @@ class ClosedLoop:
         fb_name = scenario.controller.feedback_observer
         fb = observers[names.index(fb_name)] if fb_name else None
 
-        self.trace = trace = Trace(*(np.full(n_samples, np.nan) for _ in range(13)))
+        self.trace = trace = Trace(*(np.full(n_samples, np.nan) for _ in range(14)))
         trace.time[:] = np.arange(n_samples) * period
         for name in names:
             trace.estimate[name] = np.full(n_samples, np.nan)
@@ -189,7 +197,9 @@ class ClosedLoop:
             trace.hull_rate_measured[k] = v_d + float(n_vd[k])
             trace.relative_rate[k] = v_r
             trace.relative_rate_measured[k] = v_rm
-            trace.angle[k] = float(qpos[hull_qpos] + qpos[turret_qpos])
+            hull_angle = float(qpos[hull_qpos])
+            trace.angle[k] = hull_angle + float(qpos[turret_qpos])
+            trace.hull_angle[k] = hull_angle
             trace.control[k] = u
             trace.control_feedback[k] = u_f
             trace.control_compensation[k] = u_c
@@ -198,20 +208,27 @@ class ClosedLoop:
         self.passive = passive
         self.control = control
 
-    def run(self, progress: Progress | None = None) -> Trace:
-        """Step to the end of the scenario with the callbacks installed; returns the trace."""
+    def run(self, progress: Progress | None = None, sink: SampleSink | None = None) -> Trace:
+        """Step to the end of the scenario with the callbacks installed; returns the trace.
+
+        ``progress`` is called after each chunk of steps; ``sink(trace, start, stop)`` receives
+        each finished range of trace rows (for example a recording written while the run goes on).
+        """
         m, d = self.model, self.data
-        timestep = self.scenario.sim.timestep
-        chunk = max(1, min(self.n_steps, round(0.5 / timestep)))
+        sim = self.scenario.sim
+        samples_per_chunk = max(1, round(SINK_CHUNK_S / sim.period))
+        chunk = samples_per_chunk * sim.steps_per_control
         with installed_callbacks(self.passive, self.control):
             done = 0
             while done < self.n_steps:
                 nstep = min(chunk, self.n_steps - done)
                 mujoco.mj_step(m, d, nstep=nstep)
-                done += nstep
                 check_warnings(d)
+                if sink is not None:
+                    sink(self.trace, done // sim.steps_per_control, (done + nstep) // sim.steps_per_control)
+                done += nstep
                 if progress is not None:
-                    progress(done * timestep, self.scenario.duration)
+                    progress(done * sim.timestep, self.scenario.duration)
         return self.trace
 
 

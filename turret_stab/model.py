@@ -9,11 +9,12 @@ and ``traverse_rate`` (jointvel of ``turret_yaw``, the relative rate v_r).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import mujoco
 import numpy as np
+
+from .shipped import shipped_dir
 
 JOINTS = ("hull_yaw", "turret_yaw")
 ACTUATORS = ("hull_drive", "traverse_motor")
@@ -25,11 +26,8 @@ class ModelError(ValueError):
 
 
 def mjcf_dir() -> Path:
-    """Folder of the shipped MJCF models (package data, or ``mjcf/`` in a source checkout)."""
-    packaged = resources.files("turret_stab") / "mjcf"
-    if packaged.is_dir():
-        return Path(str(packaged))
-    return Path(__file__).resolve().parent.parent / "mjcf"
+    """Folder of the shipped MJCF models."""
+    return shipped_dir("mjcf")
 
 
 def resolve_mjcf(model: str) -> Path:
@@ -115,3 +113,54 @@ class TurretModel:
         full = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, d, full)
         return float(full[self.turret_dof, self.turret_dof])
+
+    def visual_geoms(self) -> list[VisualGeom]:
+        """Every box, cylinder and plane geom: for drawing the model outside MuJoCo (rerun)."""
+        m = self.model
+        kinds = {
+            mujoco.mjtGeom.mjGEOM_BOX: "box",
+            mujoco.mjtGeom.mjGEOM_CYLINDER: "cylinder",
+            mujoco.mjtGeom.mjGEOM_PLANE: "plane",
+        }
+        out = []
+        for g in range(m.ngeom):
+            kind = kinds.get(mujoco.mjtGeom(m.geom_type[g]))
+            if kind is None:
+                continue
+            mat = m.geom_matid[g]
+            rgba = m.mat_rgba[mat] if mat >= 0 else m.geom_rgba[g]
+            out.append(
+                VisualGeom(
+                    name=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}",
+                    body=mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g]) or "world",
+                    kind=kind,
+                    size=tuple(float(x) for x in m.geom_size[g]),
+                    pos=tuple(float(x) for x in m.geom_pos[g]),
+                    quat_xyzw=_xyzw(m.geom_quat[g]),
+                    rgba=tuple(float(x) for x in rgba),
+                )
+            )
+        return out
+
+    def body_frame(self, body: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """(position, quaternion x y z w) of ``body`` relative to its parent, at zero joint angle."""
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        return tuple(float(x) for x in self.model.body_pos[b]), _xyzw(self.model.body_quat[b])
+
+
+@dataclass(frozen=True)
+class VisualGeom:
+    """A geom as drawn: MuJoCo size convention (half sizes; cylinder: radius, half length)."""
+
+    name: str
+    body: str
+    kind: str
+    size: tuple[float, ...]
+    pos: tuple[float, ...]
+    quat_xyzw: tuple[float, ...]
+    rgba: tuple[float, ...]
+
+
+def _xyzw(wxyz) -> tuple[float, ...]:
+    """MuJoCo quaternion (w, x, y, z) as (x, y, z, w)."""
+    return (float(wxyz[1]), float(wxyz[2]), float(wxyz[3]), float(wxyz[0]))

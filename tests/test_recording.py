@@ -1,0 +1,100 @@
+"""Rerun recordings: written headless during the run, read back with rerun's own reader."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import SCENARIOS, scenario
+from rerun.chunk import RrdReader
+
+from turret_stab import recording, run
+from turret_stab.cli import main
+
+ENTITIES = [
+    "rate/v", "rate/v_meas", "rate/v_d", "rate/v_r", "rate/v_hat/obs2", "friction/true", "friction/coulomb",
+    "friction/estimate/obs1", "friction/estimate/obs2", "control/u", "control/u_feedback",
+    "control/u_compensation", "angle/pointing",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    path = tmp_path_factory.mktemp("rec") / "recording.rrd"
+    result = run(scenario("paper_fig5", duration=1.5, metrics_start=0.5), recording=path)
+    return result, path
+
+
+def test_every_entity_reads_back_with_one_row_per_trace_sample(recorded):
+    result, path = recorded
+    data = recording.load(path)
+    assert set(ENTITIES) <= set(data)
+    for entity in ENTITIES:
+        assert len(data[entity]["time"]) == len(result.trace), entity
+        np.testing.assert_allclose(data[entity]["time"], result.trace.time, atol=1e-9, rtol=0)
+    np.testing.assert_array_equal(data["rate/v"]["values"], result.trace.rate)
+    np.testing.assert_array_equal(data["rate/v_hat/obs2"]["values"], result.trace.rate_estimate["obs2"])
+    np.testing.assert_array_equal(data["friction/estimate/obs1"]["values"], result.trace.estimate["obs1"])
+    both = data["rate/v_d"]["values"]
+    assert both.shape == (len(result.trace), 2)
+    np.testing.assert_array_equal(both[:, 0], result.trace.hull_rate_command)
+    np.testing.assert_array_equal(both[:, 1], result.trace.hull_rate)
+    assert np.all(data["friction/coulomb"]["values"] == 0.05)
+
+
+def test_reduced_order_observer_has_no_rate_entity(recorded):
+    assert "rate/v_hat/obs1" not in recording.load(recorded[1])
+
+
+def test_3d_bodies_text_documents_and_properties_are_stored(recorded):
+    result, path = recorded
+    counts = recording.row_counts(path)
+    frames = math.ceil(len(result.trace) / round(1 / (60 * result.scenario.sim.period)))
+    assert counts["world/hull"]["timed"] == frames
+    assert counts["world/hull/turret"]["timed"] == frames
+    for geom in ("world/hull/hull_body", "world/hull/turret/turret_body", "world/hull/turret/barrel"):
+        assert counts[geom]["static"] >= 1
+    assert counts["scenario"]["static"] == 1 and counts["metrics"]["static"] == 1
+    assert counts["__properties/scenario"]["static"] == 1
+    assert counts["rate/v"]["static"] == 1  # the series style, logged once
+
+
+def test_blueprint_is_stored_in_the_file(recorded):
+    assert RrdReader(str(recorded[1])).blueprints()
+
+
+def test_recording_does_not_change_the_run(recorded):
+    result, _ = recorded
+    plain = run(result.scenario)
+    assert plain.metrics == result.metrics
+
+
+def test_cli_writes_recording_by_default_and_skips_it_on_request(tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    text = (SCENARIOS / "paper_fig3.toml").read_text()
+    path.write_text(
+        text.replace("duration = 10.0", "duration = 0.5").replace("metrics_start = 2.0", "metrics_start = 0.1")
+    )
+    assert main(["run", str(path), "--out", str(tmp_path / "a")]) == 0
+    assert (tmp_path / "a" / "recording.rrd").stat().st_size > 0
+    assert (tmp_path / "a" / "summary.png").exists()
+    assert main(["run", str(path), "--out", str(tmp_path / "b"), "--no-recording"]) == 0
+    assert not (tmp_path / "b" / "recording.rrd").exists()
+    assert "rerun " in capsys.readouterr().out
+
+
+def test_failed_run_leaves_no_recording(tmp_path):
+    import dataclasses
+
+    class Failing:
+        coulomb_level = 0.05
+
+        def torque(self, relative_rate: float) -> float:
+            raise RuntimeError("boom")
+
+    path = tmp_path / "r.rrd"
+    s = dataclasses.replace(scenario("paper_fig3", duration=0.5, metrics_start=0.0), friction=Failing())
+    with pytest.raises(RuntimeError, match="boom"):
+        run(s, recording=path)
+    assert not path.exists()

@@ -1,0 +1,316 @@
+"""Rerun recordings (.rrd) of a run, written headless, and reading them back.
+
+Open one later with ``rerun DIR/recording.rrd``; the blueprint stored in the file lays out one
+tab per paper figure, a 3D view and the scenario text. All time series are on the ``sim_time``
+(duration) timeline, one row per control sample; the 3D body transforms are decimated to about
+60 frames per simulated second.
+
+Entities (SI units):
+
+========================== ======================================================================
+``rate/v``                 absolute turret rate v, rad/s
+``rate/v_meas``            measured rate v_m (Eq. 24), rad/s
+``rate/v_d``               hull rate, two series: commanded, actual; rad/s
+``rate/v_r``               relative rate v_r across the bearing, rad/s
+``rate/v_hat/<observer>``  rate estimate of each observer that has one (Theorem 2), rad/s
+``friction/true``          applied friction torque Fr(v_r), N m
+``friction/coulomb``       true Coulomb level f_r, N m
+``friction/estimate/<o>``  Coulomb estimate f_hat of each observer, N m
+``control/u``              total motor torque, N m
+``control/u_feedback``     feedback torque u_f from C(s), N m
+``control/u_compensation`` compensation f_hat s(v_r) (Eq. 19), N m
+``angle/pointing``         absolute turret azimuth (integral of v), rad
+``world/...``              hull, turret and barrel geometry with ``Transform3D`` over time
+``scenario``, ``metrics``  the scenario TOML and the metrics JSON (``TextDocument``, static)
+========================== ======================================================================
+
+Recording properties ``scenario`` hold the scenario name and seed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+
+from .loop import Trace
+from .model import TurretModel
+from .scenario import Scenario
+
+if TYPE_CHECKING:
+    from .runner import RunResult
+
+TIMELINE = "sim_time"
+FRAMES_PER_SECOND = 60.0
+
+_BLUE, _ORANGE, _GREEN, _RED, _GREY, _PURPLE = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (127, 127, 127),
+    (148, 103, 189),
+)
+_OBSERVER_COLORS = [(148, 103, 189), (23, 190, 207), (188, 189, 34), (227, 119, 194), (140, 86, 75)]
+
+
+def series_styles(scenario: Scenario) -> dict[str, tuple[list[str], list[tuple[int, int, int]]]]:
+    """Time-series entities of a run: path -> (series names, colors)."""
+    out = {
+        "rate/v": (["v"], [_BLUE]),
+        "rate/v_meas": (["v_m"], [_GREY]),
+        "rate/v_d": (["v_d commanded", "v_d actual"], [_ORANGE, _RED]),
+        "rate/v_r": (["v_r"], [_GREEN]),
+        "friction/true": (["Fr(v_r)"], [_GREY]),
+        "friction/coulomb": (["f_r true"], [(0, 0, 0)]),
+        "control/u": (["u"], [_BLUE]),
+        "control/u_feedback": (["u_f"], [_ORANGE]),
+        "control/u_compensation": (["f_hat s(v_r)"], [_GREEN]),
+        "angle/pointing": (["turret azimuth"], [_PURPLE]),
+    }
+    for i, spec in enumerate(scenario.observers):
+        color = _OBSERVER_COLORS[i % len(_OBSERVER_COLORS)]
+        out[f"friction/estimate/{spec.name}"] = ([f"f_hat {spec.name}"], [color])
+        if type(spec).provides_rate:
+            out[f"rate/v_hat/{spec.name}"] = ([f"v_hat {spec.name}"], [color])
+    return out
+
+
+def series_values(trace: Trace, scenario: Scenario, rows: slice) -> dict[str, np.ndarray]:
+    """Values of every entity of :func:`series_styles` for trace rows ``rows``: (n,) or (n, k)."""
+    tr = trace
+    out = {
+        "rate/v": tr.rate[rows],
+        "rate/v_meas": tr.rate_measured[rows],
+        "rate/v_d": np.column_stack([tr.hull_rate_command[rows], tr.hull_rate[rows]]),
+        "rate/v_r": tr.relative_rate[rows],
+        "friction/true": tr.friction[rows],
+        "friction/coulomb": np.full(len(tr.time[rows]), scenario.friction.coulomb_level),
+        "control/u": tr.control[rows],
+        "control/u_feedback": tr.control_feedback[rows],
+        "control/u_compensation": tr.control_compensation[rows],
+        "angle/pointing": tr.angle[rows],
+    }
+    for spec in scenario.observers:
+        out[f"friction/estimate/{spec.name}"] = tr.estimate[spec.name][rows]
+        if type(spec).provides_rate:
+            out[f"rate/v_hat/{spec.name}"] = tr.rate_estimate[spec.name][rows]
+    return out
+
+
+def blueprint() -> rrb.Blueprint:
+    """Tabs: Fig. 3 (rates), Fig. 4 (estimates), Fig. 5 (compensated rate, v_hat), control, 3D, text."""
+    ts = rrb.TimeSeriesView
+    return rrb.Blueprint(
+        rrb.Tabs(
+            rrb.Vertical(
+                ts(name="Turret rate v (rad/s)", origin="rate", contents=["rate/v"]),
+                ts(name="Hull and relative rate (rad/s)", origin="rate", contents=["rate/v_d", "rate/v_r"]),
+                name="Fig. 3: rates",
+            ),
+            rrb.Vertical(
+                ts(
+                    name="Coulomb estimates vs true f_r (N m)",
+                    origin="friction",
+                    contents=["friction/estimate/**", "friction/coulomb"],
+                ),
+                ts(name="Applied friction (N m)", origin="friction", contents=["friction/true"]),
+                name="Fig. 4: friction estimates",
+            ),
+            rrb.Vertical(
+                ts(name="Turret rate v (rad/s)", origin="rate", contents=["rate/v"]),
+                ts(
+                    name="Measured v_m and filtered v_hat (rad/s)",
+                    origin="rate",
+                    contents=["rate/v_meas", "rate/v_hat/**"],
+                ),
+                name="Fig. 5: compensation",
+            ),
+            rrb.Vertical(
+                ts(name="Control torque (N m)", origin="control"),
+                ts(name="Pointing angle (rad)", origin="angle"),
+                name="Control and pointing",
+            ),
+            rrb.Spatial3DView(name="3D", origin="world"),
+            rrb.Horizontal(
+                rrb.TextDocumentView(name="Scenario", origin="scenario"),
+                rrb.TextDocumentView(name="Metrics", origin="metrics"),
+                name="Scenario and metrics",
+            ),
+        )
+    )
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions (x, y, z, w), broadcasting over rows."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, float), -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def _log_geometry(rec: rr.RecordingStream, tm: TurretModel) -> dict[str, str]:
+    """Static geoms under their bodies' entities; returns body name -> entity path."""
+    paths = {"world": "world", "hull": "world/hull", "turret": "world/hull/turret"}
+    for g in tm.visual_geoms():
+        if g.body not in paths:
+            continue
+        entity = f"{paths[g.body]}/{g.name}"
+        color = [round(255 * c) for c in g.rgba]
+        if g.kind == "box":
+            rec.log(
+                entity,
+                rr.Boxes3D(
+                    half_sizes=[g.size], centers=[g.pos], quaternions=[g.quat_xyzw], colors=[color], fill_mode="solid"
+                ),
+                static=True,
+            )
+        elif g.kind == "cylinder":
+            rec.log(
+                entity,
+                rr.Cylinders3D(
+                    lengths=[2 * g.size[1]],
+                    radii=[g.size[0]],
+                    centers=[g.pos],
+                    quaternions=[g.quat_xyzw],
+                    colors=[color],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
+        elif g.kind == "plane":
+            rec.log(
+                entity,
+                rr.Boxes3D(
+                    half_sizes=[(g.size[0], g.size[1], 0.005)],
+                    centers=[g.pos],
+                    colors=[[90, 95, 95, 255]],
+                    fill_mode="solid",
+                ),
+                static=True,
+            )
+    return paths
+
+
+class Recorder:
+    """Writes one run's recording while it runs: static parts on open, trace rows as they come.
+
+    Used as a sample sink of :meth:`turret_stab.loop.ClosedLoop.run` (``append`` is called with each
+    finished range of trace rows), so rerun encodes and writes on its own threads while the
+    simulation goes on. :meth:`finish` adds the metrics and closes the file; only a closed file
+    is complete.
+    """
+
+    def __init__(self, path: str | Path, scenario: Scenario) -> None:
+        self.path = Path(path)
+        self.scenario = scenario
+        self.turret = TurretModel.load(scenario.sim.model, scenario.sim.timestep)
+        self._frame_step = max(1, round(1.0 / (FRAMES_PER_SECOND * scenario.sim.period)))
+        self._styles = series_styles(scenario)
+        self.rec = rec = rr.RecordingStream("turret_stab", recording_id=f"{scenario.name}-seed{scenario.seed}")
+        rec.set_sinks(rr.FileSink(str(self.path)))
+        rec.send_blueprint(blueprint())
+        rec.send_recording_name(scenario.name)
+        rec.send_property("scenario", rr.AnyValues(name=scenario.name, seed=scenario.seed))
+        for entity, (names, colors) in self._styles.items():
+            rec.log(entity, rr.SeriesLines(names=names, colors=colors, widths=[1.5] * len(names)), static=True)
+        _log_geometry(rec, self.turret)
+        rec.log("scenario", rr.TextDocument(scenario.text or scenario.name, media_type="text/plain"), static=True)
+
+    def append(self, trace: Trace, start: int, stop: int) -> None:
+        """Log trace rows ``start:stop`` (every series; body transforms decimated to ~60 fps)."""
+        if stop <= start:
+            return
+        rows = slice(start, stop)
+        time = rr.TimeColumn(TIMELINE, duration=trace.time[rows])
+        for entity, values in series_values(trace, self.scenario, rows).items():
+            rr.send_columns(entity, indexes=[time], columns=rr.Scalars.columns(scalars=values), recording=self.rec)
+        first = -(-start // self._frame_step) * self._frame_step
+        idx = np.arange(first, stop, self._frame_step)
+        if len(idx):
+            frame_time = rr.TimeColumn(TIMELINE, duration=trace.time[idx])
+            relative = {"hull": trace.hull_angle[idx], "turret": trace.angle[idx] - trace.hull_angle[idx]}
+            for body, entity in (("hull", "world/hull"), ("turret", "world/hull/turret")):
+                pos, quat = self.turret.body_frame(body)
+                half = 0.5 * relative[body]
+                zero = np.zeros_like(half)
+                quats = _quat_mul(np.asarray(quat), np.column_stack([zero, zero, np.sin(half), np.cos(half)]))
+                columns = rr.Transform3D.columns(translation=np.tile(pos, (len(idx), 1)), quaternion=quats)
+                rr.send_columns(entity, indexes=[frame_time], columns=columns, recording=self.rec)
+
+    def finish(self, metrics: dict | None) -> Path:
+        """Log the metrics document (if any) and close the file."""
+        try:
+            if metrics is not None:
+                text = json.dumps(metrics, indent=2)
+                doc = rr.TextDocument(f"```json\n{text}\n```", media_type=rr.MediaType.MARKDOWN)
+                self.rec.log("metrics", doc, static=True)
+        finally:
+            self.rec.disconnect()
+        return self.path
+
+
+def write(result: RunResult, path: str | Path) -> Path:
+    """Write a finished run as a recording at ``path`` (no viewer, no network)."""
+    recorder = Recorder(path, result.scenario)
+    try:
+        recorder.append(result.trace, 0, len(result.trace))
+    except BaseException:
+        recorder.finish(None)
+        raise
+    return recorder.finish(result.metrics)
+
+
+def load(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
+    """Read the time series of a recording back: entity -> {"time": s, "values": (n,) or (n, k)}.
+
+    Built on rerun's own reader (``RrdReader`` chunks); static data and transforms are skipped.
+    Rows are sorted by time.
+    """
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.is_static or TIMELINE not in chunk.timeline_names:
+            continue
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        t = batch.column(TIMELINE).cast("int64").to_numpy() * 1e-9
+        lists = batch.column("Scalars:scalars")
+        width = len(lists[0]) if len(lists) else 1
+        values = np.asarray(lists.flatten().to_numpy(zero_copy_only=False), float).reshape(len(t), width)
+        parts.setdefault(chunk.entity_path.lstrip("/"), []).append((t, values))
+    out = {}
+    for entity, pieces in parts.items():
+        t = np.concatenate([p[0] for p in pieces])
+        v = np.concatenate([p[1] for p in pieces])
+        order = np.argsort(t, kind="stable")
+        v = v[order]
+        out[entity] = {"time": t[order], "values": v[:, 0] if v.shape[1] == 1 else v}
+    return out
+
+
+def row_counts(path: str | Path) -> dict[str, dict[str, int]]:
+    """Per entity: rows on the ``sim_time`` timeline (``"timed"``) and static rows (``"static"``)."""
+    counts: dict[str, dict[str, int]] = {}
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        entry = counts.setdefault(chunk.entity_path.lstrip("/"), {"timed": 0, "static": 0})
+        entry["static" if chunk.is_static else "timed"] += chunk.num_rows
+    return counts
+
+
+def file_size_mb(path: str | Path) -> float:
+    """Size of a file in MB (1e6 bytes)."""
+    return Path(path).stat().st_size / 1e6 if Path(path).exists() else math.nan

@@ -1,0 +1,86 @@
+"""Reproduce the paper's Figs. 3-5 from the shipped scenarios, with a summary of the claims."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from . import figures
+from .outputs import run_to_dir
+from .runner import RunResult
+from .scenario import load_scenario
+from .shipped import shipped_dir
+
+PAPER_SCENARIOS = {
+    "fig3": "paper_fig3",
+    "fig3_noisefree": "paper_fig3_noisefree",
+    "fig4": "paper_fig4",
+    "fig5": "paper_fig5",
+}
+"""Runs of ``reproduce``; the noise-free Fig. 3 run shows the spikes that the noise hides."""
+
+
+def paper_scenario(stem: str, duration: float | None = None):
+    """A shipped paper scenario; ``duration`` (s) shortens it, scaling ``metrics_start`` alike."""
+    path = shipped_dir("scenarios") / f"{stem}.toml"
+    if duration is None:
+        return load_scenario(path)
+    full = load_scenario(path)
+    return load_scenario(path, {"duration": duration, "metrics_start": full.metrics_start * duration / full.duration})
+
+
+def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
+    """summary.json content: each run's metrics, the Fig. 3 -> Fig. 5 improvement, observer stats."""
+    rate = {key: r.metrics["rate_rms"] for key, r in results.items()}
+    return {
+        "rate_rms": rate,
+        "improvement_ratio": rate["fig3"] / rate["fig5"],
+        "observers_fig4": {
+            name: {"estimate_mean": m["estimate_mean"], "estimate_std": m["estimate_std"]}
+            for name, m in results["fig4"].metrics["observers"].items()
+        },
+        "scenarios": {key: r.scenario.name for key, r in results.items()},
+        "metrics": {key: r.metrics for key, r in results.items()},
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The printed table of ``reproduce``."""
+    lines = ["scenario               rate_rms (rad/s)"]
+    for key, name in summary["scenarios"].items():
+        lines.append(f"  {key} {name:<18} {summary['rate_rms'][key]:.4g}")
+    lines.append(f"improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x")
+    lines.append("observer estimates in fig4 (N m):   mean      std")
+    for name, m in summary["observers_fig4"].items():
+        lines.append(f"  {name:<32} {m['estimate_mean']:.4f}  {m['estimate_std']:.4f}")
+    return "\n".join(lines)
+
+
+def reproduce(
+    out: Path,
+    duration: float | None = None,
+    recording: bool = True,
+    report: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """Run the paper scenarios into ``out``: figures, summary.json, and one run folder each.
+
+    Each run folder (``out/paper_fig3`` ...) is what ``turret-stab run`` writes: metrics.json,
+    recording.rrd and summary.png.
+    """
+    results = {}
+    for i, (key, stem) in enumerate(PAPER_SCENARIOS.items(), start=1):
+        scenario = paper_scenario(stem, duration)
+        if report is not None:
+            report(f"[{i}/{len(PAPER_SCENARIOS)}] running {scenario.name} ({scenario.duration:g} s simulated)")
+        results[key], _ = run_to_dir(scenario, out / stem, recording=recording)
+    if report is not None:
+        report("drawing figures")
+    figures.fig3(results["fig3"], out / "fig3.png", noise_free=results["fig3_noisefree"])
+    figures.fig4(results["fig4"], out / "fig4.png")
+    figures.fig5(results["fig5"], out / "fig5.png")
+    figures.comparison(results["fig3"], results["fig5"], out / "comparison.png")
+    summary = summarize(results)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    return summary
