@@ -60,8 +60,18 @@ def test_3d_bodies_text_documents_and_properties_are_stored(recorded):
     assert counts["rate/v"]["static"] == 1  # the series style, logged once
 
 
-def test_blueprint_is_stored_in_the_file(recorded):
-    assert RrdReader(str(recorded[1])).blueprints()
+def test_blueprint_is_stored_in_the_file_with_the_paper_tabs(recorded):
+    reader = RrdReader(str(recorded[1]))
+    stores = reader.blueprints()
+    assert stores
+    names = []
+    for chunk in reader.stream(store=stores[0]).to_chunks():
+        batch = chunk.to_record_batch()
+        for column in ("ContainerBlueprint:display_name", "ViewBlueprint:display_name"):
+            if column in batch.schema.names:
+                names += [str(x) for x in batch.column(column).to_pylist()]
+    for tab in ("Fig. 3: rates", "Fig. 4: friction estimates", "Fig. 5: compensation", "3D", "Scenario"):
+        assert any(tab in n for n in names), (tab, names)
 
 
 def test_recording_does_not_change_the_run(recorded):
