@@ -11,8 +11,15 @@ from scipy import signal
 from turret_stab import run
 from turret_stab.controller import PAPER_DEN, PAPER_NUM, DiscreteController, tustin
 from turret_stab.loop import ClosedLoop, installed_callbacks
+from turret_stab.trace import TraceKeeper
 
 DT = 1e-4
+
+
+def run_loop(loop: ClosedLoop):
+    keeper = TraceKeeper(loop.n_samples, [o.name for o in loop.observers])
+    loop.run(sinks=[keeper.add])
+    return keeper.result()
 
 
 def continuous_response(freq_hz: np.ndarray) -> np.ndarray:
@@ -64,15 +71,17 @@ def test_extra_forward_calls_do_not_advance_controller_or_observers():
     s = scenario("paper_fig5", duration=0.3, metrics_start=0.0)
     reference = run(s).trace
     loop = ClosedLoop(s)
+    assert loop.block_samples == loop.n_samples  # one block: stepped by hand below
+    loop.noise.fill(loop.noise_block)
     with installed_callbacks(loop.passive, loop.control):
         for _ in range(loop.n_steps):
             mujoco.mj_forward(loop.model, loop.data)
             mujoco.mj_forward(loop.model, loop.data)
             mujoco.mj_step(loop.model, loop.data)
     for field in ("rate", "control", "control_feedback", "friction", "angle"):
-        np.testing.assert_array_equal(getattr(loop.trace, field), getattr(reference, field))
+        np.testing.assert_array_equal(getattr(loop.block, field), getattr(reference, field))
     for name in reference.estimate:
-        np.testing.assert_array_equal(loop.trace.estimate[name], reference.estimate[name])
+        np.testing.assert_array_equal(loop.block.estimate[name], reference.estimate[name])
 
 
 def test_rk4_calls_control_four_times_per_step_but_samples_once():
@@ -92,7 +101,7 @@ def test_rk4_calls_control_four_times_per_step_but_samples_once():
         inner(m, d)
 
     loop.control = counting
-    trace = loop.run()
+    trace = run_loop(loop)
     assert len(calls) >= 4 * loop.n_steps
     assert np.all(np.isfinite(trace.rate)) and np.all(np.isfinite(trace.control))
     # Each sample holds the controller state of exactly one update: compare u_f with a replay.
@@ -114,7 +123,7 @@ def test_control_period_is_a_zero_order_hold_of_several_steps():
         held.append(float(d.ctrl[motor]))
 
     loop.control = watch
-    trace = loop.run()
+    trace = run_loop(loop)
     assert len(trace) == 2000
     assert np.diff(trace.time) == pytest.approx(5e-4)
     held = np.array(held).reshape(-1, 5)

@@ -39,9 +39,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
-from .loop import Trace
 from .model import TurretModel
 from .scenario import Scenario
+from .trace import Trace
 
 if TYPE_CHECKING:
     from .runner import RunResult
@@ -82,25 +82,24 @@ def series_styles(scenario: Scenario) -> dict[str, tuple[list[str], list[tuple[i
     return out
 
 
-def series_values(trace: Trace, scenario: Scenario, rows: slice) -> dict[str, np.ndarray]:
-    """Values of every entity of :func:`series_styles` for trace rows ``rows``: (n,) or (n, k)."""
-    tr = trace
+def series_values(tr: Trace, scenario: Scenario) -> dict[str, np.ndarray]:
+    """Values of every entity of :func:`series_styles` for the rows of ``tr``: (n,) or (n, k)."""
     out = {
-        "rate/v": tr.rate[rows],
-        "rate/v_meas": tr.rate_measured[rows],
-        "rate/v_d": np.column_stack([tr.hull_rate_command[rows], tr.hull_rate[rows]]),
-        "rate/v_r": tr.relative_rate[rows],
-        "friction/true": tr.friction[rows],
-        "friction/coulomb": np.full(len(tr.time[rows]), scenario.friction.coulomb_level),
-        "control/u": tr.control[rows],
-        "control/u_feedback": tr.control_feedback[rows],
-        "control/u_compensation": tr.control_compensation[rows],
-        "angle/pointing": tr.angle[rows],
+        "rate/v": tr.rate,
+        "rate/v_meas": tr.rate_measured,
+        "rate/v_d": np.column_stack([tr.hull_rate_command, tr.hull_rate]),
+        "rate/v_r": tr.relative_rate,
+        "friction/true": tr.friction,
+        "friction/coulomb": np.full(len(tr), scenario.friction.coulomb_level),
+        "control/u": tr.control,
+        "control/u_feedback": tr.control_feedback,
+        "control/u_compensation": tr.control_compensation,
+        "angle/pointing": tr.angle,
     }
     for spec in scenario.observers:
-        out[f"friction/estimate/{spec.name}"] = tr.estimate[spec.name][rows]
+        out[f"friction/estimate/{spec.name}"] = tr.estimate[spec.name]
         if type(spec).provides_rate:
-            out[f"rate/v_hat/{spec.name}"] = tr.rate_estimate[spec.name][rows]
+            out[f"rate/v_hat/{spec.name}"] = tr.rate_estimate[spec.name]
     return out
 
 
@@ -230,19 +229,18 @@ class Recorder:
         _log_geometry(rec, self.turret)
         rec.log("scenario", rr.TextDocument(scenario.text or scenario.name, media_type="text/plain"), static=True)
 
-    def append(self, trace: Trace, start: int, stop: int) -> None:
-        """Log trace rows ``start:stop`` (every series; body transforms decimated to ~60 fps)."""
-        if stop <= start:
+    def append(self, block: Trace, start: int = 0) -> None:
+        """Log a block of samples (first = sample ``start``): every series; bodies at ~60 fps."""
+        if len(block) == 0:
             return
-        rows = slice(start, stop)
-        time = rr.TimeColumn(TIMELINE, duration=trace.time[rows])
-        for entity, values in series_values(trace, self.scenario, rows).items():
+        time = rr.TimeColumn(TIMELINE, duration=block.time)
+        for entity, values in series_values(block, self.scenario).items():
             rr.send_columns(entity, indexes=[time], columns=rr.Scalars.columns(scalars=values), recording=self.rec)
-        first = -(-start // self._frame_step) * self._frame_step
-        idx = np.arange(first, stop, self._frame_step)
+        first = -(-start // self._frame_step) * self._frame_step - start
+        idx = np.arange(first, len(block), self._frame_step)
         if len(idx):
-            frame_time = rr.TimeColumn(TIMELINE, duration=trace.time[idx])
-            relative = {"hull": trace.hull_angle[idx], "turret": trace.angle[idx] - trace.hull_angle[idx]}
+            frame_time = rr.TimeColumn(TIMELINE, duration=block.time[idx])
+            relative = {"hull": block.hull_angle[idx], "turret": block.angle[idx] - block.hull_angle[idx]}
             for body, entity in (("hull", "world/hull"), ("turret", "world/hull/turret")):
                 pos, quat = self.turret.body_frame(body)
                 half = 0.5 * relative[body]
@@ -267,7 +265,7 @@ def write(result: RunResult, path: str | Path) -> Path:
     """Write a finished run as a recording at ``path`` (no viewer, no network)."""
     recorder = Recorder(path, result.scenario)
     try:
-        recorder.append(result.trace, 0, len(result.trace))
+        recorder.append(result.trace, 0)
     except BaseException:
         recorder.finish(None)
         raise

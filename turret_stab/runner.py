@@ -1,4 +1,4 @@
-"""One scenario run: scenario -> simulate -> trace -> metrics (and, optionally, a recording)."""
+"""One scenario run: scenario -> closed loop -> blocks of samples -> trace, metrics, recording."""
 
 from __future__ import annotations
 
@@ -6,14 +6,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .loop import ClosedLoop, Progress, Trace
-from .metrics import compute_metrics
+from .loop import ClosedLoop, Progress, SimulationError
+from .metrics import MetricsAccumulator
 from .scenario import Scenario, load_scenario
+from .trace import MAX_TRACE_SAMPLES, Trace, TraceKeeper
 
 
 @dataclass
 class RunResult:
-    """What a run produces: the scenario it ran, its trace and its metrics."""
+    """What a run produces: the scenario it ran, its trace and its metrics.
+
+    The metrics always come from every sample; ``trace`` keeps every sample for runs of up to
+    ``max_trace_samples`` samples and every n-th beyond (``trace.sample_step``).
+    """
 
     scenario: Scenario
     trace: Trace
@@ -24,28 +29,36 @@ def run(
     scenario: Scenario | str | Path,
     progress: Progress | None = None,
     recording: str | Path | None = None,
+    max_trace_samples: int = MAX_TRACE_SAMPLES,
 ) -> RunResult:
     """Run a scenario (a :class:`Scenario` or the path of a TOML file) headless.
 
     With ``recording`` (a .rrd path) the rerun recording is written while the run goes on; if the
-    run fails, the partial file is removed.
+    run fails, the partial file is removed. A diverged run raises :class:`SimulationError` whose
+    ``trace`` holds the samples up to the failure.
     """
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
     loop = ClosedLoop(scenario)
-    if recording is None:
-        trace = loop.run(progress)
-        return RunResult(scenario, trace, compute_metrics(trace, scenario))
+    keeper = TraceKeeper(loop.n_samples, [spec.name for spec in scenario.observers], max_trace_samples)
+    metrics = MetricsAccumulator(scenario)
+    sinks = [keeper.add, metrics.add]
+    recorder = None
+    if recording is not None:
+        from .recording import Recorder
 
-    from .recording import Recorder
-
-    recorder = Recorder(recording, scenario)
+        recorder = Recorder(recording, scenario)
+        sinks.append(recorder.append)
     try:
-        trace = loop.run(progress, sink=recorder.append)
-        result = RunResult(scenario, trace, compute_metrics(trace, scenario))
-    except BaseException:
-        recorder.finish(None)
-        Path(recording).unlink(missing_ok=True)
+        loop.run(progress, sinks)
+        result = RunResult(scenario, keeper.result(), metrics.result())
+    except BaseException as exc:
+        if isinstance(exc, SimulationError):
+            exc.trace = keeper.result()
+        if recorder is not None:
+            recorder.finish(None)
+            Path(recording).unlink(missing_ok=True)
         raise
-    recorder.finish(result.metrics)
+    if recorder is not None:
+        recorder.finish(result.metrics)
     return result

@@ -2,7 +2,7 @@
 
 MuJoCo computes noise-free sensor values; it does not apply the MJCF ``noise`` attribute. Here
 each channel gets zero-mean white Gaussian noise of a given standard deviation, one sample per
-control period, all drawn from the run's single ``numpy.random.Generator``.
+control period, drawn from children of the run's single ``numpy.random.Generator``.
 """
 
 from __future__ import annotations
@@ -36,16 +36,24 @@ class SensorSpec:
         return out
 
 
-def noise_samples(std: dict[str, float], n_samples: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Noise sequences in rad/s, one value per control sample and channel.
+class NoiseSource:
+    """Zero-mean Gaussian noise per channel, drawn block by block.
 
-    Channels are drawn in the fixed order of :data:`CHANNELS`, so a seed fixes every sequence;
-    a channel of zero std draws nothing and is all zeros.
+    Each channel draws from its own child of the run's ``numpy.random.Generator`` (``spawn``), so
+    a seed fixes every sequence and the sequences do not depend on the block size. A channel of
+    zero std draws nothing and stays all zeros.
     """
-    out = {}
-    for channel in CHANNELS:
-        if std[channel] > 0.0:
-            out[channel] = rng.normal(0.0, std[channel], n_samples)
-        else:
-            out[channel] = np.zeros(n_samples)
-    return out
+
+    def __init__(self, std: dict[str, float], rng: np.random.Generator) -> None:
+        self.std = {channel: std[channel] for channel in CHANNELS}
+        self._generators = dict(zip(CHANNELS, rng.spawn(len(CHANNELS)), strict=True))
+
+    def fill(self, blocks: dict[str, np.ndarray]) -> None:
+        """Overwrite each channel's array in ``blocks`` with its next noise samples, rad/s."""
+        for channel in CHANNELS:
+            out = blocks[channel]
+            if self.std[channel] > 0.0:
+                self._generators[channel].standard_normal(out=out)
+                out *= self.std[channel]
+            else:
+                out[:] = 0.0
