@@ -1,24 +1,33 @@
 """Command line: ``turret-stab run SCENARIO --out DIR`` and ``turret-stab reproduce --out DIR``.
 
-Exit codes: 0 success, 2 bad input (invalid scenario or model; one line per problem on stderr),
-3 the simulation became unstable (no metrics written).
+Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a linear closed loop
+that the stability pre-check finds unstable; one line per problem on stderr); 3 the simulation
+diverged (no results written); 130 interrupted (SIGINT or SIGTERM; no results written).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 from .loop import SimulationError
 from .model import ModelError
-from .outputs import RECORDING_FILE, run_to_dir
+from .outputs import RECORDING_FILE, OutputError, atomic_dir, run_to_dir
 from .reproduce import format_summary, reproduce
-from .scenario import ScenarioError, load_scenario
+from .scenario import Scenario, ScenarioError, load_scenario
+from .stability import closed_loop_poles
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+EXIT_INTERRUPTED = 130
+
+
+class PrecheckError(ValueError):
+    """The stability pre-check found the linear closed loop unstable."""
 
 
 def _progress_printer(label: str):
@@ -66,17 +75,29 @@ def format_metrics(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def _precheck(scenario: Scenario, force: bool) -> None:
+    """Refuse an unstable closed loop (exit 2) unless ``force``; then only warn."""
+    report = closed_loop_poles(scenario)
+    if report.stable:
+        return
+    if not force:
+        raise PrecheckError(f"{scenario.source}: {report.message()}; use --force to run anyway")
+    print(f"turret-stab: warning: {scenario.name}: {report.message()} (running anyway: --force)", file=sys.stderr)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    _precheck(scenario, args.force)
     out = Path(args.out)
     start = time.perf_counter()
-    result, written = run_to_dir(
-        scenario,
-        out,
-        recording=not args.no_recording,
-        figure=not args.no_figures,
-        progress=_progress_printer(scenario.name),
-    )
+    with atomic_dir(out, force=args.force) as tmp:
+        result, written = run_to_dir(
+            scenario,
+            tmp,
+            recording=not args.no_recording,
+            figure=not args.no_figures,
+            progress=_progress_printer(scenario.name),
+        )
     wall = time.perf_counter() - start
     print(format_metrics(result.metrics))
     print(f"  wall time {wall:.2f} s; wrote {', '.join(written)} in {out}")
@@ -87,13 +108,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
 
     def report(line: str) -> None:
         print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
 
-    summary = reproduce(out, duration=args.duration, recording=not args.no_recording, report=report)
+    with atomic_dir(out, force=args.force) as tmp:
+        summary = reproduce(tmp, duration=args.duration, recording=not args.no_recording, report=report)
     print(format_summary(summary))
     print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
     return 0
@@ -113,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="turret-stab",
         description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo.",
-        epilog="Exit codes: 0 success, 2 bad input (invalid scenario or MJCF model), 3 unstable simulation.",
+        epilog="Exit codes: 0 success, 2 bad input (scenario, MJCF, --out, unstable linear loop), "
+        "3 the simulation diverged, 130 interrupted. Outputs appear only when complete.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p_run = sub.add_parser(
@@ -125,6 +147,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p_run.add_argument("--no-recording", action="store_true", help="do not write DIR/recording.rrd")
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
+    p_run.add_argument(
+        "--force",
+        action="store_true",
+        help="replace a non-empty DIR; run even if the stability pre-check finds the linear loop unstable",
+    )
     p_run.set_defaults(func=cmd_run)
 
     p_rep = sub.add_parser(
@@ -136,21 +163,35 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p_rep.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
+    p_rep.add_argument("--force", action="store_true", help="replace a non-empty DIR")
     p_rep.set_defaults(func=cmd_reproduce)
     return parser
 
 
+def _terminate(signum: int, _frame: object) -> None:
+    raise SystemExit(128 + signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    previous = (
+        signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
+    )
     try:
         return args.func(args)
-    except (ScenarioError, ModelError) as exc:
+    except (ScenarioError, ModelError, OutputError, PrecheckError) as exc:
         for line in str(exc).splitlines():
             print(f"turret-stab: error: {line}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except SimulationError as exc:
-        print(f"turret-stab: simulation failed: {exc}", file=sys.stderr)
+        print(f"turret-stab: simulation failed: {exc}; no results written", file=sys.stderr)
         return EXIT_DIVERGED
+    except KeyboardInterrupt:
+        print("turret-stab: interrupted; no results written", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

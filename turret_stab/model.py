@@ -66,22 +66,41 @@ class TurretModel:
             raise ModelError(f"{path}: malformed MJCF ({first})") from None
         m.opt.timestep = timestep
 
-        def lookup(kind: mujoco.mjtObj, name: str, what: str) -> int:
-            i = mujoco.mj_name2id(m, kind, name)
-            if i < 0:
-                raise ModelError(f"{path}: the loop needs {what} '{name}', which the MJCF does not define")
-            return i
-
-        joints = [lookup(mujoco.mjtObj.mjOBJ_JOINT, n, "joint") for n in JOINTS]
-        acts = [lookup(mujoco.mjtObj.mjOBJ_ACTUATOR, n, "actuator") for n in ACTUATORS]
-        sens = [lookup(mujoco.mjtObj.mjOBJ_SENSOR, n, "sensor") for n in SENSORS]
-        for j, n in zip(joints, JOINTS, strict=True):
-            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
-                raise ModelError(f"{path}: joint '{n}' must be a hinge")
+        obj = mujoco.mjtObj
+        ids = {
+            **{n: mujoco.mj_name2id(m, obj.mjOBJ_JOINT, n) for n in JOINTS},
+            **{n: mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, n) for n in ACTUATORS},
+            **{n: mujoco.mj_name2id(m, obj.mjOBJ_SENSOR, n) for n in SENSORS},
+        }
+        kinds = {
+            **dict.fromkeys(JOINTS, "joint"),
+            **dict.fromkeys(ACTUATORS, "actuator"),
+            **dict.fromkeys(SENSORS, "sensor"),
+        }
+        missing = [f"{kinds[n]} '{n}'" for n, i in ids.items() if i < 0]
+        if missing:
+            raise ModelError(f"{path}: the loop needs {', '.join(missing)}, which the MJCF does not define")
+        problems = []
+        for n in JOINTS:
+            if m.jnt_type[ids[n]] != mujoco.mjtJoint.mjJNT_HINGE:
+                problems.append(f"joint '{n}' must be a hinge")
+        for act, joint in zip(ACTUATORS, JOINTS, strict=True):
+            if m.actuator_trntype[ids[act]] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[ids[act], 0] != ids[joint]:
+                problems.append(f"actuator '{act}' must drive joint '{joint}'")
         expected = (mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL)
-        for s, n, t in zip(sens, SENSORS, expected, strict=True):
-            if m.sensor_type[s] != t:
-                raise ModelError(f"{path}: sensor '{n}' must be of type {t.name}")
+        for n, t in zip(SENSORS, expected, strict=True):
+            if m.sensor_type[ids[n]] != t:
+                problems.append(f"sensor '{n}' must be of type {t.name.removeprefix('mjSENS_').lower()}")
+        if (
+            m.sensor_type[ids["traverse_rate"]] == expected[2]
+            and m.sensor_objid[ids["traverse_rate"]] != ids["turret_yaw"]
+        ):
+            problems.append("sensor 'traverse_rate' must measure joint 'turret_yaw'")
+        if problems:
+            raise ModelError(f"{path}: " + "; ".join(problems))
+        joints = [ids[n] for n in JOINTS]
+        acts = [ids[n] for n in ACTUATORS]
+        sens = [ids[n] for n in SENSORS]
         return cls(
             model=m,
             path=path,

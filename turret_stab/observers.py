@@ -20,6 +20,8 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
 
+import numpy as np
+
 from .params import Registry, param
 
 OBSERVERS = Registry("observer")
@@ -97,6 +99,14 @@ class StateSpec:
 
     def build(self, period: float) -> StateObserver:
         return StateObserver(self.name, self.k1, self.k2, self.initial, period)
+
+    def rate_estimator(self, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B_u, B_v, C) of the v_hat update with s(v_r) = 0, for the stability pre-check.
+
+        ``v_hat[k+1] = (1 - T k1) v_hat[k] + T u[k] + T k1 v[k]``; output ``v_hat``.
+        """
+        t = period
+        return np.array([[1 - t * self.k1]]), np.array([[t]]), np.array([[t * self.k1]]), np.array([1.0])
 
 
 class StateObserver:

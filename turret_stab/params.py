@@ -137,7 +137,10 @@ def build(cls: type, table: Any, where: str, problems: Problems, skip: tuple[str
     for key in table:
         if key in skip or key in fields:
             continue
-        near = difflib.get_close_matches(key, list(fields), n=1)
+        missing = [f for f in fields if f not in table]  # a typo most likely stands for a field not given
+        near = difflib.get_close_matches(key, missing, n=1, cutoff=0.5) or difflib.get_close_matches(
+            key, list(fields), n=1, cutoff=0.5
+        )
         hint = f"; did you mean '{near[0]}'?" if near else ""
         problems.add(
             f"{where}.{key}" if where else key,

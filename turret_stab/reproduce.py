@@ -74,6 +74,7 @@ def reproduce(
         scenario = paper_scenario(stem, duration)
         if report is not None:
             report(f"[{i}/{len(PAPER_SCENARIOS)}] running {scenario.name} ({scenario.duration:g} s simulated)")
+        (out / stem).mkdir()
         results[key], _ = run_to_dir(scenario, out / stem, recording=recording)
     if report is not None:
         report("drawing figures")

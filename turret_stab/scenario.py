@@ -9,6 +9,7 @@ The schema is documented in the README; each component's parameters live with th
 from __future__ import annotations
 
 import copy
+import dataclasses
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,6 +18,7 @@ from typing import Any
 from .controller import ControllerSpec
 from .disturbance import HULL_PROFILES
 from .friction import FRICTION_MODELS
+from .model import ModelError, TurretModel
 from .observers import OBSERVERS
 from .params import Problems, build, param
 from .sensors import SensorSpec
@@ -115,6 +117,18 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     return spec
 
 
+def _resolve_model(sim: SimSpec, source: str, where: str, problems: Problems) -> SimSpec:
+    """Check that the MJCF model compiles and has what the loop needs; resolve a relative path."""
+    model = sim.model
+    if (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute() and Path(source).parent.is_dir():
+        model = str(Path(source).parent / model)
+    try:
+        TurretModel.load(model, sim.timestep)
+    except ModelError as exc:
+        problems.add(where, str(exc))
+    return dataclasses.replace(sim, model=model)
+
+
 def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
     """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem."""
     problems = Problems()
@@ -149,6 +163,8 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
             observers.append(spec)
 
     names = [o.name for o in observers]
+    # Names of invalid observer tables too, so that one bad table does not cascade into more errors.
+    declared = [t.get("name") for t in raw_observers if isinstance(t, dict) and isinstance(t.get("name"), str)]
     for name in sorted({n for n in names if names.count(n) > 1}):
         problems.add(at("observer.name"), f"duplicate observer name (got {name!r} twice, expected unique names)")
 
@@ -171,19 +187,21 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
                 at("sim.timestep"),
                 f"longer than the run (got {sim.period}, expected <= duration = {top.duration})",
             )
-    if compensation is not None and compensation.observer and compensation.observer not in names:
+    if sim is not None:
+        sim = _resolve_model(sim, source, at("sim.model"), problems)
+    known = ", ".join(declared) or "none defined"
+    if compensation is not None and compensation.observer and compensation.observer not in declared:
         problems.add(
-            at("compensation.observer"),
-            f"unknown observer (got {compensation.observer!r}, expected one of: {', '.join(names) or 'none defined'})",
+            at("compensation.observer"), f"unknown observer (got {compensation.observer!r}, expected one of: {known})"
         )
     if controller is not None and controller.feedback_observer is not None:
         fb = controller.feedback_observer
-        if fb not in names:
+        if fb not in declared:
             problems.add(
                 at("controller.feedback"),
-                f"unknown observer (got {fb!r}, expected one of: {', '.join(names) or 'none defined'})",
+                f"unknown observer (got {fb!r}, expected one of: {known})",
             )
-        elif not type(observers[names.index(fb)]).provides_rate:
+        elif fb in names and not type(observers[names.index(fb)]).provides_rate:
             problems.add(
                 at("controller.feedback"),
                 f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
@@ -230,6 +248,18 @@ def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
     return out
 
 
+def scenario_from_text(text: str, source: str = "<scenario>", overrides: dict[str, Any] | None = None) -> Scenario:
+    """Parse and validate scenario TOML ``text``; ``source`` names it in messages."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError([f"{source}: not valid TOML ({exc})"]) from None
+    if overrides:
+        doc = apply_overrides(doc, overrides)
+        text += "".join(f"\n# override: {k} = {v!r}" for k, v in overrides.items())
+    return parse_scenario(doc, source, text)
+
+
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
     """Read and validate a scenario TOML file, with optional dotted-key ``overrides``.
 
@@ -238,13 +268,7 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> 
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ScenarioError([f"{path}: cannot read scenario ({exc.strerror or exc})"]) from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError([f"{path}: not valid TOML ({exc})"]) from None
-    if overrides:
-        doc = apply_overrides(doc, overrides)
-        text += "".join(f"\n# override: {k} = {v!r}" for k, v in overrides.items())
-    return parse_scenario(doc, str(path), text)
+    except (OSError, UnicodeDecodeError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        raise ScenarioError([f"{path}: cannot read scenario ({reason})"]) from None
+    return scenario_from_text(text, str(path), overrides)
