@@ -19,15 +19,14 @@ observer estimate leaves the documented limits, or a MuJoCo instability, raises
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 
 import mujoco
 import numpy as np
 
 from .controller import DiscreteController
 from .friction import sign
-from .model import TurretModel
+from .model import TurretModel, installed_callbacks
 from .scenario import Scenario
 from .sensors import CHANNELS, NoiseSource
 from .trace import Trace
@@ -75,19 +74,6 @@ def check_warnings(d: mujoco.MjData) -> None:
                 time=d.time,
                 signal=kind.name,
             )
-
-
-@contextmanager
-def installed_callbacks(passive: Callable, control: Callable) -> Iterator[None]:
-    """Install MuJoCo's process-global passive and control callbacks; restore the previous ones."""
-    previous = (mujoco.get_mjcb_passive(), mujoco.get_mjcb_control())
-    mujoco.set_mjcb_passive(passive)
-    mujoco.set_mjcb_control(control)
-    try:
-        yield
-    finally:
-        mujoco.set_mjcb_passive(previous[0])
-        mujoco.set_mjcb_control(previous[1])
 
 
 class ClosedLoop:

@@ -8,6 +8,8 @@ and ``traverse_rate`` (jointvel of ``turret_yaw``, the relative rate v_r).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,6 +25,22 @@ SENSORS = ("turret_gyro", "hull_gyro", "traverse_rate")
 
 class ModelError(ValueError):
     """The MJCF model is missing, malformed, or lacks a required element."""
+
+
+@contextmanager
+def installed_callbacks(passive: Callable | None, control: Callable | None) -> Iterator[None]:
+    """Install MuJoCo's process-global passive and control callbacks; restore the previous ones.
+
+    ``None`` lifts a callback for the block (model compilation fails with Python callbacks installed).
+    """
+    previous = (mujoco.get_mjcb_passive(), mujoco.get_mjcb_control())
+    mujoco.set_mjcb_passive(passive)
+    mujoco.set_mjcb_control(control)
+    try:
+        yield
+    finally:
+        mujoco.set_mjcb_passive(previous[0])
+        mujoco.set_mjcb_control(previous[1])
 
 
 def mjcf_dir() -> Path:
@@ -60,7 +78,8 @@ class TurretModel:
         if not path.is_file():
             raise ModelError(f"MJCF model not found: {path}")
         try:
-            m = mujoco.MjModel.from_xml_path(str(path))
+            with installed_callbacks(None, None):
+                m = mujoco.MjModel.from_xml_path(str(path))
         except ValueError as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else "compile error"
             raise ModelError(f"{path}: malformed MJCF ({first})") from None

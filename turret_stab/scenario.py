@@ -108,7 +108,7 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     if kind is None:
         problems.add(f"{where}.kind", f"missing required field (expected one of {', '.join(registry)})")
         return None
-    if kind not in registry:
+    if not isinstance(kind, str) or kind not in registry:
         problems.add(f"{where}.kind", f"unknown kind (got {kind!r}, expected one of {', '.join(registry)})")
         return None
     spec = build(registry[kind], table, where, problems, skip=("kind",))

@@ -1,0 +1,95 @@
+"""Property tests: the scenario loader accepts or raises ScenarioError, never anything else."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import tomllib
+
+from conftest import SCENARIOS
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from turret_stab import ScenarioError
+from turret_stab.scenario import parse_scenario, scenario_from_text
+
+settings.register_profile(
+    "ci", derandomize=True, max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.register_profile("dev", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
+
+SHIPPED = {p.stem: tomllib.loads(p.read_text()) for p in sorted(SCENARIOS.glob("*.toml"))}
+KEYS = sorted(
+    {"name", "duration", "seed", "metrics_start", "sim", "hull", "friction", "sensors", "controller", "observer",
+     "compensation", "timestep", "control_period", "model", "kind", "amplitude", "frequency", "phase", "coulomb",
+     "viscous", "stribeck", "stribeck_decay", "turret_gyro_noise", "num", "den", "feedback", "gain", "k1", "k2",
+     "initial", "obs1", "obs2", "paper", "state", "reduced_order", "harmonics", "measured"}
+)  # fmt: skip
+
+scalars = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(10**20), max_value=10**20),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([*KEYS, "observer:obs2", "observer:obs1", "observer:", ""]),
+    st.text(max_size=8),
+)
+values = st.recursive(
+    scalars.filter(lambda v: v is not None),
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(KEYS) | st.text(max_size=6), inner, max_size=4)
+    ),
+    max_leaves=12,
+)
+documents = st.dictionaries(st.sampled_from(KEYS) | st.text(max_size=6), values, max_size=8)
+
+
+def _paths(doc, prefix=()):
+    """Every key path in a nested dict/list document."""
+    if isinstance(doc, dict):
+        for key, value in doc.items():
+            yield (*prefix, key)
+            yield from _paths(value, (*prefix, key))
+    elif isinstance(doc, list):
+        for i, value in enumerate(doc):
+            yield (*prefix, i)
+            yield from _paths(value, (*prefix, i))
+
+
+def _mutate(doc: dict, path: tuple, value, delete: bool) -> dict:
+    out = copy.deepcopy(doc)
+    node = out
+    for key in path[:-1]:
+        node = node[key]
+    if delete and isinstance(node, dict):
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    return out
+
+
+def _accepts_or_rejects(doc) -> None:
+    try:
+        parse_scenario(doc, "fuzz.toml")
+    except ScenarioError as exc:
+        assert exc.problems and all(line.startswith("fuzz.toml") for line in exc.problems)
+
+
+@given(documents)
+def test_random_documents_accept_or_raise_scenario_error(doc):
+    _accepts_or_rejects(doc)
+
+
+@given(st.sampled_from(sorted(SHIPPED)), st.data(), values, st.booleans())
+def test_mutated_shipped_scenarios_accept_or_raise_scenario_error(name, data, value, delete):
+    doc = SHIPPED[name]
+    path = data.draw(st.sampled_from(list(_paths(doc))))
+    _accepts_or_rejects(_mutate(doc, path, value, delete))
+
+
+@given(st.text(max_size=200))
+def test_random_text_accepts_or_raises_scenario_error(text):
+    with contextlib.suppress(ScenarioError):
+        scenario_from_text(text, "fuzz.toml")

@@ -1,0 +1,171 @@
+"""Reliability: divergence, interrupts, atomic outputs, restored global state, determinism."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import SCENARIOS, scenario
+
+from turret_stab import run
+from turret_stab.cli import main
+from turret_stab.loop import ClosedLoop, SimulationError
+from turret_stab.stability import closed_loop_poles
+from turret_stab.trace import TraceKeeper
+
+UNSTABLE = {"controller__num": [1.509e8, 1.509e8 * 103.6]}  # 1000x the paper's gain
+
+
+def short_toml(tmp_path: Path, name: str = "paper_fig5", **replace: str) -> Path:
+    text = (SCENARIOS / f"{name}.toml").read_text()
+    text = text.replace("duration = 10.0", replace.pop("duration", "duration = 0.5"))
+    text = text.replace("metrics_start = 2.0", "metrics_start = 0.1")
+    for old, new in replace.items():
+        text = text.replace(old, new)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+def test_stability_precheck_poles_match_the_characteristic_polynomial():
+    """Measured feedback: poles are the roots of A(z)(z - 1) + T B(z) (plant T / (z - 1))."""
+    from turret_stab.controller import tustin
+
+    for overrides in ({}, UNSTABLE, {"sim__control_period": 1e-3}):
+        s = scenario("paper_fig3", **overrides)
+        b, a = tustin(s.controller.num, s.controller.den, s.sim.period)
+        char = np.polyadd(np.polymul(a, [1.0, -1.0]), s.sim.period * b)
+        expected = np.sort_complex(np.roots(char))
+        assert np.sort_complex(closed_loop_poles(s).poles) == pytest.approx(expected, abs=1e-9)
+    assert closed_loop_poles(scenario("paper_fig3")).stable
+    assert not closed_loop_poles(scenario("paper_fig3", **UNSTABLE)).stable
+
+
+def test_unstable_gain_is_refused_with_the_pole_magnitude(tmp_path, capsys):
+    path = short_toml(tmp_path, "paper_fig3", **{"num = [1.509e5, 15633240.0]": "num = [1.509e8, 15633240000.0]"})
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "UNSTABLE" in err and "|z| = 1.299" in err and "--force" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_forced_unstable_run_diverges_with_exit_3_and_writes_nothing(tmp_path, capsys):
+    path = short_toml(tmp_path, "paper_fig3", **{"num = [1.509e5, 15633240.0]": "num = [1.509e8, 15633240000.0]"})
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--force"]) == 3
+    err = capsys.readouterr().err
+    assert "diverged at t = " in err and "no results written" in err
+    assert not (tmp_path / "out").exists()
+    assert not list(tmp_path.glob(".out*"))
+
+
+def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
+    with pytest.raises(SimulationError) as exc:
+        run(scenario("paper_fig3", duration=2.0, metrics_start=0.0, **UNSTABLE))
+    err = exc.value
+    assert 0 < err.time < 0.1 and err.signal in ("rate/v", "control/u")
+    assert err.trace is not None and 0 < len(err.trace) < 1000
+    assert err.trace.time[-1] == pytest.approx(err.time, abs=1e-4)
+    assert np.all(np.isfinite(err.trace.time))
+
+
+def test_mujoco_instability_is_caught_not_silently_reset():
+    """Explicit RK4 cannot take the stiff hull servo: MuJoCo warns and resets; the run must fail."""
+    loop = ClosedLoop(scenario("paper_fig3", duration=0.5, metrics_start=0.0))
+    loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    keeper = TraceKeeper(loop.n_samples, [])
+    with pytest.raises(SimulationError, match=r"unstable|diverged"):
+        loop.run(sinks=[keeper.add])
+    assert mujoco.get_mjcb_control() is None
+
+
+def test_sigint_part_way_leaves_no_output_folder(tmp_path):
+    _interrupt(tmp_path, signal.SIGINT, 130)
+
+
+def test_sigterm_part_way_leaves_no_output_folder(tmp_path):
+    _interrupt(tmp_path, signal.SIGTERM, 128 + signal.SIGTERM)
+
+
+def _interrupt(tmp_path: Path, sig: int, code: int) -> None:
+    path = short_toml(tmp_path, duration="duration = 120.0")
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "turret_stab", "run", str(path), "--out", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".out.partial-*")), "the run never started writing"
+    time.sleep(0.5)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, err
+    assert not out.exists()
+    assert not list(tmp_path.glob(".out*")), list(tmp_path.iterdir())
+
+
+def test_non_empty_out_is_refused_unless_forced(tmp_path, capsys):
+    path = short_toml(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "keep.txt").write_text("precious")
+    assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures"]) == 2
+    assert "not empty" in capsys.readouterr().err and (out / "keep.txt").exists()
+    assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures", "--force"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["run", str(path), "--out", str(empty), "--no-recording", "--no-figures"]) == 0
+
+
+class _Interrupting:
+    coulomb_level = 0.05
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def torque(self, relative_rate: float) -> float:
+        self.calls += 1
+        if self.calls > 500:
+            raise KeyboardInterrupt
+        return 0.0
+
+
+def test_callbacks_are_restored_after_keyboard_interrupt_to_what_they_were():
+    def outer_passive(m, d):
+        pass
+
+    mujoco.set_mjcb_passive(outer_passive)
+    try:
+        s = dataclasses.replace(scenario("paper_fig3", duration=0.5, metrics_start=0.0), friction=_Interrupting())
+        with pytest.raises(KeyboardInterrupt):
+            run(s)
+        assert mujoco.get_mjcb_passive() is outer_passive
+        assert mujoco.get_mjcb_control() is None
+    finally:
+        mujoco.set_mjcb_passive(None)
+
+
+def test_metrics_are_byte_identical_across_processes_and_in_process(tmp_path):
+    path = short_toml(tmp_path)
+    for out in ("a", "b"):
+        subprocess.run(
+            [sys.executable, "-m", "turret_stab", "run", str(path), "--out", str(tmp_path / out), "--no-figures"],
+            check=True,
+            capture_output=True,
+        )
+    a = (tmp_path / "a" / "metrics.json").read_bytes()
+    assert a == (tmp_path / "b" / "metrics.json").read_bytes()
+    first, second = run(path), run(path)  # two runs in one process
+    assert json.loads(a) == first.metrics == second.metrics
