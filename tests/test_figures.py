@@ -52,3 +52,17 @@ def test_reproduce_rejects_a_bad_duration(tmp_path, capsys):
         main(["reproduce", "--out", str(tmp_path), "--duration", "-1"])
     assert exc.value.code == 2
     assert "positive" in capsys.readouterr().err
+
+
+def test_envelope_keeps_every_extreme_in_time_order_with_bounded_points():
+    from turret_stab.figures import envelope
+
+    t = np.arange(1_000_003) * 1e-4
+    y = np.sin(t)
+    y[123_457], y[777_777] = 5.0, -7.0
+    et, ey = envelope(t, y, buckets=1000)
+    assert len(et) <= 2 * 1000 + 1000
+    assert ey.max() == 5.0 and ey.min() == -7.0
+    assert np.all(np.diff(et) >= 0)
+    short_t, short_y = envelope(t[:500], y[:500], buckets=1000)
+    assert short_t is t[:500].base or np.array_equal(short_y, y[:500])

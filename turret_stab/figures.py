@@ -22,6 +22,35 @@ MRAD = 1e3  # rad -> mrad
 DPI = 120
 
 
+ENVELOPE_BUCKETS = 5000
+"""A series longer than twice this is drawn as its min/max envelope over this many time buckets."""
+
+
+def envelope(time: np.ndarray, values: np.ndarray, buckets: int = ENVELOPE_BUCKETS) -> tuple[np.ndarray, np.ndarray]:
+    """(time, values) reduced to each bucket's min and max, in time order; short series unchanged.
+
+    Keeps every spike visible while drawing a bounded number of points (memory and time).
+    """
+    n = len(values)
+    if n <= 2 * buckets:
+        return time, values
+    size = n // buckets
+    m = size * buckets
+    shaped = values[:m].reshape(buckets, size)
+    t_shaped = time[:m].reshape(buckets, size)
+    lo, hi = np.nanargmin(shaped, axis=1), np.nanargmax(shaped, axis=1)
+    rows = np.arange(buckets)
+    first, second = np.minimum(lo, hi), np.maximum(lo, hi)
+    t = np.column_stack([t_shaped[rows, first], t_shaped[rows, second]]).ravel()
+    v = np.column_stack([shaped[rows, first], shaped[rows, second]]).ravel()
+    return np.concatenate([t, time[m:]]), np.concatenate([v, values[m:]])
+
+
+def _line(ax: Axes, time: np.ndarray, values: np.ndarray, **style) -> None:
+    """Plot a series through :func:`envelope`."""
+    ax.plot(*envelope(time, values), **style)
+
+
 def _save(fig: Figure, path: str | Path) -> Path:
     path = Path(path)
     fig.savefig(path, dpi=DPI)
@@ -35,7 +64,7 @@ def _window_line(ax: Axes, result: RunResult) -> None:
 
 def _rate_axis(ax: Axes, result: RunResult, label: str, title: str) -> None:
     tr = result.trace
-    ax.plot(tr.time, tr.rate * MRAD, lw=0.7, color="C0", label="v")
+    _line(ax, tr.time, tr.rate * MRAD, lw=0.7, color="C0", label="v")
     ax.set_ylabel(f"{label} (mrad/s)")
     rms = result.metrics["rate_rms"]
     ax.set_title(f"{title}   rate_rms = {rms * MRAD:.3g} mrad/s" if rms is not None else title, fontsize=10)
@@ -45,7 +74,7 @@ def _rate_axis(ax: Axes, result: RunResult, label: str, title: str) -> None:
 def _estimate_axis(ax: Axes, result: RunResult, name: str, color: str) -> None:
     tr = result.trace
     coulomb = result.scenario.friction.coulomb_level
-    ax.plot(tr.time, tr.estimate[name], lw=0.7, color=color, label=f"f_hat {name}")
+    _line(ax, tr.time, tr.estimate[name], lw=0.7, color=color, label=f"f_hat {name}")
     ax.axhline(coulomb, color="k", lw=1.0, ls="--", label=f"true f_r = {coulomb:g} N m")
     m = result.metrics["observers"][name]
     ax.set_title(f"{name} ({type(result.scenario.observer(name)).kind}): mean {m['estimate_mean']:.4f}, "
@@ -63,24 +92,24 @@ def summary(result: RunResult, path: str | Path) -> Path:
     _rate_axis(axes[0], result, "turret rate v", "Absolute turret rate")
     for i, (name, v_hat) in enumerate(tr.rate_estimate.items()):
         if np.isfinite(v_hat).any():
-            axes[0].plot(tr.time, v_hat * MRAD, lw=0.6, color=f"C{i + 3}", alpha=0.8, label=f"v_hat {name}")
+            _line(axes[0], tr.time, v_hat * MRAD, lw=0.6, color=f"C{i + 3}", alpha=0.8, label=f"v_hat {name}")
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[1].plot(tr.time, tr.hull_rate * MRAD, lw=0.8, color="C1", label="hull v_d")
-    axes[1].plot(tr.time, tr.relative_rate * MRAD, lw=0.8, color="C2", label="relative v_r")
+    _line(axes[1], tr.time, tr.hull_rate * MRAD, lw=0.8, color="C1", label="hull v_d")
+    _line(axes[1], tr.time, tr.relative_rate * MRAD, lw=0.8, color="C2", label="relative v_r")
     axes[1].set_ylabel("rate (mrad/s)")
     axes[1].set_title("Hull (disturbance) and relative rate", fontsize=10)
     axes[1].legend(loc="upper right", fontsize=8)
     ax = axes[2]
     for i, (name, est) in enumerate(tr.estimate.items()):
-        ax.plot(tr.time, est, lw=0.7, color=f"C{i + 3}", label=f"f_hat {name}")
+        _line(ax, tr.time, est, lw=0.7, color=f"C{i + 3}", label=f"f_hat {name}")
     ax.axhline(result.scenario.friction.coulomb_level, color="k", ls="--", lw=1.0, label="true f_r")
     ax.set_ylabel("Coulomb level (N m)")
     ax.set_title("Friction estimates" if tr.estimate else "Friction estimates (no observer in this run)", fontsize=10)
     ax.legend(loc="upper right", fontsize=8)
-    axes[3].plot(tr.time, tr.control, lw=0.6, color="C0", label="u")
-    axes[3].plot(tr.time, tr.control_feedback, lw=0.6, color="C1", alpha=0.8, label="u_f (feedback)")
+    _line(axes[3], tr.time, tr.control, lw=0.6, color="C0", label="u")
+    _line(axes[3], tr.time, tr.control_feedback, lw=0.6, color="C1", alpha=0.8, label="u_f (feedback)")
     if np.any(tr.control_compensation):
-        axes[3].plot(tr.time, tr.control_compensation, lw=0.6, color="C2", alpha=0.8, label="f_hat s(v_r)")
+        _line(axes[3], tr.time, tr.control_compensation, lw=0.6, color="C2", alpha=0.8, label="f_hat s(v_r)")
     axes[3].set_ylabel("torque (N m)")
     axes[3].set_xlabel("time (s)")
     axes[3].set_title("Control torque", fontsize=10)
@@ -111,7 +140,8 @@ def fig3(result: RunResult, path: str | Path, noise_free: RunResult | None = Non
     ax_a, ax_b = fig.subplots(2, 1, sharex=True)
     for c in crossing_times(tr.relative_rate, tr.time):
         ax_a.axvline(c, color="C2", lw=0.6, alpha=0.5)
-    ax_a.plot(
+    _line(
+        ax_a,
         tr.time,
         tr.rate * MRAD,
         lw=0.6,
@@ -120,7 +150,8 @@ def fig3(result: RunResult, path: str | Path, noise_free: RunResult | None = Non
         label=f"v, noisy v_m fed back (rate_rms {result.metrics['rate_rms'] * MRAD:.3g} mrad/s)",
     )
     if noise_free is not None:
-        ax_a.plot(
+        _line(
+            ax_a,
             noise_free.trace.time,
             noise_free.trace.rate * MRAD,
             lw=0.9,
@@ -131,8 +162,8 @@ def fig3(result: RunResult, path: str | Path, noise_free: RunResult | None = Non
     ax_a.set_title("(a) Turret rate, feedback controller alone (green: zero crossings of v_r)", fontsize=10)
     ax_a.legend(loc="upper right", fontsize=8)
     _window_line(ax_a, result)
-    ax_b.plot(tr.time, tr.hull_rate * MRAD, lw=0.8, color="C1", label="hull rate v_d")
-    ax_b.plot(tr.time, tr.relative_rate * MRAD, lw=0.8, color="C2", label="relative rate v_r")
+    _line(ax_b, tr.time, tr.hull_rate * MRAD, lw=0.8, color="C1", label="hull rate v_d")
+    _line(ax_b, tr.time, tr.relative_rate * MRAD, lw=0.8, color="C2", label="relative rate v_r")
     ax_b.axhline(0.0, color="k", lw=0.5)
     ax_b.set_ylabel("rate (mrad/s)")
     ax_b.set_xlabel("time (s)")
@@ -171,8 +202,8 @@ def fig5(result: RunResult, path: str | Path, observer: str = "obs2") -> Path:
     _rate_axis(ax_a, result, "v", f"(a) Turret rate with compensation from {observer} and v_hat feedback")
     v_hat = tr.rate_estimate[observer] * MRAD
     noise = result.metrics["gyro_noise_rms"] or 0.0
-    ax_b.plot(tr.time, v_hat, lw=0.7, color="C3", label=f"filtered v_hat ({observer})")
-    ax_b.plot(tr.time, tr.rate * MRAD, lw=0.7, color="C0", alpha=0.8, label="true v")
+    _line(ax_b, tr.time, v_hat, lw=0.7, color="C3", label=f"filtered v_hat ({observer})")
+    _line(ax_b, tr.time, tr.rate * MRAD, lw=0.7, color="C0", alpha=0.8, label="true v")
     ax_b.set_ylabel("rate (mrad/s)")
     ax_b.set_xlabel("time (s)")
     ax_b.set_title(
@@ -193,7 +224,7 @@ def comparison(feedback_alone: RunResult, compensated: RunResult, path: str | Pa
     ax = fig.subplots()
     for result, color in ((feedback_alone, "C1"), (compensated, "C0")):
         rms = result.metrics["rate_rms"] * MRAD
-        ax.plot(result.trace.time, result.trace.rate * MRAD, lw=0.6, color=color,
+        _line(ax, result.trace.time, result.trace.rate * MRAD, lw=0.6, color=color,
                 label=f"{result.scenario.name}: rate_rms {rms:.3g} mrad/s")  # fmt: skip
     ratio = feedback_alone.metrics["rate_rms"] / compensated.metrics["rate_rms"]
     _window_line(ax, compensated)

@@ -12,8 +12,8 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-MAX_TRACE_SAMPLES = 1_000_000
-"""Samples a run keeps in memory for its caller; a longer run keeps every n-th sample."""
+MAX_TRACE_SAMPLES = 500_000
+"""Samples a run keeps in memory for its caller (50 s at 1e-4 s); a longer run keeps every n-th."""
 
 
 @dataclass
