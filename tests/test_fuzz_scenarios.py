@@ -14,10 +14,10 @@ from hypothesis import strategies as st
 from turret_stab import ScenarioError
 from turret_stab.scenario import parse_scenario, scenario_from_text
 
-settings.register_profile(
-    "ci", derandomize=True, max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
-settings.register_profile("dev", max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+# Dictionary keys drawn from a short list collide often; Hypothesis counts the redraws as filtering.
+_CHECKS = [HealthCheck.too_slow, HealthCheck.filter_too_much]
+settings.register_profile("ci", derandomize=True, max_examples=300, deadline=None, suppress_health_check=_CHECKS)
+settings.register_profile("dev", max_examples=300, deadline=None, suppress_health_check=_CHECKS)
 settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 SHIPPED = {p.stem: tomllib.loads(p.read_text()) for p in sorted(SCENARIOS.glob("*.toml"))}
@@ -29,7 +29,6 @@ KEYS = sorted(
 )  # fmt: skip
 
 scalars = st.one_of(
-    st.none(),
     st.booleans(),
     st.integers(min_value=-(10**20), max_value=10**20),
     st.floats(allow_nan=True, allow_infinity=True),
@@ -37,7 +36,7 @@ scalars = st.one_of(
     st.text(max_size=8),
 )
 values = st.recursive(
-    scalars.filter(lambda v: v is not None),
+    scalars,
     lambda inner: st.one_of(
         st.lists(inner, max_size=4), st.dictionaries(st.sampled_from(KEYS) | st.text(max_size=6), inner, max_size=4)
     ),
