@@ -1,0 +1,152 @@
+"""Closed-loop speed against bare MuJoCo: steps per second, ratios and real-time factors.
+
+    python benchmarks/bench_loop.py            # 10 s simulated per case, median of 5 repeats
+    python benchmarks/bench_loop.py --quick    # a few thousand steps (CI smoke run)
+    python benchmarks/bench_loop.py --scaling  # also cost per step and peak memory at 1, 10, 100 s
+
+Cases, run interleaved in one process (each repeat runs a, b, c, d in turn):
+
+  (a) bare ``mj_step`` of the same model, no callbacks (the ceiling)
+  (b) the paper's Fig. 5 loop: friction callback, controller, both observers, noise, trace, metrics
+  (c) the same with the rerun recording
+  (d) ``turret_stab.reference``: plain-Python integration of the same one-axis equations
+
+(b)-(d) are timed as a user pays for them: a whole ``turret_stab.run`` (model compile included).
+Results also go to ``benchmarks/results.json``. It asserts nothing about speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+
+from turret_stab import load_scenario, reference, run
+from turret_stab.model import TurretModel
+
+ROOT = Path(__file__).resolve().parent.parent
+SCENARIO = ROOT / "scenarios" / "paper_fig5.toml"
+
+
+def scenario_for(duration: float):
+    full = load_scenario(SCENARIO)
+    return load_scenario(SCENARIO, {"duration": duration, "metrics_start": min(full.metrics_start, duration / 5)})
+
+
+def bare_steps(duration: float, timestep: float) -> float:
+    """Wall time of bare mj_step for the run's number of steps (hull servo at a fixed command)."""
+    tm = TurretModel.load("turret_azimuth", timestep)
+    d = mujoco.MjData(tm.model)
+    d.ctrl[tm.hull_actuator] = 0.01
+    n = round(duration / timestep)
+    start = time.perf_counter()
+    mujoco.mj_step(tm.model, d, nstep=n)
+    return time.perf_counter() - start
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def measure(duration: float, repeats: int) -> dict:
+    s = scenario_for(duration)
+    steps = round(duration / s.sim.timestep)
+    times: dict[str, list[float]] = {"a_bare": [], "b_loop": [], "c_loop_recording": [], "d_plain_python": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        rrd = Path(tmp) / "bench.rrd"
+        run(scenario_for(min(duration, 0.1)))  # warm-up: imports, first compile
+        for _ in range(repeats):
+            times["a_bare"].append(bare_steps(duration, s.sim.timestep))
+            times["b_loop"].append(timed(lambda: run(s)))
+            times["c_loop_recording"].append(timed(lambda: run(s, recording=rrd)))
+            times["d_plain_python"].append(timed(lambda: reference.integrate(s)))
+    median = {k: statistics.median(v) for k, v in times.items()}
+    rate = {k: steps / v for k, v in median.items()}
+    return {
+        "duration_s": duration,
+        "steps": steps,
+        "repeats": repeats,
+        "median_wall_s": median,
+        "steps_per_s": rate,
+        "ratio_to_bare": {k: rate[k] / rate["a_bare"] for k in rate if k != "a_bare"},
+        "real_time_factor": {k: duration / median[k] for k in ("b_loop", "c_loop_recording")},
+        "recording_overhead": median["c_loop_recording"] / median["b_loop"] - 1.0,
+    }
+
+
+def one(duration: float) -> dict:
+    """One run of (b) in this process: cost per step and peak resident memory."""
+    import resource
+
+    s = scenario_for(duration)
+    wall = timed(lambda: run(s))
+    steps = round(duration / s.sim.timestep)
+    return {
+        "duration_s": duration,
+        "us_per_step": 1e6 * wall / steps,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def print_table(result: dict) -> None:
+    names = {"a_bare": "(a) bare mj_step", "b_loop": "(b) Fig. 5 loop", "c_loop_recording": "(c) loop + recording",
+             "d_plain_python": "(d) plain Python"}  # fmt: skip
+    print(f"{result['steps']:,} steps ({result['duration_s']:g} s simulated), median of {result['repeats']}")
+    print(f"  {'case':<24}{'steps/s':>12}{'ratio to (a)':>14}{'real-time x':>13}")
+    for key, label in names.items():
+        ratio = result["ratio_to_bare"].get(key)
+        rtf = result["real_time_factor"].get(key)
+        ratio_text = f"{ratio:.3f}" if ratio is not None else "1"
+        rtf_text = f"{rtf:.1f}" if rtf is not None else ""
+        print(f"  {label:<24}{result['steps_per_s'][key]:>12,.0f}{ratio_text:>14}{rtf_text:>13}")
+    print(f"  recording overhead: {100 * result['recording_overhead']:.1f}% of the loop's wall time")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a few thousand steps, 3 repeats (smoke run)")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--duration", type=float, default=10.0, help="simulated s per case (default 10)")
+    parser.add_argument("--scaling", action="store_true", help="cost per step and memory at 1, 10, 100 s")
+    parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results.json")
+    args = parser.parse_args()
+    if args.one is not None:
+        print(json.dumps(one(args.one)))
+        return 0
+    duration, repeats = (0.5, 3) if args.quick else (args.duration, max(5, args.repeats))
+    result = {
+        "machine": {"python": platform.python_version(), "mujoco": mujoco.__version__, "cpu": platform.processor()},
+        "loop": measure(duration, repeats),
+    }
+    print_table(result["loop"])
+    if args.scaling:
+        rows = []
+        for d in (1.0, 10.0, 100.0):
+            proc = subprocess.run(
+                [sys.executable, __file__, "--one", str(d)], capture_output=True, text=True, check=True
+            )
+            rows.append(json.loads(proc.stdout))
+        result["scaling"] = rows
+        print("scaling of (b), one fresh process per duration:")
+        print(f"  {'simulated s':>12}{'us/step':>10}{'peak RSS MB':>14}")
+        for row in rows:
+            print(f"  {row['duration_s']:>12g}{row['us_per_step']:>10.2f}{row['peak_rss_mb']:>14.0f}")
+    if not args.quick:
+        args.out.write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
