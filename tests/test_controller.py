@@ -72,12 +72,13 @@ def test_extra_forward_calls_do_not_advance_controller_or_observers():
     reference = run(s).trace
     loop = ClosedLoop(s)
     assert loop.block_samples == loop.n_samples  # one block: stepped by hand below
-    loop.noise.fill(loop.noise_block)
+    loop.prepare_block(0)
     with installed_callbacks(loop.passive, loop.control):
         for _ in range(loop.n_steps):
             mujoco.mj_forward(loop.model, loop.data)
             mujoco.mj_forward(loop.model, loop.data)
             mujoco.mj_step(loop.model, loop.data)
+    loop.complete_block(loop.n_samples)
     for field in ("rate", "control", "control_feedback", "friction", "angle"):
         np.testing.assert_array_equal(getattr(loop.block, field), getattr(reference, field))
     for name in reference.estimate:

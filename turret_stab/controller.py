@@ -63,26 +63,65 @@ def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tup
 class DiscreteController:
     """Difference equation of a discrete transfer function, transposed direct form II.
 
-    ``update(e)`` is called once per control sample with the error e = 0 - feedback in rad/s and
-    returns the feedback torque u_f in N m, held until the next sample.
-    """
+    With ``b``, ``a`` in powers of z^-1 (``a[0] = 1``) and order n, each sample computes::
 
-    __slots__ = ("a", "b", "state")
+        y    = b[0] e + z[0]
+        z[i] = z[i+1] + b[i+1] e - a[i+1] y      (i = 0 .. n-1, z[n] = 0)
+
+    ``update(e)`` is called once per control sample with the error e = 0 - feedback in rad/s and
+    returns the feedback torque u_f in N m, held until the next sample. For orders up to 2 (the
+    paper's Eq. 23) ``update`` is a specialized closure on plain floats: the same arithmetic in the
+    same order as the general loop, so results are identical.
+    """
 
     def __init__(self, b: np.ndarray, a: np.ndarray) -> None:
         self.b = [float(x) for x in b]
         self.a = [float(x) for x in a]
-        self.state = [0.0] * (len(self.a) - 1)
+        self.update, self._state = _difference_equation(self.b, self.a)
 
     @classmethod
     def from_spec(cls, spec: ControllerSpec, period: float) -> DiscreteController:
         return cls(*tustin(spec.num, spec.den, period))
 
-    def update(self, error: float) -> float:
-        b, a, z = self.b, self.a, self.state
-        y = b[0] * error + (z[0] if z else 0.0)
-        n = len(z)
+    @property
+    def state(self) -> list[float]:
+        """The internal states z (for inspection)."""
+        return self._state()
+
+
+def _difference_equation(b: list[float], a: list[float]):
+    """(update, state) closures for the transposed direct form II of ``b``, ``a``."""
+    n = len(a) - 1
+    if n == 2:
+        b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
+        z0 = z1 = 0.0
+
+        def update2(e: float) -> float:
+            nonlocal z0, z1
+            y = b0 * e + z0
+            z0 = z1 + b1 * e - a1 * y
+            z1 = 0.0 + b2 * e - a2 * y
+            return y
+
+        return update2, lambda: [z0, z1]
+    if n == 1:
+        b0, b1, a1 = b[0], b[1], a[1]
+        z = 0.0
+
+        def update1(e: float) -> float:
+            nonlocal z
+            y = b0 * e + z
+            z = 0.0 + b1 * e - a1 * y
+            return y
+
+        return update1, lambda: [z]
+    state = [0.0] * n
+
+    def update(e: float) -> float:
+        y = b[0] * e + (state[0] if n else 0.0)
         for i in range(n):
-            nxt = z[i + 1] if i + 1 < n else 0.0
-            z[i] = nxt + b[i + 1] * error - a[i + 1] * y
+            nxt = state[i + 1] if i + 1 < n else 0.0
+            state[i] = nxt + b[i + 1] * e - a[i + 1] * y
         return y
+
+    return update, lambda: list(state)

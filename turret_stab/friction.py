@@ -10,8 +10,8 @@ then select it with ``[friction] kind = "my_kind"``. The loop never changes.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from math import exp
 from typing import Protocol
 
 from .params import Registry, param
@@ -61,6 +61,12 @@ class PaperFriction:
         return self.coulomb
 
     def torque(self, relative_rate: float) -> float:
-        speed = abs(relative_rate)
-        level = self.coulomb + self.viscous * speed + self.stribeck * math.exp(-self.stribeck_decay * speed)
-        return level * sign(relative_rate)
+        if relative_rate > 0.0:
+            return (
+                self.coulomb + self.viscous * relative_rate + self.stribeck * exp(-self.stribeck_decay * relative_rate)
+            )
+        if relative_rate < 0.0:
+            return -(
+                self.coulomb - self.viscous * relative_rate + self.stribeck * exp(self.stribeck_decay * relative_rate)
+            )
+        return 0.0

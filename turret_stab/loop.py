@@ -25,7 +25,6 @@ import mujoco
 import numpy as np
 
 from .controller import DiscreteController
-from .friction import sign
 from .model import TurretModel, installed_callbacks
 from .scenario import Scenario
 from .sensors import CHANNELS, NoiseSource
@@ -76,6 +75,33 @@ def check_warnings(d: mujoco.MjData) -> None:
             )
 
 
+SAMPLED_COLUMNS = (
+    "rate", "hull_rate", "relative_rate", "angle", "hull_angle", "control_feedback", "control_compensation", "friction",
+)  # fmt: skip
+"""Columns the control callback writes per sample; the rest are derived per block (``complete_block``)."""
+
+
+def hull_rates(profile, times: np.ndarray) -> np.ndarray:
+    """Hull rate command v_d in rad/s at ``times``: the profile's vectorized ``rates`` if it has one."""
+    if hasattr(profile, "rates"):
+        return np.asarray(profile.rates(times), dtype=float)
+    return np.array([profile.rate(float(t)) for t in times])
+
+
+def _divergence(time: float, signal: str, value: float, limit: float, unit: str) -> SimulationError:
+    return SimulationError(
+        f"diverged at t = {time:.6g} s: {signal} = {value:.6g} {unit} (limit {limit:g})", time=time, signal=signal
+    )
+
+
+def _reset_error(time: float) -> SimulationError:
+    return SimulationError(
+        f"MuJoCo reset the simulation after t = {time:.6g} s: the state became unstable",
+        time=time,
+        signal="mujoco reset",
+    )
+
+
 class ClosedLoop:
     """One run's model, components and callbacks; :meth:`run` steps it to the end.
 
@@ -97,10 +123,12 @@ class ClosedLoop:
         self.block_samples = block_samples = max(1, min(n_samples, round(BLOCK_S / period)))
         self.noise = NoiseSource(scenario.sensors.resolved(tm.sensor_noise()), np.random.default_rng(scenario.seed))
         self.noise_block = {channel: np.zeros(block_samples) for channel in CHANNELS}
-        self.block_start = 0
+        self.block_start = 0  # index of the block's first sample (the callbacks use k % block_samples)
 
         friction_torque = scenario.friction.torque
-        hull_rate = scenario.hull.rate
+        self.steps_per_block = steps_per_block = block_samples * sim.steps_per_control
+        # Hull rate command v_d at every step of the block (and one more), filled per block.
+        self.command_block = np.zeros(steps_per_block + 1)
         self.controller = controller = DiscreteController.from_spec(scenario.controller, period)
         self.observers = observers = [spec.build(period) for spec in scenario.observers]
         names = [o.name for o in observers]
@@ -109,21 +137,31 @@ class ClosedLoop:
         fb = observers[names.index(fb_name)] if fb_name else None
 
         self.block = block = Trace.empty(block_samples, names)
-        estimate_rows = [block.estimate[n] for n in names]
-        rate_rows = [block.rate_estimate[n] for n in names]
 
-        # Cached views of MjData arrays (their memory does not move during a run).
-        qvel, qpos, qfrc_passive = d.qvel, d.qpos, d.qfrc_passive
-        ctrl, sensordata = d.ctrl, d.sensordata
+        # The per-step path works on plain floats: MjData arrays, noise and the block are reached
+        # through memoryviews (3x cheaper than numpy scalar indexing), with no allocation.
+        qvel, qpos, qfrc = memoryview(d.qvel), memoryview(d.qpos), memoryview(d.qfrc_passive)
+        ctrl, sensors = memoryview(d.ctrl), memoryview(d.sensordata)
         turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
         hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
         gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
-        n_v, n_vd, n_vr = (self.noise_block[c] for c in CHANNELS)
+        n_v, n_vr = memoryview(self.noise_block["turret_gyro"]), memoryview(self.noise_block["relative_rate"])
+        commands = memoryview(self.command_block)
+        v_col, vd_col, vr_col, angle_col, hull_angle_col, uf_col, uc_col, fr_col = (
+            memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
+        )
+        obs_rows = tuple(
+            (obs, memoryview(block.estimate[obs.name]), memoryview(block.rate_estimate[obs.name]) if rate else None)
+            for obs, rate in zip(observers, (type(spec).provides_rate for spec in scenario.observers), strict=True)
+        )
+        update_controller = controller.update
         timestep = sim.timestep
-        inv_period = 1.0 / period
+        inv_timestep = 1.0 / timestep
+        steps_per_control = sim.steps_per_control
 
         # Initial state: hull at its commanded rate, turret at rest in inertial space.
-        v_d0 = hull_rate(0.0)
+        self._fill_commands(0)
+        v_d0 = self.command_block[0]
         qvel[tm.hull_dof] = v_d0
         qvel[turret_dof] = -v_d0
 
@@ -133,77 +171,50 @@ class ClosedLoop:
 
         def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
             nonlocal friction_now
-            f = friction_torque(float(qvel[turret_dof]))
-            qfrc_passive[turret_dof] -= f
+            f = friction_torque(qvel[turret_dof])
+            qfrc[turret_dof] = qfrc[turret_dof] - f
             friction_now = f
 
         def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
             nonlocal last_sample, u_prev
-            t = _d.time
-            ctrl[hull_act] = hull_rate(t + timestep)
-            k = int(t * inv_period + 1e-6)
+            step = int(_d.time * inv_timestep + 1e-6)
+            i = step % steps_per_block
+            ctrl[hull_act] = commands[i + 1]  # the stiff servo reaches v_d(t + timestep) within the step
+            k = step // steps_per_control
             if k == last_sample or k >= n_samples:
                 return
             if k < last_sample:
-                raise SimulationError(
-                    f"MuJoCo reset the simulation at sample {last_sample} (t = {last_sample * period:.6g} s): "
-                    "the state became unstable",
-                    time=last_sample * period,
-                    signal="mujoco reset",
-                )
+                raise _reset_error(last_sample * period)
             last_sample = k
-            j = k - self.block_start
-            v = float(sensordata[gyro_v])
-            v_d = float(sensordata[gyro_vd])
-            v_r = float(sensordata[rel_vr])
-            v_m = v + float(n_v[j])
-            v_rm = v_r + float(n_vr[j])
-            s = sign(v_rm)
-            for i, obs in enumerate(observers):
+            j = k % block_samples
+            v = sensors[gyro_v]
+            v_r = sensors[rel_vr]
+            v_m = v + n_v[j]
+            v_rm = v_r + n_vr[j]
+            s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
+            for obs, est_col, rate_col in obs_rows:
                 obs.update(u_prev, v_m, s)
-                estimate_rows[i][j] = obs.f_hat
-                rate_rows[i][j] = obs.v_hat
-            feedback = fb.v_hat if fb is not None else v_m
-            u_f = controller.update(0.0 - feedback)
+                est_col[j] = obs.f_hat
+                if rate_col is not None:
+                    rate_col[j] = obs.v_hat
+            u_f = update_controller(-(fb.v_hat if fb is not None else v_m))
             u_c = comp.f_hat * s if comp is not None else 0.0
             u = u_f + u_c
             ctrl[motor_act] = u
             u_prev = u
-            block.time[j] = k * period
-            block.rate[j] = v
-            block.rate_measured[j] = v_m
-            block.hull_rate_command[j] = hull_rate(t)
-            block.hull_rate[j] = v_d
-            block.hull_rate_measured[j] = v_d + float(n_vd[j])
-            block.relative_rate[j] = v_r
-            block.relative_rate_measured[j] = v_rm
-            hull_angle = float(qpos[hull_qpos])
-            block.angle[j] = hull_angle + float(qpos[turret_qpos])
-            block.hull_angle[j] = hull_angle
-            block.control[j] = u
-            block.control_feedback[j] = u_f
-            block.control_compensation[j] = u_c
-            block.friction[j] = friction_now
+            # Columns derived from these (time, measured rates, command, angle, u) are filled per block.
+            v_col[j] = v
+            vd_col[j] = sensors[gyro_vd]
+            vr_col[j] = v_r
+            hull_angle_col[j] = qpos[hull_qpos]
+            angle_col[j] = qpos[turret_qpos]  # relative for now; the hull angle is added per block
+            uf_col[j] = u_f
+            uc_col[j] = u_c
+            fr_col[j] = friction_now
             if not (-RATE_LIMIT <= v <= RATE_LIMIT):
-                raise SimulationError(
-                    f"diverged at t = {t:.6g} s: turret rate v = {v:.6g} rad/s (limit {RATE_LIMIT:g})",
-                    time=t,
-                    signal="rate/v",
-                )
+                raise _divergence(k * period, "rate/v", v, RATE_LIMIT, "rad/s")
             if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
-                raise SimulationError(
-                    f"diverged at t = {t:.6g} s: control torque u = {u:.6g} N m (limit {TORQUE_LIMIT:g})",
-                    time=t,
-                    signal="control/u",
-                )
-            for obs in observers:
-                if not (-ESTIMATE_LIMIT <= obs.f_hat <= ESTIMATE_LIMIT):
-                    raise SimulationError(
-                        f"diverged at t = {t:.6g} s: observer {obs.name!r} estimate f_hat = {obs.f_hat:.6g} N m "
-                        f"(limit {ESTIMATE_LIMIT:g})",
-                        time=t,
-                        signal=f"friction/estimate/{obs.name}",
-                    )
+                raise _divergence(k * period, "control/u", u, TORQUE_LIMIT, "N m")
 
         self.passive = passive
         self.control = control
@@ -219,24 +230,61 @@ class ClosedLoop:
         with installed_callbacks(self.passive, self.control):
             done = 0
             while done < self.n_steps:
-                self.noise.fill(self.noise_block)
+                self.prepare_block(done)
                 nstep = min(chunk, self.n_steps - done)
                 try:
                     mujoco.mj_step(m, d, nstep=nstep)
                     check_warnings(d)
                 except SimulationError:
-                    self._flush(sinks, self._written_in_block())
+                    written = self._written_in_block()
+                    self.complete_block(written)
+                    self._flush(sinks, written)
                     raise
                 done += nstep
-                self._flush(sinks, nstep // sim.steps_per_control)
+                rows = nstep // sim.steps_per_control
+                self.complete_block(rows)
+                try:
+                    self._check_estimates(rows)
+                finally:
+                    self._flush(sinks, rows)
                 if progress is not None:
                     progress(done * sim.timestep, self.scenario.duration)
 
+    def prepare_block(self, first_step: int = 0) -> None:
+        """Draw the noise and compute the hull commands of the block that starts at step ``first_step``."""
+        self.noise.fill(self.noise_block)
+        self._fill_commands(first_step)
+
+    def _fill_commands(self, first_step: int) -> None:
+        times = (first_step + np.arange(self.steps_per_block + 1)) * self.scenario.sim.timestep
+        self.command_block[:] = hull_rates(self.scenario.hull, times)
+
     def _written_in_block(self) -> int:
-        """Rows of the current block written so far (the time column is NaN after them)."""
-        time = self.block.time
-        written = np.flatnonzero(~np.isnan(time))
+        """Rows of the current block written so far (the rate column is NaN after them)."""
+        written = np.flatnonzero(~np.isnan(self.block.rate))
         return int(written[-1]) + 1 if len(written) else 0
+
+    def complete_block(self, rows: int) -> None:
+        """Fill the derived columns of the block's first ``rows`` samples (the same arithmetic, vectorized)."""
+        b, r = self.block, slice(0, rows)
+        noise = self.noise_block
+        b.time[r] = (self.block_start + np.arange(rows)) * self.scenario.sim.period
+        b.rate_measured[r] = b.rate[r] + noise["turret_gyro"][r]
+        b.hull_rate_command[r] = self.command_block[
+            0 : rows * self.scenario.sim.steps_per_control : self.scenario.sim.steps_per_control
+        ]
+        b.hull_rate_measured[r] = b.hull_rate[r] + noise["hull_gyro"][r]
+        b.relative_rate_measured[r] = b.relative_rate[r] + noise["relative_rate"][r]
+        b.angle[r] = b.hull_angle[r] + b.angle[r]
+        b.control[r] = b.control_feedback[r] + b.control_compensation[r]
+
+    def _check_estimates(self, rows: int) -> None:
+        """Stop on an observer estimate beyond ESTIMATE_LIMIT or not finite (checked per block)."""
+        for name, estimate in self.block.estimate.items():
+            bad = np.flatnonzero(~(np.abs(estimate[:rows]) <= ESTIMATE_LIMIT))
+            if len(bad):
+                t = float(self.block.time[bad[0]])
+                raise _divergence(t, f"friction/estimate/{name}", float(estimate[bad[0]]), ESTIMATE_LIMIT, "N m")
 
     def _flush(self, sinks: Sequence[Sink], rows: int) -> None:
         view = self.block.view(slice(0, rows))

@@ -14,7 +14,7 @@ Entities (SI units):
 ``rate/v_r``               relative rate v_r across the bearing, rad/s
 ``rate/v_hat/<observer>``  rate estimate of each observer that has one (Theorem 2), rad/s
 ``friction/true``          applied friction torque Fr(v_r), N m
-``friction/coulomb``       true Coulomb level f_r, N m
+``friction/coulomb``       true Coulomb level f_r, N m (constant: first and last sample of each block)
 ``friction/estimate/<o>``  Coulomb estimate f_hat of each observer, N m
 ``control/u``              total motor torque, N m
 ``control/u_feedback``     feedback torque u_f from C(s), N m
@@ -146,6 +146,11 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+def _nanoseconds(seconds: np.ndarray) -> np.ndarray:
+    """Times in s as ``timedelta64[ns]`` (rerun's native duration; converted once per block)."""
+    return np.rint(seconds * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
+
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of quaternions (x, y, z, w), broadcasting over rows."""
     ax, ay, az, aw = np.moveaxis(np.asarray(a, float), -1, 0)
@@ -213,10 +218,10 @@ class Recorder:
     is complete.
     """
 
-    def __init__(self, path: str | Path, scenario: Scenario) -> None:
+    def __init__(self, path: str | Path, scenario: Scenario, turret: TurretModel | None = None) -> None:
         self.path = Path(path)
         self.scenario = scenario
-        self.turret = TurretModel.load(scenario.sim.model, scenario.sim.timestep)
+        self.turret = turret if turret is not None else TurretModel.load(scenario.sim.model, scenario.sim.timestep)
         self._frame_step = max(1, round(1.0 / (FRAMES_PER_SECOND * scenario.sim.period)))
         self._styles = series_styles(scenario)
         self.rec = rec = rr.RecordingStream("turret_stab", recording_id=f"{scenario.name}-seed{scenario.seed}")
@@ -233,13 +238,19 @@ class Recorder:
         """Log a block of samples (first = sample ``start``): every series; bodies at ~60 fps."""
         if len(block) == 0:
             return
-        time = rr.TimeColumn(TIMELINE, duration=block.time)
+        time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time))
         for entity, values in series_values(block, self.scenario).items():
+            if entity == "friction/coulomb":  # constant: its first and last sample of the block suffice
+                ends = [0, len(block) - 1] if len(block) > 1 else [0]
+                ends_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time[ends]))
+                rr.send_columns(entity, indexes=[ends_time], columns=rr.Scalars.columns(scalars=values[ends]),
+                                recording=self.rec)  # fmt: skip
+                continue
             rr.send_columns(entity, indexes=[time], columns=rr.Scalars.columns(scalars=values), recording=self.rec)
         first = -(-start // self._frame_step) * self._frame_step - start
         idx = np.arange(first, len(block), self._frame_step)
         if len(idx):
-            frame_time = rr.TimeColumn(TIMELINE, duration=block.time[idx])
+            frame_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time[idx]))
             relative = {"hull": block.hull_angle[idx], "turret": block.angle[idx] - block.hull_angle[idx]}
             for body, entity in (("hull", "world/hull"), ("turret", "world/hull/turret")):
                 pos, quat = self.turret.body_frame(body)

@@ -47,7 +47,7 @@ def run(
     if recording is not None:
         from .recording import Recorder
 
-        recorder = Recorder(recording, scenario)
+        recorder = Recorder(recording, scenario, loop.turret)
         sinks.append(recorder.append)
     try:
         loop.run(progress, sinks)
