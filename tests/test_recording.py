@@ -31,9 +31,6 @@ def test_every_entity_reads_back_with_one_row_per_trace_sample(recorded):
     data = recording.load(path)
     assert set(ENTITIES) <= set(data)
     for entity in ENTITIES:
-        if entity == "friction/coulomb":  # documented: constant, first and last sample of each 1 s block
-            assert len(data[entity]["time"]) == 2 * math.ceil(result.scenario.duration / 1.0)
-            continue
         assert len(data[entity]["time"]) == len(result.trace), entity
         np.testing.assert_allclose(data[entity]["time"], result.trace.time, atol=1e-9, rtol=0)
     np.testing.assert_array_equal(data["rate/v"]["values"], result.trace.rate)

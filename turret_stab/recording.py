@@ -14,7 +14,7 @@ Entities (SI units):
 ``rate/v_r``               relative rate v_r across the bearing, rad/s
 ``rate/v_hat/<observer>``  rate estimate of each observer that has one (Theorem 2), rad/s
 ``friction/true``          applied friction torque Fr(v_r), N m
-``friction/coulomb``       true Coulomb level f_r, N m (constant: first and last sample of each block)
+``friction/coulomb``       true Coulomb level f_r, N m
 ``friction/estimate/<o>``  Coulomb estimate f_hat of each observer, N m
 ``control/u``              total motor torque, N m
 ``control/u_feedback``     feedback torque u_f from C(s), N m
@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
@@ -146,6 +147,29 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+_SCALARS_METADATA = {
+    b"rerun:archetype": b"rerun.archetypes.Scalars",
+    b"rerun:component": b"Scalars:scalars",
+    b"rerun:component_type": b"rerun.components.Scalar",
+    b"rerun:kind": b"data",
+}
+
+
+def _scalars_metadata(entity: str) -> dict[bytes, bytes]:
+    return {**_SCALARS_METADATA, b"rerun:entity_path": f"/{entity}".encode()}
+
+
+def _scalars_array(values: np.ndarray) -> pa.ListArray:
+    """``Scalars:scalars`` column: one list of 1 (or k, for an (n, k) array) float64 per row.
+
+    The values are copied: rerun encodes asynchronously, and the loop reuses its block arrays.
+    """
+    values = np.array(values, dtype=np.float64, copy=True, order="C")
+    width = 1 if values.ndim == 1 else values.shape[1]
+    offsets = pa.array(np.arange(0, values.size + 1, width, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, pa.array(values.ravel()))
+
+
 def _nanoseconds(seconds: np.ndarray) -> np.ndarray:
     """Times in s as ``timedelta64[ns]`` (rerun's native duration; converted once per block)."""
     return np.rint(seconds * 1e9).astype(np.int64).astype("timedelta64[ns]")
@@ -224,6 +248,7 @@ class Recorder:
         self.turret = turret if turret is not None else TurretModel.load(scenario.sim.model, scenario.sim.timestep)
         self._frame_step = max(1, round(1.0 / (FRAMES_PER_SECOND * scenario.sim.period)))
         self._styles = series_styles(scenario)
+        self._frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.rec = rec = rr.RecordingStream("turret_stab", recording_id=f"{scenario.name}-seed{scenario.seed}")
         rec.set_sinks(rr.FileSink(str(self.path)))
         rec.send_blueprint(blueprint())
@@ -238,31 +263,38 @@ class Recorder:
         """Log a block of samples (first = sample ``start``): every series; bodies at ~60 fps."""
         if len(block) == 0:
             return
-        time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time))
+        # All series of the block go out as one Arrow record batch (one call; rerun splits it into
+        # one chunk per entity in its own threads): about 3x less work here than send_columns per entity.
+        arrays = [pa.array(_nanoseconds(block.time))]
+        fields = [pa.field(TIMELINE, pa.duration("ns"))]
         for entity, values in series_values(block, self.scenario).items():
-            if entity == "friction/coulomb":  # constant: its first and last sample of the block suffice
-                ends = [0, len(block) - 1] if len(block) > 1 else [0]
-                ends_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time[ends]))
-                rr.send_columns(entity, indexes=[ends_time], columns=rr.Scalars.columns(scalars=values[ends]),
-                                recording=self.rec)  # fmt: skip
-                continue
-            rr.send_columns(entity, indexes=[time], columns=rr.Scalars.columns(scalars=values), recording=self.rec)
+            arrays.append(_scalars_array(values))
+            fields.append(pa.field(f"/{entity}:Scalars:scalars", arrays[-1].type, metadata=_scalars_metadata(entity)))
+        rr.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields)), self.rec, index=TIMELINE)
+        # Body poses at ~60 frames per simulated second, kept (small) and sent at the end.
         first = -(-start // self._frame_step) * self._frame_step - start
         idx = np.arange(first, len(block), self._frame_step)
-        if len(idx):
-            frame_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(block.time[idx]))
-            relative = {"hull": block.hull_angle[idx], "turret": block.angle[idx] - block.hull_angle[idx]}
-            for body, entity in (("hull", "world/hull"), ("turret", "world/hull/turret")):
-                pos, quat = self.turret.body_frame(body)
-                half = 0.5 * relative[body]
-                zero = np.zeros_like(half)
-                quats = _quat_mul(np.asarray(quat), np.column_stack([zero, zero, np.sin(half), np.cos(half)]))
-                columns = rr.Transform3D.columns(translation=np.tile(pos, (len(idx), 1)), quaternion=quats)
-                rr.send_columns(entity, indexes=[frame_time], columns=columns, recording=self.rec)
+        self._frames.append((block.time[idx].copy(), block.hull_angle[idx].copy(), block.angle[idx].copy()))
+
+    def _send_frames(self) -> None:
+        if not self._frames:
+            return
+        time, hull_angle, angle = (np.concatenate(parts) for parts in zip(*self._frames, strict=True))
+        frame_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(time))
+        for body, relative in (("hull", hull_angle), ("turret", angle - hull_angle)):
+            pos, quat = self.turret.body_frame(body)
+            half = 0.5 * relative
+            zero = np.zeros_like(half)
+            quats = _quat_mul(np.asarray(quat), np.column_stack([zero, zero, np.sin(half), np.cos(half)]))
+            columns = rr.Transform3D.columns(translation=np.tile(pos, (len(time), 1)), quaternion=quats)
+            entity = "world/hull" if body == "hull" else "world/hull/turret"
+            rr.send_columns(entity, indexes=[frame_time], columns=columns, recording=self.rec)
+        self._frames = []
 
     def finish(self, metrics: dict | None) -> Path:
-        """Log the metrics document (if any) and close the file."""
+        """Log the body poses and the metrics document (if any) and close the file."""
         try:
+            self._send_frames()
             if metrics is not None:
                 text = json.dumps(metrics, indent=2)
                 doc = rr.TextDocument(f"```json\n{text}\n```", media_type=rr.MediaType.MARKDOWN)
