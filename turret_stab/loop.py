@@ -151,7 +151,12 @@ class ClosedLoop:
             memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
         )
         obs_rows = tuple(
-            (obs, memoryview(block.estimate[obs.name]), memoryview(block.rate_estimate[obs.name]) if rate else None)
+            (
+                obs.update,
+                obs,
+                memoryview(block.estimate[obs.name]),
+                memoryview(block.rate_estimate[obs.name]) if rate else None,
+            )
             for obs, rate in zip(observers, (type(spec).provides_rate for spec in scenario.observers), strict=True)
         )
         update_controller = controller.update
@@ -192,8 +197,8 @@ class ClosedLoop:
             v_m = v + n_v[j]
             v_rm = v_r + n_vr[j]
             s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
-            for obs, est_col, rate_col in obs_rows:
-                obs.update(u_prev, v_m, s)
+            for update, obs, est_col, rate_col in obs_rows:
+                update(u_prev, v_m, s)
                 est_col[j] = obs.f_hat
                 if rate_col is not None:
                     rate_col[j] = obs.v_hat

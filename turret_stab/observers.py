@@ -123,16 +123,13 @@ class StateObserver:
         self.v_hat = 0.0
         self._v_prev = 0.0
         self._sign_prev = 0.0
-        self._started = False
 
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        if self._started:
-            s = self._sign_prev
-            rate_error = self._v_prev - self.v_hat
-            v_hat_dot = u_prev - self.f_hat * s + self.k1 * rate_error
-            f_hat_dot = -self.k2 * s * rate_error
-            self.v_hat += self.period * v_hat_dot
-            self.f_hat += self.period * f_hat_dot
-        self._started = True
+        s = self._sign_prev
+        rate_error = self._v_prev - self.v_hat
+        v_hat_dot = u_prev - self.f_hat * s + self.k1 * rate_error
+        f_hat_dot = -self.k2 * s * rate_error
+        self.v_hat += self.period * v_hat_dot
+        self.f_hat += self.period * f_hat_dot
         self._v_prev = v_meas
         self._sign_prev = sign
