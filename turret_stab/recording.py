@@ -29,6 +29,7 @@ Recording properties ``scenario`` hold the scenario name and seed.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -159,6 +160,11 @@ def _scalars_metadata(entity: str) -> dict[bytes, bytes]:
     return {**_SCALARS_METADATA, b"rerun:entity_path": f"/{entity}".encode()}
 
 
+@functools.lru_cache(maxsize=16)
+def _offsets(rows: int, width: int) -> pa.Array:
+    return pa.array(np.arange(0, rows * width + 1, width, dtype=np.int32))
+
+
 def _scalars_array(values: np.ndarray) -> pa.ListArray:
     """``Scalars:scalars`` column: one list of 1 (or k, for an (n, k) array) float64 per row.
 
@@ -166,8 +172,7 @@ def _scalars_array(values: np.ndarray) -> pa.ListArray:
     """
     values = np.array(values, dtype=np.float64, copy=True, order="C")
     width = 1 if values.ndim == 1 else values.shape[1]
-    offsets = pa.array(np.arange(0, values.size + 1, width, dtype=np.int32))
-    return pa.ListArray.from_arrays(offsets, pa.array(values.ravel()))
+    return pa.ListArray.from_arrays(_offsets(len(values), width), pa.array(values.ravel()))
 
 
 def _nanoseconds(seconds: np.ndarray) -> np.ndarray:
