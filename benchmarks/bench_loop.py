@@ -85,15 +85,24 @@ def measure(duration: float, repeats: int) -> dict:
 
 
 def one(duration: float) -> dict:
-    """One run of (b) in this process: cost per step and peak resident memory."""
+    """One run of (b) in this process: cost per step (whole run, and stepping alone) and peak memory."""
     import resource
 
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+    from turret_stab.trace import TraceKeeper
+
     s = scenario_for(duration)
-    wall = timed(lambda: run(s))
     steps = round(duration / s.sim.timestep)
+    wall = timed(lambda: run(s))
+    loop = ClosedLoop(s)
+    keeper = TraceKeeper(loop.n_samples, [o.name for o in s.observers])
+    stepping = timed(lambda: loop.run(sinks=[keeper.add, MetricsAccumulator(s).add]))
     return {
         "duration_s": duration,
         "us_per_step": 1e6 * wall / steps,
+        "us_per_step_stepping": 1e6 * stepping / steps,
+        "trace_mb": sum(a.nbytes for _, a in keeper.result().columns()) / 1e6,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -138,10 +147,13 @@ def main() -> int:
             )
             rows.append(json.loads(proc.stdout))
         result["scaling"] = rows
-        print("scaling of (b), one fresh process per duration:")
-        print(f"  {'simulated s':>12}{'us/step':>10}{'peak RSS MB':>14}")
+        print("scaling of (b), one fresh process per duration (us/step: whole run, and stepping alone):")
+        print(f"  {'simulated s':>12}{'us/step':>10}{'stepping':>10}{'trace MB':>10}{'peak RSS MB':>13}")
         for row in rows:
-            print(f"  {row['duration_s']:>12g}{row['us_per_step']:>10.2f}{row['peak_rss_mb']:>14.0f}")
+            print(
+                f"  {row['duration_s']:>12g}{row['us_per_step']:>10.2f}{row['us_per_step_stepping']:>10.2f}"
+                f"{row['trace_mb']:>10.1f}{row['peak_rss_mb']:>13.0f}"
+            )
     if not args.quick:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.out}")
