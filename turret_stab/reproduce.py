@@ -48,13 +48,13 @@ def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
 
 def format_summary(summary: dict[str, Any]) -> str:
     """The printed table of ``reproduce``."""
-    lines = ["scenario               rate_rms (rad/s)"]
+    lines = [f"  {'run':<16}{'scenario':<24}{'rate_rms (rad/s)':>18}"]
     for key, name in summary["scenarios"].items():
-        lines.append(f"  {key} {name:<18} {summary['rate_rms'][key]:.4g}")
-    lines.append(f"improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x")
-    lines.append("observer estimates in fig4 (N m):   mean      std")
+        lines.append(f"  {key:<16}{name:<24}{summary['rate_rms'][key]:>18.4g}")
+    lines.append(f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms")
+    lines.append(f"  {'observer (fig4)':<16}{'estimate mean (N m)':>24}{'std (N m)':>18}")
     for name, m in summary["observers_fig4"].items():
-        lines.append(f"  {name:<32} {m['estimate_mean']:.4f}  {m['estimate_std']:.4f}")
+        lines.append(f"  {name:<16}{m['estimate_mean']:>24.4f}{m['estimate_std']:>18.4f}")
     return "\n".join(lines)
 
 
