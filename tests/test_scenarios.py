@@ -32,42 +32,6 @@ def edit(old: str, new: str) -> str:
     return BASE.replace(old, new, 1)
 
 
-BAD = [
-    ("unknown_key", edit("timestep = 1e-4", "timestep = 1e-4\ntimestpe = 1e-4"), "sim.timestpe",
-     "did you mean 'timestep'"),
-    ("unknown_top_key", "durration = 3.0\n" + BASE, "durration", "did you mean 'duration'"),
-    ("wrong_type", edit("duration = 10.0", 'duration = "ten"'), "duration", "wrong type"),
-    ("negative_duration", edit("duration = 10.0", "duration = -1.0"), "duration", "expected > 0"),
-    ("control_period", edit("timestep = 1e-4", "timestep = 1e-4\ncontrol_period = 2.5e-4"), "sim.control_period",
-     "integer multiple"),
-    ("unknown_comp_observer", edit('observer = "obs2"', 'observer = "obs9"'), "compensation.observer", "obs9"),
-    ("unknown_feedback_observer", edit('feedback = "observer:obs2"', 'feedback = "observer:obs7"'),
-     "controller.feedback", "obs7"),
-    ("feedback_without_rate", edit('feedback = "observer:obs2"', 'feedback = "observer:obs1"'),
-     "controller.feedback", "no rate estimate"),
-    ("missing_name", edit('name = "paper-fig5"', ""), "name", "missing required field"),
-    ("unknown_friction_kind", edit('kind = "paper"', 'kind = "lugre2"'), "friction.kind", "unknown kind"),
-    ("negative_gain", edit("gain = 20.0", "gain = -20.0"), "observer[0].gain", "expected > 0"),
-    ("hull_lengths", edit("phase = [0.0, 0.5, 1.0]", "phase = [0.0, 0.5]"), "hull.phase", "length"),
-    ("metrics_start", edit("metrics_start = 2.0", "metrics_start = 10.0"), "metrics_start", "before the end"),
-    ("not_toml", BASE + "\n[[[", "not valid TOML", "line"),
-]  # fmt: skip
-
-
-@pytest.mark.parametrize(("case", "text", "field", "words"), BAD, ids=[b[0] for b in BAD])
-def test_bad_scenario_exits_2_with_one_line_naming_the_field(tmp_path, capsys, case, text, field, words):
-    path = tmp_path / f"{case}.toml"
-    path.write_text(text)
-    code = main(["run", str(path), "--out", str(tmp_path / "out")])
-    err = capsys.readouterr().err
-    assert code == 2
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    assert str(path) in lines[0] and field in lines[0] and words in lines[0]
-    assert "Traceback" not in err
-    assert not (tmp_path / "out" / "metrics.json").exists()
-
-
 def test_missing_scenario_file_exits_2(tmp_path, capsys):
     assert main(["run", str(tmp_path / "nope.toml"), "--out", str(tmp_path)]) == 2
     assert "cannot read scenario" in capsys.readouterr().err

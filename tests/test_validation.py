@@ -48,7 +48,10 @@ CASES = [
     ("unequal_hull_arrays", edit("frequency = [1.0, 3.3, 7.1]", "frequency = [1.0, 3.3]"), "hull.frequency", "length"),
     ("negative_frequency", edit("frequency = [1.0, 3.3, 7.1]", "frequency = [1.0, -3.3, 7.1]"), "hull.frequency",
      ">= 0"),
-    ("missing_hull", edit("[hull]", "[hull_rate]"), "hull", "missing required"),
+    ("missing_hull", edit("[hull]", "[hull_rate]").replace("[hull_rate]\n", "").replace('kind = "harmonics"\n', "")
+     .replace("amplitude = [0.02, 0.01, 0.005]   # rad/s\n", "").replace("frequency = [1.0, 3.3, 7.1]       # Hz\n", "")
+     .replace("phase = [0.0, 0.5, 1.0]           # rad\n", ""), "hull", "missing required table"),
+    ("misspelt_table", edit("[hull]", "[hul]"), "hul", "did you mean 'hull'"),
     ("negative_noise", edit("turret_gyro_noise = 1.62e-3", "turret_gyro_noise = -1e-3"), "sensors.turret_gyro_noise",
      ">= 0"),
     ("negative_coulomb", edit("coulomb = 0.05", "coulomb = -0.05"), "friction.coulomb", ">= 0"),
@@ -71,9 +74,21 @@ CASES = [
     ("observer_not_array", BASE.split("[[observer]]")[0] + '[observer]\nname = "obs1"\n', "observer",
      "array of tables"),
     ("sim_not_table", edit("[sim]\ntimestep = 1e-4", "sim = 3\n[simx]\ntimestep = 1e-4"), "sim", "must be a table"),
+    ("observer_not_table", "observer = 3\n" + BASE.split("[[observer]]")[0], "observer", "got int"),
     ("missing_mjcf", edit("timestep = 1e-4", 'timestep = 1e-4\nmodel = "no_such_model"'), "sim.model", "not found"),
     ("not_toml", BASE + "\nname = ", "not valid TOML", "at end of document"),
 ]  # fmt: skip
+
+
+# Cases whose text holds more than one real problem; every other case must give exactly one line.
+SEVERAL_PROBLEMS = {
+    "unknown_observer_key",
+    "duplicate_observer",
+    "sim_not_table",
+    "misspelt_table",
+    "observer_not_array",
+    "observer_not_table",
+}
 
 
 @pytest.mark.parametrize(("case", "text", "field", "words"), CASES, ids=[c[0] for c in CASES])
@@ -84,7 +99,9 @@ def test_malformed_scenario_exits_2_naming_the_field(tmp_path, capsys, case, tex
     err = capsys.readouterr().err
     assert code == 2
     assert "Traceback" not in err
-    assert any(field in line and words in line and str(path) in line for line in err.splitlines()), err
+    lines = err.strip().splitlines()
+    assert any(field in line and words in line and str(path) in line for line in lines), err
+    assert len(lines) == 1 or case in SEVERAL_PROBLEMS, err
     assert not (tmp_path / "out").exists()
 
 

@@ -122,11 +122,14 @@ def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None
         problems.add(where, f"unknown value (got {value!r}, expected one of {', '.join(choices)})")
 
 
-def build(cls: type, table: Any, where: str, problems: Problems, skip: tuple[str, ...] = ()) -> Any:
+def build(
+    cls: type, table: Any, where: str, problems: Problems, skip: tuple[str, ...] = (), also_known: tuple[str, ...] = ()
+) -> Any:
     """Build dataclass ``cls`` from TOML ``table``; returns None if anything was wrong.
 
     ``where`` prefixes messages (``"file.toml: friction"``); keys in ``skip`` are ignored
-    (handled by the caller, e.g. ``kind``).
+    (handled by the caller, e.g. ``kind``); ``also_known`` are other valid keys at this level
+    (handled elsewhere), listed in messages and suggestions.
     """
     if not isinstance(table, dict):
         problems.add(where, f"must be a table (got {type(table).__name__}, expected a table)")
@@ -137,15 +140,13 @@ def build(cls: type, table: Any, where: str, problems: Problems, skip: tuple[str
     for key in table:
         if key in skip or key in fields:
             continue
-        missing = [f for f in fields if f not in table]  # a typo most likely stands for a field not given
+        known = [*fields, *also_known]
+        missing = [f for f in known if f not in table]  # a typo most likely stands for a key not given
         near = difflib.get_close_matches(key, missing, n=1, cutoff=0.5) or difflib.get_close_matches(
-            key, list(fields), n=1, cutoff=0.5
+            key, known, n=1, cutoff=0.5
         )
         hint = f"; did you mean '{near[0]}'?" if near else ""
-        problems.add(
-            f"{where}.{key}" if where else key,
-            f"unknown key (expected one of {', '.join(fields)}){hint}",
-        )
+        problems.add(f"{where}.{key}" if where else key, f"unknown key (expected one of {', '.join(known)}){hint}")
     kwargs = {}
     for name, f in fields.items():
         at = f"{where}.{name}" if where else name

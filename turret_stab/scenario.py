@@ -134,17 +134,18 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
     problems = Problems()
     pre = source
     top_table = {k: v for k, v in doc.items() if k not in _SECTIONS}
-    top = build(_Top, top_table, "", problems)
+    top = build(_Top, top_table, "", problems, also_known=_SECTIONS)
     problems.messages = [f"{pre}: {m}" for m in problems.messages]
 
     def at(name: str) -> str:
         return f"{pre}: {name}"
 
     sim = build(SimSpec, doc.get("sim", {}), at("sim"), problems)
-    hull = _kind_table(doc.get("hull", {}), at("hull"), HULL_PROFILES, "harmonics", problems)
+    hull = None
     if "hull" not in doc:
         problems.add(at("hull"), "missing required table (expected [hull] with amplitude and frequency)")
-        hull = None
+    else:
+        hull = _kind_table(doc["hull"], at("hull"), HULL_PROFILES, "harmonics", problems)
     friction = _kind_table(doc.get("friction", {}), at("friction"), FRICTION_MODELS, "paper", problems)
     sensors = build(SensorSpec, doc.get("sensors", {}), at("sensors"), problems)
     controller = build(ControllerSpec, doc.get("controller", {}), at("controller"), problems)
@@ -154,8 +155,10 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
 
     observers = []
     raw_observers = doc.get("observer", [])
+    declared_tables = raw_observers if isinstance(raw_observers, list) else [raw_observers]
     if not isinstance(raw_observers, list):
-        problems.add(at("observer"), "must be an array of tables (got a table, expected [[observer]])")
+        got = "a table" if isinstance(raw_observers, dict) else type(raw_observers).__name__
+        problems.add(at("observer"), f"must be an array of tables (got {got}, expected [[observer]])")
         raw_observers = []
     for i, table in enumerate(raw_observers):
         spec = _kind_table(table, at(f"observer[{i}]"), OBSERVERS, None, problems)
@@ -164,7 +167,9 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
 
     names = [o.name for o in observers]
     # Names of invalid observer tables too, so that one bad table does not cascade into more errors.
-    declared = [t.get("name") for t in raw_observers if isinstance(t, dict) and isinstance(t.get("name"), str)]
+    declared = list(
+        dict.fromkeys(t["name"] for t in declared_tables if isinstance(t, dict) and isinstance(t.get("name"), str))
+    )
     for name in sorted({n for n in names if names.count(n) > 1}):
         problems.add(at("observer.name"), f"duplicate observer name (got {name!r} twice, expected unique names)")
 
