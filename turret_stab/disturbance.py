@@ -62,12 +62,3 @@ class Harmonics:
         for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True):
             out += a * np.sin(2.0 * np.pi * f * times + p)
         return out
-
-    def rms(self) -> float:
-        """Long-run RMS of v_d in rad/s (harmonics of distinct nonzero frequencies)."""
-        return math.sqrt(
-            sum(
-                0.5 * a * a if f > 0 else a * a * math.sin(p) ** 2
-                for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True)
-            )
-        )

@@ -117,10 +117,3 @@ class MetricsAccumulator:
             "gyro_noise_rms": _finite(m["noise"].rms),
             "observers": observers,
         }
-
-
-def compute_metrics(trace: Trace, scenario: Scenario) -> dict[str, Any]:
-    """Metrics of a whole trace at once (the same numbers the run's accumulator gives)."""
-    acc = MetricsAccumulator(scenario)
-    acc.add(trace)
-    return acc.result()

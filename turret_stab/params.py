@@ -164,12 +164,3 @@ def build(
     if len(problems.messages) > before:
         return None
     return cls(**kwargs)
-
-
-def describe_fields(cls: type) -> list[tuple[str, str, str, Any]]:
-    """(name, unit, doc, default) of each parameter: for documentation and ``--help`` text."""
-    rows = []
-    for f in dataclasses.fields(cls):
-        default = None if f.default is _MISSING else f.default
-        rows.append((f.name, f.metadata.get("unit", ""), f.metadata.get("doc", ""), default))
-    return rows

@@ -31,9 +31,7 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -44,9 +42,6 @@ from rerun.chunk import RrdReader
 from .model import TurretModel
 from .scenario import Scenario
 from .trace import Trace
-
-if TYPE_CHECKING:
-    from .runner import RunResult
 
 TIMELINE = "sim_time"
 FRAMES_PER_SECOND = 60.0
@@ -309,17 +304,6 @@ class Recorder:
         return self.path
 
 
-def write(result: RunResult, path: str | Path) -> Path:
-    """Write a finished run as a recording at ``path`` (no viewer, no network)."""
-    recorder = Recorder(path, result.scenario)
-    try:
-        recorder.append(result.trace, 0)
-    except BaseException:
-        recorder.finish(None)
-        raise
-    return recorder.finish(result.metrics)
-
-
 def load(path: str | Path) -> dict[str, dict[str, np.ndarray]]:
     """Read the time series of a recording back: entity -> {"time": s, "values": (n,) or (n, k)}.
 
@@ -355,8 +339,3 @@ def row_counts(path: str | Path) -> dict[str, dict[str, int]]:
         entry = counts.setdefault(chunk.entity_path.lstrip("/"), {"timed": 0, "static": 0})
         entry["static" if chunk.is_static else "timed"] += chunk.num_rows
     return counts
-
-
-def file_size_mb(path: str | Path) -> float:
-    """Size of a file in MB (1e6 bytes)."""
-    return Path(path).stat().st_size / 1e6 if Path(path).exists() else math.nan
