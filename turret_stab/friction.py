@@ -6,13 +6,22 @@ the friction torque ``Fr(v_r)`` in N m that opposes it (paper Eq. 1: ``dv/dt = u
 To add a model: write a frozen dataclass with :func:`turret_stab.params.param` fields and a
 ``torque(relative_rate)`` method, and decorate it with ``@register("my_kind")``; scenarios
 then select it with ``[friction] kind = "my_kind"``. The loop never changes.
+
+How the loop applies a model is set by its ``application`` class attribute:
+
+* ``"memoryless"`` (default): ``torque(v_r)`` in the passive callback, every call.
+* ``"stateful"``: ``build(timestep)`` returns ``torque(v_r, time)``; the model advances its own
+  state when ``time`` moves on (so extra ``mj_forward`` calls do not advance it).
+* ``"mujoco"``: ``configure(model, dof)`` sets MuJoCo's own joint friction before the run and the
+  callback applies nothing; the trace's friction is read back from MuJoCo's constraint and damper
+  forces.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import exp
-from typing import Protocol
+from math import exp, expm1
+from typing import ClassVar, Protocol
 
 from .params import Registry, param
 
@@ -70,3 +79,94 @@ class PaperFriction:
                 self.coulomb - self.viscous * relative_rate + self.stribeck * exp(self.stribeck_decay * relative_rate)
             )
         return 0.0
+
+
+@register("lugre")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class LuGreFriction:
+    """LuGre model (Canudas de Wit, Olsson, Astrom, Lischinsky 1995): friction with memory.
+
+    Bristle deflection z (rad), with g(v) = coulomb + stribeck exp(-|v| / stribeck_velocity)::
+
+        dz/dt = v - sigma0 |v| z / g(v)
+        Fr    = sigma0 z + sigma1 dz/dt + sigma2 v
+
+    In steady sliding Fr = g(v) sign(v) + sigma2 v: with the defaults exactly Eq. (22)
+    (Fc = 0.05, Fs - Fc = 0.01, 1 / stribeck_velocity = 138 s/rad, viscous 0.01). At rest it is a
+    spring of stiffness sigma0 (pre-sliding displacement), with damping sigma1.
+
+    Integration: z is advanced once per MuJoCo step with v held over the step, by the exact
+    solution of the linear z equation, ``z <- z_ss + (z - z_ss) exp(-a h)`` with
+    ``a = sigma0 |v| / g(v)``: unconditionally stable in z. The force enters the plant explicitly,
+    so the step must resolve the bristle dynamics: h < 2 / sqrt(sigma0 / J) (spring) and
+    h < 2 J / sigma1 (damper), J = 1 kg m^2; the defaults give 6e-3 s and 6e-3 s.
+    """
+
+    application: ClassVar[str] = "stateful"
+    sigma0: float = param(1e5, unit="N m/rad", doc="bristle stiffness", gt=0.0)
+    sigma1: float = param(316.0, unit="N m s/rad", doc="bristle damping", ge=0.0)
+    sigma2: float = param(0.01, unit="N m s/rad", doc="viscous coefficient", ge=0.0)
+    coulomb: float = param(0.05, unit="N m", doc="Coulomb level Fc", gt=0.0)
+    stribeck: float = param(0.01, unit="N m", doc="static excess Fs - Fc", ge=0.0)
+    stribeck_velocity: float = param(1.0 / 138.0, unit="rad/s", doc="Stribeck velocity vs", gt=0.0)
+
+    @property
+    def coulomb_level(self) -> float:
+        return self.coulomb
+
+    def steady_state(self, relative_rate: float) -> float:
+        """Steady-sliding friction g(v) sign(v) + sigma2 v in N m (the Stribeck curve)."""
+        g = self.coulomb + self.stribeck * exp(-abs(relative_rate) / self.stribeck_velocity)
+        return g * sign(relative_rate) + self.sigma2 * relative_rate
+
+    def build(self, timestep: float):
+        """A ``torque(v_r, time)`` closure holding the bristle state z (starts at 0)."""
+        sigma0, sigma1, sigma2 = self.sigma0, self.sigma1, self.sigma2
+        fc, fs, vs = self.coulomb, self.stribeck, self.stribeck_velocity
+        z = 0.0
+        last_time = 0.0
+        last_v = 0.0
+
+        def torque(v: float, time: float) -> float:
+            nonlocal z, last_time, last_v
+            if time != last_time:  # advance z over [last_time, time] with v held at last_v
+                speed = abs(last_v)
+                if speed > 0.0:
+                    g = fc + fs * exp(-speed / vs)
+                    a = sigma0 * speed / g
+                    z_ss = g / sigma0 if last_v > 0.0 else -g / sigma0
+                    z = z_ss + (z - z_ss) * (1.0 + expm1(-a * (time - last_time)))
+                last_time = time
+            last_v = v
+            speed = abs(v)
+            g = fc + fs * exp(-speed / vs)
+            z_dot = v - sigma0 * speed * z / g
+            return sigma0 * z + sigma1 * z_dot + sigma2 * v
+
+        return torque
+
+
+@register("mujoco_frictionloss")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class MujocoFrictionloss:
+    """MuJoCo's own dry friction: ``frictionloss`` (a constraint, so it truly sticks) and ``damping``.
+
+    Set on the turret hinge DOF before the run; the passive callback applies nothing. Coulomb
+    level ``frictionloss`` N m (no Stribeck term), viscous ``damping`` N m s/rad (integrated
+    implicitly by ``implicitfast``). The friction torque in the trace is
+    ``-(qfrc_constraint + qfrc_damper)`` of the hinge, the constraint part from the previous step
+    (MuJoCo solves it after the control callback).
+    """
+
+    application: ClassVar[str] = "mujoco"
+    frictionloss: float = param(0.05, unit="N m", doc="dry friction level (MuJoCo frictionloss)", ge=0.0)
+    damping: float = param(0.01, unit="N m s/rad", doc="viscous damping (MuJoCo damping)", ge=0.0)
+
+    @property
+    def coulomb_level(self) -> float:
+        return self.frictionloss
+
+    def configure(self, model, dof: int) -> None:
+        """Write the friction into the compiled MuJoCo model."""
+        model.dof_frictionloss[dof] = self.frictionloss
+        model.dof_damping[dof] = self.damping

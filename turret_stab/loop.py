@@ -20,6 +20,7 @@ observer estimate leaves the documented limits, or a MuJoCo instability, raises
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from math import tanh
 
 import mujoco
 import numpy as np
@@ -125,7 +126,13 @@ class ClosedLoop:
         self.noise_block = {channel: np.zeros(block_samples) for channel in CHANNELS}
         self.block_start = 0  # index of the block's first sample (the callbacks use k % block_samples)
 
-        friction_torque = scenario.friction.torque
+        friction = scenario.friction
+        application = getattr(friction, "application", "memoryless")
+        if application == "mujoco":
+            friction.configure(tm.model, tm.turret_dof)
+        friction_torque = (
+            friction.build(sim.timestep) if application == "stateful" else getattr(friction, "torque", None)
+        )
         self.steps_per_block = steps_per_block = block_samples * sim.steps_per_control
         # Hull rate command v_d at every step of the block (and one more), filled per block.
         self.command_block = np.zeros(steps_per_block + 1)
@@ -145,7 +152,7 @@ class ClosedLoop:
         turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
         hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
         gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
-        n_v, n_vr = memoryview(self.noise_block["turret_gyro"]), memoryview(self.noise_block["relative_rate"])
+        n_v, n_vd, n_vr = (memoryview(self.noise_block[c]) for c in CHANNELS)
         commands = memoryview(self.command_block)
         v_col, vd_col, vr_col, angle_col, hull_angle_col, uf_col, uc_col, fr_col = (
             memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
@@ -160,6 +167,9 @@ class ClosedLoop:
             for obs, rate in zip(observers, (type(spec).provides_rate for spec in scenario.observers), strict=True)
         )
         update_controller = controller.update
+        comp_signed = comp is not None and type(scenario.observer(comp.name)).estimates == "coulomb"
+        sign_mode = ("measured", "smooth", "command").index(scenario.compensation.sign)
+        sign_width = scenario.compensation.sign_width
         timestep = sim.timestep
         inv_timestep = 1.0 / timestep
         steps_per_control = sim.steps_per_control
@@ -180,6 +190,18 @@ class ClosedLoop:
             qfrc[turret_dof] = qfrc[turret_dof] - f
             friction_now = f
 
+        def passive_stateful(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+            nonlocal friction_now
+            f = friction_torque(qvel[turret_dof], _d.time)
+            qfrc[turret_dof] = qfrc[turret_dof] - f
+            friction_now = f
+
+        constraint, damper = memoryview(d.qfrc_constraint), memoryview(d.qfrc_damper)
+
+        def passive_mujoco(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+            nonlocal friction_now
+            friction_now = -(constraint[turret_dof] + damper[turret_dof])
+
         def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
             nonlocal last_sample, u_prev
             step = int(_d.time * inv_timestep + 1e-6)
@@ -196,14 +218,20 @@ class ClosedLoop:
             v_r = sensors[rel_vr]
             v_m = v + n_v[j]
             v_rm = v_r + n_vr[j]
-            s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
+            if sign_mode == 0:
+                s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
+            elif sign_mode == 1:
+                s = tanh(v_rm / sign_width)
+            else:
+                v_dm = sensors[gyro_vd] + n_vd[j]
+                s = -1.0 if v_dm > 0.0 else (1.0 if v_dm < 0.0 else 0.0)
             for update, obs, est_col, rate_col in obs_rows:
                 update(u_prev, v_m, s)
                 est_col[j] = obs.f_hat
                 if rate_col is not None:
                     rate_col[j] = obs.v_hat
             u_f = update_controller(-(fb.v_hat if fb is not None else v_m))
-            u_c = comp.f_hat * s if comp is not None else 0.0
+            u_c = (comp.f_hat * s if comp_signed else comp.f_hat) if comp is not None else 0.0
             u = u_f + u_c
             ctrl[motor_act] = u
             u_prev = u
@@ -221,7 +249,7 @@ class ClosedLoop:
             if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
                 raise _divergence(k * period, "control/u", u, TORQUE_LIMIT, "N m")
 
-        self.passive = passive
+        self.passive = {"memoryless": passive, "stateful": passive_stateful, "mujoco": passive_mujoco}[application]
         self.control = control
 
     def run(self, progress: Progress | None = None, sinks: Sequence[Sink] = ()) -> None:

@@ -71,6 +71,9 @@ class MetricsAccumulator:
         keys = ("rate", "angle", "control", "hull", "tracking", "noise")
         self.moments = {key: _Moments() for key in keys}
         self.estimates = {spec.name: (_Moments(), _Moments()) for spec in scenario.observers}
+        # Coulomb estimators are scored against the true Coulomb level, disturbance observers
+        # (signed torque estimates) against the applied friction torque.
+        self.against_friction = {s.name for s in scenario.observers if type(s).estimates == "disturbance"}
 
     def add(self, block: Trace, start: int = 0) -> None:
         window = block.time >= self.scenario.metrics_start - 1e-12
@@ -88,7 +91,7 @@ class MetricsAccumulator:
         for name, (estimate, error) in self.estimates.items():
             e = block.estimate[name][window]
             estimate.add(e)
-            error.add(e - self.coulomb)
+            error.add(e - (block.friction[window] if name in self.against_friction else self.coulomb))
 
     def result(self) -> dict[str, Any]:
         """Metrics (see README, "Metrics"); keys and units are part of the product."""

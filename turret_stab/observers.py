@@ -6,9 +6,12 @@ An observer is updated once per control sample k with
 * ``v_meas``: the measured absolute turret rate v_m[k] in rad/s (Eq. 24),
 * ``sign``: s(v_r[k]) of the measured relative rate (+1, -1 or 0),
 
-and then exposes ``f_hat`` (Coulomb estimate, N m) and ``v_hat`` (rate estimate, rad/s; NaN for
-observers that have none). Both paper observers are discretized by forward Euler at the control
-period T, using the quantities of sample k-1 (an explicit, causal update).
+and then exposes ``f_hat`` and ``v_hat`` (rate estimate, rad/s; NaN for observers that have none).
+``f_hat`` is the Coulomb level in N m for specs with ``estimates = "coulomb"`` (compensated as
+``f_hat s(v_r)``, Eq. 19) and the signed friction/disturbance torque in N m for specs with
+``estimates = "disturbance"`` (compensated as ``f_hat``). Both paper observers are discretized by
+forward Euler at the control period T, using the quantities of sample k-1 (an explicit, causal
+update).
 
 To add an observer: a frozen dataclass spec with ``name``, ``param`` fields, a ``provides_rate``
 class attribute and ``build(period) -> Observer``, decorated with ``@register("kind")``.
@@ -22,6 +25,7 @@ from typing import ClassVar, Protocol
 
 import numpy as np
 
+from .controller import DiscreteController, tustin
 from .params import Registry, param
 
 OBSERVERS = Registry("observer")
@@ -48,6 +52,7 @@ class ReducedOrderSpec:
     """
 
     provides_rate: ClassVar[bool] = False
+    estimates: ClassVar[str] = "coulomb"
     name: str = param(doc="unique observer name")
     gain: float = param(unit="1/s", doc="observer gain k", gt=0.0)
     initial: float = param(0.0, unit="N m", doc="initial friction estimate")
@@ -92,6 +97,7 @@ class StateSpec:
     """
 
     provides_rate: ClassVar[bool] = True
+    estimates: ClassVar[str] = "coulomb"
     name: str = param(doc="unique observer name")
     k1: float = param(unit="1/s", doc="rate-error gain k1", gt=0.0)
     k2: float = param(unit="1/s^2", doc="friction gain k2", gt=0.0)
@@ -133,3 +139,152 @@ class StateObserver:
         self.f_hat += self.period * f_hat_dot
         self._v_prev = v_meas
         self._sign_prev = sign
+
+
+@register("friedland_park")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FriedlandParkSpec:
+    """Friedland & Park (1992), the fixed-base original of Theorem 1, applied as if the base were still.
+
+    ``f_hat = z - k |v|^mu``, ``z' = k mu |v|^(mu-1) (u - f_hat s(v)) s(v)``: it uses the sign and
+    magnitude of the absolute rate v (v_m) where the moving base needs the relative rate v_r.
+    Forward Euler from sample k-1. For a fixed base (v_r = v) and mu = 1 it is Eq. (6).
+    """
+
+    provides_rate: ClassVar[bool] = False
+    estimates: ClassVar[str] = "coulomb"
+    name: str = param(doc="unique observer name")
+    gain: float = param(unit="1/s", doc="observer gain k", gt=0.0)
+    mu: float = param(1.0, doc="exponent mu of |v| (Friedland & Park use mu >= 1)", gt=0.0)
+    initial: float = param(0.0, unit="N m", doc="initial friction estimate")
+
+    def build(self, period: float) -> FriedlandParkObserver:
+        return FriedlandParkObserver(self.name, self.gain, self.mu, self.initial, period)
+
+
+class FriedlandParkObserver:
+    """Forward-Euler Friedland-Park observer on the measured absolute rate."""
+
+    __slots__ = ("_started", "_v_prev", "_z", "f_hat", "gain", "mu", "name", "period", "v_hat")
+
+    def __init__(self, name: str, gain: float, mu: float, initial: float, period: float) -> None:
+        self.name, self.gain, self.mu, self.period = name, gain, mu, period
+        self.f_hat = initial
+        self.v_hat = math.nan
+        self._z = 0.0
+        self._v_prev = 0.0
+        self._started = False
+
+    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
+        k, mu = self.gain, self.mu
+        if self._started:
+            v = self._v_prev
+            s = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+            slope = k * mu * abs(v) ** (mu - 1.0) if v != 0.0 or mu >= 1.0 else 0.0
+            self._z += self.period * slope * (u_prev - self.f_hat * s) * s
+        else:
+            self._z = self.f_hat + k * abs(v_meas) ** mu
+            self._started = True
+        self.f_hat = self._z - k * abs(v_meas) ** mu
+        self._v_prev = v_meas
+
+
+def _binomial_lowpass(bandwidth: float, order: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Q(s) = (w / (s + w))^n as (num, den) in descending powers of s."""
+    den = np.poly1d([1.0])
+    for _ in range(order):
+        den = den * np.poly1d([1.0, bandwidth])
+    return (bandwidth**order,), tuple(float(c) for c in den.coeffs)
+
+
+@register("dob")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DisturbanceObserverSpec:
+    """Disturbance observer (Ohnishi): total disturbance torque from the inverse nominal plant.
+
+    With the nominal plant 1 / (J s), J = 1 kg m^2, and the low-pass ``Q(s) = (w / (s + w))^n``::
+
+        d_hat = Q(s) [u] - J s Q(s) [v_m]
+
+    both filters Tustin-discretized at the control period. ``f_hat`` holds d_hat (signed, N m),
+    compensated directly: ``u = u_f + d_hat``. For a constant disturbance d the estimate follows the
+    step response of Q: ``d (1 - exp(-w t))`` for n = 1.
+    """
+
+    provides_rate: ClassVar[bool] = False
+    estimates: ClassVar[str] = "disturbance"
+    name: str = param(doc="unique observer name")
+    bandwidth: float = param(unit="rad/s", doc="Q filter bandwidth w", gt=0.0)
+    order: int = param(1, doc="Q filter order n", ge=1)
+
+    def build(self, period: float) -> DisturbanceObserver:
+        return DisturbanceObserver(self.name, self.bandwidth, self.order, period)
+
+
+class DisturbanceObserver:
+    """Two Tustin difference equations: Q on u[k-1], s Q on v_m[k]."""
+
+    __slots__ = ("_q_u", "_sq_v", "f_hat", "name", "v_hat")
+
+    def __init__(self, name: str, bandwidth: float, order: int, period: float) -> None:
+        num, den = _binomial_lowpass(bandwidth, order)
+        sq_num = (*num, 0.0)  # s Q(s)
+        self.name = name
+        self.f_hat = 0.0
+        self.v_hat = math.nan
+        self._q_u = DiscreteController(*tustin(num, den, period)).update
+        self._sq_v = DiscreteController(*tustin(sq_num, den, period)).update
+
+    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
+        self.f_hat = self._q_u(u_prev) - self._sq_v(v_meas)
+
+
+@register("eso")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ExtendedStateObserverSpec:
+    """Linear extended state observer (Gao 2003, bandwidth parameterization), the core of ADRC.
+
+    Plant ``v' = b0 u + x2`` with the total disturbance as extended state x2 (b0 = 1/J = 1)::
+
+        z1' = z2 + b0 u + beta1 (v_m - z1),   z2' = beta2 (v_m - z1),   beta1 = 2 w, beta2 = w^2
+
+    Error dynamics (s + w)^2 for a constant disturbance. ``f_hat`` holds d_hat = -z2 (friction
+    torque estimate, N m), compensated directly: ``u = u_f + d_hat``; ``v_hat`` = z1 can be fed back.
+    Forward Euler from sample k-1.
+    """
+
+    provides_rate: ClassVar[bool] = True
+    estimates: ClassVar[str] = "disturbance"
+    name: str = param(doc="unique observer name")
+    bandwidth: float = param(unit="rad/s", doc="observer bandwidth w", gt=0.0)
+
+    def build(self, period: float) -> ExtendedStateObserver:
+        return ExtendedStateObserver(self.name, self.bandwidth, period)
+
+    def rate_estimator(self, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B_u, B_v, C) of the (z1, z2) update, for the stability pre-check."""
+        t, b1, b2 = period, 2.0 * self.bandwidth, self.bandwidth**2
+        a = np.array([[1.0 - t * b1, t], [-t * b2, 1.0]])
+        return a, np.array([[t], [0.0]]), np.array([[t * b1], [t * b2]]), np.array([1.0, 0.0])
+
+
+class ExtendedStateObserver:
+    """Forward-Euler linear ESO with u[k-1], v_m[k-1]."""
+
+    __slots__ = ("_v_prev", "_z2", "beta1", "beta2", "f_hat", "name", "period", "v_hat")
+
+    def __init__(self, name: str, bandwidth: float, period: float) -> None:
+        self.name, self.period = name, period
+        self.beta1, self.beta2 = 2.0 * bandwidth, bandwidth * bandwidth
+        self.v_hat = 0.0
+        self._z2 = 0.0
+        self.f_hat = 0.0
+        self._v_prev = 0.0
+
+    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
+        error = self._v_prev - self.v_hat
+        z1_dot = self._z2 + u_prev + self.beta1 * error
+        self._z2 += self.period * self.beta2 * error
+        self.v_hat += self.period * z1_dot
+        self.f_hat = -self._z2
+        self._v_prev = v_meas

@@ -64,9 +64,17 @@ class SimSpec:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CompensationSpec:
-    """Feedforward friction compensation, Eq. (19): ``u = u_f + f_hat s(v_r)``."""
+    """Feedforward friction compensation, Eq. (19): ``u = u_f + f_hat s(v_r)``, and the sign source.
+
+    ``sign`` chooses s(v_r) for the compensation and every observer: ``"measured"`` the sign of the
+    measured relative rate (the paper); ``"smooth"`` ``tanh(v_r / sign_width)``; ``"command"`` the
+    sign of the relative rate the stabilizer commands, -v_d from the hull gyro (the usual
+    industrial workaround for wrong signs at low relative rate).
+    """
 
     observer: str = param("", doc='name of the observer whose f_hat is compensated; "" for none')
+    sign: str = param("measured", doc="source of s(v_r)", choices=("measured", "smooth", "command"))
+    sign_width: float = param(1e-3, unit="rad/s", doc='width of tanh(v_r / sign_width) for sign = "smooth"', gt=0.0)
 
 
 @dataclass(frozen=True)
