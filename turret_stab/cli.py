@@ -1,4 +1,4 @@
-"""Command line: ``turret-stab run SCENARIO --out DIR`` and ``turret-stab reproduce --out DIR``.
+"""Command line: ``turret-stab run``, ``turret-stab reproduce`` and ``turret-stab compare``.
 
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a linear closed loop
 that the stability pre-check finds unstable; one line per problem on stderr); 3 the simulation
@@ -20,6 +20,7 @@ from .outputs import RECORDING_FILE, OutputError, atomic_dir, run_to_dir
 from .reproduce import format_summary, reproduce
 from .scenario import Scenario, ScenarioError, load_scenario
 from .stability import closed_loop_poles
+from .study import format_table, load_study, run_study, write_results
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -120,6 +121,34 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    study = load_study(args.study)
+    out = Path(args.out)
+    start = time.perf_counter()
+
+    def report(line: str) -> None:
+        print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
+
+    report(f"study {study.name}: {len(study.variants)} variants, {args.jobs} job(s)")
+    with atomic_dir(out, force=args.force) as tmp:
+        rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
+        write_results(study, rows, tmp)
+    print(format_table(study, rows))
+    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, rate_rms.png, "
+          f"angle_rms.png in {out}")  # fmt: skip
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 (got {text})")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -165,6 +194,19 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
     p_rep.add_argument("--force", action="store_true", help="replace a non-empty DIR")
     p_rep.set_defaults(func=cmd_reproduce)
+
+    p_cmp = sub.add_parser(
+        "compare",
+        help="run a study: a base scenario and its variants, side by side",
+        description="Run every variant of STUDY.toml (see scenarios/studies/) and write results.csv, results.json, "
+        "rate_rms.png and angle_rms.png into DIR; print the table.",
+    )
+    p_cmp.add_argument("study", help="study TOML file")
+    p_cmp.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
+    p_cmp.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
+    p_cmp.add_argument("--force", action="store_true", help="replace a non-empty DIR")
+    p_cmp.set_defaults(func=cmd_compare)
     return parser
 
 
