@@ -1,0 +1,205 @@
+"""Beyond the paper: friction with memory and sticking, sign sources, DOB/ESO/Friedland-Park, studies."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import SCENARIOS, scenario
+from scipy.linalg import expm
+
+from turret_stab import run
+from turret_stab.cli import main
+from turret_stab.friction import LuGreFriction
+from turret_stab.loop import ClosedLoop
+from turret_stab.model import installed_callbacks
+from turret_stab.observers import DisturbanceObserverSpec, ExtendedStateObserverSpec, FriedlandParkSpec
+from turret_stab.study import load_study
+
+# --- LuGre ---------------------------------------------------------------------------------
+
+
+def lugre_steady(model: LuGreFriction, v: float, dt: float = 1e-4, steps: int = 20000) -> float:
+    torque = model.build(dt)
+    f = 0.0
+    for k in range(steps):
+        f = torque(v, k * dt)
+    return f
+
+
+@pytest.mark.parametrize("v", [-0.2, -0.02, -0.004, 0.001, 0.007, 0.05, 0.3])
+def test_lugre_steady_sliding_follows_its_stribeck_curve_and_eq22(v):
+    model = LuGreFriction()
+    steady = lugre_steady(model, v)
+    assert steady == pytest.approx(model.steady_state(v), rel=0.01)
+    eq22 = (0.05 + 0.01 * abs(v) + 0.01 * math.exp(-138 * abs(v))) * np.sign(v)
+    assert model.steady_state(v) == pytest.approx(eq22, rel=1e-12)  # defaults match Eq. (22)
+
+
+def plant_with_lugre(force, model: LuGreFriction, dt: float, steps: int):
+    """Unit inertia on a fixed base under an applied torque and LuGre friction (semi-implicit Euler)."""
+    torque = model.build(dt)
+    x = v = 0.0
+    xs, fs = np.empty(steps), np.empty(steps)
+    for k in range(steps):
+        t = k * dt
+        fr = torque(v, t)
+        v += dt * (force(t) - fr)
+        x += dt * v
+        xs[k], fs[k] = x, fr
+    return xs, fs
+
+
+def test_lugre_presliding_is_a_spring_of_stiffness_sigma0():
+    model = LuGreFriction()
+    for f0 in (0.001, 0.003):  # small against g(0) = 0.06 N m, where z ~ x (the |v| z / g term is small)
+        xs, fs = plant_with_lugre(lambda t, f0=f0: f0 * min(1.0, t / 0.05), model, 1e-5, 20000)
+        assert fs[-1] == pytest.approx(f0, rel=0.01)  # static: friction balances the force
+        assert xs[-1] == pytest.approx(f0 / model.sigma0, rel=0.05)
+
+
+def test_lugre_has_a_hysteresis_loop_under_a_slow_periodic_force():
+    model = LuGreFriction()
+    dt, period = 1e-5, 0.5
+    steps = int(2 * period / dt)
+    xs, fs = plant_with_lugre(lambda t: 0.045 * math.sin(2 * math.pi * t / period), model, dt, steps)
+    last = slice(steps // 2, steps)  # the second period
+    area = abs(np.sum(fs[last][1:] * np.diff(xs[last])))  # the loop integral of F dx
+    spring_energy = 0.045**2 / model.sigma0
+    assert area > 0.01 * spring_energy
+
+
+# --- MuJoCo frictionloss --------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("torque", "sticks"), [(0.03, True), (0.045, True), (0.06, False), (0.1, False)])
+def test_mujoco_frictionloss_sticks_below_its_level_and_slides_above(torque, sticks):
+    s = scenario("paper_fig3_noisefree", duration=0.5, metrics_start=0.0, friction={"kind": "mujoco_frictionloss"})
+    loop = ClosedLoop(s)
+    motor, hull = loop.turret.motor_actuator, loop.turret.hull_actuator
+    loop.data.qvel[:] = 0.0
+
+    def constant_torque(m, d):
+        d.ctrl[hull] = 0.0
+        d.ctrl[motor] = torque
+
+    with installed_callbacks(loop.passive, constant_torque):
+        mujoco.mj_step(loop.model, loop.data, nstep=3000)
+    rate = abs(loop.data.qvel[loop.turret.turret_dof])
+    assert (rate < 1e-4) if sticks else (rate > 0.5 * (torque - 0.05) * 0.3)  # accelerates at u - 0.05
+
+
+# --- Sign sources --------------------------------------------------------------------------
+
+
+def test_sign_sources_drive_the_compensation_as_documented():
+    base = {"duration": 0.5, "metrics_start": 0.0, "controller__feedback": "measured"}
+    tr = run(scenario("paper_fig5_noisefree", compensation__sign="command", **base)).trace
+    np.testing.assert_array_equal(tr.control_compensation, tr.estimate["obs2"] * -np.sign(tr.hull_rate_measured))
+    tr = run(scenario("paper_fig5_noisefree", compensation__sign="smooth", compensation__sign_width=2e-3, **base)).trace
+    smooth = np.array([math.tanh(x / 2e-3) for x in tr.relative_rate_measured])
+    np.testing.assert_array_equal(tr.control_compensation, tr.estimate["obs2"] * smooth)
+
+
+# --- Friedland-Park, DOB, ESO: error dynamics in the linear case --------------------------
+
+T = 1e-4
+D = 0.05  # constant disturbance / Coulomb level, N m
+
+
+def synthetic(n: int, disturbance_sign: float = 1.0):
+    """v' = u - D s with s fixed (v stays positive), u a sine; exact at the samples."""
+    t = np.arange(n) * T
+    u = 0.3 * np.sin(2 * np.pi * 3.0 * t) + D
+    v = np.zeros(n)
+    v[0] = 0.5
+    for k in range(1, n):
+        v[k] = v[k - 1] + T * (u[k - 1] - D * disturbance_sign)
+    return t, u, v
+
+
+def replay(obs, u, v) -> np.ndarray:
+    out = np.empty(len(v))
+    for k in range(len(v)):
+        obs.update(u[k - 1] if k else 0.0, v[k], 1.0)
+        out[k] = obs.f_hat
+    return out
+
+
+def test_friedland_park_error_decays_as_exp_minus_k_t_on_a_fixed_base():
+    t, u, v = synthetic(5000)
+    est = replay(FriedlandParkSpec(name="fp", gain=20.0).build(T), u, v)
+    assert np.max(np.abs((D - est) - D * np.exp(-20.0 * t))) < 2e-3 * D
+
+
+def test_dob_estimate_follows_the_step_response_of_q():
+    t, u, v = synthetic(4000)
+    v = v - v[0]  # start at rest: the filters assume a quiet past
+    for bandwidth in (50.0, 200.0):
+        est = replay(DisturbanceObserverSpec(name="dob", bandwidth=bandwidth, order=1).build(T), u, v)
+        closed = D * (1.0 - np.exp(-bandwidth * t))
+        assert np.max(np.abs(est - closed)) < 0.02 * D, bandwidth
+        assert est[-1] == pytest.approx(D, rel=0.01)  # settled (within the u-ripple of the Tustin derivative)
+
+
+def test_eso_error_follows_s_plus_w_squared():
+    t, u, v = synthetic(4000)
+    w = 150.0
+    obs = ExtendedStateObserverSpec(name="eso", bandwidth=w).build(T)
+    v = v - v[0]  # start at rest so that z1(0) = v(0) = 0
+    est = replay(obs, u, v)
+    a = np.array([[-2 * w, 1.0], [-(w**2), 0.0]])  # e = (v - z1, -d - z2)
+    e2 = np.array([(expm(a * ti) @ np.array([0.0, -D]))[1] for ti in t[::40]])
+    assert np.max(np.abs(est[::40] - (D + e2))) < 0.01 * D
+
+
+# --- Studies -------------------------------------------------------------------------------
+
+STUDY = SCENARIOS / "studies" / "observers_vs_friction.toml"
+
+
+def test_shipped_study_has_the_full_factorial_and_validates():
+    study = load_study(STUDY)
+    assert len(study.variants) == 6 * 3 * 2
+    assert study.factors == ["observer", "friction", "noise"]
+
+
+def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
+    text = STUDY.read_text().replace('base = "../paper_fig5.toml"', f'base = "{SCENARIOS / "paper_fig5.toml"}"')
+    text = text.split("[factors.friction]")[0] + '[factors.friction]\npaper = { friction = { kind = "paper" } }\n'
+    path = tmp_path / "short.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["compare", str(path), "--out", str(out), "--duration", "0.5", "--jobs", "2"]) == 0
+    rows = json.loads((out / "results.json").read_text())["rows"]
+    assert [r["variant"] for r in rows] == [v.name for v in load_study(path).variants]
+    assert len((out / "results.csv").read_text().strip().splitlines()) == 1 + len(rows)
+    for chart in ("rate_rms.png", "angle_rms.png"):
+        assert (out / chart).stat().st_size > 10_000
+    assert "feedback_alone-paper" in capsys.readouterr().out
+
+
+def test_study_variant_equals_the_core_runner_exactly():
+    study = load_study(STUDY)
+    from turret_stab import load_scenario
+    from turret_stab.study import run_variant
+
+    for name in ("obs2-paper-20dB", "obs1-paper-noise_free"):
+        variant = next(v for v in study.variants if v.name == name)
+        direct = run(load_scenario(study.base, {**variant.overrides, "duration": 1.0, "metrics_start": 0.2}))
+        assert run_variant(study.base, variant.overrides, duration=1.0) == direct.metrics
+
+
+def test_a_bad_variant_is_reported_before_anything_runs(tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(
+        f'name = "bad"\nbase = "{SCENARIOS / "paper_fig5.toml"}"\n'
+        '[factors.x]\nok = {}\nbroken = { "observer" = [{ name = "d", kind = "dob", bandwidth = -1.0 }] }\n'
+    )
+    assert main(["compare", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "variant 'broken'" in err and "bandwidth" in err
+    assert not (tmp_path / "out").exists()
