@@ -203,3 +203,27 @@ def test_a_bad_variant_is_reported_before_anything_runs(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "variant 'broken'" in err and "bandwidth" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_lugre_step_size_limit_of_the_explicit_force_coupling():
+    """The bristle update is exact, but its damping enters the plant explicitly: h < 2 / sigma1."""
+
+    def max_rate(sigma1: float, dt: float = 1e-4) -> float:
+        xs, _ = plant_with_lugre(lambda t: 0.02, LuGreFriction(sigma1=sigma1), dt, 2000)
+        return float(np.max(np.abs(np.diff(xs)))) / dt
+
+    assert max_rate(1.5e4) < 1e-3  # h = 1e-4 < 2 / 1.5e4 = 1.3e-4: stable, the turret barely moves
+    assert not max_rate(2.5e4) < 1e-3  # h > 2 / 2.5e4 = 8e-5: the explicit damping blows up
+
+
+def test_stability_precheck_covers_eso_feedback():
+    from turret_stab.stability import closed_loop_poles
+
+    s = scenario(
+        "paper_fig5",
+        observer=[{"name": "eso", "kind": "eso", "bandwidth": 200.0}],
+        compensation__observer="eso",
+        controller__feedback="observer:eso",
+    )
+    report = closed_loop_poles(s)
+    assert report.stable and len(report.poles) == 1 + 2 + 2

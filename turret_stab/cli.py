@@ -129,6 +129,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
     def report(line: str) -> None:
         print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
 
+    unstable = []
+    for variant in study.variants:
+        check = closed_loop_poles(load_scenario(study.base, variant.overrides))
+        if not check.stable:
+            unstable.append(f"{args.study}: variant {variant.name!r}: {check.message()}")
+    if unstable and not args.force:
+        raise PrecheckError("\n".join([*unstable, "use --force to run anyway"]))
     report(f"study {study.name}: {len(study.variants)} variants, {args.jobs} job(s)")
     with atomic_dir(out, force=args.force) as tmp:
         rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
@@ -205,7 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
     p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
     p_cmp.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
-    p_cmp.add_argument("--force", action="store_true", help="replace a non-empty DIR")
+    p_cmp.add_argument(
+        "--force", action="store_true", help="replace a non-empty DIR; run variants the stability pre-check refuses"
+    )
     p_cmp.set_defaults(func=cmd_compare)
     return parser
 
