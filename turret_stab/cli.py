@@ -107,13 +107,19 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_reproduce(args: argparse.Namespace) -> int:
-    out = Path(args.out)
+def _stderr_reporter():
+    """A progress reporter: one line per call on stderr, with the elapsed wall time."""
     start = time.perf_counter()
 
     def report(line: str) -> None:
         print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
 
+    return report
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    report = _stderr_reporter()
     with atomic_dir(out, force=args.force) as tmp:
         summary = reproduce(tmp, duration=args.duration, recording=not args.no_recording, report=report)
     print(format_summary(summary))
@@ -125,10 +131,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     study = load_study(args.study)
     out = Path(args.out)
     start = time.perf_counter()
-
-    def report(line: str) -> None:
-        print(f"turret-stab: {line} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
-
+    report = _stderr_reporter()
     unstable = []
     for variant in study.variants:
         check = closed_loop_poles(load_scenario(study.base, variant.overrides))

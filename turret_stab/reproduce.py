@@ -24,11 +24,7 @@ PAPER_SCENARIOS = {
 
 def paper_scenario(stem: str, duration: float | None = None):
     """A shipped paper scenario; ``duration`` (s) shortens it, scaling ``metrics_start`` alike."""
-    path = shipped_dir("scenarios") / f"{stem}.toml"
-    if duration is None:
-        return load_scenario(path)
-    full = load_scenario(path)
-    return load_scenario(path, {"duration": duration, "metrics_start": full.metrics_start * duration / full.duration})
+    return load_scenario(shipped_dir("scenarios") / f"{stem}.toml", duration=duration)
 
 
 def summarize(results: dict[str, RunResult]) -> dict[str, Any]:

@@ -273,11 +273,16 @@ def scenario_from_text(text: str, source: str = "<scenario>", overrides: dict[st
     return parse_scenario(doc, source, text)
 
 
-def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None) -> Scenario:
+def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, duration: float | None = None) -> Scenario:
     """Read and validate a scenario TOML file, with optional dotted-key ``overrides``.
 
-    Raises :class:`ScenarioError` listing every problem.
+    ``duration`` (s) shortens the run, scaling ``metrics_start`` in proportion. Raises
+    :class:`ScenarioError` listing every problem.
     """
+    if duration is not None:
+        full = load_scenario(path, overrides)
+        start = full.metrics_start * duration / full.duration
+        return load_scenario(path, {**(overrides or {}), "duration": duration, "metrics_start": start})
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")

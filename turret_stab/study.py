@@ -124,10 +124,7 @@ def load_study(path: str | Path) -> Study:
 
 def run_variant(base: Path, overrides: dict[str, Any], duration: float | None = None) -> dict[str, Any]:
     """Metrics of one variant (a process-pool task: one MuJoCo run per process at a time)."""
-    if duration is not None:
-        full = load_scenario(base, overrides)
-        overrides = {**overrides, "duration": duration, "metrics_start": full.metrics_start * duration / full.duration}
-    return run(load_scenario(base, overrides)).metrics
+    return run(load_scenario(base, overrides, duration=duration)).metrics
 
 
 def run_study(
