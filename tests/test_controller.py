@@ -130,3 +130,22 @@ def test_control_period_is_a_zero_order_hold_of_several_steps():
     held = np.array(held).reshape(-1, 5)
     np.testing.assert_array_equal(held, np.repeat(held[:, :1], 5, axis=1))
     np.testing.assert_array_equal(held[:, 0], trace.control)
+
+
+def test_sampling_survives_the_drift_of_accumulated_time():
+    """d.time is a running sum of timesteps; after 2.86 million steps at 1e-4 s it sits more than
+    1e-6 steps below n * dt. Every sample of a block there must still be taken exactly once."""
+    s = scenario("paper_fig3_noisefree", duration=300.0, metrics_start=0.0)
+    loop = ClosedLoop(s)
+    first = (2_857_774 // loop.steps_per_block) * loop.steps_per_block
+    times = np.cumsum(np.full(first + loop.steps_per_block, s.sim.timestep))[first - 1 : -1]
+    loop.prepare_block(first)
+
+    class Data:
+        time = 0.0
+
+    fake = Data()
+    for t in times:
+        fake.time = float(t)
+        loop.control(loop.model, fake)
+    assert not np.isnan(loop.block.rate).any()  # no sample skipped (a skipped row stays NaN)

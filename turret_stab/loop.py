@@ -41,6 +41,11 @@ its first sample. The block's arrays are reused afterwards: a sink copies what i
 BLOCK_S = 1.0
 """Simulated seconds per block of samples (progress reports and sink calls)."""
 
+STEP_ROUNDING = 0.25
+"""The step index is ``floor(d.time / timestep + 0.25)``: MuJoCo accumulates ``d.time`` by repeated
+addition, which drifts from n * timestep (by 2e-3 steps after 1e7 steps at 1e-4 s; an offset of
+1e-6 steps failed after 2.86e6 steps), while RK4's half-step stages still map to their own step."""
+
 RATE_LIMIT = 1e3
 """rad/s: a turret rate beyond this (or not finite) stops the run as diverged."""
 TORQUE_LIMIT = 1e6
@@ -204,7 +209,7 @@ class ClosedLoop:
 
         def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
             nonlocal last_sample, u_prev
-            step = int(_d.time * inv_timestep + 1e-6)
+            step = int(_d.time * inv_timestep + STEP_ROUNDING)
             i = step % steps_per_block
             ctrl[hull_act] = commands[i + 1]  # the stiff servo reaches v_d(t + timestep) within the step
             k = step // steps_per_control
