@@ -282,7 +282,7 @@ class ClosedLoop:
                 rows = nstep // sim.steps_per_control
                 self.complete_block(rows)
                 try:
-                    self._check_estimates(rows)
+                    self._check_block(rows)
                 finally:
                     self._flush(sinks, rows)
                 if progress is not None:
@@ -316,8 +316,12 @@ class ClosedLoop:
         b.angle[r] = b.hull_angle[r] + b.angle[r]
         b.control[r] = b.control_feedback[r] + b.control_compensation[r]
 
-    def _check_estimates(self, rows: int) -> None:
-        """Stop on an observer estimate beyond ESTIMATE_LIMIT or not finite (checked per block)."""
+    def _check_block(self, rows: int) -> None:
+        """Per-block checks: every sample was taken, and no observer estimate left its limit."""
+        missing = np.flatnonzero(np.isnan(self.block.rate[:rows]))
+        if len(missing):
+            t = (self.block_start + int(missing[0])) * self.scenario.sim.period
+            raise SimulationError(f"sample at t = {t:.6g} s was never taken (the loop lost track of time)", t, "time")
         for name, estimate in self.block.estimate.items():
             bad = np.flatnonzero(~(np.abs(estimate[:rows]) <= ESTIMATE_LIMIT))
             if len(bad):
