@@ -180,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run = sub.add_parser(
         "run",
         help="run one scenario headless and write its metrics",
-        description="Run one scenario TOML file headless; write DIR/metrics.json and print a table.",
+        description="Run one scenario TOML file headless; write DIR/metrics.json, DIR/recording.rrd (rerun) and "
+        "DIR/summary.png, and print a table. A progress line is drawn on a terminal.",
     )
     p_run.add_argument("scenario", help="scenario TOML file (see scenarios/ and the README schema)")
     p_run.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")

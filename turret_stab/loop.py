@@ -11,6 +11,10 @@ Per MuJoCo step (``mj_step``):
   observer, runs the controller on ``0 - feedback`` and sets the motor torque
   ``u = u_f + f_hat s(v_r)`` (Eq. 19), held until the next sample.
 
+Under the default ``implicitfast`` integrator each step calls the callbacks once, at the state of
+the step's start. Under RK4 (4 calls per step) the sample of step n+1 is taken at RK4's last stage
+of step n (time t + h, predictor state); the once-per-sample rule still holds.
+
 Samples (one per control period, at ``t_k = k * control_period``) go into a block that is handed
 to the run's sinks when full (see :mod:`turret_stab.trace`). A sample whose turret rate, torque or
 observer estimate leaves the documented limits, or a MuJoCo instability, raises
