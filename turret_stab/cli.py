@@ -169,6 +169,14 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _output_options(p: argparse.ArgumentParser, force_help: str, duration: bool = False) -> None:
+    """--out and --force (and --duration) as every command has them."""
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    if duration:
+        p.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
+    p.add_argument("--force", action="store_true", help=force_help)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="turret-stab",
@@ -184,14 +192,11 @@ def build_parser() -> argparse.ArgumentParser:
         "DIR/summary.png, and print a table. A progress line is drawn on a terminal.",
     )
     p_run.add_argument("scenario", help="scenario TOML file (see scenarios/ and the README schema)")
-    p_run.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    _output_options(
+        p_run, "replace a non-empty DIR; run even if the stability pre-check finds the linear loop unstable"
+    )
     p_run.add_argument("--no-recording", action="store_true", help="do not write DIR/recording.rrd")
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
-    p_run.add_argument(
-        "--force",
-        action="store_true",
-        help="replace a non-empty DIR; run even if the stability pre-check finds the linear loop unstable",
-    )
     p_run.set_defaults(func=cmd_run)
 
     p_rep = sub.add_parser(
@@ -200,10 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run scenarios paper_fig3/4/5 and write fig3.png, fig4.png, fig5.png, comparison.png, "
         "summary.json and, per run, metrics.json and recording.rrd into DIR.",
     )
-    p_rep.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
-    p_rep.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
+    _output_options(p_rep, "replace a non-empty DIR", duration=True)
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
-    p_rep.add_argument("--force", action="store_true", help="replace a non-empty DIR")
     p_rep.set_defaults(func=cmd_reproduce)
 
     p_cmp = sub.add_parser(
@@ -213,12 +216,8 @@ def build_parser() -> argparse.ArgumentParser:
         "rate_rms.png and angle_rms.png into DIR; print the table.",
     )
     p_cmp.add_argument("study", help="study TOML file")
-    p_cmp.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    _output_options(p_cmp, "replace a non-empty DIR; run variants the stability pre-check refuses", duration=True)
     p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
-    p_cmp.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
-    p_cmp.add_argument(
-        "--force", action="store_true", help="replace a non-empty DIR; run variants the stability pre-check refuses"
-    )
     p_cmp.set_defaults(func=cmd_compare)
     return parser
 
