@@ -108,3 +108,13 @@ def test_failed_run_leaves_no_recording(tmp_path):
     with pytest.raises(RuntimeError, match="boom"):
         run(s, recording=path)
     assert not path.exists()
+
+
+def test_record_every_n_keeps_every_nth_sample_across_blocks(tmp_path):
+    path = tmp_path / "every.rrd"
+    result = run(scenario("paper_fig5", duration=2.3, metrics_start=0.5), recording=path, record_every=7)
+    data = recording.load(path)
+    np.testing.assert_array_equal(data["rate/v"]["values"], result.trace.rate[::7])
+    np.testing.assert_allclose(data["rate/v"]["time"], result.trace.time[::7], atol=1e-9, rtol=0)
+    counts = recording.row_counts(path)
+    assert counts["world/hull"]["timed"] == math.ceil(len(result.trace) / round(1 / (60 * 1e-4)))

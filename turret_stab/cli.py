@@ -98,6 +98,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             recording=not args.no_recording,
             figure=not args.no_figures,
             progress=_progress_printer(scenario.name),
+            record_every=args.record_every,
         )
     wall = time.perf_counter() - start
     print(format_metrics(result.metrics))
@@ -196,6 +197,13 @@ def build_parser() -> argparse.ArgumentParser:
         p_run, "replace a non-empty DIR; run even if the stability pre-check finds the linear loop unstable"
     )
     p_run.add_argument("--no-recording", action="store_true", help="do not write DIR/recording.rrd")
+    p_run.add_argument(
+        "--record-every",
+        type=_positive_int,
+        default=1,
+        metavar="N",
+        help="record every N-th control sample (default 1: all; 10 min at 1e-4 s make 1.7 GB)",
+    )
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
     p_run.set_defaults(func=cmd_run)
 

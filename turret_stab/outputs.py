@@ -67,9 +67,11 @@ def run_to_dir(
     recording: bool = True,
     figure: bool = True,
     progress: Progress | None = None,
+    record_every: int = 1,
 ) -> tuple[RunResult, list[str]]:
     """Run ``scenario`` writing its outputs into the existing folder ``out``; returns result, file names."""
-    result = run(scenario, progress=progress, recording=out / RECORDING_FILE if recording else None)
+    recording_path = out / RECORDING_FILE if recording else None
+    result = run(scenario, progress=progress, recording=recording_path, record_every=record_every)
     write_metrics(result.metrics, out / METRICS_FILE)
     written = [METRICS_FILE] + ([RECORDING_FILE] if recording else [])
     if figure:

@@ -242,9 +242,12 @@ class Recorder:
     is complete.
     """
 
-    def __init__(self, path: str | Path, scenario: Scenario, turret: TurretModel | None = None) -> None:
+    def __init__(self, path: str | Path, scenario: Scenario, turret: TurretModel | None = None, every: int = 1) -> None:
+        if every < 1:
+            raise ValueError(f"record every must be >= 1 (got {every})")
         self.path = Path(path)
         self.scenario = scenario
+        self.every = every
         self.turret = turret if turret is not None else TurretModel.load(scenario.sim.model, scenario.sim.timestep)
         self._frame_step = max(1, round(1.0 / (FRAMES_PER_SECOND * scenario.sim.period)))
         self._styles = series_styles(scenario)
@@ -260,9 +263,14 @@ class Recorder:
         rec.log("scenario", rr.TextDocument(scenario.text or scenario.name, media_type="text/plain"), static=True)
 
     def append(self, block: Trace, start: int = 0) -> None:
-        """Log a block of samples (first = sample ``start``): every series; bodies at ~60 fps."""
+        """Log a block of samples (first = sample ``start``): the series at every ``every``-th sample
+        (all of them by default), body poses at ~60 fps."""
         if len(block) == 0:
             return
+        frames = block
+        if self.every > 1:
+            first = -(-start // self.every) * self.every - start
+            block = block.view(slice(first, None, self.every))
         # All series of the block go out as one Arrow record batch (one call; rerun splits it into
         # one chunk per entity in its own threads): about 3x less work here than send_columns per entity.
         arrays = [pa.array(_nanoseconds(block.time))]
@@ -273,8 +281,8 @@ class Recorder:
         rr.send_record_batch(pa.RecordBatch.from_arrays(arrays, schema=pa.schema(fields)), self.rec, index=TIMELINE)
         # Body poses at ~60 frames per simulated second, kept (small) and sent at the end.
         first = -(-start // self._frame_step) * self._frame_step - start
-        idx = np.arange(first, len(block), self._frame_step)
-        self._frames.append((block.time[idx].copy(), block.hull_angle[idx].copy(), block.angle[idx].copy()))
+        idx = np.arange(first, len(frames), self._frame_step)
+        self._frames.append((frames.time[idx].copy(), frames.hull_angle[idx].copy(), frames.angle[idx].copy()))
 
     def _send_frames(self) -> None:
         if not self._frames:

@@ -30,12 +30,13 @@ def run(
     progress: Progress | None = None,
     recording: str | Path | None = None,
     max_trace_samples: int = MAX_TRACE_SAMPLES,
+    record_every: int = 1,
 ) -> RunResult:
     """Run a scenario (a :class:`Scenario` or the path of a TOML file) headless.
 
-    With ``recording`` (a .rrd path) the rerun recording is written while the run goes on; if the
-    run fails, the partial file is removed. A diverged run raises :class:`SimulationError` whose
-    ``trace`` holds the samples up to the failure.
+    With ``recording`` (a .rrd path) the rerun recording is written while the run goes on (every
+    ``record_every``-th sample); if the run fails, the partial file is removed. A diverged run
+    raises :class:`SimulationError` whose ``trace`` holds the samples up to the failure.
     """
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario)
@@ -47,7 +48,7 @@ def run(
     if recording is not None:
         from .recording import Recorder
 
-        recorder = Recorder(recording, scenario, loop.turret)
+        recorder = Recorder(recording, scenario, loop.turret, every=record_every)
         sinks.append(recorder.append)
     try:
         loop.run(progress, sinks)
