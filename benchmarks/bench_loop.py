@@ -37,8 +37,7 @@ SCENARIO = ROOT / "scenarios" / "paper_fig5.toml"
 
 
 def scenario_for(duration: float):
-    full = load_scenario(SCENARIO)
-    return load_scenario(SCENARIO, {"duration": duration, "metrics_start": min(full.metrics_start, duration / 5)})
+    return load_scenario(SCENARIO, duration=duration)
 
 
 def bare_steps(duration: float, timestep: float) -> float:
