@@ -41,7 +41,7 @@ def scenario_for(duration: float):
 
 
 def bare_steps(duration: float, timestep: float) -> float:
-    """Wall time of bare mj_step for the run's number of steps (hull servo at a fixed command)."""
+    """Wall time of bare mj_step for the run's number of steps (hull drive at a constant torque)."""
     tm = TurretModel.load("turret_azimuth", timestep)
     d = mujoco.MjData(tm.model)
     d.ctrl[tm.hull_actuator] = 0.01

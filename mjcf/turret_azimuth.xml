@@ -1,7 +1,8 @@
 <!--
   Turret on a vehicle hull, azimuth (traverse) axis only.
 
-  world -> hull (hinge hull_yaw, driven by a stiff velocity servo: the disturbance v_d)
+  world -> hull (hinge hull_yaw, torque-driven by a rate servo in the control callback: the
+                disturbance v_d)
         -> turret (coaxial hinge turret_yaw, traverse motor: the control torque u)
 
   The turret's inertia about the azimuth axis is exactly 1 kg m^2, so the paper's plant,
@@ -63,10 +64,15 @@
   </worldbody>
 
   <actuator>
-    <!-- Stiff rate servo: the hull follows the commanded rate v_d(t). With implicitfast the
-         servo damping is integrated implicitly, so kv * timestep >> hull inertia is stable
-         and the hull reaches the command within one timestep. -->
-    <velocity name="hull_drive" joint="hull_yaw" kv="1e10"/>
+    <!-- Hull drive: a torque motor. turret_stab computes its torque each step as the deadbeat
+         rate servo tau = I_hull (v_d(t + h) - v_hull) / h (I_hull = 1 / (M^-1)[hull_yaw, hull_yaw]),
+         so the hull reaches v_d(t + h) at the end of every step while the turret's reaction
+         still moves it. The servo is explicit on purpose: MuJoCo's constraint solver works from
+         the explicit acceleration, and an implicitly integrated stiff velocity actuator (kv = 1e10
+         was used before) shows it 1 + h kv / I_hull = 11 times the hull's real acceleration,
+         which gave MuJoCo's own joint friction (frictionloss) the wrong sign in up to 37% of steps
+         of a sliding bearing. With a motor the solver sees the real acceleration. -->
+    <motor name="hull_drive" joint="hull_yaw" gear="1"/>
     <!-- Traverse motor between hull and turret: u in N m, no torque limit by default. -->
     <motor name="traverse_motor" joint="turret_yaw" gear="1"/>
   </actuator>

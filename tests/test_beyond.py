@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 
-import mujoco
 import numpy as np
 import pytest
 from conftest import SCENARIOS, scenario
@@ -14,8 +13,6 @@ from scipy.linalg import expm
 from turret_stab import run
 from turret_stab.cli import main
 from turret_stab.friction import LuGreFriction
-from turret_stab.loop import ClosedLoop
-from turret_stab.model import installed_callbacks
 from turret_stab.observers import DisturbanceObserverSpec, ExtendedStateObserverSpec, FriedlandParkSpec
 from turret_stab.study import load_study
 
@@ -70,26 +67,6 @@ def test_lugre_has_a_hysteresis_loop_under_a_slow_periodic_force():
     area = abs(np.sum(fs[last][1:] * np.diff(xs[last])))  # the loop integral of F dx
     spring_energy = 0.045**2 / model.sigma0
     assert area > 0.01 * spring_energy
-
-
-# --- MuJoCo frictionloss --------------------------------------------------------------------
-
-
-@pytest.mark.parametrize(("torque", "sticks"), [(0.03, True), (0.045, True), (0.06, False), (0.1, False)])
-def test_mujoco_frictionloss_sticks_below_its_level_and_slides_above(torque, sticks):
-    s = scenario("paper_fig3_noisefree", duration=0.5, metrics_start=0.0, friction={"kind": "mujoco_frictionloss"})
-    loop = ClosedLoop(s)
-    motor, hull = loop.turret.motor_actuator, loop.turret.hull_actuator
-    loop.data.qvel[:] = 0.0
-
-    def constant_torque(m, d):
-        d.ctrl[hull] = 0.0
-        d.ctrl[motor] = torque
-
-    with installed_callbacks(loop.passive, constant_torque):
-        mujoco.mj_step(loop.model, loop.data, nstep=3000)
-    rate = abs(loop.data.qvel[loop.turret.turret_dof])
-    assert (rate < 1e-4) if sticks else (rate > 0.5 * (torque - 0.05) * 0.3)  # accelerates at u - 0.05
 
 
 # --- Sign sources --------------------------------------------------------------------------

@@ -90,10 +90,6 @@ def test_rk4_calls_control_four_times_per_step_but_samples_once():
     s = scenario("paper_fig5", duration=0.2, metrics_start=0.0)
     loop = ClosedLoop(s)
     loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
-    # Explicit RK4 cannot take the stiff implicit hull servo: soften it (still tracks in ~1 ms).
-    act = loop.turret.hull_actuator
-    loop.model.actuator_gainprm[act, 0] = 1e8
-    loop.model.actuator_biasprm[act, 2] = -1e8
     calls = []
     inner = loop.control
 

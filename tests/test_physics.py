@@ -57,12 +57,10 @@ def test_friction_torque_in_qfrc_passive_is_eq22(relative_rate):
 
 
 def test_friction_reaction_reaches_the_hull_and_conserves_angular_momentum():
-    """Free hull (servo off), spinning turret: friction is internal, so total L_z is conserved."""
+    """Free hull (drive off), spinning turret: friction is internal, so total L_z is conserved."""
     loop = ClosedLoop(scenario("paper_fig3_noisefree", **NO_CONTROL))
     m, d = loop.model, loop.data
-    act = loop.turret.hull_actuator
-    m.actuator_gainprm[act, 0] = 0.0
-    m.actuator_biasprm[act, 2] = 0.0
+    m.actuator_gainprm[loop.turret.hull_actuator, 0] = 0.0  # the hull drive applies no torque
     hull, turret = loop.turret.hull_dof, loop.turret.turret_dof
     d.qvel[:] = [0.0, 0.5]
 
@@ -83,12 +81,21 @@ def test_friction_reaction_reaches_the_hull_and_conserves_angular_momentum():
 
 
 @pytest.mark.parametrize("name", ["paper_fig3", "paper_fig4", "paper_fig5"])
-def test_hull_follows_its_command(name):
+def test_hull_follows_its_command_up_to_the_turret_reaction(name):
+    """Deadbeat hull servo: at each sample the hull rate is v_d minus what the turret's reaction
+    u - Fr did over the step, -h (u - Fr) / I_hull (closed form, about 1e-10 rad/s)."""
     from conftest import paper_run
 
     result = paper_run(name)
-    rms_vd = float(np.sqrt(np.mean(result.trace.hull_rate_command**2)))
-    assert result.metrics["hull_tracking_error"] < 0.01 * rms_vd
+    tr = result.trace
+    h = result.scenario.sim.timestep
+    inertia = TurretModel.load("turret_azimuth", h).hull_inertia()
+    assert inertia == pytest.approx(1e5, rel=1e-12)  # the hull body's Izz; the turret rides on its bearing
+    error = tr.hull_rate - tr.hull_rate_command
+    predicted = -h * (tr.control - tr.friction) / inertia
+    np.testing.assert_allclose(error[1:], predicted[:-1], rtol=1e-4, atol=1e-16)
+    # measured 8e-11 rad/s (paper_fig3); the stiff velocity servo used before gave 2.35e-6
+    assert result.metrics["hull_tracking_error"] < 3e-10
 
 
 class _FailingFriction:

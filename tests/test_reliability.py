@@ -77,12 +77,15 @@ def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
 
 
 def test_mujoco_instability_is_caught_not_silently_reset():
-    """Explicit RK4 cannot take the stiff hull servo: MuJoCo warns and resets; the run must fail."""
+    """A stiff spring on the hull hinge under explicit RK4 (h w = 3, beyond RK4's 2.8) makes MuJoCo
+    warn and reset the state; the hull rate is not a sampled signal, so only the warning tells."""
     loop = ClosedLoop(scenario("paper_fig3", duration=0.5, metrics_start=0.0))
     loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+    loop.model.jnt_stiffness[mujoco.mj_name2id(loop.model, mujoco.mjtObj.mjOBJ_JOINT, "hull_yaw")] = 1e14
     keeper = TraceKeeper(loop.n_samples, [])
-    with pytest.raises(SimulationError, match=r"unstable|diverged"):
+    with pytest.raises(SimulationError, match=r"unstable") as exc:
         loop.run(sinks=[keeper.add])
+    assert exc.value.signal in ("mujoco reset", "mjWARN_BADQACC", "mjWARN_BADQVEL")
     assert mujoco.get_mjcb_control() is None
 
 

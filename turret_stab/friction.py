@@ -156,17 +156,32 @@ class MujocoFrictionloss:
     implicitly by ``implicitfast``). The friction torque in the trace is
     ``-(qfrc_constraint + qfrc_damper)`` of the hinge, the constraint part from the previous step
     (MuJoCo solves it after the control callback).
+
+    MuJoCo's friction constraint is soft: while stuck it lets the bearing creep at
+    ``v_creep = (1 - d) / d * a0 * d_max * tc / 2`` rad/s, where ``a0`` is the relative
+    acceleration the net torque would cause without friction, ``tc = timeconst_steps * h`` the
+    constraint time constant (``solreffriction = [tc, 1]``) and ``d = 0.9``, ``d_max = 0.95`` the
+    default impedance (``solimpfriction``). With the default 2 steps at h = 1e-4 s and 0.049 N m
+    against 0.05 N m on the unit-inertia turret this is 5.2e-7 rad/s (MuJoCo's own default
+    ``tc = 0.02`` s would creep 100 times faster).
     """
 
     application: ClassVar[str] = "mujoco"
     frictionloss: float = param(0.05, unit="N m", doc="dry friction level (MuJoCo frictionloss)", ge=0.0)
     damping: float = param(0.01, unit="N m s/rad", doc="viscous damping (MuJoCo damping)", ge=0.0)
+    timeconst_steps: float = param(
+        2.0,
+        unit="timesteps",
+        doc="time constant of the soft friction constraint in timesteps (MuJoCo clamps it to >= 2)",
+        ge=2.0,
+    )
 
     @property
     def coulomb_level(self) -> float:
         return self.frictionloss
 
     def configure(self, model, dof: int) -> None:
-        """Write the friction into the compiled MuJoCo model."""
+        """Write the friction into the compiled MuJoCo model (level, damping and constraint stiffness)."""
         model.dof_frictionloss[dof] = self.frictionloss
         model.dof_damping[dof] = self.damping
+        model.dof_solref[dof] = (self.timeconst_steps * model.opt.timestep, 1.0)

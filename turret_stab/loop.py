@@ -4,8 +4,9 @@ Per MuJoCo step (``mj_step``):
 
 * ``mjcb_passive`` adds the bearing friction ``-Fr(v_r)`` to ``qfrc_passive`` at the turret hinge
   DOF; as a joint torque it acts between hull and turret, so the hull feels the reaction.
-* ``mjcb_control`` commands the hull servo with v_d(t + timestep) (the stiff servo reaches its
-  command within the step, so the hull rate at every step start equals v_d), and, once per control
+* ``mjcb_control`` sets the hull drive torque ``I_hull (v_d(t + h) - v_hull) / h`` (a deadbeat rate
+  servo computed explicitly, so MuJoCo's constraint solver sees the hull's real acceleration; the
+  hull rate at every step start equals v_d up to the turret's reaction), and, once per control
   sample k (derived from ``d.time``, so extra callback calls from ``mj_forward`` or multi-stage
   integrators never advance a state), it reads the sensors, adds noise (Eq. 24), updates every
   observer, runs the controller on ``0 - feedback`` and sets the motor torque
@@ -160,6 +161,8 @@ class ClosedLoop:
         ctrl, sensors = memoryview(d.ctrl), memoryview(d.sensordata)
         turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
         hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
+        hull_dof = tm.hull_dof
+        hull_gain = tm.hull_inertia() / sim.timestep  # N m per rad/s of rate error: deadbeat in one step
         gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
         n_v, n_vd, n_vr = (memoryview(self.noise_block[c]) for c in CHANNELS)
         commands = memoryview(self.command_block)
@@ -215,7 +218,7 @@ class ClosedLoop:
             nonlocal last_sample, u_prev
             step = int(_d.time * inv_timestep + STEP_ROUNDING)
             i = step % steps_per_block
-            ctrl[hull_act] = commands[i + 1]  # the stiff servo reaches v_d(t + timestep) within the step
+            ctrl[hull_act] = hull_gain * (commands[i + 1] - qvel[hull_dof])  # hull at v_d(t + h) after the step
             k = step // steps_per_control
             if k == last_sample or k >= n_samples:
                 return

@@ -1,9 +1,10 @@
 """The MuJoCo model of a turret on a hull: MJCF lookup, compilation and named access.
 
 Names the loop relies on (the MJCF contract): joints ``hull_yaw`` and ``turret_yaw``;
-actuators ``hull_drive`` (rate servo, ctrl = hull rate in rad/s) and ``traverse_motor``
-(ctrl = torque in N m); sensors ``turret_gyro`` and ``hull_gyro`` (gyros, z = azimuth rate)
-and ``traverse_rate`` (jointvel of ``turret_yaw``, the relative rate v_r).
+actuators ``hull_drive`` and ``traverse_motor``, both torque motors (ctrl = torque in N m; the loop
+computes the hull torque as a rate servo, see :meth:`TurretModel.hull_inertia`); sensors
+``turret_gyro`` and ``hull_gyro`` (gyros, z = azimuth rate) and ``traverse_rate`` (jointvel of
+``turret_yaw``, the relative rate v_r).
 """
 
 from __future__ import annotations
@@ -104,8 +105,11 @@ class TurretModel:
             if m.jnt_type[ids[n]] != mujoco.mjtJoint.mjJNT_HINGE:
                 problems.append(f"joint '{n}' must be a hinge")
         for act, joint in zip(ACTUATORS, JOINTS, strict=True):
-            if m.actuator_trntype[ids[act]] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[ids[act], 0] != ids[joint]:
+            a = ids[act]
+            if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[a, 0] != ids[joint]:
                 problems.append(f"actuator '{act}' must drive joint '{joint}'")
+            elif not _is_unit_torque_motor(m, a):
+                problems.append(f"actuator '{act}' must be a torque motor (<motor gear=\"1\">: ctrl in N m)")
         expected = (mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL)
         for n, t in zip(SENSORS, expected, strict=True):
             if m.sensor_type[ids[n]] != t:
@@ -144,13 +148,27 @@ class TurretModel:
             "relative_rate": float(m.sensor_noise[ids[2]]),
         }
 
-    def turret_inertia(self) -> float:
-        """Turret inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""
+    def mass_matrix(self) -> np.ndarray:
+        """Joint-space mass matrix M (nv x nv, kg m^2 for hinges) at the model's rest pose."""
         d = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, d)
         full = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, d, full)
-        return float(full[self.turret_dof, self.turret_dof])
+        return full
+
+    def turret_inertia(self) -> float:
+        """Turret inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""
+        return float(self.mass_matrix()[self.turret_dof, self.turret_dof])
+
+    def hull_inertia(self) -> float:
+        """Inertia in kg m^2 that the hull drive accelerates: ``1 / (M^-1)[hull, hull]`` at the rest pose.
+
+        A torque tau on ``hull_yaw`` gives the hull ``tau / hull_inertia`` of angular acceleration
+        (the turret, on its own bearing, is not dragged along), so the loop's deadbeat rate servo is
+        ``tau = hull_inertia * (v_d(t + h) - v_hull) / h``.
+        """
+        inverse = np.linalg.inv(self.mass_matrix())
+        return float(1.0 / inverse[self.hull_dof, self.hull_dof])
 
     def visual_geoms(self) -> list[VisualGeom]:
         """Every box, cylinder and plane geom: for drawing the model outside MuJoCo (rerun)."""
@@ -197,6 +215,16 @@ class VisualGeom:
     pos: tuple[float, ...]
     quat_xyzw: tuple[float, ...]
     rgba: tuple[float, ...]
+
+
+def _is_unit_torque_motor(m: mujoco.MjModel, actuator: int) -> bool:
+    """True if ``actuator`` applies exactly ctrl N m: fixed gain 1, gear 1, no bias, no dynamics."""
+    return (
+        m.actuator_gaintype[actuator] == mujoco.mjtGain.mjGAIN_FIXED
+        and m.actuator_biastype[actuator] == mujoco.mjtBias.mjBIAS_NONE
+        and m.actuator_dyntype[actuator] == mujoco.mjtDyn.mjDYN_NONE
+        and m.actuator_gainprm[actuator, 0] * m.actuator_gear[actuator, 0] == 1.0
+    )
 
 
 def _xyzw(wxyz) -> tuple[float, ...]:
