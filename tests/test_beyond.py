@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 
+import mujoco
 import numpy as np
 import pytest
 from conftest import SCENARIOS, scenario
@@ -13,6 +14,8 @@ from scipy.linalg import expm
 from turret_stab import run
 from turret_stab.cli import main
 from turret_stab.friction import LuGreFriction
+from turret_stab.loop import ClosedLoop
+from turret_stab.model import installed_callbacks
 from turret_stab.observers import DisturbanceObserverSpec, ExtendedStateObserverSpec, FriedlandParkSpec
 from turret_stab.study import load_study
 
@@ -182,15 +185,69 @@ def test_a_bad_variant_is_reported_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_lugre_step_size_limit_of_the_explicit_force_coupling():
-    """The bristle update is exact, but its damping enters the plant explicitly: h < 2 / sigma1."""
+@pytest.mark.parametrize(("sigma0", "sigma1"), [(1e5, 316.0), (1e5, 0.0), (1e5, 1.5e4), (1e6, 100.0)])
+def test_lugre_pre_sliding_is_stable_below_its_step_bound_and_rings_above(sigma0, sigma1):
+    """Released at 1e-4 rad/s with no force: 3% under max_timestep() the motion dies out (over at least
+    3 s, for the slow overdamped mode k / c of large sigma1); 3% over it a limit cycle remains (the
+    bristle saturates into sliding, so it stays bounded)."""
+    model = LuGreFriction(sigma0=sigma0, sigma1=sigma1)
+    k, c = sigma0, sigma1 + model.sigma2
+    bound = model.max_timestep(1.0)
+    assert bound == pytest.approx((math.sqrt(c * c + 4 * k) - c) / k, rel=1e-12)  # the Jury bound, other form
 
-    def max_rate(sigma1: float, dt: float = 1e-4) -> float:
-        xs, _ = plant_with_lugre(lambda t: 0.02, LuGreFriction(sigma1=sigma1), dt, 2000)
-        return float(np.max(np.abs(np.diff(xs)))) / dt
+    def peaks(dt: float) -> tuple[float, float]:
+        torque = model.build(dt)
+        v, out = 1e-4, np.empty(max(4000, math.ceil(3.0 / dt)))
+        for n in range(len(out)):
+            v -= dt * torque(v, n * dt)
+            out[n] = v
+        return float(np.max(np.abs(out[:100]))), float(np.max(np.abs(out[-100:])))
 
-    assert max_rate(1.5e4) < 1e-3  # h = 1e-4 < 2 / 1.5e4 = 1.3e-4: stable, the turret barely moves
-    assert not max_rate(2.5e4) < 1e-3  # h > 2 / 2.5e4 = 8e-5: the explicit damping blows up
+    first, last = peaks(0.97 * bound)
+    assert last < 2e-3 * first
+    first, last = peaks(1.03 * bound)
+    assert last > 0.05 * first
+
+
+def test_lugre_in_mujoco_is_the_plain_semi_implicit_integration():
+    """MuJoCo with the LuGre callback (hull held still, no control, released at 1e-4 rad/s) follows the
+    plain semi-implicit Euler integration that the step bound is derived for."""
+    s = scenario(
+        "paper_fig3_noisefree",
+        duration=0.5,
+        metrics_start=0.0,
+        friction={"kind": "lugre"},
+        controller__num=[0.0],
+        controller__den=[1.0],
+        hull__amplitude=[0.0],
+        hull__frequency=[0.0],
+        hull__phase=[0.0],
+    )
+    loop = ClosedLoop(s)
+    m, d, tm = loop.model, loop.data, loop.turret
+    d.qvel[tm.turret_dof] = 1e-4
+    mujoco_rate = np.empty(2000)
+    with installed_callbacks(loop.passive, loop.control):
+        for n in range(len(mujoco_rate)):
+            mujoco.mj_step(m, d)
+            mujoco_rate[n] = d.qvel[tm.turret_dof]
+    torque, v, plain = LuGreFriction().build(1e-4), 1e-4, np.empty(2000)
+    for n in range(len(plain)):
+        v -= 1e-4 * torque(v, n * 1e-4)
+        plain[n] = v
+    # the hull's share of the bearing torque (I_turret / I_hull = 1e-5) is all that separates them
+    np.testing.assert_allclose(mujoco_rate, plain, rtol=0, atol=2e-5 * 1e-4)
+    assert np.max(np.abs(plain[:50])) > 1e-5 > np.max(np.abs(plain[-50:]))  # it did ring down
+
+
+def test_lugre_starts_in_steady_sliding_without_a_damping_spike():
+    """At the first step the bristle is at its steady deflection for the initial relative rate, so the
+    friction is the Stribeck curve there (before: a sigma1 v_r spike of 2.8 N m)."""
+    result = run(scenario("paper_fig3_noisefree", duration=0.05, metrics_start=0.0, friction={"kind": "lugre"}))
+    first_rate = result.trace.relative_rate[0]
+    assert abs(first_rate) > 5e-3
+    assert result.trace.friction[0] == pytest.approx(LuGreFriction().steady_state(first_rate), rel=1e-12)
+    assert np.max(np.abs(result.trace.friction)) < 0.07
 
 
 def test_stability_precheck_covers_eso_feedback():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from conftest import SCENARIOS
 
@@ -77,6 +79,8 @@ CASES = [
     ("observer_not_table", "observer = 3\n" + BASE.split("[[observer]]")[0], "observer", "got int"),
     ("missing_mjcf", edit("timestep = 1e-4", 'timestep = 1e-4\nmodel = "no_such_model"'), "sim.model", "not found"),
     ("not_toml", BASE + "\nname = ", "not valid TOML", "at end of document"),
+    ("lugre_timestep", re.sub(r"\[friction\].*?\n\n", '[friction]\nkind = "lugre"\n\n', BASE, flags=re.S)
+     .replace("timestep = 1e-4", "timestep = 4e-3"), "sim.timestep", "expected < 0.00391 s"),
 ]  # fmt: skip
 
 

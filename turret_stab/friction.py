@@ -20,7 +20,7 @@ How the loop applies a model is set by its ``application`` class attribute:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import exp, expm1
+from math import exp, expm1, sqrt
 from typing import ClassVar, Protocol
 
 from .params import Registry, param
@@ -95,11 +95,19 @@ class LuGreFriction:
     (Fc = 0.05, Fs - Fc = 0.01, 1 / stribeck_velocity = 138 s/rad, viscous 0.01). At rest it is a
     spring of stiffness sigma0 (pre-sliding displacement), with damping sigma1.
 
-    Integration: z is advanced once per MuJoCo step with v held over the step, by the exact
-    solution of the linear z equation, ``z <- z_ss + (z - z_ss) exp(-a h)`` with
-    ``a = sigma0 |v| / g(v)``: unconditionally stable in z. The force enters the plant explicitly,
-    so the step must resolve the bristle dynamics: h < 2 / sqrt(sigma0 / J) (spring) and
-    h < 2 J / sigma1 (damper), J = 1 kg m^2; the defaults give 6e-3 s and 6e-3 s.
+    Integration: when the callback's time moves on by h, z is advanced over that step with the
+    current v (the velocity MuJoCo's semi-implicit Euler used to advance qpos over the same step),
+    by the exact solution of the linear z equation, ``z <- z_ss + (z - z_ss) exp(-a h)`` with
+    ``a = sigma0 |v| / g(v)``; z starts in steady sliding at the initial relative rate, so the first
+    step carries no sigma1 spike. The force enters the plant explicitly. In pre-sliding (z, v small)
+    the step is then the map ``v' = v - h (k z + c v)``, ``z' = z + h v'`` with ``k = sigma0 / J``,
+    ``c = (sigma1 + sigma2) / J`` (J the turret inertia), whose determinant is ``1 - h c`` and
+    trace ``2 - h c - h^2 k``; by the Jury conditions it is stable for::
+
+        h < 4 / (sqrt(c^2 + 4 k) + c)        (3.91e-3 s with the defaults and J = 1 kg m^2)
+
+    (:meth:`max_timestep`; scenario validation refuses a longer timestep). With sigma1 = sigma2 = 0
+    the pre-sliding bristle is undamped, and rings, in continuous time as well.
     """
 
     application: ClassVar[str] = "stateful"
@@ -119,27 +127,33 @@ class LuGreFriction:
         g = self.coulomb + self.stribeck * exp(-abs(relative_rate) / self.stribeck_velocity)
         return g * sign(relative_rate) + self.sigma2 * relative_rate
 
+    def max_timestep(self, inertia: float) -> float:
+        """Longest stable MuJoCo timestep in s for a joint of ``inertia`` kg m^2 (see the class docstring)."""
+        k = self.sigma0 / inertia
+        c = (self.sigma1 + self.sigma2) / inertia
+        return 4.0 / (sqrt(c * c + 4.0 * k) + c)
+
     def build(self, timestep: float):
-        """A ``torque(v_r, time)`` closure holding the bristle state z (starts at 0)."""
+        """A ``torque(v_r, time)`` closure holding the bristle state z."""
         sigma0, sigma1, sigma2 = self.sigma0, self.sigma1, self.sigma2
         fc, fs, vs = self.coulomb, self.stribeck, self.stribeck_velocity
         z = 0.0
+        started = False
         last_time = 0.0
-        last_v = 0.0
 
         def torque(v: float, time: float) -> float:
-            nonlocal z, last_time, last_v
-            if time != last_time:  # advance z over [last_time, time] with v held at last_v
-                speed = abs(last_v)
-                if speed > 0.0:
-                    g = fc + fs * exp(-speed / vs)
-                    a = sigma0 * speed / g
-                    z_ss = g / sigma0 if last_v > 0.0 else -g / sigma0
-                    z = z_ss + (z - z_ss) * (1.0 + expm1(-a * (time - last_time)))
-                last_time = time
-            last_v = v
+            nonlocal z, started, last_time
             speed = abs(v)
             g = fc + fs * exp(-speed / vs)
+            if not started:  # steady sliding at the initial rate: dz/dt = 0
+                z = (g if v > 0.0 else (-g if v < 0.0 else 0.0)) / sigma0
+                started = True
+                last_time = time
+            elif time != last_time:  # advance z over [last_time, time] with the current v
+                if speed > 0.0:
+                    z_ss = g / sigma0 if v > 0.0 else -g / sigma0
+                    z = z_ss + (z - z_ss) * (1.0 + expm1(-sigma0 * speed / g * (time - last_time)))
+                last_time = time
             z_dot = v - sigma0 * speed * z / g
             return sigma0 * z + sigma1 * z_dot + sigma2 * v
 

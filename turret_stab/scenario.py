@@ -125,16 +125,31 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     return spec
 
 
-def _resolve_model(sim: SimSpec, source: str, where: str, problems: Problems) -> SimSpec:
+def _resolve_model(sim: SimSpec, source: str, where: str, problems: Problems) -> tuple[SimSpec, TurretModel | None]:
     """Check that the MJCF model compiles and has what the loop needs; resolve a relative path."""
     model = sim.model
     if (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute() and Path(source).parent.is_dir():
         model = str(Path(source).parent / model)
+    turret = None
     try:
-        TurretModel.load(model, sim.timestep)
+        turret = TurretModel.load(model, sim.timestep)
     except ModelError as exc:
         problems.add(where, str(exc))
-    return dataclasses.replace(sim, model=model)
+    return dataclasses.replace(sim, model=model), turret
+
+
+def _check_friction_timestep(friction: Any, sim: SimSpec, turret: TurretModel, where: str, problems: Problems) -> None:
+    """A friction model with ``max_timestep(inertia)`` (explicit force coupling) bounds the timestep."""
+    if not hasattr(friction, "max_timestep"):
+        return
+    inertia = turret.turret_inertia()
+    limit = friction.max_timestep(inertia)
+    if not sim.timestep < limit:
+        problems.add(
+            where,
+            f"too long for {friction.kind} friction (got {sim.timestep:g} s, expected < {limit:.4g} s, the "
+            f"stability bound of its explicit force coupling on the {inertia:g} kg m^2 turret)",
+        )
 
 
 def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
@@ -201,7 +216,9 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
                 f"longer than the run (got {sim.period}, expected <= duration = {top.duration})",
             )
     if sim is not None:
-        sim = _resolve_model(sim, source, at("sim.model"), problems)
+        sim, turret = _resolve_model(sim, source, at("sim.model"), problems)
+        if turret is not None and friction is not None:
+            _check_friction_timestep(friction, sim, turret, at("sim.timestep"), problems)
     known = ", ".join(declared) or "none defined"
     if compensation is not None and compensation.observer and compensation.observer not in declared:
         problems.add(
