@@ -115,14 +115,31 @@ def test_friedland_park_error_decays_as_exp_minus_k_t_on_a_fixed_base():
     assert np.max(np.abs((D - est) - D * np.exp(-20.0 * t))) < 2e-3 * D
 
 
-def test_dob_estimate_follows_the_step_response_of_q():
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_dob_estimate_follows_the_step_response_of_q(order):
+    """Constant disturbance D: d_hat is D times the step response of (w / (s + w))^n,
+    1 - exp(-w t) sum_{i<n} (w t)^i / i!, starting one sample late (d[k-1] is seen at k)."""
     t, u, v = synthetic(4000)
     v = v - v[0]  # start at rest: the filters assume a quiet past
     for bandwidth in (50.0, 200.0):
-        est = replay(DisturbanceObserverSpec(name="dob", bandwidth=bandwidth, order=1).build(T), u, v)
-        closed = D * (1.0 - np.exp(-bandwidth * t))
-        assert np.max(np.abs(est - closed)) < 0.02 * D, bandwidth
-        assert est[-1] == pytest.approx(D, rel=0.01)  # settled (within the u-ripple of the Tustin derivative)
+        est = replay(DisturbanceObserverSpec(name="dob", bandwidth=bandwidth, order=order).build(T), u, v)
+        wt = bandwidth * np.maximum(t - T, 0.0)
+        closed = D * (1.0 - np.exp(-wt) * sum(wt**i / math.factorial(i) for i in range(order)))
+        assert np.max(np.abs(est - closed)) < 0.01 * D, bandwidth
+        assert est[-1] == pytest.approx(D, rel=1e-3 if order < 3 or bandwidth > 100 else 2e-2)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_dob_does_not_leak_the_known_input(order):
+    """No disturbance, a rich torque (1 to 1000 Hz): the plant inverse cancels u exactly, so d_hat
+    stays at rounding level. (Filtering u[k-1] with Q and v[k] with a separate Tustin sQ, as before,
+    leaked 0.3% of rms(u) at 10 Hz and 1% at 100 Hz and above.)"""
+    n = 20000
+    t = np.arange(n) * T
+    u = sum(0.1 * np.sin(2 * np.pi * f * t + f) for f in (1.0, 10.0, 100.0, 1000.0))
+    v = np.concatenate([[0.0], np.cumsum(T * u[:-1])])  # v[k] = v[k-1] + T u[k-1]
+    est = replay(DisturbanceObserverSpec(name="dob", bandwidth=200.0, order=order).build(T), u, v)
+    assert np.max(np.abs(est)) < 1e-6 * np.sqrt(np.mean(u**2))
 
 
 def test_eso_error_follows_s_plus_w_squared():

@@ -202,13 +202,16 @@ def _binomial_lowpass(bandwidth: float, order: int) -> tuple[tuple[float, ...], 
 class DisturbanceObserverSpec:
     """Disturbance observer (Ohnishi): total disturbance torque from the inverse nominal plant.
 
-    With the nominal plant 1 / (J s), J = 1 kg m^2, and the low-pass ``Q(s) = (w / (s + w))^n``::
+    With the nominal plant 1 / (J s), J = 1 kg m^2, and the low-pass ``Q(s) = (w / (s + w))^n``,
+    ``d_hat = Q(s) [u - J s v_m]``. Discretely, the plant from the held torque u[k-1] to v[k] is
+    ``v[k] = v[k-1] + T (u[k-1] - d[k-1]) / J`` (exact for MuJoCo's semi-implicit Euler and a
+    zero-order hold), so its inverse pairs u[k-1] with the backward difference ending at sample k::
 
-        d_hat = Q(s) [u] - J s Q(s) [v_m]
+        d_hat[k] = Q(z) [ u[k-1] - J (v_m[k] - v_m[k-1]) / T ]
 
-    both filters Tustin-discretized at the control period. ``f_hat`` holds d_hat (signed, N m),
-    compensated directly: ``u = u_f + d_hat``. For a constant disturbance d the estimate follows the
-    step response of Q: ``d (1 - exp(-w t))`` for n = 1.
+    one signal through one Tustin-discretized Q: the known input cancels exactly. ``f_hat`` holds
+    d_hat (signed, N m), compensated directly: ``u = u_f + d_hat``. For a constant disturbance d the
+    estimate follows the step response of Q: ``d (1 - exp(-w t))`` for n = 1.
     """
 
     provides_rate: ClassVar[bool] = False
@@ -222,21 +225,24 @@ class DisturbanceObserverSpec:
 
 
 class DisturbanceObserver:
-    """Two Tustin difference equations: Q on u[k-1], s Q on v_m[k]."""
+    """Tustin Q on u[k-1] - (v_m[k] - v_m[k-1]) / T (unit inertia); 0 at the first sample."""
 
-    __slots__ = ("_q_u", "_sq_v", "f_hat", "name", "v_hat")
+    __slots__ = ("_q", "_started", "_v_prev", "f_hat", "name", "period", "v_hat")
 
     def __init__(self, name: str, bandwidth: float, order: int, period: float) -> None:
-        num, den = _binomial_lowpass(bandwidth, order)
-        sq_num = (*num, 0.0)  # s Q(s)
         self.name = name
+        self.period = period
         self.f_hat = 0.0
         self.v_hat = math.nan
-        self._q_u = DiscreteController(*tustin(num, den, period)).update
-        self._sq_v = DiscreteController(*tustin(sq_num, den, period)).update
+        self._q = DiscreteController(*tustin(*_binomial_lowpass(bandwidth, order), period)).update
+        self._v_prev = 0.0
+        self._started = False
 
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        self.f_hat = self._q_u(u_prev) - self._sq_v(v_meas)
+        residual = u_prev - (v_meas - self._v_prev) / self.period if self._started else 0.0
+        self._started = True
+        self._v_prev = v_meas
+        self.f_hat = self._q(residual)
 
 
 @register("eso")
