@@ -160,8 +160,9 @@ STUDY = SCENARIOS / "studies" / "observers_vs_friction.toml"
 
 def test_shipped_study_has_the_full_factorial_and_validates():
     study = load_study(STUDY)
-    assert len(study.variants) == 6 * 3 * 2
+    assert len(study.variants) == 6 * 3 * 3
     assert study.factors == ["observer", "friction", "noise"]
+    assert study.seeds == 8
 
 
 def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
@@ -170,10 +171,12 @@ def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
     path = tmp_path / "short.toml"
     path.write_text(text)
     out = tmp_path / "out"
-    assert main(["compare", str(path), "--out", str(out), "--duration", "0.5", "--jobs", "2"]) == 0
+    assert main(["compare", str(path), "--out", str(out), "--duration", "0.5", "--jobs", "2", "--seeds", "2"]) == 0
     rows = json.loads((out / "results.json").read_text())["rows"]
     assert [r["variant"] for r in rows] == [v.name for v in load_study(path).variants]
+    assert [[run_["seed"] for run_ in r["runs"]] for r in rows] == [[1, 2]] * len(rows)  # the base is noisy
     assert len((out / "results.csv").read_text().strip().splitlines()) == 1 + len(rows)
+    assert len((out / "runs.csv").read_text().strip().splitlines()) == 1 + 2 * len(rows)
     for chart in ("rate_rms.png", "angle_rms.png"):
         assert (out / chart).stat().st_size > 10_000
     assert "feedback_alone-paper" in capsys.readouterr().out
@@ -278,3 +281,12 @@ def test_stability_precheck_covers_eso_feedback():
     )
     report = closed_loop_poles(s)
     assert report.stable and len(report.poles) == 1 + 2 + 2
+
+
+@pytest.mark.parametrize("seeds", ["0", '"8"', "true", "100001"])
+def test_a_bad_seeds_value_is_refused(tmp_path, capsys, seeds):
+    path = tmp_path / "bad_seeds.toml"
+    path.write_text(f'name = "s"\nbase = "{SCENARIOS / "paper_fig5.toml"}"\nseeds = {seeds}\n')
+    assert main(["compare", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "seeds: out of range" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -40,12 +40,6 @@ def test_c1_feedback_alone_spikes_sit_at_zero_crossings_of_relative_rate():
     assert v[far].max() < 0.25 * v[window].max()
 
 
-def test_c2_observer2_is_far_less_noisy_than_observer1():
-    """Fig. 4: with 20 dB noise, obs2's estimate std is at most 1/5 of obs1's."""
-    obs = paper_run("paper_fig4").metrics["observers"]
-    assert obs["obs2"]["estimate_std"] <= obs["obs1"]["estimate_std"] / 5
-
-
 def test_c3_estimates_settle_within_delta_fr_of_coulomb_noise_free():
     """Eq. (18): noise-free, both estimates settle within 0.01 N m (the order of Delta f_r)."""
     result = paper_run("paper_fig4_noisefree")
@@ -57,14 +51,12 @@ def test_c3_estimates_settle_within_delta_fr_of_coulomb_noise_free():
         assert np.max(np.abs(last - COULOMB)) < 0.01
 
 
-def test_c4_compensation_greatly_improves_stabilization():
-    """Fig. 5: noise-free compensation cuts rate_rms 10x; noisy Fig. 5 beats Fig. 3 by 1.5x."""
+def test_c4_compensation_greatly_improves_stabilization_noise_free():
+    """Fig. 5, noise-free: compensation cuts rate_rms 10x. (The noisy claims, C2 and C4 with noise,
+    are tested over 8 seeds in test_seeds.py.)"""
     feedback_alone = paper_run("paper_fig3_noisefree").metrics["rate_rms"]
     compensated = paper_run("paper_fig5_noisefree").metrics["rate_rms"]
     assert compensated * 10 <= feedback_alone
-    noisy_feedback_alone = paper_run("paper_fig3").metrics["rate_rms"]
-    noisy_fig5 = paper_run("paper_fig5").metrics["rate_rms"]
-    assert noisy_fig5 * 1.5 <= noisy_feedback_alone
 
 
 def test_noise_is_20_db_below_the_hull_rate():

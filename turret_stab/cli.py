@@ -8,6 +8,7 @@ diverged (no results written); 130 interrupted (SIGINT or SIGTERM; no results wr
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import signal
 import sys
 import threading
@@ -20,7 +21,7 @@ from .outputs import RECORDING_FILE, OutputError, atomic_dir, run_to_dir
 from .reproduce import format_summary, reproduce
 from .scenario import Scenario, ScenarioError, load_scenario
 from .stability import closed_loop_poles
-from .study import format_table, load_study, run_study, write_results
+from .study import MAX_SEEDS, format_table, load_study, run_study, write_results
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
@@ -65,6 +66,7 @@ def format_metrics(metrics: dict) -> str:
         ("hull_tracking_error", num(metrics["hull_tracking_error"]), "rad/s"),
         ("isolation_db", num(metrics["isolation_db"], ".1f"), "dB"),
         ("gyro_noise_rms", num(metrics["gyro_noise_rms"]), "rad/s"),
+        ("gyro_noise_angle_rms", num(metrics["gyro_noise_angle_rms"]), "rad"),
     ]
     for name, obs in metrics["observers"].items():
         rows.append((f"{name} estimate mean", num(obs["estimate_mean"]), "N m"))
@@ -130,6 +132,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     study = load_study(args.study)
+    if args.seeds is not None:
+        if args.seeds > MAX_SEEDS:
+            raise ScenarioError([f"--seeds: out of range (got {args.seeds}, expected at most {MAX_SEEDS})"])
+        study = dataclasses.replace(study, seeds=args.seeds)
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
@@ -140,13 +146,13 @@ def cmd_compare(args: argparse.Namespace) -> int:
             unstable.append(f"{args.study}: variant {variant.name!r}: {check.message()}")
     if unstable and not args.force:
         raise PrecheckError("\n".join([*unstable, "use --force to run anyway"]))
-    report(f"study {study.name}: {len(study.variants)} variants, {args.jobs} job(s)")
+    report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, {args.jobs} job(s)")
     with atomic_dir(out, force=args.force) as tmp:
         rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
         write_results(study, rows, tmp)
     print(format_table(study, rows))
-    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, rate_rms.png, "
-          f"angle_rms.png in {out}")  # fmt: skip
+    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, runs.csv, "
+          f"rate_rms.png, angle_rms.png in {out}")  # fmt: skip
     return 0
 
 
@@ -220,12 +226,16 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp = sub.add_parser(
         "compare",
         help="run a study: a base scenario and its variants, side by side",
-        description="Run every variant of STUDY.toml (see scenarios/studies/) and write results.csv, results.json, "
-        "rate_rms.png and angle_rms.png into DIR; print the table.",
+        description="Run every variant of STUDY.toml (see scenarios/studies/) over its noise seeds and write "
+        "results.csv (mean, std, 95%% interval per variant), runs.csv (one row per run), results.json, rate_rms.png "
+        "and angle_rms.png into DIR; print the table.",
     )
     p_cmp.add_argument("study", help="study TOML file")
     _output_options(p_cmp, "replace a non-empty DIR; run variants the stability pre-check refuses", duration=True)
     p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
+    p_cmp.add_argument(
+        "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
+    )
     p_cmp.set_defaults(func=cmd_compare)
     return parser
 

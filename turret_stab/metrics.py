@@ -68,14 +68,20 @@ class MetricsAccumulator:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         self.coulomb = scenario.friction.coulomb_level
-        keys = ("rate", "angle", "control", "hull", "tracking", "noise")
+        keys = ("rate", "angle", "control", "hull", "tracking", "noise", "noise_angle")
         self.moments = {key: _Moments() for key in keys}
+        self.period = scenario.sim.period
+        self.noise_angle = 0.0  # integral of the gyro noise up to the next block's first sample, rad
         self.estimates = {spec.name: (_Moments(), _Moments()) for spec in scenario.observers}
         # Coulomb estimators are scored against the true Coulomb level, disturbance observers
         # (signed torque estimates) against the applied friction torque.
         self.against_friction = {s.name for s in scenario.observers if type(s).estimates == "disturbance"}
 
     def add(self, block: Trace, start: int = 0) -> None:
+        noise = block.rate_measured - block.rate
+        # W[k] = T sum_{j<k} n[j]: the angle that integrating v_m instead of v adds by sample k
+        noise_angle = self.noise_angle + self.period * (np.cumsum(noise) - noise)
+        self.noise_angle += self.period * float(np.sum(noise))
         window = block.time >= self.scenario.metrics_start - 1e-12
         if not window.any():
             return
@@ -87,7 +93,8 @@ class MetricsAccumulator:
         m["control"].add(block.control[window])
         m["hull"].add(hull)
         m["tracking"].add(hull - block.hull_rate_command[window])
-        m["noise"].add(block.rate_measured[window] - v)
+        m["noise"].add(noise[window])
+        m["noise_angle"].add(noise_angle[window])
         for name, (estimate, error) in self.estimates.items():
             e = block.estimate[name][window]
             estimate.add(e)
@@ -118,5 +125,6 @@ class MetricsAccumulator:
             "hull_tracking_error": _finite(m["tracking"].rms),
             "isolation_db": _finite(isolation),
             "gyro_noise_rms": _finite(m["noise"].rms),
+            "gyro_noise_angle_rms": _finite(m["noise_angle"].std),
             "observers": observers,
         }

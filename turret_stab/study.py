@@ -21,8 +21,14 @@ explicit list::
 
 Override keys are dotted paths (quote them in TOML: ``"sensors.turret_gyro_noise"``); a table
 value replaces the whole table (``friction = { kind = "lugre" }`` starts from LuGre's defaults).
-Each variant is exactly ``turret_stab.run(load_scenario(base, overrides))``: the study layer adds
+Each run is exactly ``turret_stab.run(load_scenario(base, overrides))``: the study layer adds
 nothing to the physics.
+
+``seeds = N`` (default 1) runs every variant with N noise seeds, ``seed = s0, s0 + 1, ...`` from the
+variant's own seed s0; results give per variant and metric the mean, the sample std and a 95%
+t-interval (:mod:`turret_stab.stats`), and the paired ratio ``reference / variant`` of ``rate_rms``
+and ``angle_rms`` seed by seed. A variant with no noise on any channel is deterministic: it runs
+once and its statistics are exact.
 """
 
 from __future__ import annotations
@@ -41,10 +47,13 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from .model import TurretModel
 from .runner import run
-from .scenario import ScenarioError, load_scenario
+from .scenario import Scenario, ScenarioError, load_scenario
+from .stats import Summary, summarize
 
-STUDY_KEYS = ("name", "description", "base", "reference", "factors", "variant")
+STUDY_KEYS = ("name", "description", "base", "reference", "seeds", "factors", "variant")
+MAX_SEEDS = 10_000
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,8 @@ class Study:
     factors: list[str] = field(default_factory=list)
     reference: str = ""
     description: str = ""
+    seeds: int = 1
+    """Noise seeds per variant."""
 
 
 def load_study(path: str | Path) -> Study:
@@ -82,6 +93,9 @@ def load_study(path: str | Path) -> Study:
         problems.append(f"{path}: name: missing required field (expected a string)")
     if not isinstance(doc.get("base"), str):
         problems.append(f"{path}: base: missing required field (expected the path of a scenario)")
+    seeds = doc.get("seeds", 1)
+    if not isinstance(seeds, int) or isinstance(seeds, bool) or not 1 <= seeds <= MAX_SEEDS:
+        problems.append(f"{path}: seeds: out of range (got {seeds!r}, expected an integer from 1 to {MAX_SEEDS})")
     factors = doc.get("factors", {})
     if not isinstance(factors, dict) or not all(isinstance(v, dict) and v for v in factors.values()):
         problems.append(f"{path}: factors: expected tables of level = {{overrides}}")
@@ -102,7 +116,7 @@ def load_study(path: str | Path) -> Study:
             continue
         variants.append(Variant(entry["name"], {}, dict(entry.get("overrides", {}))))
     if not variants and not problems:
-        problems.append(f"{path}: no variants (expected [factors.*] tables or [[variant]] entries)")
+        variants.append(Variant("base", {}, {}))  # the base scenario alone (over its seeds)
     names = [v.name for v in variants]
     problems += [f"{path}: variant {n!r}: duplicate name" for n in sorted({n for n in names if names.count(n) > 1})]
     reference = doc.get("reference", "")
@@ -119,11 +133,28 @@ def load_study(path: str | Path) -> Study:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
     if problems:
         raise ScenarioError(problems)
-    return Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""))
+    return Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""), seeds)
 
 
-def run_variant(base: Path, overrides: dict[str, Any], duration: float | None = None) -> dict[str, Any]:
-    """Metrics of one variant (a process-pool task: one MuJoCo run per process at a time)."""
+def is_deterministic(scenario: Scenario) -> bool:
+    """True if no channel has noise: the run does not depend on its seed."""
+    noise = scenario.sensors.resolved(TurretModel.load(scenario.sim.model, scenario.sim.timestep).sensor_noise())
+    return not any(noise.values())
+
+
+def variant_seeds(study: Study, variant: Variant) -> tuple[list[int], bool]:
+    """(seeds to run, deterministic) for ``variant``: one seed if it has no noise, else ``study.seeds``."""
+    scenario = load_scenario(study.base, variant.overrides)
+    if is_deterministic(scenario):
+        return [scenario.seed], True
+    return [scenario.seed + i for i in range(study.seeds)], False
+
+
+def run_variant(
+    base: Path, overrides: dict[str, Any], duration: float | None = None, seed: int | None = None
+) -> dict[str, Any]:
+    """Metrics of one run of a variant (a process-pool task: one MuJoCo run per process at a time)."""
+    overrides = overrides if seed is None else {**overrides, "seed": seed}
     return run(load_scenario(base, overrides, duration=duration)).metrics
 
 
@@ -133,114 +164,227 @@ def run_study(
     duration: float | None = None,
     report: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run every variant (in ``jobs`` spawned processes when > 1); one result row per variant, in order."""
-    rows: list[dict[str, Any] | None] = [None] * len(study.variants)
+    """Run every variant over its seeds (in ``jobs`` spawned processes when > 1); one row per variant.
 
-    def done(i: int, metrics: dict[str, Any]) -> None:
-        v = study.variants[i]
-        rows[i] = {"variant": v.name, "levels": v.levels, "overrides": v.overrides, "metrics": metrics}
+    A row holds the variant's ``runs`` (seed and metrics each), ``summary`` (:func:`summaries`) and,
+    when the study has a reference, ``vs_reference`` (paired ratios, :func:`paired_ratios`).
+    """
+    plan = [variant_seeds(study, v) for v in study.variants]
+    tasks = [(i, seed) for i, (seeds, _) in enumerate(plan) for seed in seeds]
+    results: dict[tuple[int, int], dict[str, Any]] = {}
+
+    def done(i: int, seed: int, metrics: dict[str, Any]) -> None:
+        results[(i, seed)] = metrics
         if report is not None:
             report(
-                f"[{sum(r is not None for r in rows)}/{len(rows)}] {v.name}: rate_rms {metrics['rate_rms']:.4g} rad/s"
+                f"[{len(results)}/{len(tasks)}] {study.variants[i].name} seed {seed}: "
+                f"rate_rms {metrics['rate_rms']:.4g} rad/s"
             )
 
     if jobs <= 1:
-        for i, v in enumerate(study.variants):
-            done(i, run_variant(study.base, v.overrides, duration))
+        for i, seed in tasks:
+            done(i, seed, run_variant(study.base, study.variants[i].overrides, duration, seed))
     else:
         # Spawned, not forked: MuJoCo callbacks are process-global and forked children inherit them.
         with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {
-                pool.submit(run_variant, study.base, v.overrides, duration): i for i, v in enumerate(study.variants)
+                pool.submit(run_variant, study.base, study.variants[i].overrides, duration, seed): (i, seed)
+                for i, seed in tasks
             }
             for future in as_completed(futures):
-                done(futures[future], future.result())
-    return [r for r in rows if r is not None]
+                done(*futures[future], future.result())
+    rows = []
+    for i, (v, (seeds, exact)) in enumerate(zip(study.variants, plan, strict=True)):
+        runs = [{"seed": seed, "metrics": results[(i, seed)]} for seed in seeds]
+        rows.append(
+            {
+                "variant": v.name,
+                "levels": v.levels,
+                "overrides": v.overrides,
+                "deterministic": exact,
+                "runs": runs,
+                "summary": {k: x.as_dict() for k, x in summaries(runs, exact).items()},
+            }
+        )
+    if study.reference:
+        table = _groups(study, rows)[2]
+        for row in rows:
+            ref = table.get((study.reference, _group_of(study, row)))
+            row["vs_reference"] = (
+                {k: x.as_dict() for k, x in paired_ratios(ref, row).items()} if ref is not None else None
+            )
+    return rows
 
 
 METRIC_COLUMNS = (
     "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms", "hull_tracking_error", "isolation_db",
-    "gyro_noise_rms",
+    "gyro_noise_rms", "gyro_noise_angle_rms",
 )  # fmt: skip
 
 
+def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
+    """Every scalar metric of a run: the top-level ones and ``<observer>.<metric>``."""
+    out: dict[str, float | None] = {k: metrics[k] for k in METRIC_COLUMNS}
+    for name, obs in metrics["observers"].items():
+        out.update({f"{name}.{k}": v for k, v in obs.items()})
+    return out
+
+
+def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:
+    """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant."""
+    flat = [scalar_metrics(r["metrics"]) for r in runs]
+    return {k: summarize((f[k] for f in flat), exact=exact) for k in flat[0]}
+
+
+RATIO_METRICS = ("rate_rms", "angle_rms")
+
+
+def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Summary]:
+    """``reference / variant`` per seed (the same seeds, hence paired) for ``RATIO_METRICS``.
+
+    A deterministic side is paired with every seed of the other; both deterministic gives an exact ratio.
+    """
+    ref = {r["seed"]: r["metrics"] for r in reference["runs"]}
+    own = {r["seed"]: r["metrics"] for r in row["runs"]}
+    if reference["deterministic"]:
+        ref = dict.fromkeys(own, next(iter(ref.values())))
+    if row["deterministic"]:
+        own = dict.fromkeys(ref, next(iter(own.values())))
+    seeds = [s for s in own if s in ref]
+    out = {}
+    for key in RATIO_METRICS:
+        ratios = [ref[s][key] / own[s][key] if ref[s][key] is not None and own[s][key] else None for s in seeds]
+        out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"])
+    return out
+
+
 def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
-    """A CSV row: variant, factor levels, every metric, observers' metrics as ``<name>.<metric>``."""
+    """A results.csv row: variant, factor levels, runs, and mean/std/interval of every metric."""
     out: dict[str, Any] = {"variant": row["variant"]}
     out.update({f: row["levels"].get(f, "") for f in factors})
-    out.update({k: row["metrics"][k] for k in METRIC_COLUMNS})
-    for name, obs in row["metrics"]["observers"].items():
-        out.update({f"{name}.{k}": v for k, v in obs.items()})
+    out["runs"] = len(row["runs"])
+    for key, x in row["summary"].items():
+        out.update({f"{key}.{part}": x[part] for part in ("mean", "std", "ci95_low", "ci95_high")})
+    for key, x in (row.get("vs_reference") or {}).items():
+        out.update({f"{key}.ratio_to_reference.{part}": x[part] for part in ("mean", "ci95_low", "ci95_high")})
     return out
 
 
 def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
     """results.json, results.csv, rate_rms.png and angle_rms.png in folder ``out``."""
-    (out / "results.json").write_text(
-        json.dumps({"study": study.name, "base": str(study.base), "rows": rows}, indent=2) + "\n", encoding="utf-8"
-    )
-    flat = [flat_row(r, study.factors) for r in rows]
-    columns = list(dict.fromkeys(k for r in flat for k in r))
-    with (out / "results.csv").open("w", newline="", encoding="utf-8") as f:
+    doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
+    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
+    per_run = [
+        {"variant": r["variant"], "seed": run_["seed"], **scalar_metrics(run_["metrics"])}
+        for r in rows
+        for run_ in r["runs"]
+    ]
+    _write_csv(out / "runs.csv", per_run)
+    for metric in CHART_UNITS:
+        bar_chart(study, rows, metric, out / f"{metric}.png")
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    columns = list(dict.fromkeys(k for r in rows for k in r))
+    with path.open("w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
-        writer.writerows(flat)
-    for metric, unit in (("rate_rms", "rad/s"), ("angle_rms", "rad")):
-        bar_chart(study, rows, metric, unit, out / f"{metric}.png")
+        writer.writerows(rows)
 
 
-def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[str], dict[tuple[str, str], float]]:
-    """(bar labels = levels of the first factor, groups = the other levels joined, values)."""
-    if not study.factors:
-        return [r["variant"] for r in rows], [""], {(r["variant"], ""): r for r in rows}
-    first = study.factors[0]
-    bars = list(dict.fromkeys(r["levels"].get(first, r["variant"]) for r in rows))
-    groups = list(dict.fromkeys("-".join(v for k, v in r["levels"].items() if k != first) for r in rows))
-    table = {
-        (r["levels"].get(first, r["variant"]), "-".join(v for k, v in r["levels"].items() if k != first)): r
-        for r in rows
-    }
+def _group_of(study: Study, row: dict[str, Any]) -> str:
+    """The row's levels of every factor but the first, joined: its group in tables and charts."""
+    first = study.factors[0] if study.factors else None
+    return "-".join(v for k, v in row["levels"].items() if k != first)
+
+
+def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[str], dict[tuple[str, str], dict]]:
+    """(bar labels = levels of the first factor, groups = the other levels joined, rows by (bar, group))."""
+    first = study.factors[0] if study.factors else None
+    table = {(r["levels"].get(first, r["variant"]), _group_of(study, r)): r for r in rows}
+    bars = list(dict.fromkeys(bar for bar, _ in table))
+    groups = list(dict.fromkeys(group for _, group in table))
     return bars, groups, table
 
 
-def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, unit: str, path: Path) -> Path:
-    """Grouped bars of ``metric`` (log scale), one group per combination of the other factors; the
-    reference level (feedback alone) drawn as a dashed line across its group."""
+CHART_UNITS = {"rate_rms": ("mrad/s", 1e3), "angle_rms": ("urad", 1e6)}
+
+
+def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, path: Path) -> Path:
+    """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
+    combination of the other factors; the reference level drawn as a dashed line across its group and
+    each bar labelled with its paired ratio to it (reference / bar: above 1 is better)."""
+    unit, scale = CHART_UNITS[metric]
     bars, groups, table = _groups(study, rows)
-    fig = Figure(figsize=(max(8.0, 1.2 * len(groups) * max(1, len(bars)) / 3), 5.5), layout="constrained")
+    fig = Figure(figsize=(max(8.0, 0.45 * len(groups) * max(1, len(bars)) + 3.0), 5.5), layout="constrained")
     ax = fig.subplots()
     width = 0.8 / max(1, len(bars))
     x = np.arange(len(groups))
     for i, bar in enumerate(bars):
-        values = [table[(bar, g)]["metrics"][metric] if (bar, g) in table else np.nan for g in groups]
-        ax.bar(x + (i - (len(bars) - 1) / 2) * width, values, width, label=bar, color=f"C{i}")
+        cells = [table.get((bar, g)) for g in groups]
+        summary = [c["summary"][metric] if c else None for c in cells]
+        mean = np.array([s["mean"] * scale if s and s["mean"] is not None else np.nan for s in summary])
+        low = np.array([s["ci95_low"] * scale if s and s["ci95_low"] is not None else np.nan for s in summary])
+        high = np.array([s["ci95_high"] * scale if s and s["ci95_high"] is not None else np.nan for s in summary])
+        xs = x + (i - (len(bars) - 1) / 2) * width
+        ax.bar(xs, mean, width, label=bar, color=f"C{i}")
+        has = np.isfinite(low) & np.isfinite(high)
+        ax.errorbar(xs[has], mean[has], yerr=[mean[has] - low[has], high[has] - mean[has]], fmt="none", ecolor="k",
+                    elinewidth=0.8, capsize=2)  # fmt: skip
+        for xi, c, m in zip(xs, cells, mean, strict=True):
+            ratio = (c or {}).get("vs_reference") or {}
+            if metric in ratio and ratio[metric]["mean"] is not None and np.isfinite(m) and bar != study.reference:
+                ax.annotate(f"{ratio[metric]['mean']:.2g}x", (xi, m), xytext=(0, 3), textcoords="offset points",
+                            ha="center", va="bottom", fontsize=6, rotation=90)  # fmt: skip
     if study.reference in bars:
         for gi, g in enumerate(groups):
-            if (study.reference, g) in table:
-                ref = table[(study.reference, g)]["metrics"][metric]
-                ax.hlines(ref, gi - 0.45, gi + 0.45, colors="k", linestyles="--", linewidth=1.2)
+            ref = table.get((study.reference, g))
+            if ref is not None and ref["summary"][metric]["mean"] is not None:
+                ax.hlines(ref["summary"][metric]["mean"] * scale, gi - 0.45, gi + 0.45, colors="k", linestyles="--",
+                          linewidth=1.2)  # fmt: skip
         ax.plot([], [], "k--", label=f"{study.reference} (reference)")
     ax.set_yscale("log")
     ax.set_xticks(x, groups, rotation=20, ha="right")
+    seeds = f"mean over {study.seeds} seeds, 95% interval; " if study.seeds > 1 else ""
     ax.set_ylabel(f"{metric} ({unit}, log scale)")
-    ax.set_title(f"{study.name}: {metric}")
+    ax.set_title(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
     ax.grid(axis="y", alpha=0.3, which="both")
-    ax.legend(fontsize=8, ncols=2)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.savefig(path, dpi=110)
     return path
 
 
 def format_table(study: Study, rows: list[dict[str, Any]]) -> str:
-    """The printed table: rate_rms and angle_rms per variant, and the ratio to its reference."""
-    _, _, table = _groups(study, rows)
+    """The printed table: per variant its runs, rate_rms and angle_rms (mean ± std over seeds) and their
+    paired ratios to the reference (reference / variant: mean and 95% interval)."""
+    ref = study.reference or "reference"
+    w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
     lines = [
-        f"  {'variant':<44}{'rate_rms (rad/s)':>18}{'angle_rms (rad)':>17}{'vs ' + (study.reference or 'ref'):>22}"
+        f"  {'variant':<{w}}{'runs':>5}{'rate_rms (mrad/s)':>20}{'angle_rms (urad)':>18}  {ref} / variant:",
+        f"  {'':<{w + 43}}{'rate_rms':<28}angle_rms",
     ]
     for row in rows:
-        first = study.factors[0] if study.factors else None
-        group = "-".join(v for k, v in row["levels"].items() if k != first)
-        ref = table.get((study.reference, group))
-        ratio = ref["metrics"]["rate_rms"] / row["metrics"]["rate_rms"] if ref else float("nan")
-        m = row["metrics"]
-        lines.append(f"  {row['variant']:<44}{m['rate_rms']:>18.4g}{m['angle_rms']:>17.4g}{ratio:>21.2f}x")
+        rate = _summary(row["summary"]["rate_rms"]).format(1e3)
+        angle = _summary(row["summary"]["angle_rms"]).format(1e6)
+        ratios = (
+            ["(reference)", ""]
+            if row["variant"] == study.reference
+            or (study.factors and row["levels"].get(study.factors[0]) == study.reference)
+            else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in RATIO_METRICS]
+        )
+        line = f"  {row['variant']:<{w}}{len(row['runs']):>5}{rate:>20}{angle:>18}  {ratios[0]:<28}{ratios[1]}"
+        lines.append(line.rstrip())
     return "\n".join(lines)
+
+
+def _ratio_text(ratio: dict[str, Any] | None) -> str:
+    if ratio is None or ratio["mean"] is None:
+        return "-"
+    if ratio["exact"] or ratio["ci95_low"] is None:
+        return f"{ratio['mean']:.3g}x"
+    return f"{ratio['mean']:.3g}x [{ratio['ci95_low']:.3g}, {ratio['ci95_high']:.3g}]"
+
+
+def _summary(d: dict[str, Any]) -> Summary:
+    return Summary(**{k: (float("nan") if v is None else v) for k, v in d.items()})

@@ -1,0 +1,121 @@
+"""Statistics over noise seeds, and the paper's noisy claims as means over 8 seeds."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from conftest import SCENARIOS, scenario
+from scipy import stats as scipy_stats
+
+from turret_stab import run
+from turret_stab.stats import summarize
+from turret_stab.study import load_study, run_study
+
+PAPER_SEEDS = SCENARIOS / "studies" / "paper_seeds.toml"
+
+
+def test_summary_is_the_sample_mean_std_and_student_t_interval():
+    values = [0.9, 1.3, 1.1, None, 0.7, float("nan"), 1.6]
+    s = summarize(values)
+    xs = np.array([0.9, 1.3, 1.1, 0.7, 1.6])
+    half = scipy_stats.t.ppf(0.975, 4) * np.std(xs, ddof=1) / math.sqrt(5)
+    assert s.n == 5
+    assert s.mean == pytest.approx(np.mean(xs), rel=1e-15)
+    assert s.std == pytest.approx(np.std(xs, ddof=1), rel=1e-14)
+    assert (s.ci95_low, s.ci95_high) == pytest.approx((np.mean(xs) - half, np.mean(xs) + half), rel=1e-14)
+    assert half == pytest.approx(2.776445 * np.std(xs, ddof=1) / math.sqrt(5), rel=1e-6)  # t(0.975, 4) by table
+    one = summarize([2.0])
+    assert one.n == 1 and math.isnan(one.std) and math.isnan(one.ci95_low)
+    exact = summarize([2.0], exact=True)
+    assert (exact.std, exact.ci95_low, exact.ci95_high) == (0.0, 2.0, 2.0)
+    assert summarize([]).n == 0
+
+
+def test_the_95_percent_interval_covers_the_true_mean_95_percent_of_the_time():
+    rng = np.random.default_rng(7)
+    hits = 0
+    trials = 4000
+    for _ in range(trials):
+        s = summarize(rng.normal(3.0, 2.0, size=8))
+        hits += s.ci95_low <= 3.0 <= s.ci95_high
+    assert abs(hits / trials - 0.95) < 0.012  # binomial sd 0.0034
+
+
+def test_gyro_noise_angle_rms_is_the_rms_of_the_integrated_noise():
+    """Hand calculation on the trace: W[k] = T sum_{j<k} (v_m - v)[j], std over a window starting
+    mid-block (0.7 s, blocks are 1 s), against the accumulated metric."""
+    result = run(scenario("paper_fig3", duration=2.5, metrics_start=0.7))
+    tr = result.trace
+    noise = tr.rate_measured - tr.rate
+    walk = np.concatenate([[0.0], np.cumsum(noise[:-1])]) * result.scenario.sim.period
+    window = tr.time >= 0.7 - 1e-12
+    assert window.sum() == 18000
+    assert result.metrics["gyro_noise_angle_rms"] == pytest.approx(np.std(walk[window]), rel=1e-9)
+    noise_free = run(scenario("paper_fig3_noisefree", duration=0.5, metrics_start=0.1)).metrics
+    assert noise_free["gyro_noise_angle_rms"] == 0.0
+
+
+def test_a_noise_free_variant_runs_once_and_its_statistics_are_exact(tmp_path):
+    study = dataclasses.replace(load_study(PAPER_SEEDS), seeds=3)
+    quiet = {**study.variants[0].overrides, "sensors.turret_gyro_noise": 0.0}
+    noise_free = dataclasses.replace(study.variants[0], name="noise_free", overrides=quiet)
+    study = dataclasses.replace(study, variants=[noise_free, study.variants[1]], reference="noise_free")
+    rows = run_study(study, duration=0.3)
+    assert [len(r["runs"]) for r in rows] == [1, 3]
+    assert [r["runs"][0]["seed"] for r in rows] == [1, 1]
+    assert rows[0]["summary"]["rate_rms"]["exact"] and rows[0]["summary"]["rate_rms"]["std"] == 0.0
+    ratio = rows[1]["vs_reference"]["rate_rms"]
+    ref = rows[0]["runs"][0]["metrics"]["rate_rms"]
+    per_seed = [ref / r["metrics"]["rate_rms"] for r in rows[1]["runs"]]
+    assert ratio["n"] == 3 and ratio["mean"] == pytest.approx(np.mean(per_seed), rel=1e-12)
+
+
+@pytest.fixture(scope="module")
+def paper_seeds():
+    """The shipped 16-seed study cut to 8 seeds of 3 s (metrics from 0.6 s)."""
+    study = dataclasses.replace(load_study(PAPER_SEEDS), seeds=8)
+    rows = {r["variant"]: r for r in run_study(study, duration=3.0)}
+    return rows["feedback_alone"], rows["fig5"]
+
+
+def per_seed(row, key: str) -> np.ndarray:
+    *path, last = key.split(".")
+    out = []
+    for r in row["runs"]:
+        node = r["metrics"]
+        for part in path:
+            node = node["observers"][part] if part in node.get("observers", {}) else node[part]
+        out.append(node[last])
+    return np.array(out)
+
+
+def test_noisy_claims_hold_over_8_seeds(paper_seeds):
+    """C4 (noisy): Fig. 5 beats feedback alone seed by seed (16 seeds of 10 s: 1.80 ± 0.03);
+    C2: observer 2's estimate std is a small fraction of observer 1's (16 seeds: 0.0029 against 0.043)."""
+    fb, fig5 = paper_seeds
+    assert [r["seed"] for r in fb["runs"]] == list(range(1, 9)) == [r["seed"] for r in fig5["runs"]]
+    ratio = per_seed(fb, "rate_rms") / per_seed(fig5, "rate_rms")
+    assert fig5["vs_reference"]["rate_rms"]["mean"] == pytest.approx(np.mean(ratio), rel=1e-12)
+    assert np.min(ratio) > 1.5 and np.mean(ratio) > 1.7
+    std_ratio = per_seed(fb, "obs1.estimate_std") / per_seed(fb, "obs2.estimate_std")
+    assert np.min(std_ratio) > 5 and np.mean(std_ratio) > 8
+
+
+def test_pointing_is_the_random_walk_of_integrated_gyro_noise(paper_seeds):
+    """Under feedback alone the angle is the integrated gyro noise plus the noise-free (friction-driven)
+    wander: the integrator of C(s) holds the integral of v_m, so the true angle drifts as -integral of n.
+    Seed by seed, angle_rms is within the noise-free angle_rms of gyro_noise_angle_rms (triangle
+    inequality). With compensation and v_hat feedback the paired angle ratio stays near 1 (16 seeds of
+    10 s: 0.97 [0.91, 1.02])."""
+    fb, fig5 = paper_seeds
+    walk = per_seed(fb, "gyro_noise_angle_rms")
+    np.testing.assert_allclose(walk, per_seed(fig5, "gyro_noise_angle_rms"), rtol=1e-12)  # same noise: paired
+    friction_part = run(scenario("paper_fig4_noisefree", duration=3.0, metrics_start=0.6)).metrics["angle_rms"]
+    assert np.all(walk > 2 * friction_part)  # the walk dominates
+    assert np.all(np.abs(per_seed(fb, "angle_rms") - walk) < friction_part)
+    assert np.std(walk, ddof=1) > 0.2 * np.mean(walk)  # a wide random variable: one seed proves nothing
+    angle_ratio = per_seed(fb, "angle_rms") / per_seed(fig5, "angle_rms")
+    assert 0.75 < np.mean(angle_ratio) < 1.33
