@@ -33,7 +33,7 @@ def edit(old: str, new: str) -> str:
 
 
 def test_missing_scenario_file_exits_2(tmp_path, capsys):
-    assert main(["run", str(tmp_path / "nope.toml"), "--out", str(tmp_path)]) == 2
+    assert main(["run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "out")]) == 2
     assert "cannot read scenario" in capsys.readouterr().err
 
 

@@ -2,7 +2,9 @@
 
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a linear closed loop
 that the stability pre-check finds unstable; one line per problem on stderr); 3 the simulation
-diverged (no results written); 130 interrupted (SIGINT or SIGTERM; no results written).
+diverged (no results written); 130 interrupted (SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT
+(no results written). MuJoCo, numpy and matplotlib are imported only once the arguments and
+``--out`` have been checked, inside the handlers of these exits.
 """
 
 from __future__ import annotations
@@ -14,22 +16,25 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .loop import SimulationError
-from .model import ModelError
-from .outputs import RECORDING_FILE, OutputError, atomic_dir, run_to_dir
-from .reproduce import format_summary, reproduce
-from .scenario import Scenario, ScenarioError, load_scenario
-from .stability import closed_loop_poles
-from .study import MAX_SEEDS, format_table, load_study, run_study, write_results
+from .errors import ModelError, OutputError, PrecheckError, ScenarioError, SimulationError, safe_text
+from .outputs import RECORDING_FILE, atomic_dir, check_target
+
+if TYPE_CHECKING:
+    from .scenario import Scenario
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_INTERRUPTED = 130
+TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 
-class PrecheckError(ValueError):
-    """The stability pre-check found the linear closed loop unstable."""
+def _shipped() -> list[Path]:
+    """Shipped folders an ``--out`` must not contain."""
+    from .shipped import shipped_dir
+
+    return [shipped_dir("mjcf"), shipped_dir("scenarios")]
 
 
 def _progress_printer(label: str):
@@ -80,6 +85,8 @@ def format_metrics(metrics: dict) -> str:
 
 def _precheck(scenario: Scenario, force: bool) -> None:
     """Refuse an unstable closed loop (exit 2) unless ``force``; then only warn."""
+    from .stability import closed_loop_poles
+
     report = closed_loop_poles(scenario)
     if report.stable:
         return
@@ -89,11 +96,17 @@ def _precheck(scenario: Scenario, force: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    protect = [args.scenario, *_shipped()]
+    check_target(args.out, args.force, protect)
+    from .model import resolve_mjcf
+    from .outputs import run_to_dir
+    from .scenario import load_scenario
+
     scenario = load_scenario(args.scenario)
     _precheck(scenario, args.force)
     out = Path(args.out)
     start = time.perf_counter()
-    with atomic_dir(out, force=args.force) as tmp:
+    with atomic_dir(out, force=args.force, protect=[*protect, resolve_mjcf(scenario.sim.model)]) as tmp:
         result, written = run_to_dir(
             scenario,
             tmp,
@@ -121,9 +134,12 @@ def _stderr_reporter():
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    check_target(args.out, args.force, _shipped())
+    from .reproduce import format_summary, reproduce
+
     out = Path(args.out)
     report = _stderr_reporter()
-    with atomic_dir(out, force=args.force) as tmp:
+    with atomic_dir(out, force=args.force, protect=_shipped()) as tmp:
         summary = reproduce(tmp, duration=args.duration, recording=not args.no_recording, report=report)
     print(format_summary(summary))
     print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
@@ -131,6 +147,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    protect = [args.study, *_shipped()]
+    check_target(args.out, args.force, protect)
+    from .scenario import load_scenario
+    from .stability import closed_loop_poles
+    from .study import MAX_SEEDS, format_table, load_study, run_study, write_results
+
     study = load_study(args.study)
     if args.seeds is not None:
         if args.seeds > MAX_SEEDS:
@@ -147,7 +169,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if unstable and not args.force:
         raise PrecheckError("\n".join([*unstable, "use --force to run anyway"]))
     report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, {args.jobs} job(s)")
-    with atomic_dir(out, force=args.force) as tmp:
+    with atomic_dir(out, force=args.force, protect=[*protect, study.base]) as tmp:
         rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
         write_results(study, rows, tmp)
     print(format_table(study, rows))
@@ -245,25 +267,24 @@ def _terminate(signum: int, _frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    previous = (
-        signal.signal(signal.SIGTERM, _terminate) if threading.current_thread() is threading.main_thread() else None
-    )
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.signal(sig, _terminate) for sig in TERMINATING_SIGNALS} if main_thread else {}
     try:
+        args = build_parser().parse_args(argv)
         return args.func(args)
     except (ScenarioError, ModelError, OutputError, PrecheckError) as exc:
         for line in str(exc).splitlines():
-            print(f"turret-stab: error: {line}", file=sys.stderr)
+            print(f"turret-stab: error: {safe_text(line)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except SimulationError as exc:
-        print(f"turret-stab: simulation failed: {exc}; no results written", file=sys.stderr)
+        print(f"turret-stab: simulation failed: {safe_text(str(exc))}; no results written", file=sys.stderr)
         return EXIT_DIVERGED
     except KeyboardInterrupt:
         print("turret-stab: interrupted; no results written", file=sys.stderr)
         return EXIT_INTERRUPTED
     finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from .controller import DiscreteController
+from .errors import SimulationError
 from .model import TurretModel, installed_callbacks
 from .scenario import Scenario
 from .sensors import CHANNELS, NoiseSource
@@ -57,20 +58,6 @@ TORQUE_LIMIT = 1e6
 """N m: a motor torque beyond this (or not finite) stops the run as diverged."""
 ESTIMATE_LIMIT = 1e6
 """N m or rad/s: an observer estimate beyond this (or not finite) stops the run as diverged."""
-
-
-class SimulationError(RuntimeError):
-    """The run diverged or MuJoCo flagged it unstable: its results are invalid.
-
-    ``time`` is the simulated time in s, ``signal`` the offending signal; ``trace`` (set by
-    :func:`turret_stab.run`) holds the samples up to the failure.
-    """
-
-    def __init__(self, message: str, time: float = float("nan"), signal: str = "") -> None:
-        super().__init__(message)
-        self.time = time
-        self.signal = signal
-        self.trace: Trace | None = None
 
 
 def check_warnings(d: mujoco.MjData) -> None:

@@ -17,15 +17,12 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from .errors import ModelError
 from .shipped import shipped_dir
 
 JOINTS = ("hull_yaw", "turret_yaw")
 ACTUATORS = ("hull_drive", "traverse_motor")
 SENSORS = ("turret_gyro", "hull_gyro", "traverse_rate")
-
-
-class ModelError(ValueError):
-    """The MJCF model is missing, malformed, or lacks a required element."""
 
 
 @contextmanager

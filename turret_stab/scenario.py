@@ -17,19 +17,12 @@ from typing import Any
 
 from .controller import ControllerSpec
 from .disturbance import HULL_PROFILES
+from .errors import ModelError, ScenarioError
 from .friction import FRICTION_MODELS
-from .model import ModelError, TurretModel
+from .model import TurretModel
 from .observers import OBSERVERS
 from .params import Problems, build, param
 from .sensors import SensorSpec
-
-
-class ScenarioError(ValueError):
-    """A scenario file is invalid; ``problems`` holds one line per problem."""
-
-    def __init__(self, problems: list[str]) -> None:
-        self.problems = list(problems)
-        super().__init__("\n".join(self.problems))
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

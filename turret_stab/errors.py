@@ -1,0 +1,74 @@
+"""The errors a user sees, in one light module (the CLI catches them before loading MuJoCo).
+
+Each message is one line per problem, with the field or path it is about.
+"""
+
+from __future__ import annotations
+
+import math
+
+MAX_REPORTED_PROBLEMS = 25
+"""Lines of a :class:`ScenarioError` message; the rest are counted ("... and N more")."""
+
+
+def short_repr(value: object, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters, with the length of a long list or string."""
+    if isinstance(value, (list, tuple, dict, str)) and len(value) > 16:
+        head = repr(value[:8] if not isinstance(value, dict) else dict(list(value.items())[:4]))
+        text = f"{head[: limit - 30]}... ({len(value)} items)"
+        return text if not isinstance(value, str) else f"{value[:40]!r}... ({len(value)} characters)"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def safe_text(text: str) -> str:
+    """``text`` with control characters (ANSI escapes included) shown as escapes, for a terminal."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+class ScenarioError(ValueError):
+    """A scenario or study is invalid; ``problems`` holds one line per problem (all of them).
+
+    The message shows the first :data:`MAX_REPORTED_PROBLEMS` and how many more there are.
+    """
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = [safe_text(p) for p in problems]
+        shown = self.problems[:MAX_REPORTED_PROBLEMS]
+        if len(self.problems) > len(shown):
+            shown.append(f"... and {len(self.problems) - len(shown)} more problems")
+        super().__init__("\n".join(shown))
+
+
+class ModelError(ValueError):
+    """The MJCF model is missing, malformed, or lacks a required element."""
+
+
+class OutputError(ValueError):
+    """The output folder cannot be used; the message says why, in one line."""
+
+
+class PrecheckError(ValueError):
+    """The stability pre-check found the linear closed loop unstable."""
+
+
+class ConcurrentRunError(RuntimeError):
+    """A MuJoCo run or model compilation was asked for while another thread of this process holds MuJoCo.
+
+    MuJoCo's callbacks are process-global: run simulations side by side in separate processes
+    (``turret-stab compare --jobs N``, or a ``ProcessPoolExecutor`` with the "spawn" context).
+    """
+
+
+class SimulationError(RuntimeError):
+    """The run diverged or MuJoCo flagged it unstable: its results are invalid.
+
+    ``time`` is the simulated time in s, ``signal`` the offending signal; ``trace`` (set by
+    :func:`turret_stab.run`) holds the samples up to the failure.
+    """
+
+    def __init__(self, message: str, time: float = math.nan, signal: str = "") -> None:
+        super().__init__(message)
+        self.time = time
+        self.signal = signal
+        self.trace = None
