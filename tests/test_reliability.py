@@ -76,9 +76,11 @@ def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
     assert np.all(np.isfinite(err.trace.time))
 
 
-def test_mujoco_instability_is_caught_not_silently_reset():
+def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
     """A stiff spring on the hull hinge under explicit RK4 (h w = 3, beyond RK4's 2.8) makes MuJoCo
-    warn and reset the state; the hull rate is not a sampled signal, so only the warning tells."""
+    warn and reset the state; the hull rate is not a sampled signal, so only the warning tells. The
+    warning's text goes into the error, not into MUJOCO_LOG.TXT in the working directory."""
+    monkeypatch.chdir(tmp_path)
     loop = ClosedLoop(scenario("paper_fig3", duration=0.5, metrics_start=0.0))
     loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     loop.model.jnt_stiffness[mujoco.mj_name2id(loop.model, mujoco.mjtObj.mjOBJ_JOINT, "hull_yaw")] = 1e14
@@ -86,7 +88,9 @@ def test_mujoco_instability_is_caught_not_silently_reset():
     with pytest.raises(SimulationError, match=r"unstable") as exc:
         loop.run(sinks=[keeper.add])
     assert exc.value.signal in ("mujoco reset", "mjWARN_BADQACC", "mjWARN_BADQVEL")
-    assert mujoco.get_mjcb_control() is None
+    assert "(MuJoCo: Nan, Inf or huge value" in str(exc.value)
+    assert mujoco.get_mjcb_control() is None and mujoco.get_mju_user_warning() is None
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_sigint_part_way_leaves_no_output_folder(tmp_path):
@@ -172,3 +176,33 @@ def test_metrics_are_byte_identical_across_processes_and_in_process(tmp_path):
     assert a == (tmp_path / "b" / "metrics.json").read_bytes()
     first, second = run(path), run(path)  # two runs in one process
     assert json.loads(a) == first.metrics == second.metrics
+
+
+def test_two_threads_cannot_run_at_once_and_the_callbacks_are_restored(monkeypatch):
+    """MuJoCo's callbacks are one per process: the second of two simultaneous runs in one process is
+    refused with a ConcurrentRunError that says to use processes; the first is unharmed."""
+    import threading
+
+    from turret_stab import ConcurrentRunError, model
+
+    monkeypatch.setattr(model, "MUJOCO_LOCK_TIMEOUT", 0.05)
+    s = scenario("paper_fig3", duration=2.0, metrics_start=0.0)
+    alone = run(s).metrics
+    for _ in range(3):
+        results, errors = [], []
+
+        def go(results=results, errors=errors):
+            try:
+                results.append(run(s))
+            except Exception as exc:
+                errors.append(exc)
+
+        threads = [threading.Thread(target=go) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        assert len(results) == 1 and len(errors) == 1, errors
+        assert isinstance(errors[0], ConcurrentRunError) and "separate processes" in str(errors[0])
+        assert results[0].metrics == alone
+        assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None

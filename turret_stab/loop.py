@@ -60,14 +60,18 @@ ESTIMATE_LIMIT = 1e6
 """N m or rad/s: an observer estimate beyond this (or not finite) stops the run as diverged."""
 
 
-def check_warnings(d: mujoco.MjData) -> None:
-    """Raise :class:`SimulationError` if MuJoCo raised an instability warning during the run."""
+def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
+    """Raise :class:`SimulationError` if MuJoCo raised an instability warning during the run.
+
+    ``messages`` are the warning texts MuJoCo sent to the run's handler; the first is quoted.
+    """
     for kind in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS):
         info = d.warning[int(kind)]
         if info.number > 0:
+            said = f" (MuJoCo: {messages[0]})" if messages else ""
             raise SimulationError(
                 f"MuJoCo warning {kind.name} at t = {d.time:.6g} s (DOF/element {info.lastinfo}): "
-                "the simulation became unstable",
+                f"the simulation became unstable{said}",
                 time=d.time,
                 signal=kind.name,
             )
@@ -259,15 +263,18 @@ class ClosedLoop:
         m, d = self.model, self.data
         sim = self.scenario.sim
         chunk = self.block_samples * sim.steps_per_control
-        with installed_callbacks(self.passive, self.control):
+        warnings: list[str] = []
+        with installed_callbacks(self.passive, self.control, warnings):
             done = 0
             while done < self.n_steps:
                 self.prepare_block(done)
                 nstep = min(chunk, self.n_steps - done)
                 try:
                     mujoco.mj_step(m, d, nstep=nstep)
-                    check_warnings(d)
-                except SimulationError:
+                    check_warnings(d, warnings)
+                except SimulationError as exc:
+                    if warnings and "(MuJoCo: " not in str(exc):
+                        exc.args = (f"{exc.args[0]} (MuJoCo: {warnings[0]})",)
                     written = self._written_in_block()
                     self.complete_block(written)
                     self._flush(sinks, written)

@@ -10,6 +10,7 @@ computes the hull torque as a rate servo, see :meth:`TurretModel.hull_inertia`);
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+import threading
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from .errors import ModelError
+from .errors import ConcurrentRunError, ModelError
 from .shipped import shipped_dir
 
 JOINTS = ("hull_yaw", "turret_yaw")
@@ -25,20 +26,47 @@ ACTUATORS = ("hull_drive", "traverse_motor")
 SENSORS = ("turret_gyro", "hull_gyro", "traverse_rate")
 
 
+MUJOCO_LOCK_TIMEOUT = 2.0
+"""s a run or a model compilation waits for another thread's use of MuJoCo before refusing."""
+
+_mujoco_lock = threading.Lock()
+_holder: list[str] = []  # name of the thread holding the lock, for the message
+
+
 @contextmanager
-def installed_callbacks(passive: Callable | None, control: Callable | None) -> Iterator[None]:
+def installed_callbacks(
+    passive: Callable | None, control: Callable | None, warnings: list[str] | None = None
+) -> Iterator[None]:
     """Install MuJoCo's process-global passive and control callbacks; restore the previous ones.
 
     ``None`` lifts a callback for the block (model compilation fails with Python callbacks installed).
+    MuJoCo's warnings go to ``warnings`` (a list that collects their text) instead of MuJoCo's default
+    handler, which writes ``MUJOCO_LOG.TXT`` into the working directory.
+
+    The callbacks are one per process, so the block holds a process-wide lock: a second thread that
+    wants MuJoCo's callbacks (a run, or a model compilation) while one holds them waits
+    :data:`MUJOCO_LOCK_TIMEOUT` s, then gets a :class:`~turret_stab.errors.ConcurrentRunError`.
     """
-    previous = (mujoco.get_mjcb_passive(), mujoco.get_mjcb_control())
-    mujoco.set_mjcb_passive(passive)
-    mujoco.set_mjcb_control(control)
+    if not _mujoco_lock.acquire(timeout=MUJOCO_LOCK_TIMEOUT):
+        holder = _holder[0] if _holder else "another thread"
+        raise ConcurrentRunError(
+            f"MuJoCo's callbacks are in use by {holder} of this process: MuJoCo allows one set per process, so "
+            "runs cannot share a process; run them in separate processes (turret-stab compare --jobs N, or a "
+            "ProcessPoolExecutor with the 'spawn' context)"
+        )
+    _holder[:] = [f"thread {threading.current_thread().name!r}"]
+    previous = (mujoco.get_mjcb_passive(), mujoco.get_mjcb_control(), mujoco.get_mju_user_warning())
     try:
+        mujoco.set_mjcb_passive(passive)
+        mujoco.set_mjcb_control(control)
+        mujoco.set_mju_user_warning(warnings.append if warnings is not None else previous[2])
         yield
     finally:
         mujoco.set_mjcb_passive(previous[0])
         mujoco.set_mjcb_control(previous[1])
+        mujoco.set_mju_user_warning(previous[2])
+        _holder.clear()
+        _mujoco_lock.release()
 
 
 def mjcf_dir() -> Path:
@@ -76,7 +104,7 @@ class TurretModel:
         if not path.is_file():
             raise ModelError(f"MJCF model not found: {path}")
         try:
-            with installed_callbacks(None, None):
+            with installed_callbacks(None, None, warnings=[]):
                 m = mujoco.MjModel.from_xml_path(str(path))
         except ValueError as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else "compile error"
@@ -148,7 +176,8 @@ class TurretModel:
     def mass_matrix(self) -> np.ndarray:
         """Joint-space mass matrix M (nv x nv, kg m^2 for hinges) at the model's rest pose."""
         d = mujoco.MjData(self.model)
-        mujoco.mj_forward(self.model, d)
+        with installed_callbacks(None, None, warnings=[]):  # mj_forward would call another run's callbacks
+            mujoco.mj_forward(self.model, d)
         full = np.zeros((self.model.nv, self.model.nv))
         mujoco.mj_fullM(self.model, d, full)
         return full
