@@ -9,8 +9,8 @@ computes the hull torque as a rate servo, see :meth:`TurretModel.hull_inertia`);
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
 import threading
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
