@@ -10,7 +10,6 @@ diverged (no results written); 130 interrupted (SIGINT); 128 + n on SIGTERM, SIG
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import signal
 import sys
 import threading
@@ -151,13 +150,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
     check_target(args.out, args.force, protect)
     from .scenario import load_scenario
     from .stability import closed_loop_poles
-    from .study import MAX_SEEDS, format_table, load_study, run_study, write_results
+    from .study import format_table, load_study, run_study, write_results
 
-    study = load_study(args.study)
-    if args.seeds is not None:
-        if args.seeds > MAX_SEEDS:
-            raise ScenarioError([f"--seeds: out of range (got {args.seeds}, expected at most {MAX_SEEDS})"])
-        study = dataclasses.replace(study, seeds=args.seeds)
+    study = load_study(args.study, allow_large=args.allow_large, seeds=args.seeds)
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
@@ -257,6 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
+    )
+    p_cmp.add_argument(
+        "--allow-large",
+        action="store_true",
+        help="run a study of more than 1000 variants or 10000 runs (refused otherwise)",
     )
     p_cmp.set_defaults(func=cmd_compare)
     return parser

@@ -16,6 +16,10 @@ import numpy as np
 
 from .params import Problems, Registry, param
 
+MAX_HULL_RATE = 10.0
+"""rad/s: the largest hull rate a profile may command (a tracked vehicle yaws, pitches and rolls at
+well under 1 rad/s); beyond it a scenario is most likely a units mistake."""
+
 HULL_PROFILES = Registry("hull")
 register = HULL_PROFILES.register
 """Class decorator: make a hull profile selectable as ``[hull] kind = <kind>``."""
@@ -39,7 +43,7 @@ class Harmonics:
             object.__setattr__(self, "phase", tuple(0.0 for _ in self.amplitude))
 
     def check(self, where: str, problems: Problems) -> None:
-        """Cross-field checks: the arrays must have one entry per harmonic."""
+        """Cross-field checks: one entry per harmonic in every array; a hull rate a vehicle can have."""
         n = len(self.amplitude)
         for name in ("frequency", "phase"):
             got = len(getattr(self, name))
@@ -48,6 +52,22 @@ class Harmonics:
                     f"{where}.{name}",
                     f"length differs from amplitude (got {got} values, expected {n})",
                 )
+        peak = sum(abs(a) for a in self.amplitude)
+        if peak > MAX_HULL_RATE:
+            problems.add(
+                f"{where}.amplitude",
+                f"hull rate too high (got a peak of {peak:g} rad/s, expected at most {MAX_HULL_RATE:g} rad/s)",
+            )
+
+    def check_sampling(self, timestep: float, where: str, problems: Problems) -> None:
+        """Every harmonic below the Nyquist frequency of the MuJoCo step, 1 / (2 timestep)."""
+        nyquist = 0.5 / timestep
+        above = [f for f in self.frequency if f >= nyquist]
+        if above:
+            problems.add(
+                f"{where}.frequency",
+                f"above the Nyquist frequency of the timestep (got {max(above):g} Hz, expected < {nyquist:g} Hz)",
+            )
 
     def rate(self, time: float) -> float:
         """Commanded hull rate v_d in rad/s at ``time`` in s."""

@@ -45,7 +45,10 @@ Sink = Callable[[Trace, int], None]
 its first sample. The block's arrays are reused afterwards: a sink copies what it keeps."""
 
 BLOCK_S = 1.0
-"""Simulated seconds per block of samples (progress reports and sink calls)."""
+"""Simulated seconds per block of samples (progress reports and sink calls)..."""
+MAX_BLOCK_STEPS = 100_000
+"""... but at most this many MuJoCo steps per block, so a block's arrays stay small (a few MB)
+whatever the timestep."""
 
 STEP_ROUNDING = 0.25
 """The step index is ``floor(d.time / timestep + 0.25)``: MuJoCo accumulates ``d.time`` by repeated
@@ -122,7 +125,9 @@ class ClosedLoop:
         period = sim.period
         self.n_samples = n_samples = round(scenario.duration / period)
         self.n_steps = n_samples * sim.steps_per_control
-        self.block_samples = block_samples = max(1, min(n_samples, round(BLOCK_S / period)))
+        self.block_samples = block_samples = max(
+            1, min(n_samples, round(BLOCK_S / period), MAX_BLOCK_STEPS // sim.steps_per_control)
+        )
         self.noise = NoiseSource(scenario.sensors.resolved(tm.sensor_noise()), np.random.default_rng(scenario.seed))
         self.noise_block = {channel: np.zeros(block_samples) for channel in CHANNELS}
         self.block_start = 0  # index of the block's first sample (the callbacks use k % block_samples)

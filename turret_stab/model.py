@@ -144,6 +144,8 @@ class TurretModel:
             and m.sensor_objid[ids["traverse_rate"]] != ids["turret_yaw"]
         ):
             problems.append("sensor 'traverse_rate' must measure joint 'turret_yaw'")
+        if not problems:
+            problems += _geometry_problems(m, ids)
         if problems:
             raise ModelError(f"{path}: " + "; ".join(problems))
         joints = [ids[n] for n in JOINTS]
@@ -241,6 +243,30 @@ class VisualGeom:
     pos: tuple[float, ...]
     quat_xyzw: tuple[float, ...]
     rgba: tuple[float, ...]
+
+
+def _geometry_problems(m: mujoco.MjModel, ids: dict[str, int]) -> list[str]:
+    """The one-axis loop's geometry: both hinges and both gyros' z axes vertical at rest (coaxial turret,
+    z = azimuth rate), and a turret with inertia about its axis."""
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)  # positions only: calls no callback
+    problems = []
+    up = np.array([0.0, 0.0, 1.0])
+    for joint in JOINTS:
+        axis = d.xaxis[ids[joint]]
+        if not np.allclose(axis, up, atol=1e-9):
+            problems.append(
+                f"joint '{joint}' must turn about the vertical (got axis {np.round(axis, 6).tolist()} at rest)"
+            )
+    for gyro in ("turret_gyro", "hull_gyro"):
+        site = m.sensor_objid[ids[gyro]]
+        z = d.site_xmat[site].reshape(3, 3)[:, 2]
+        if not np.allclose(z, up, atol=1e-9):
+            problems.append(f"sensor '{gyro}' must have its z axis vertical (got {np.round(z, 6).tolist()} at rest)")
+    body = m.jnt_bodyid[ids["turret_yaw"]]
+    if not m.body_subtreemass[body] > 0.0 or not np.any(m.body_inertia[body] > 0.0):
+        problems.append("the turret body must have mass and inertia")
+    return problems
 
 
 def _is_unit_torque_motor(m: mujoco.MjModel, actuator: int) -> bool:

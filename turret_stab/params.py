@@ -15,7 +15,14 @@ import types
 import typing
 from typing import Any
 
+from .errors import short_repr
+
 _MISSING = dataclasses.MISSING
+
+MAX_ITEMS = 1000
+"""Values an array parameter may hold (a hull profile of 10^6 harmonics took a minute per 0.2 s)."""
+MAX_UNKNOWN_KEYS = 50
+"""Unknown keys of one table that are reported one by one (with a suggestion); the rest are counted."""
 
 
 class Registry(dict):
@@ -45,9 +52,13 @@ def param(
     ge: float | None = None,
     choices: tuple[str, ...] | None = None,
     nonempty: bool = False,
+    max_items: int = MAX_ITEMS,
 ) -> Any:
-    """A dataclass field with a unit, a docstring and range checks (``gt``: >, ``ge``: >=)."""
-    meta = {"unit": unit, "doc": doc, "gt": gt, "ge": ge, "choices": choices, "nonempty": nonempty}
+    """A dataclass field with a unit, a docstring and range checks (``gt``: >, ``ge``: >=; arrays hold at
+    most ``max_items`` values)."""
+    meta = {
+        "unit": unit, "doc": doc, "gt": gt, "ge": ge, "choices": choices, "nonempty": nonempty, "max_items": max_items,
+    }  # fmt: skip
     if isinstance(default, list):
         default = tuple(default)
     return dataclasses.field(default=default, metadata=meta)
@@ -107,6 +118,9 @@ def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None
     values = value if isinstance(value, tuple) else (value,)
     if meta.get("nonempty") and isinstance(value, tuple) and not value:
         problems.add(where, "must not be empty (got [], expected at least one value)")
+    if isinstance(value, tuple) and len(value) > meta.get("max_items", MAX_ITEMS):
+        problems.add(where, f"too many values (got {len(value)}, expected at most {meta.get('max_items', MAX_ITEMS)})")
+        return
     for v in values:
         if isinstance(v, float) and not math.isfinite(v):
             problems.add(where, f"must be finite (got {v!r}, expected a finite number)")
@@ -119,7 +133,9 @@ def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None
             return
     choices = meta.get("choices")
     if choices and value not in choices:
-        problems.add(where, f"unknown value (got {value!r}, expected one of {', '.join(choices)})")
+        near = difflib.get_close_matches(str(value), choices, n=1, cutoff=0.5)
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        problems.add(where, f"unknown value (got {short_repr(value)}, expected one of {', '.join(choices)}){hint}")
 
 
 def build(
@@ -137,9 +153,8 @@ def build(
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     before = len(problems.messages)
-    for key in table:
-        if key in skip or key in fields:
-            continue
+    unknown = [key for key in table if key not in skip and key not in fields]
+    for key in unknown[:MAX_UNKNOWN_KEYS]:
         known = [*fields, *also_known]
         missing = [f for f in known if f not in table]  # a typo most likely stands for a key not given
         near = difflib.get_close_matches(key, missing, n=1, cutoff=0.5) or difflib.get_close_matches(
@@ -147,6 +162,8 @@ def build(
         )
         hint = f"; did you mean '{near[0]}'?" if near else ""
         problems.add(f"{where}.{key}" if where else key, f"unknown key (expected one of {', '.join(known)}){hint}")
+    if len(unknown) > MAX_UNKNOWN_KEYS:
+        problems.add(where or "(top level)", f"{len(unknown) - MAX_UNKNOWN_KEYS} more unknown keys (not listed)")
     kwargs = {}
     for name, f in fields.items():
         at = f"{where}.{name}" if where else name
@@ -156,11 +173,36 @@ def build(
             continue
         ok, value = _convert(hints[name], table[name])
         if not ok:
-            got = table[name]
-            problems.add(at, f"wrong type (got {got!r}, expected {_describe(hints[name])})")
+            problems.add(at, f"wrong type (got {short_repr(table[name])}, expected {_describe(hints[name])})")
             continue
         _check_range(at, f.metadata, value, problems)
         kwargs[name] = value
     if len(problems.messages) > before:
         return None
     return cls(**kwargs)
+
+
+def check(obj: Any, where: str, problems: Problems) -> None:
+    """Re-check a built parameter object (types and ranges of its ``param`` fields, then its own
+    ``check``): for objects made or changed in Python, not read from TOML."""
+    if not dataclasses.is_dataclass(obj):
+        return
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        if "unit" not in f.metadata:
+            continue
+        at = f"{where}.{f.name}" if where else f.name
+        value = getattr(obj, f.name)
+        if value is None and _optional(hints[f.name]):
+            continue
+        ok, converted = _convert(hints[f.name], list(value) if isinstance(value, tuple) else value)
+        if not ok:
+            problems.add(at, f"wrong type (got {short_repr(value)}, expected {_describe(hints[f.name])})")
+            continue
+        _check_range(at, f.metadata, converted, problems)
+    if hasattr(obj, "check"):
+        obj.check(where, problems)
+
+
+def _optional(tp: Any) -> bool:
+    return typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp)

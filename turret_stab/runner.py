@@ -6,7 +6,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .loop import ClosedLoop, Progress, SimulationError
+from .errors import ScenarioError, SimulationError, short_repr
+from .loop import ClosedLoop, Progress
 from .metrics import MetricsAccumulator
 from .scenario import Scenario, load_scenario
 from .trace import MAX_TRACE_SAMPLES, Trace, TraceKeeper
@@ -25,6 +26,19 @@ class RunResult:
     metrics: dict[str, Any]
 
 
+def _check_arguments(progress: Any, recording: Any, max_trace_samples: Any, record_every: Any) -> None:
+    """ValueError naming the first argument of :func:`run` that is unusable."""
+    for name, value in (("max_trace_samples", max_trace_samples), ("record_every", record_every)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{name}: expected an integer >= 1 (got {short_repr(value)})")
+    if progress is not None and not callable(progress):
+        raise ValueError(
+            f"progress: expected a callable progress(simulated_s, duration_s) (got {short_repr(progress)})"
+        )
+    if recording is not None and not isinstance(recording, (str, Path)):
+        raise ValueError(f"recording: expected the path of a .rrd file (got {short_repr(recording)})")
+
+
 def run(
     scenario: Scenario | str | Path,
     progress: Progress | None = None,
@@ -38,8 +52,13 @@ def run(
     ``record_every``-th sample); if the run fails, the partial file is removed. A diverged run
     raises :class:`SimulationError` whose ``trace`` holds the samples up to the failure.
     """
-    if not isinstance(scenario, Scenario):
+    if isinstance(scenario, (str, Path)):
         scenario = load_scenario(scenario)
+    elif not isinstance(scenario, Scenario):
+        raise ScenarioError(
+            [f"scenario: expected a Scenario or the path of a scenario TOML file (got {short_repr(scenario)})"]
+        )
+    _check_arguments(progress, recording, max_trace_samples, record_every)
     loop = ClosedLoop(scenario)
     keeper = TraceKeeper(loop.n_samples, [spec.name for spec in scenario.observers], max_trace_samples)
     metrics = MetricsAccumulator(scenario)

@@ -10,19 +10,35 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
+import re
+import stat
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .controller import ControllerSpec
+import numpy as np
+
+from .controller import ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
-from .errors import ModelError, ScenarioError
+from .errors import ModelError, ScenarioError, short_repr
 from .friction import FRICTION_MODELS
 from .model import TurretModel
 from .observers import OBSERVERS
-from .params import Problems, build, param
+from .params import Problems, build, check, param
 from .sensors import SensorSpec
+
+MAX_STEPS = 1_000_000_000
+"""MuJoCo steps a run may take (duration / timestep): 1e5 s at 1e-4 s, about 1.5 h of wall time."""
+MAX_FILE_BYTES = 1 << 20
+"""Bytes a scenario or study file may have."""
+MAX_NESTING = 32
+"""Depth of nested tables and arrays a scenario or study document may have."""
+MAX_OBSERVERS = 64
+MAX_NAME_CHARS = 200
+OBSERVER_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+"""Observer names: they become recording entity paths and CSV column names."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -89,6 +105,40 @@ class Scenario:
     source: str = ""
     text: str = ""
 
+    def __post_init__(self) -> None:
+        """Validate every field (types, ranges, cross-field rules) however the scenario was made:
+        parsed from TOML, constructed in Python, or changed with ``dataclasses.replace``."""
+        problems = Problems()
+        where = self.source or "<scenario>"
+        if isinstance(self.observers, list):
+            object.__setattr__(self, "observers", tuple(self.observers))
+        top = _Top(
+            name=self.name, description=self.description, duration=self.duration, seed=self.seed,
+            metrics_start=self.metrics_start,
+        )  # fmt: skip
+        check(top, "", problems)
+        parts = {
+            "sim": self.sim,
+            "sensors": self.sensors,
+            "controller": self.controller,
+            "compensation": self.compensation,
+        }
+        for name, part in parts.items():
+            check(part, name, problems)
+        for name in ("hull", "friction"):
+            if getattr(self, name) is None:
+                problems.add(name, f"missing (expected a {name} component)")
+            else:
+                check(getattr(self, name), name, problems)
+        for i, spec in enumerate(self.observers):
+            check(spec, f"observer[{i}]", problems)
+        if not problems:
+            names = [spec.name for spec in self.observers]
+            _cross_check(top, self.sim, self.hull, self.friction, self.controller, self.compensation,
+                         list(self.observers), names, problems)  # fmt: skip
+        if problems:
+            raise ScenarioError([f"{where}: {m}" for m in problems.messages])
+
     def observer(self, name: str) -> Any:
         """The observer spec called ``name``."""
         for spec in self.observers:
@@ -118,17 +168,12 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     return spec
 
 
-def _resolve_model(sim: SimSpec, source: str, where: str, problems: Problems) -> tuple[SimSpec, TurretModel | None]:
-    """Check that the MJCF model compiles and has what the loop needs; resolve a relative path."""
+def _resolve_model_path(sim: SimSpec, source: str) -> SimSpec:
+    """An MJCF path relative to the scenario file, made relative to the working directory."""
     model = sim.model
     if (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute() and Path(source).parent.is_dir():
         model = str(Path(source).parent / model)
-    turret = None
-    try:
-        turret = TurretModel.load(model, sim.timestep)
-    except ModelError as exc:
-        problems.add(where, str(exc))
-    return dataclasses.replace(sim, model=model), turret
+    return dataclasses.replace(sim, model=model)
 
 
 def _check_friction_timestep(friction: Any, sim: SimSpec, turret: TurretModel, where: str, problems: Problems) -> None:
@@ -143,6 +188,100 @@ def _check_friction_timestep(friction: Any, sim: SimSpec, turret: TurretModel, w
             f"too long for {friction.kind} friction (got {sim.timestep:g} s, expected < {limit:.4g} s, the "
             f"stability bound of its explicit force coupling on the {inertia:g} kg m^2 turret)",
         )
+
+
+def _cross_check(
+    top: _Top | None,
+    sim: SimSpec | None,
+    hull: Any,
+    friction: Any,
+    controller: ControllerSpec | None,
+    compensation: CompensationSpec | None,
+    observers: list[Any],
+    declared: list[str],
+    problems: Problems,
+) -> None:
+    """Rules between fields and against the model; any part may be None (invalid), its rules skipped.
+
+    ``declared`` are the observer names the file declares (valid tables or not).
+    """
+    if top is not None:
+        if top.metrics_start >= top.duration:
+            problems.add(
+                "metrics_start",
+                f"must be before the end of the run (got {top.metrics_start}, expected < duration = {top.duration})",
+            )
+        if not top.name.isprintable() or len(top.name) > MAX_NAME_CHARS:
+            problems.add(
+                "name", f"must be printable text of at most {MAX_NAME_CHARS} characters (got {short_repr(top.name)})"
+            )
+    if len(observers) > MAX_OBSERVERS:
+        problems.add("observer", f"too many observers (got {len(observers)}, expected at most {MAX_OBSERVERS})")
+    for i, spec in enumerate(observers):
+        if not OBSERVER_NAME.fullmatch(spec.name):
+            problems.add(
+                f"observer[{i}].name",
+                f"not a usable name (got {short_repr(spec.name)}, expected 1-64 letters, digits, '_', '.' or '-', "
+                "not starting with '.' or '-')",
+            )
+    names = [o.name for o in observers]
+    for name in sorted({n for n in names if names.count(n) > 1}):
+        problems.add("observer.name", f"duplicate observer name (got {name!r} twice, expected unique names)")
+    turret = None
+    if sim is not None:
+        if sim.control_period is not None:
+            ratio = sim.control_period / sim.timestep
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                problems.add(
+                    "sim.control_period",
+                    f"not an integer multiple of the timestep (got {sim.control_period}, "
+                    f"expected k * {sim.timestep} for an integer k >= 1)",
+                )
+        if top is not None:
+            steps = top.duration / sim.timestep
+            if sim.period > top.duration:
+                problems.add(
+                    "sim.timestep", f"longer than the run (got {sim.period}, expected <= duration = {top.duration})"
+                )
+            elif not steps <= MAX_STEPS:
+                problems.add(
+                    "duration",
+                    f"too many steps (got duration / timestep = {steps:.3g}, expected at most {MAX_STEPS:.0e}: "
+                    f"{MAX_STEPS * sim.timestep:.3g} s at this timestep)",
+                )
+        try:
+            turret = TurretModel.load(sim.model, sim.timestep)
+        except ModelError as exc:
+            problems.add("sim.model", str(exc))
+    if turret is not None and friction is not None:
+        _check_friction_timestep(friction, sim, turret, "sim.timestep", problems)
+    if sim is not None and hull is not None and hasattr(hull, "check_sampling"):
+        hull.check_sampling(sim.timestep, "hull", problems)
+    proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
+    if sim is not None and proper:
+        with np.errstate(all="ignore"):
+            b, a = tustin(controller.num, controller.den, sim.period)
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
+            problems.add(
+                "controller.num",
+                f"C(s) cannot be sampled at T = {sim.period:g} s (its Tustin coefficients overflow; got num = "
+                f"{short_repr(list(controller.num))}, den = {short_repr(list(controller.den))})",
+            )
+    known = ", ".join(declared) or "none defined"
+    if compensation is not None and compensation.observer and compensation.observer not in declared:
+        problems.add(
+            "compensation.observer", f"unknown observer (got {compensation.observer!r}, expected one of: {known})"
+        )
+    if controller is not None and controller.feedback_observer is not None:
+        fb = controller.feedback_observer
+        if fb not in declared:
+            problems.add("controller.feedback", f"unknown observer (got {fb!r}, expected one of: {known})")
+        elif fb in names and not type(observers[names.index(fb)]).provides_rate:
+            problems.add(
+                "controller.feedback",
+                f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
+                f"{', '.join(k for k, c in OBSERVERS.items() if c.provides_rate)})",
+            )
 
 
 def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
@@ -181,55 +320,15 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
         if spec is not None:
             observers.append(spec)
 
-    names = [o.name for o in observers]
     # Names of invalid observer tables too, so that one bad table does not cascade into more errors.
     declared = list(
         dict.fromkeys(t["name"] for t in declared_tables if isinstance(t, dict) and isinstance(t.get("name"), str))
     )
-    for name in sorted({n for n in names if names.count(n) > 1}):
-        problems.add(at("observer.name"), f"duplicate observer name (got {name!r} twice, expected unique names)")
-
-    if top is not None and top.metrics_start >= top.duration:
-        problems.add(
-            at("metrics_start"),
-            f"must be before the end of the run (got {top.metrics_start}, expected < duration = {top.duration})",
-        )
     if sim is not None:
-        if sim.control_period is not None:
-            ratio = sim.control_period / sim.timestep
-            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
-                problems.add(
-                    at("sim.control_period"),
-                    f"not an integer multiple of the timestep (got {sim.control_period}, "
-                    f"expected k * {sim.timestep} for an integer k >= 1)",
-                )
-        if top is not None and sim.period > top.duration:
-            problems.add(
-                at("sim.timestep"),
-                f"longer than the run (got {sim.period}, expected <= duration = {top.duration})",
-            )
-    if sim is not None:
-        sim, turret = _resolve_model(sim, source, at("sim.model"), problems)
-        if turret is not None and friction is not None:
-            _check_friction_timestep(friction, sim, turret, at("sim.timestep"), problems)
-    known = ", ".join(declared) or "none defined"
-    if compensation is not None and compensation.observer and compensation.observer not in declared:
-        problems.add(
-            at("compensation.observer"), f"unknown observer (got {compensation.observer!r}, expected one of: {known})"
-        )
-    if controller is not None and controller.feedback_observer is not None:
-        fb = controller.feedback_observer
-        if fb not in declared:
-            problems.add(
-                at("controller.feedback"),
-                f"unknown observer (got {fb!r}, expected one of: {known})",
-            )
-        elif fb in names and not type(observers[names.index(fb)]).provides_rate:
-            problems.add(
-                at("controller.feedback"),
-                f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
-                f"{', '.join(k for k, c in OBSERVERS.items() if c.provides_rate)})",
-            )
+        sim = _resolve_model_path(sim, source)
+    local = Problems()
+    _cross_check(top, sim, hull, friction, controller, compensation, observers, declared, local)
+    problems.messages += [f"{pre}: {m}" for m in local.messages]
 
     if problems:
         raise ScenarioError(problems.messages)
@@ -251,13 +350,69 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
     )
 
 
+def nesting_depth(value: Any, limit: int = MAX_NESTING) -> int:
+    """Depth of nested dicts and lists in ``value``, counted up to ``limit + 1`` (no recursion)."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        node, depth = stack.pop()
+        if depth > limit:
+            return depth
+        deepest = max(deepest, depth)
+        children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+        stack.extend((child, depth + 1) for child in children)
+    return deepest
+
+
+def parse_toml(text: str, source: str) -> dict:
+    """A TOML document from ``text``, or :class:`ScenarioError`: syntax errors with their line and
+    column, documents nested deeper than :data:`MAX_NESTING`."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError([f"{source}: not valid TOML ({exc})"]) from None
+    except RecursionError:
+        raise ScenarioError([f"{source}: nested too deeply (expected at most {MAX_NESTING} levels)"]) from None
+    if nesting_depth(doc) > MAX_NESTING:
+        raise ScenarioError([f"{source}: nested too deeply (expected at most {MAX_NESTING} levels)"])
+    return doc
+
+
+def read_text_file(path: str | Path, what: str) -> str:
+    """The UTF-8 text of a scenario or study file; refuses what is not a regular file of at most
+    :data:`MAX_FILE_BYTES` (a FIFO or device is never opened) with a :class:`ScenarioError`."""
+    path = Path(path)
+    try:
+        info = os.stat(path)
+    except OSError as exc:
+        raise ScenarioError([f"{path}: cannot read {what} ({exc.strerror or exc})"]) from None
+    if not stat.S_ISREG(info.st_mode):
+        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file"
+        raise ScenarioError([f"{path}: cannot read {what} ({kind}; expected a TOML file)"])
+    if info.st_size > MAX_FILE_BYTES:
+        raise ScenarioError([f"{path}: {what} too large (got {info.st_size} bytes, expected at most {MAX_FILE_BYTES})"])
+    try:
+        data = path.read_bytes()[: MAX_FILE_BYTES + 1]
+    except OSError as exc:
+        raise ScenarioError([f"{path}: cannot read {what} ({exc.strerror or exc})"]) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(
+            [f"{path}: {what} is not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start})"]
+        ) from None
+
+
 def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
     """A copy of TOML document ``doc`` with dotted keys set (``{"sensors.turret_gyro_noise": 0.0}``).
 
     A value of ``None`` removes the key; ``"observer"`` replaces the whole observer list.
     """
+    if not isinstance(overrides, dict):
+        raise ScenarioError([f"overrides: expected a table of dotted keys (got {short_repr(overrides)})"])
     out = copy.deepcopy(doc)
     for dotted, value in overrides.items():
+        if not isinstance(dotted, str) or not dotted or any(not part for part in dotted.split(".")):
+            raise ScenarioError([f'override {short_repr(dotted)}: expected a dotted key such as "sim.timestep"'])
         *tables, key = dotted.split(".")
         node = out
         for name in tables:
@@ -268,15 +423,14 @@ def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
             node.pop(key, None)
         else:
             node[key] = copy.deepcopy(value)
+    if nesting_depth(out) > MAX_NESTING:
+        raise ScenarioError([f"overrides: nested too deeply (expected at most {MAX_NESTING} levels)"])
     return out
 
 
 def scenario_from_text(text: str, source: str = "<scenario>", overrides: dict[str, Any] | None = None) -> Scenario:
     """Parse and validate scenario TOML ``text``; ``source`` names it in messages."""
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError([f"{source}: not valid TOML ({exc})"]) from None
+    doc = parse_toml(text, source)
     if overrides:
         doc = apply_overrides(doc, overrides)
         text += "".join(f"\n# override: {k} = {v!r}" for k, v in overrides.items())
@@ -293,10 +447,4 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, dur
         full = load_scenario(path, overrides)
         start = full.metrics_start * duration / full.duration
         return load_scenario(path, {**(overrides or {}), "duration": duration, "metrics_start": start})
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
-        raise ScenarioError([f"{path}: cannot read scenario ({reason})"]) from None
-    return scenario_from_text(text, str(path), overrides)
+    return scenario_from_text(read_text_file(path, "scenario"), str(path), overrides)

@@ -36,8 +36,8 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import math
 import multiprocessing
-import tomllib
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -47,9 +47,10 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
+from .errors import ScenarioError, short_repr
 from .model import TurretModel
 from .runner import run
-from .scenario import Scenario, ScenarioError, load_scenario
+from .scenario import Scenario, load_scenario, parse_toml, read_text_file
 from .stats import Summary, summarize
 
 STUDY_KEYS = ("name", "description", "base", "reference", "seeds", "factors", "variant")
@@ -77,42 +78,79 @@ class Study:
     """Noise seeds per variant."""
 
 
-def load_study(path: str | Path) -> Study:
-    """Read a study file and validate every variant's scenario; raises ScenarioError listing all problems."""
+MAX_VARIANTS = 1000
+"""Variants a study may have..."""
+MAX_RUNS = 10_000
+"""... and runs (variants times seeds), unless ``allow_large`` (``--allow-large``) confirms it."""
+
+
+def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = None) -> Study:
+    """Read a study file and validate every variant's scenario; raises ScenarioError listing all problems.
+
+    ``seeds`` replaces the file's ``seeds``; ``allow_large`` lifts :data:`MAX_VARIANTS` and :data:`MAX_RUNS`.
+    """
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ScenarioError([f"{path}: cannot read study ({exc.strerror or exc})"]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError([f"{path}: not valid TOML ({exc})"]) from None
+    doc = parse_toml(read_text_file(path, "study"), str(path))
+    if seeds is not None:
+        doc["seeds"] = seeds
     problems = [
-        f"{path}: {key}: unknown key (expected one of {', '.join(STUDY_KEYS)})" for key in doc if key not in STUDY_KEYS
+        f"{path}: {short_repr(key)}: unknown key (expected one of {', '.join(STUDY_KEYS)})"
+        for key in list(doc)[:50]
+        if key not in STUDY_KEYS
     ]
-    if not isinstance(doc.get("name"), str):
-        problems.append(f"{path}: name: missing required field (expected a string)")
-    if not isinstance(doc.get("base"), str):
-        problems.append(f"{path}: base: missing required field (expected the path of a scenario)")
+    for key, what in (("name", "a string"), ("base", "the path of a scenario")):
+        if not isinstance(doc.get(key), str):
+            got = f"got {short_repr(doc[key])}, " if key in doc else ""
+            problems.append(f"{path}: {key}: missing or not a string ({got}expected {what})")
+    for key in ("description", "reference"):
+        if key in doc and not isinstance(doc[key], str):
+            problems.append(f"{path}: {key}: wrong type (got {short_repr(doc[key])}, expected a string)")
     seeds = doc.get("seeds", 1)
     if not isinstance(seeds, int) or isinstance(seeds, bool) or not 1 <= seeds <= MAX_SEEDS:
-        problems.append(f"{path}: seeds: out of range (got {seeds!r}, expected an integer from 1 to {MAX_SEEDS})")
+        problems.append(
+            f"{path}: seeds: out of range (got {short_repr(seeds)}, expected an integer from 1 to {MAX_SEEDS})"
+        )
     factors = doc.get("factors", {})
-    if not isinstance(factors, dict) or not all(isinstance(v, dict) and v for v in factors.values()):
-        problems.append(f"{path}: factors: expected tables of level = {{overrides}}")
+    if not isinstance(factors, dict) or not all(
+        isinstance(levels, dict) and levels and all(isinstance(o, dict) for o in levels.values())
+        for levels in factors.values()
+    ):
+        problems.append(f"{path}: factors: expected [factors.NAME] tables of level = {{overrides table}}")
         factors = {}
+    explicit = doc.get("variant", [])
+    if not isinstance(explicit, list):
+        problems.append(f"{path}: variant: expected [[variant]] tables (got {short_repr(explicit)})")
+        explicit = []
+    count = math.prod(len(levels) for levels in factors.values()) * bool(factors) + len(explicit)
+    if count > MAX_VARIANTS and not allow_large:
+        problems.append(
+            f"{path}: too many variants (got {count}, expected at most {MAX_VARIANTS}; --allow-large runs it anyway)"
+        )
+    elif problems == [] and count * seeds > MAX_RUNS and not allow_large:
+        problems.append(
+            f"{path}: too many runs (got up to {count * seeds} = {count} variants x {seeds} seeds, expected at most "
+            f"{MAX_RUNS}; --allow-large runs it anyway)"
+        )
+    if problems:
+        raise ScenarioError(problems)
     variants = []
     for combo in itertools.product(*(list(levels.items()) for levels in factors.values())) if factors else []:
         overrides: dict[str, Any] = {}
         for _, level_overrides in combo:
-            if not isinstance(level_overrides, dict):
-                problems.append(f"{path}: factors: a level's overrides must be a table")
-                continue
             overrides.update(level_overrides)
         levels = dict(zip(factors, (level for level, _ in combo), strict=True))
         variants.append(Variant("-".join(levels.values()), levels, overrides))
-    for i, entry in enumerate(doc.get("variant", [])):
+    for i, entry in enumerate(explicit):
         if not isinstance(entry, dict) or not isinstance(entry.get("name"), str):
             problems.append(f"{path}: variant[{i}]: expected a table with a name and overrides")
+            continue
+        unknown = [k for k in entry if k not in ("name", "overrides")]
+        if unknown:
+            problems.append(f"{path}: variant[{i}].{unknown[0]}: unknown key (expected name, overrides)")
+        if not isinstance(entry.get("overrides", {}), dict):
+            problems.append(
+                f"{path}: variant[{i}].overrides: wrong type (got {short_repr(entry['overrides'])}, expected a table)"
+            )
             continue
         variants.append(Variant(entry["name"], {}, dict(entry.get("overrides", {}))))
     if not variants and not problems:
@@ -131,6 +169,8 @@ def load_study(path: str | Path) -> Study:
             load_scenario(base, variant.overrides)
         except ScenarioError as exc:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
+            if len(problems) > 200:
+                break
     if problems:
         raise ScenarioError(problems)
     return Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""), seeds)
