@@ -12,7 +12,8 @@ Cases, run interleaved in one process (each repeat runs a, b, c, d in turn):
   (d) ``turret_stab.reference``: plain-Python integration of the same one-axis equations
 
 (b)-(d) are timed as a user pays for them: a whole ``turret_stab.run`` (model compile included).
-Results also go to ``benchmarks/results.json``. It asserts nothing about speed.
+Results also go to ``runs/benchmarks/bench_loop.json`` (untracked; ``--out PATH`` elsewhere). It
+asserts nothing about speed.
 """
 
 from __future__ import annotations
@@ -127,7 +128,9 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="simulated s per case (default 10)")
     parser.add_argument("--scaling", action="store_true", help="cost per step and memory at 1, 10, 100 s")
     parser.add_argument("--one", type=float, help=argparse.SUPPRESS)
-    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results.json")
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "runs" / "benchmarks" / "bench_loop.json", help="results JSON (untracked)"
+    )
     args = parser.parse_args()
     if args.one is not None:
         print(json.dumps(one(args.one)))
@@ -154,6 +157,7 @@ def main() -> int:
                 f"{row['trace_mb']:>10.1f}{row['peak_rss_mb']:>13.0f}"
             )
     if not args.quick:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.out}")
     return 0

@@ -166,6 +166,6 @@ def test_a_diverged_run_writes_nothing_anywhere(workdir, capsys):
     text = short_scenario(workdir / "inputs").read_text().replace("num = [1.509e5, 15633240.0]", "num = [1.509e8]")
     (workdir / "inputs" / "unstable.toml").write_text(text.replace("duration = 0.05", "duration = 0.5"))
     before = listing(workdir)
-    code = main(["run", "inputs/unstable.toml", "--out", "a/b/out", "--force", *FAST])
+    code = main(["run", "inputs/unstable.toml", "--out", "a/b/out", "--allow-unstable", *FAST])
     assert code == 3, capsys.readouterr().err
     assert listing(workdir) == before

@@ -53,14 +53,18 @@ def test_unstable_gain_is_refused_with_the_pole_magnitude(tmp_path, capsys):
     path = short_toml(tmp_path, "paper_fig3", **{"num = [1.509e5, 15633240.0]": "num = [1.509e8, 15633240000.0]"})
     assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
-    assert "UNSTABLE" in err and "|z| = 1.299" in err and "--force" in err
+    assert "UNSTABLE" in err and "|z| = 1.299" in err and "--allow-unstable" in err
     assert not (tmp_path / "out").exists()
+    # --force only replaces the output folder: the unstable loop is still refused
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--force"]) == 2
+    assert "UNSTABLE" in capsys.readouterr().err
 
 
-def test_forced_unstable_run_diverges_with_exit_3_and_writes_nothing(tmp_path, capsys):
+def test_an_allowed_unstable_run_diverges_with_exit_3_and_writes_nothing(tmp_path, capsys):
     path = short_toml(tmp_path, "paper_fig3", **{"num = [1.509e5, 15633240.0]": "num = [1.509e8, 15633240000.0]"})
-    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--force"]) == 3
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--allow-unstable"]) == 3
     err = capsys.readouterr().err
+    assert "running anyway: --allow-unstable" in err
     assert "diverged at t = " in err and "no results written" in err
     assert not (tmp_path / "out").exists()
     assert not list(tmp_path.glob(".out*"))

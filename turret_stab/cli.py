@@ -55,8 +55,13 @@ def _progress_printer(label: str):
     return show
 
 
-def format_metrics(metrics: dict) -> str:
-    """A short human-readable table of a run's metrics."""
+def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
+    """A short human-readable table of a run's metrics.
+
+    Coulomb observers show their estimate's mean and std against the true level; disturbance
+    observers (DOB, ESO), whose estimate is a signed torque, show only its error against the
+    applied friction.
+    """
 
     def num(x: float | None, fmt: str = ".4g") -> str:
         return "n/a" if x is None else format(x, fmt)
@@ -73,36 +78,75 @@ def format_metrics(metrics: dict) -> str:
         ("gyro_noise_angle_rms", num(metrics["gyro_noise_angle_rms"]), "rad"),
     ]
     for name, obs in metrics["observers"].items():
+        spec = scenario.observer(name) if scenario is not None else None
+        if spec is not None and type(spec).estimates == "disturbance":
+            rows.append((f"{name} error vs applied friction (rms)", num(obs["estimate_error_rms"]), "N m"))
+            continue
         rows.append((f"{name} estimate mean", num(obs["estimate_mean"]), "N m"))
         rows.append((f"{name} estimate std", num(obs["estimate_std"]), "N m"))
+        rows.append((f"{name} error vs Coulomb level (rms)", num(obs["estimate_error_rms"]), "N m"))
     start, end = metrics["window"]
-    lines = [f"scenario {metrics['scenario']}, metrics window {start:g}-{end:g} s"]
+    lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s"]
     width = max(len(r[0]) for r in rows)
     lines += [f"  {name:<{width}}  {value:>11}  {unit}" for name, value, unit in rows]
     return "\n".join(lines)
 
 
+def parse_set(items: list[str]) -> dict:
+    """``--set key=value`` options as scenario overrides; the value is TOML (a bare word is a string)."""
+    import tomllib
+
+    overrides = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ScenarioError(
+                [f"--set {safe_text(item)!r}: expected key=value, e.g. --set sensors.turret_gyro_noise=0"]
+            )
+        try:
+            value = tomllib.loads(f"v = {text.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text.strip()  # a bare word: friction.kind=lugre
+        overrides[key] = value
+    return overrides
+
+
+def _scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``run``: the file (or shipped name), ``--set`` overrides, --seed, --duration."""
+    from .scenario import load_scenario
+
+    overrides = parse_set(args.set or [])
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    return load_scenario(args.scenario, overrides or None, duration=args.duration)
+
+
 def _precheck(scenario: Scenario, force: bool) -> None:
-    """Refuse an unstable closed loop (exit 2) unless ``force``; then only warn."""
+    """Refuse an unstable closed loop (exit 2) unless ``force`` (--allow-unstable); then only warn."""
     from .stability import closed_loop_poles
 
     report = closed_loop_poles(scenario)
     if report.stable:
         return
     if not force:
-        raise PrecheckError(f"{scenario.source}: {report.message()}; use --force to run anyway")
-    print(f"turret-stab: warning: {scenario.name}: {report.message()} (running anyway: --force)", file=sys.stderr)
+        raise PrecheckError(f"{scenario.source}: {report.message()}; use --allow-unstable to run anyway")
+    print(
+        f"turret-stab: warning: {scenario.name}: {report.message()} (running anyway: --allow-unstable)", file=sys.stderr
+    )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    protect = [args.scenario, *_shipped()]
+    from .shipped import resolve
+
+    path = resolve(args.scenario, "scenario")
+    protect = [path, *_shipped()]
     check_target(args.out, args.force, protect)
     from .model import resolve_mjcf
     from .outputs import run_to_dir
-    from .scenario import load_scenario
 
-    scenario = load_scenario(args.scenario)
-    _precheck(scenario, args.force)
+    scenario = _scenario_from_args(args)
+    _precheck(scenario, args.allow_unstable)
     out = Path(args.out)
     start = time.perf_counter()
     with atomic_dir(out, force=args.force, protect=[*protect, resolve_mjcf(scenario.sim.model)]) as tmp:
@@ -115,10 +159,25 @@ def cmd_run(args: argparse.Namespace) -> int:
             record_every=args.record_every,
         )
     wall = time.perf_counter() - start
-    print(format_metrics(result.metrics))
+    print(format_metrics(result.metrics, scenario))
+    if args.duration is not None:
+        print(f"  --duration {args.duration:g} s: metrics_start was scaled with it, to {scenario.metrics_start:g} s")
     print(f"  wall time {wall:.2f} s; wrote {', '.join(written)} in {out}")
     if RECORDING_FILE in written:
         print(f"  view: rerun {out / RECORDING_FILE}")
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from .shipped import catalogue, shipped_dir
+
+    for kind, title, command in (("scenario", "Scenarios", "run"), ("study", "Studies", "compare")):
+        entries = catalogue(kind)
+        folder = shipped_dir("scenarios") / ("studies" if kind == "study" else "")
+        print(f"{title} (turret-stab {command} NAME; files in {folder}):")
+        width = max((len(name) for name, _ in entries), default=0)
+        for name, description in entries:
+            print(f"  {name:<{width}}  {description}")
     return 0
 
 
@@ -146,7 +205,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    protect = [args.study, *_shipped()]
+    from .shipped import resolve
+
+    protect = [resolve(args.study, "study"), *_shipped()]
     check_target(args.out, args.force, protect)
     from .scenario import load_scenario
     from .stability import closed_loop_poles
@@ -161,8 +222,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         check = closed_loop_poles(load_scenario(study.base, variant.overrides))
         if not check.stable:
             unstable.append(f"{args.study}: variant {variant.name!r}: {check.message()}")
-    if unstable and not args.force:
-        raise PrecheckError("\n".join([*unstable, "use --force to run anyway"]))
+    if unstable and not args.allow_unstable:
+        raise PrecheckError("\n".join([*unstable, "use --allow-unstable to run them anyway"]))
     report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, {args.jobs} job(s)")
     with atomic_dir(out, force=args.force, protect=[*protect, study.base]) as tmp:
         rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
@@ -193,31 +254,54 @@ def _positive_float(text: str) -> float:
     return value
 
 
-def _output_options(p: argparse.ArgumentParser, force_help: str, duration: bool = False) -> None:
-    """--out and --force (and --duration) as every command has them."""
+DURATION_HELP = (
+    "shorten every run to S simulated seconds; metrics_start moves in proportion (a 10 s run measured from "
+    "2 s, shortened to 5 s, is measured from 1 s)"
+)
+
+
+def _output_options(p: argparse.ArgumentParser, duration: bool = True, unstable: bool = False) -> None:
+    """--out, --force, --duration (and --allow-unstable) as the commands have them."""
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+    p.add_argument("--force", action="store_true", help="replace DIR if it exists and is not empty")
     if duration:
-        p.add_argument("--duration", type=_positive_float, metavar="S", help="shorten every run to S simulated seconds")
-    p.add_argument("--force", action="store_true", help=force_help)
+        p.add_argument("--duration", type=_positive_float, metavar="S", help=DURATION_HELP)
+    if unstable:
+        p.add_argument(
+            "--allow-unstable",
+            action="store_true",
+            help="run even if the stability pre-check finds the linear closed loop unstable (with a warning)",
+        )
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     parser = argparse.ArgumentParser(
         prog="turret-stab",
-        description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo.",
-        epilog="Exit codes: 0 success, 2 bad input (scenario, MJCF, --out, unstable linear loop), "
-        "3 the simulation diverged, 130 interrupted. Outputs appear only when complete.",
+        description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo. "
+        "Scenarios and studies are TOML files, or the name of a shipped one (turret-stab list).",
+        epilog="Exit codes: 0 success, 2 bad input (scenario, study, MJCF, --out, unstable linear loop), "
+        "3 the simulation diverged, 130 interrupted, 128 + n on signal n. Outputs appear only when complete.",
     )
+    parser.add_argument("--version", action="version", version=f"turret-stab {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     p_run = sub.add_parser(
         "run",
         help="run one scenario headless and write its metrics",
-        description="Run one scenario TOML file headless; write DIR/metrics.json, DIR/recording.rrd (rerun) and "
+        description="Run one scenario headless; write DIR/metrics.json, DIR/recording.rrd (rerun) and "
         "DIR/summary.png, and print a table. A progress line is drawn on a terminal.",
     )
-    p_run.add_argument("scenario", help="scenario TOML file (see scenarios/ and the README schema)")
-    _output_options(
-        p_run, "replace a non-empty DIR; run even if the stability pre-check finds the linear loop unstable"
+    p_run.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (turret-stab list)")
+    _output_options(p_run, unstable=True)
+    p_run.add_argument("--seed", type=_seed, metavar="N", help="noise seed (replaces the scenario's seed)")
+    p_run.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="override a scenario key, dotted as in a study: --set sensors.turret_gyro_noise=0; the value is TOML "
+        "(a bare word is a string); a table replaces the whole table: --set 'friction={kind=\"lugre\"}'; "
+        "repeatable; validated like the file",
     )
     p_run.add_argument("--no-recording", action="store_true", help="do not write DIR/recording.rrd")
     p_run.add_argument(
@@ -233,22 +317,22 @@ def build_parser() -> argparse.ArgumentParser:
     p_rep = sub.add_parser(
         "reproduce",
         help="run the paper's Fig. 3-5 scenarios and redraw the figures",
-        description="Run scenarios paper_fig3/4/5 and write fig3.png, fig4.png, fig5.png, comparison.png, "
-        "summary.json and, per run, metrics.json and recording.rrd into DIR.",
+        description="Run scenarios paper_fig3/4/5 (noisy and noise-free) and write fig3.png, fig4.png, fig5.png, "
+        "comparison.png, summary.json and, per run, metrics.json and recording.rrd into DIR.",
     )
-    _output_options(p_rep, "replace a non-empty DIR", duration=True)
+    _output_options(p_rep)
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
     p_rep.set_defaults(func=cmd_reproduce)
 
     p_cmp = sub.add_parser(
         "compare",
-        help="run a study: a base scenario and its variants, side by side",
-        description="Run every variant of STUDY.toml (see scenarios/studies/) over its noise seeds and write "
-        "results.csv (mean, std, 95%% interval per variant), runs.csv (one row per run), results.json, rate_rms.png "
-        "and angle_rms.png into DIR; print the table.",
+        help="run a study: a base scenario and its variants, over noise seeds",
+        description="Run every variant of a study over its noise seeds and write results.csv (mean, std, "
+        "95%% interval per variant), runs.csv (one row per run), results.json, rate_rms.png and angle_rms.png "
+        "into DIR; print the table.",
     )
-    p_cmp.add_argument("study", help="study TOML file")
-    _output_options(p_cmp, "replace a non-empty DIR; run variants the stability pre-check refuses", duration=True)
+    p_cmp.add_argument("study", help="study TOML file, or the name of a shipped one (turret-stab list)")
+    _output_options(p_cmp, unstable=True)
     p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
@@ -259,7 +343,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a study of more than 1000 variants or 10000 runs (refused otherwise)",
     )
     p_cmp.set_defaults(func=cmd_compare)
+
+    p_list = sub.add_parser("list", help="list the shipped scenarios and studies", description="List the shipped "
+                            "scenarios and studies with their descriptions; run them by name.")  # fmt: skip
+    p_list.set_defaults(func=cmd_list)
     return parser
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (got {text})")
+    return value
 
 
 def _terminate(signum: int, _frame: object) -> None:

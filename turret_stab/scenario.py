@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import os
 import re
 import stat
@@ -28,6 +29,7 @@ from .model import TurretModel
 from .observers import OBSERVERS
 from .params import Problems, build, check, param
 from .sensors import SensorSpec
+from .shipped import other_kind, resolve
 
 MAX_STEPS = 1_000_000_000
 """MuJoCo steps a run may take (duration / timestep): 1e5 s at 1e-4 s, about 1.5 h of wall time."""
@@ -160,9 +162,13 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
         problems.add(f"{where}.kind", f"missing required field (expected one of {', '.join(registry)})")
         return None
     if not isinstance(kind, str) or kind not in registry:
-        problems.add(f"{where}.kind", f"unknown kind (got {kind!r}, expected one of {', '.join(registry)})")
+        near = difflib.get_close_matches(kind, list(registry), n=1, cutoff=0.5) if isinstance(kind, str) else []
+        hint = f"; did you mean {near[0]!r}?" if near else ""
+        problems.add(
+            f"{where}.kind", f"unknown kind (got {short_repr(kind)}, expected one of {', '.join(registry)}){hint}"
+        )
         return None
-    spec = build(registry[kind], table, where, problems, skip=("kind",))
+    spec = build(registry[kind], table, where, problems, skip=("kind",), also_known=("kind",))
     if spec is not None and hasattr(spec, "check"):
         spec.check(where, problems)
     return spec
@@ -286,6 +292,8 @@ def _cross_check(
 
 def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
     """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem."""
+    if "base" in doc and "duration" not in doc:
+        raise ScenarioError([f"{source}: this is a study, not a scenario: run it with turret-stab compare {source}"])
     problems = Problems()
     pre = source
     top_table = {k: v for k, v in doc.items() if k not in _SECTIONS}
@@ -383,6 +391,9 @@ def read_text_file(path: str | Path, what: str) -> str:
     path = Path(path)
     try:
         info = os.stat(path)
+    except FileNotFoundError:
+        hint = "turret-stab list shows the shipped scenarios and studies"
+        raise ScenarioError([f"{path}: cannot read {what} (no such file, nor a shipped {what}; {hint})"]) from None
     except OSError as exc:
         raise ScenarioError([f"{path}: cannot read {what} ({exc.strerror or exc})"]) from None
     if not stat.S_ISREG(info.st_mode):
@@ -447,4 +458,9 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, dur
         full = load_scenario(path, overrides)
         start = full.metrics_start * duration / full.duration
         return load_scenario(path, {**(overrides or {}), "duration": duration, "metrics_start": start})
+    if other_kind(path, "scenario") is not None:
+        raise ScenarioError(
+            [f"{path}: this is a shipped study, not a scenario: run it with turret-stab compare {path}"]
+        )
+    path = resolve(path, "scenario")
     return scenario_from_text(read_text_file(path, "scenario"), str(path), overrides)

@@ -51,6 +51,7 @@ from .errors import ScenarioError, short_repr
 from .model import TurretModel
 from .runner import run
 from .scenario import Scenario, load_scenario, parse_toml, read_text_file
+from .shipped import other_kind, resolve
 from .stats import Summary, summarize
 
 STUDY_KEYS = ("name", "description", "base", "reference", "seeds", "factors", "variant")
@@ -89,8 +90,12 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
 
     ``seeds`` replaces the file's ``seeds``; ``allow_large`` lifts :data:`MAX_VARIANTS` and :data:`MAX_RUNS`.
     """
-    path = Path(path)
+    if other_kind(path, "study") is not None:
+        raise ScenarioError([f"{path}: this is a shipped scenario, not a study: run it with turret-stab run {path}"])
+    path = resolve(path, "study")
     doc = parse_toml(read_text_file(path, "study"), str(path))
+    if "duration" in doc and "base" not in doc:
+        raise ScenarioError([f"{path}: this is a scenario, not a study: run it with turret-stab run {path}"])
     if seeds is not None:
         doc["seeds"] = seeds
     problems = [
@@ -163,7 +168,8 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(f"{path}: reference: {reference!r} is neither a level of the first factor nor a variant")
     if problems:
         raise ScenarioError(problems)
-    base = (path.parent / doc["base"]).resolve()
+    base = path.parent / doc["base"]
+    base = (base if base.exists() else resolve(doc["base"], "scenario")).resolve()
     for variant in variants:  # validate every variant before running any
         try:
             load_scenario(base, variant.overrides)

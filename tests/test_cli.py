@@ -1,0 +1,146 @@
+"""The command line as a new user meets it: shipped names, overrides, options, messages."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import SCENARIOS
+
+import turret_stab
+from turret_stab import load_scenario, run
+from turret_stab.cli import main, parse_set
+
+FAST = ["--no-recording", "--no-figures"]
+
+
+@pytest.fixture
+def elsewhere(tmp_path, monkeypatch):
+    """A working directory outside the repository."""
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+def test_shipped_scenarios_run_by_name_from_anywhere_through_the_api(elsewhere):
+    by_name = load_scenario("paper_fig3", duration=0.2)
+    by_path = load_scenario("scenarios/paper_fig3.toml", duration=0.2)
+    assert by_name.source == by_path.source == str(SCENARIOS / "paper_fig3.toml")
+    assert run(by_name).metrics == run(by_path).metrics
+    assert run("paper_fig3_noisefree").scenario.name == "paper-fig3-noisefree"
+
+
+def test_a_path_that_exists_wins_over_a_shipped_name(elsewhere):
+    (elsewhere / "paper_fig3.toml").write_text(
+        (SCENARIOS / "paper_fig3.toml").read_text().replace('name = "paper-fig3"', 'name = "mine"')
+    )
+    assert load_scenario("paper_fig3.toml").name == "mine"
+    assert load_scenario("paper_fig3").name == "paper-fig3"  # no such file here: the shipped one
+
+
+def test_shipped_scenarios_and_studies_run_by_name_from_anywhere_through_the_cli(elsewhere, capsys):
+    assert main(["run", "paper_fig5", "--out", "a", "--duration", "0.2", *FAST]) == 0
+    assert json.loads((elsewhere / "a" / "metrics.json").read_text())["scenario"] == "paper-fig5"
+    assert main(["compare", "paper_seeds", "--out", "b", "--duration", "0.2", "--seeds", "2"]) == 0
+    assert len(json.loads((elsewhere / "b" / "results.json").read_text())["rows"]) == 2
+
+
+def test_list_names_every_shipped_scenario_and_study_with_its_description(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for path in [*SCENARIOS.glob("*.toml"), *(SCENARIOS / "studies").glob("*.toml")]:
+        line = next(line for line in out.splitlines() if line.split()[:1] == [path.stem])
+        assert len(line.split(maxsplit=1)[1]) > 20  # a description, not just the name
+
+
+def test_run_takes_duration_seed_and_set_like_a_study_override(elsewhere, capsys):
+    args = ["run", "paper_fig5", "--out", "o", "--duration", "2", "--seed", "7", *FAST]
+    assert main([*args, "--set", "sensors.turret_gyro_noise=0.0", "--set", 'friction={kind="lugre"}']) == 0
+    out = capsys.readouterr().out
+    assert "metrics_start was scaled with it, to 0.4 s" in out
+    metrics = json.loads((elsewhere / "o" / "metrics.json").read_text())
+    expected = load_scenario(
+        "paper_fig5", {"seed": 7, "sensors.turret_gyro_noise": 0.0, "friction": {"kind": "lugre"}}, duration=2.0
+    )
+    assert metrics == run(expected).metrics
+    assert metrics["window"] == [0.4, 2.0] and metrics["gyro_noise_rms"] == 0.0
+
+
+@pytest.mark.parametrize(
+    ("option", "words"),
+    [
+        ("sensors.turret_gyro_nois=0", "sensors.turret_gyro_nois: unknown key"),
+        ("friction.coulomb=-1", "friction.coulomb: out of range (got -1.0"),
+        ("compensation.sign=measurd", "did you mean 'measured'?"),
+        ("novalue", "expected key=value"),
+    ],
+)
+def test_set_is_validated_like_the_file(elsewhere, capsys, option, words):
+    assert main(["run", "paper_fig5", "--out", "o", "--set", option, *FAST]) == 2
+    assert words in capsys.readouterr().err
+    assert not (elsewhere / "o").exists()
+
+
+def test_set_values_are_toml_and_bare_words_are_strings():
+    assert parse_set(["a.b=1e-3", "c=lugre", "d=[1, 2]", 'e={kind="x"}', "f=true"]) == {
+        "a.b": 1e-3, "c": "lugre", "d": [1, 2], "e": {"kind": "x"}, "f": True,
+    }  # fmt: skip
+
+
+def test_a_study_given_to_run_and_a_scenario_given_to_compare_name_the_right_command(capsys):
+    assert main(["run", "paper_seeds", "--out", "x"]) == 2
+    assert "run it with turret-stab compare paper_seeds" in capsys.readouterr().err
+    assert main(["run", str(SCENARIOS / "studies" / "paper_seeds.toml"), "--out", "x"]) == 2
+    assert "this is a study, not a scenario" in capsys.readouterr().err
+    assert main(["compare", "paper_fig5", "--out", "x"]) == 2
+    assert "run it with turret-stab run paper_fig5" in capsys.readouterr().err
+    assert main(["compare", str(SCENARIOS / "paper_fig5.toml"), "--out", "x"]) == 2
+    assert "this is a scenario, not a study" in capsys.readouterr().err
+
+
+def test_value_typos_get_a_suggestion_and_key_lists_include_kind(tmp_path, capsys):
+    text = (SCENARIOS / "paper_fig5.toml").read_text().replace('kind = "paper"', 'kind = "lugr"')
+    (tmp_path / "typo.toml").write_text(text.replace('kind = "state"', 'kind = "state"\nk3 = 1.0'))
+    assert main(["run", str(tmp_path / "typo.toml"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "friction.kind: unknown kind (got 'lugr'" in err and "did you mean 'lugre'?" in err
+    assert "observer[1].k3: unknown key (expected one of name, k1, k2, initial, kind)" in err
+
+
+def test_a_toml_syntax_error_names_line_and_column(tmp_path, capsys):
+    (tmp_path / "bad.toml").write_text('name = "x"\nduration = 1.0\nseed = = 3\n')
+    assert main(["run", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "o")]) == 2
+    assert "not valid TOML" in (err := capsys.readouterr().err) and "(at line 3, column 8)" in err
+
+
+def test_version_and_a_fast_help():
+    proc = subprocess.run([sys.executable, "-m", "turret_stab", "--version"], capture_output=True, text=True)
+    assert proc.stdout.strip() == f"turret-stab {turret_stab.__version__}"
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "turret_stab", "run", "--help"], capture_output=True, text=True)
+    elapsed = time.perf_counter() - start
+    assert proc.returncode == 0 and "metrics_start moves in proportion" in proc.stdout
+    assert "--allow-unstable" in proc.stdout and "--set KEY=VALUE" in proc.stdout
+    assert (
+        "mujoco"
+        not in subprocess.run(
+            [sys.executable, "-c", "import sys, turret_stab.cli; print(sorted(sys.modules))"],
+            capture_output=True,
+            text=True,
+        ).stdout
+    )  # --help and the --out check load no MuJoCo; timed: measured 0.1 s
+    assert elapsed < 5.0
+
+
+def test_a_non_empty_out_is_refused_before_mujoco_is_imported(tmp_path):
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "keep").write_text("x")
+    code = (
+        "import sys\nfrom turret_stab.cli import main\n"
+        "code = main(['run', 'paper_fig5', '--out', sys.argv[1]])\n"
+        "assert 'mujoco' not in sys.modules, 'imported'\nsys.exit(code)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "o")], capture_output=True, text=True)
+    assert proc.returncode == 2 and "is not empty" in proc.stderr, proc.stderr
