@@ -121,17 +121,12 @@ def test_version_and_a_fast_help():
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "turret_stab", "run", "--help"], capture_output=True, text=True)
     elapsed = time.perf_counter() - start
-    assert proc.returncode == 0 and "metrics_start moves in proportion" in proc.stdout
-    assert "--allow-unstable" in proc.stdout and "--set KEY=VALUE" in proc.stdout
-    assert (
-        "mujoco"
-        not in subprocess.run(
-            [sys.executable, "-c", "import sys, turret_stab.cli; print(sorted(sys.modules))"],
-            capture_output=True,
-            text=True,
-        ).stdout
-    )  # --help and the --out check load no MuJoCo; timed: measured 0.1 s
-    assert elapsed < 5.0
+    text = " ".join(proc.stdout.split())
+    assert proc.returncode == 0 and "metrics_start moves in proportion" in text
+    assert "--allow-unstable" in text and "--set KEY=VALUE" in text
+    modules = [sys.executable, "-c", "import sys, turret_stab.cli; print(sorted(sys.modules))"]
+    assert "mujoco" not in subprocess.run(modules, capture_output=True, text=True).stdout  # nothing heavy
+    assert elapsed < 5.0  # measured 0.1 s; a loaded CI machine gets room
 
 
 def test_a_non_empty_out_is_refused_before_mujoco_is_imported(tmp_path):
