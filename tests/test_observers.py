@@ -99,3 +99,23 @@ def test_noise_enters_reduced_order_estimate_amplified_by_k_over_t():
     a, kk = 1 - 20.0 * T, 20.0
     predicted_var = kk**2 * sigma**2 * 2 / (1 + a)  # stationary variance of this ARMA(1,1)
     assert np.std(est[5000:]) == pytest.approx(np.sqrt(predicted_var), rel=0.1)
+
+
+@pytest.mark.parametrize("flip_rate", [0.0, 10.0, 40.0])
+def test_observer1_noise_is_k_sigma_white_plus_a_2k_sigma_step_at_each_sign_change(flip_rate):
+    """Hand derivation: with u = 0 and v_m = n (white, std sigma), Eq. (6) with the backward difference
+    telescopes while s holds, leaving -k n[k] (std k sigma); each sign change of s lets one noise sample
+    in with weight 2k, a step of std 2 k sigma that decays as exp(-k t). At flip rate lam the estimate's
+    std is sigma sqrt(k^2 + 2 lam k). This is the structure of observer 1 in Fig. 4: a band, and steps at
+    the zero crossings of v_r."""
+    period, k, sigma = 1e-4, 20.0, 1.62e-3
+    rng = np.random.default_rng(3)
+    n = 300_000
+    noise = rng.standard_normal(n) * sigma
+    sign = np.where(np.cumsum(rng.random(n) < flip_rate * period) % 2 == 0, 1.0, -1.0)
+    obs = ReducedOrderSpec(name="o", gain=k).build(period)
+    est = np.empty(n)
+    for i in range(n):
+        obs.update(0.0, float(noise[i]), float(sign[i]))
+        est[i] = obs.f_hat
+    assert np.std(est[20_000:]) == pytest.approx(sigma * np.sqrt(k * k + 2 * flip_rate * k), rel=0.08)

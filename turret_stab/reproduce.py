@@ -18,8 +18,9 @@ PAPER_SCENARIOS = {
     "fig3_noisefree": "paper_fig3_noisefree",
     "fig4": "paper_fig4",
     "fig5": "paper_fig5",
+    "fig5_noisefree": "paper_fig5_noisefree",
 }
-"""Runs of ``reproduce``; the noise-free Fig. 3 run shows the spikes that the noise hides."""
+"""Runs of ``reproduce``; the noise-free runs show the spikes the noise hides and C4's noise-free gain."""
 
 
 def paper_scenario(stem: str, duration: float | None = None):
@@ -33,6 +34,7 @@ def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
     return {
         "rate_rms": rate,
         "improvement_ratio": rate["fig3"] / rate["fig5"],
+        "improvement_ratio_noise_free": rate["fig3_noisefree"] / rate["fig5_noisefree"],
         "observers_fig4": {
             name: {"estimate_mean": m["estimate_mean"], "estimate_std": m["estimate_std"]}
             for name, m in results["fig4"].metrics["observers"].items()
@@ -47,7 +49,10 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines = [f"  {'run':<16}{'scenario':<24}{'rate_rms (rad/s)':>18}"]
     for key, name in summary["scenarios"].items():
         lines.append(f"  {key:<16}{name:<24}{summary['rate_rms'][key]:>18.4g}")
-    lines.append(f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms")
+    lines.append(
+        f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms (one seed; see the README)"
+    )
+    lines.append(f"  improvement noise-free: {summary['improvement_ratio_noise_free']:.2f}x in rate_rms")
     lines.append(f"  {'observer (fig4)':<16}{'estimate mean (N m)':>24}{'std (N m)':>18}")
     for name, m in summary["observers_fig4"].items():
         lines.append(f"  {name:<16}{m['estimate_mean']:>24.4f}{m['estimate_std']:>18.4f}")
@@ -77,7 +82,9 @@ def reproduce(
     figures.fig3(results["fig3"], out / "fig3.png", noise_free=results["fig3_noisefree"])
     figures.fig4(results["fig4"], out / "fig4.png")
     figures.fig5(results["fig5"], out / "fig5.png")
-    figures.comparison(results["fig3"], results["fig5"], out / "comparison.png")
+    figures.comparison(
+        results["fig3"], results["fig5"], out / "comparison.png", results["fig3_noisefree"], results["fig5_noisefree"]
+    )
     summary = summarize(results)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     return summary
