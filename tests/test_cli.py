@@ -139,3 +139,20 @@ def test_a_non_empty_out_is_refused_before_mujoco_is_imported(tmp_path):
     )
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path / "o")], capture_output=True, text=True)
     assert proc.returncode == 2 and "is not empty" in proc.stderr, proc.stderr
+
+
+def test_the_printed_table_gives_every_observer_its_error_and_coulomb_observers_their_mean_and_std():
+    from turret_stab.cli import format_metrics
+
+    s = load_scenario(
+        "paper_fig5_noisefree",
+        {"observer": [{"name": "dob", "kind": "dob", "bandwidth": 200.0}, {"name": "o2", "kind": "state", "k1": 90.0,
+         "k2": 1800.0}], "compensation.observer": "dob"},
+        duration=0.3,
+    )  # fmt: skip
+    result = run(s)
+    table = format_metrics(result.metrics, s)
+    assert "dob error vs applied friction (rms)" in table and "dob estimate mean" not in table
+    assert "o2 estimate mean" in table and "o2 error vs Coulomb level (rms)" in table
+    error = result.metrics["observers"]["dob"]["estimate_error_rms"]
+    assert f"{error:.4g}" in table
