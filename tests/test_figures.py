@@ -72,7 +72,7 @@ def test_envelope_keeps_every_extreme_in_time_order_with_bounded_points():
     assert ey.max() == 5.0 and ey.min() == -7.0
     assert np.all(np.diff(et) >= 0)
     short_t, short_y = envelope(t[:500], y[:500], buckets=1000)
-    assert short_t is t[:500].base or np.array_equal(short_y, y[:500])
+    assert np.array_equal(short_t, t[:500]) and np.array_equal(short_y, y[:500])  # short series unchanged
 
 
 # --- what the figures show (their artists, not their pixels) --------------------------------------

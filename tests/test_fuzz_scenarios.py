@@ -71,9 +71,27 @@ def _mutate(doc: dict, path: tuple, value, delete: bool) -> dict:
 
 def _accepts_or_rejects(doc) -> None:
     try:
-        parse_scenario(doc, "fuzz.toml")
+        s = parse_scenario(doc, "fuzz.toml")
     except ScenarioError as exc:
         assert exc.problems and all(line.startswith("fuzz.toml") for line in exc.problems)
+        return
+    _check_accepted(doc, s)
+
+
+def _check_accepted(doc: dict, s) -> None:
+    """An accepted document is a valid scenario that carries the document's values."""
+    assert s.name == doc["name"] and s.duration == doc["duration"] > 0
+    assert 0 <= s.metrics_start == doc.get("metrics_start", 0.0) < s.duration
+    assert s.seed == doc.get("seed", 0) >= 0
+    sim = doc.get("sim", {})
+    assert s.sim.timestep == sim.get("timestep", 1e-4) > 0 and s.sim.period <= s.duration
+    names = [o.name for o in s.observers]
+    assert len(set(names)) == len(names) and names == [o["name"] for o in doc.get("observer", [])]
+    assert s.compensation.observer in ("", *names)
+    fb = s.controller.feedback_observer
+    assert fb is None or type(s.observer(fb)).provides_rate
+    assert s.duration / s.sim.timestep <= 1e9
+    assert s == type(s)(**{f: getattr(s, f) for f in s.__dataclass_fields__})  # it validates again
 
 
 @given(documents)
@@ -91,4 +109,5 @@ def test_mutated_shipped_scenarios_accept_or_raise_scenario_error(name, data, va
 @given(st.text(max_size=200))
 def test_random_text_accepts_or_raises_scenario_error(text):
     with contextlib.suppress(ScenarioError):
-        scenario_from_text(text, "fuzz.toml")
+        s = scenario_from_text(text, "fuzz.toml")
+        _check_accepted(tomllib.loads(text), s)

@@ -47,7 +47,6 @@ def state_closed_form(t: np.ndarray, k1: float, k2: float, e0: np.ndarray, sign:
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 def test_state_observer_error_follows_s2_k1_s_k2(sign):
     k1, k2 = 90.0, 1800.0
-    assert np.sort(np.roots([1, k1, k2]).real) == pytest.approx([-60.0, -30.0])  # Eq. (17)
     t, u, v = synthetic_plant(3000, sign)
     obs = StateSpec(name="o", k1=k1, k2=k2, initial=0.0).build(T)
     est = np.empty((len(t), 2))

@@ -33,9 +33,16 @@ def test_every_entity_reads_back_with_one_row_per_trace_sample(recorded):
     for entity in ENTITIES:
         assert len(data[entity]["time"]) == len(result.trace), entity
         np.testing.assert_allclose(data[entity]["time"], result.trace.time, atol=1e-9, rtol=0)
-    np.testing.assert_array_equal(data["rate/v"]["values"], result.trace.rate)
-    np.testing.assert_array_equal(data["rate/v_hat/obs2"]["values"], result.trace.rate_estimate["obs2"])
-    np.testing.assert_array_equal(data["friction/estimate/obs1"]["values"], result.trace.estimate["obs1"])
+    tr = result.trace
+    expected = {
+        "rate/v": tr.rate, "rate/v_meas": tr.rate_measured, "rate/v_r": tr.relative_rate,
+        "rate/v_hat/obs2": tr.rate_estimate["obs2"], "friction/true": tr.friction,
+        "friction/estimate/obs1": tr.estimate["obs1"], "friction/estimate/obs2": tr.estimate["obs2"],
+        "control/u": tr.control, "control/u_feedback": tr.control_feedback,
+        "control/u_compensation": tr.control_compensation, "angle/pointing": tr.angle,
+    }  # fmt: skip
+    for entity, values in expected.items():
+        np.testing.assert_array_equal(data[entity]["values"], values, err_msg=entity)
     both = data["rate/v_d"]["values"]
     assert both.shape == (len(result.trace), 2)
     np.testing.assert_array_equal(both[:, 0], result.trace.hull_rate_command)

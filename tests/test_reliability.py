@@ -77,7 +77,10 @@ def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
     assert 0 < err.time < 0.1 and err.signal in ("rate/v", "control/u")
     assert err.trace is not None and 0 < len(err.trace) < 1000
     assert err.trace.time[-1] == pytest.approx(err.time, abs=1e-4)
-    assert np.all(np.isfinite(err.trace.time))
+    assert np.all(np.isfinite(err.trace.rate[:-1]))  # every sample up to the failure is there ...
+    last = err.trace.rate[-1] if err.signal == "rate/v" else err.trace.control[-1]
+    limit = 1e3 if err.signal == "rate/v" else 1e6
+    assert not abs(last) <= limit  # ... and the last one is the sample that broke the limit
 
 
 def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):

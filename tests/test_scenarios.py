@@ -22,9 +22,26 @@ BASE = (SCENARIOS / "paper_fig5.toml").read_text()
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
-def test_shipped_scenarios_load(path):
+def test_shipped_scenarios_load_with_every_value_the_file_gives(path):
+    import tomllib
+
+    doc = tomllib.loads(path.read_text())
     s = load_scenario(path)
-    assert s.name and s.duration > s.metrics_start
+    assert (s.name, s.duration, s.seed, s.metrics_start) == (
+        doc["name"], doc["duration"], doc.get("seed", 0), doc.get("metrics_start", 0.0)
+    )  # fmt: skip
+    assert s.sim.timestep == doc["sim"]["timestep"]
+    for key in ("amplitude", "frequency", "phase"):
+        assert getattr(s.hull, key) == tuple(doc["hull"][key])
+    for key, value in doc.get("friction", {}).items():
+        assert getattr(s.friction, key) == value
+    for key, value in doc.get("sensors", {}).items():
+        assert getattr(s.sensors, key) == value
+    assert s.controller.num == tuple(doc["controller"]["num"]) and s.controller.den == tuple(doc["controller"]["den"])
+    assert [o.name for o in s.observers] == [o["name"] for o in doc.get("observer", [])]
+    for spec, table in zip(s.observers, doc.get("observer", []), strict=True):
+        assert {k: getattr(spec, k) if k != "kind" else spec.kind for k in table} == table
+    assert s.compensation.observer == doc.get("compensation", {}).get("observer", "")
 
 
 def edit(old: str, new: str) -> str:

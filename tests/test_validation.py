@@ -68,6 +68,8 @@ CASES = [
      "nobody"),
     ("feedback_kind", edit('feedback = "observer:obs2"', 'feedback = "estimated"'), "controller.feedback",
      "unknown feedback"),
+    ("feedback_without_v_hat", edit('feedback = "observer:obs2"', 'feedback = "observer:obs1"'), "controller.feedback",
+     "has no rate estimate v_hat"),
     ("improper_controller", edit("num = [1.509e5, 15633240.0]", "num = [1.0, 2.0, 3.0, 4.0]"), "controller.num",
      "improper"),
     ("zero_leading_den", edit("den = [1.0, 603.5, 0.0]", "den = [0.0, 603.5, 0.0]"), "controller.den",
@@ -107,10 +109,6 @@ def test_malformed_scenario_exits_2_naming_the_field(tmp_path, capsys, case, tex
     assert any(field in line and words in line and str(path) in line for line in lines), err
     assert len(lines) == 1 or case in SEVERAL_PROBLEMS, err
     assert not (tmp_path / "out").exists()
-
-
-def test_table_has_at_least_25_cases():
-    assert len(CASES) >= 25
 
 
 @pytest.mark.parametrize(

@@ -358,6 +358,12 @@ CHART_UNITS = {"rate_rms": ("mrad/s", 1e3), "angle_rms": ("urad", 1e6)}
 
 
 def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, path: Path) -> Path:
+    """``metric``'s chart (:func:`draw_bar_chart`) saved as ``path``."""
+    draw_bar_chart(study, rows, metric).savefig(path, dpi=110)
+    return path
+
+
+def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Figure:
     """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
     combination of the other factors; the reference level drawn as a dashed line across its group and
     each bar labelled with its paired ratio to it (reference / bar: above 1 is better)."""
@@ -397,8 +403,7 @@ def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, path: Path)
     ax.set_title(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
     ax.grid(axis="y", alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    fig.savefig(path, dpi=110)
-    return path
+    return fig
 
 
 def format_table(study: Study, rows: list[dict[str, Any]]) -> str:

@@ -1,0 +1,319 @@
+"""Every output against an independent value, every branch run: metrics by hand, controllers of
+orders 1-4 against scipy, every noise channel against its own seeded stream, decimation, friction
+in the closed loop, the pre-check's observer matrices, and validation generated from the tables."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import typing
+
+import numpy as np
+import pytest
+from conftest import SCENARIOS, scenario
+from scipy import signal
+
+from turret_stab import ScenarioError, load_scenario, run
+from turret_stab.controller import DiscreteController, tustin
+from turret_stab.disturbance import HULL_PROFILES, Harmonics
+from turret_stab.friction import FRICTION_MODELS, LuGreFriction
+from turret_stab.metrics import MetricsAccumulator
+from turret_stab.observers import OBSERVERS, FriedlandParkSpec
+from turret_stab.scenario import CompensationSpec, SimSpec
+from turret_stab.sensors import CHANNELS, SensorSpec
+from turret_stab.stability import closed_loop_poles
+from turret_stab.trace import Trace
+
+# --- metrics against a hand calculation on synthetic traces ----------------------------------
+
+
+def synthetic_trace(n: int, period: float, observers: list[str], rng: np.random.Generator) -> Trace:
+    """Random columns with non-zero means, so that RMS, std and mean differ."""
+    tr = Trace.empty(n, observers)
+    tr.time[:] = np.arange(n) * period
+    for name, array in tr.columns():
+        if name != "time":
+            array[:] = rng.normal(0.3, 1.0, n) * (1e-3 if "rate" in name else 1.0)
+    return tr
+
+
+def test_every_metric_equals_its_hand_calculation_across_blocks_and_a_window_starting_mid_block():
+    s = load_scenario(
+        SCENARIOS / "paper_fig5.toml",
+        {"observer": [{"name": "o2", "kind": "state", "k1": 90.0, "k2": 1800.0},
+                      {"name": "d", "kind": "dob", "bandwidth": 200.0}],
+         "compensation.observer": "o2", "controller.feedback": "observer:o2", "metrics_start": 0.00137},
+    )  # fmt: skip
+    period = s.sim.period
+    rng = np.random.default_rng(11)
+    full = synthetic_trace(101, period, ["o2", "d"], rng)
+    acc = MetricsAccumulator(s)
+    start = 0
+    for size in (7, 13, 1, 40, 40):  # several blocks; the window starts inside the second
+        acc.add(full.view(slice(start, start + size)), start)
+        start += size
+    m = acc.result()
+    w = full.time >= 0.00137 - 1e-12
+    assert 0 < np.flatnonzero(w)[0] < 20 and np.flatnonzero(w)[0] not in (7, 20)
+
+    def rms(x):
+        return math.sqrt(sum(v * v for v in x) / len(x))
+
+    def std(x):
+        mean = sum(x) / len(x)
+        return math.sqrt(sum((v - mean) ** 2 for v in x) / len(x))
+
+    v, hull, angle = full.rate[w], full.hull_rate[w], full.angle[w]
+    noise = full.rate_measured - full.rate
+    walk = np.concatenate([[0.0], np.cumsum(noise)[:-1]]) * period  # T sum_{j<k} n[j], from sample 0
+    expected = {
+        "rate_rms": rms(v),
+        "rate_peak": max(abs(x) for x in v),
+        "angle_rms": std(angle),
+        "angle_peak": max(abs(x - sum(angle) / len(angle)) for x in angle),
+        "control_rms": rms(full.control[w]),
+        "hull_tracking_error": rms(hull - full.hull_rate_command[w]),
+        "isolation_db": 20 * math.log10(rms(hull) / rms(v)),
+        "gyro_noise_rms": rms(noise[w]),
+        "gyro_noise_angle_rms": std(walk[w]),
+    }
+    for key, value in expected.items():
+        assert m[key] == pytest.approx(value, rel=1e-9), key
+    o2, d = m["observers"]["o2"], m["observers"]["d"]
+    assert o2["estimate_mean"] == pytest.approx(np.mean(full.estimate["o2"][w]), rel=1e-9)
+    assert o2["estimate_std"] == pytest.approx(std(full.estimate["o2"][w]), rel=1e-9)
+    assert o2["estimate_error_rms"] == pytest.approx(rms(full.estimate["o2"][w] - 0.05), rel=1e-9)  # Coulomb
+    assert d["estimate_error_rms"] == pytest.approx(rms(full.estimate["d"][w] - full.friction[w]), rel=1e-9)
+    assert m["window"] == [0.00137, s.duration] and m["scenario"] == s.name
+    assert set(m) == {*expected, "window", "scenario", "observers"}
+
+
+def test_a_turret_that_never_moved_has_null_isolation():
+    s = load_scenario(SCENARIOS / "paper_fig3_noisefree.toml", {"metrics_start": 0.0})
+    tr = Trace.empty(5, [])
+    for _, array in tr.columns():
+        array[:] = 0.0
+    tr.time[:] = np.arange(5) * 1e-4
+    tr.hull_rate[:] = 0.01
+    acc = MetricsAccumulator(s)
+    acc.add(tr, 0)
+    assert acc.result()["isolation_db"] is None and acc.result()["rate_rms"] == 0.0
+
+
+# --- controllers of every order against scipy ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("num", "den"),
+    [
+        ([2.0e3], [1.0, 50.0]),  # order 1
+        ([1.509e5, 15633240.0], [1.0, 603.5, 0.0]),  # order 2: Eq. (23)
+        ([4.0e6, 1.0e8], [1.0, 300.0, 2.0e4, 0.0]),  # order 3
+        ([1.0, 2.0e2, 1.0e4, 3.0e5, 1.0e6], [1.0, 5.0e2, 8.0e4, 4.0e6, 1.0e7]),  # order 4
+    ],
+    ids=["order1", "order2", "order3", "order4"],
+)
+def test_the_difference_equation_of_every_order_equals_scipy_lfilter(num, den):
+    b, a = tustin(num, den, 1e-4)
+    ctl = DiscreteController(b, a)
+    e = np.random.default_rng(5).normal(0.0, 1e-3, 3000)
+    mine = np.array([ctl.update(float(x)) for x in e])
+    bz, az, _ = signal.cont2discrete((num, den), 1e-4, method="bilinear")
+    np.testing.assert_allclose(mine, signal.lfilter(np.ravel(bz), np.ravel(az), e), rtol=1e-9, atol=1e-12)
+
+
+# --- hull profile: scalar and vectorized forms -----------------------------------------------
+
+
+def test_harmonics_rate_and_rates_agree_with_the_formula():
+    h = Harmonics(amplitude=(0.02, 0.01), frequency=(1.0, 3.3), phase=(0.0, 0.5))
+    t = np.linspace(0.0, 2.0, 777)
+    formula = 0.02 * np.sin(2 * np.pi * 1.0 * t) + 0.01 * np.sin(2 * np.pi * 3.3 * t + 0.5)
+    np.testing.assert_allclose(h.rates(t), formula, rtol=0, atol=1e-15)
+    np.testing.assert_allclose([h.rate(float(x)) for x in t], formula, rtol=0, atol=1e-15)
+    assert Harmonics(amplitude=(0.1,), frequency=(2.0,)).phase == (0.0,)
+
+
+# --- noise: every channel from its own seeded stream ------------------------------------------
+
+
+def expected_noise(seed: int, n: int, std: dict[str, float]) -> dict[str, np.ndarray]:
+    """What the documented seeding gives: children of default_rng(seed), one per channel in order."""
+    children = np.random.default_rng(seed).spawn(len(CHANNELS))
+    out = {}
+    for channel, child in zip(CHANNELS, children, strict=True):
+        out[channel] = child.standard_normal(n) * std[channel] if std[channel] > 0 else np.zeros(n)
+    return out
+
+
+@pytest.mark.parametrize(
+    "noise",
+    [
+        {"turret_gyro": 1e-3, "hull_gyro": 0.0, "relative_rate": 0.0},
+        {"turret_gyro": 0.0, "hull_gyro": 2e-3, "relative_rate": 0.0},
+        {"turret_gyro": 0.0, "hull_gyro": 0.0, "relative_rate": 3e-3},
+        {"turret_gyro": 1e-3, "hull_gyro": 2e-3, "relative_rate": 3e-3},
+    ],
+    ids=["turret_gyro", "hull_gyro", "relative_rate", "all"],
+)
+def test_each_noise_channel_is_its_own_seeded_stream(noise):
+    overrides = {f"sensors.{c}_noise": std for c, std in noise.items()}
+    tr = run(scenario("paper_fig3", duration=1.5, metrics_start=0.0, seed=4, **{
+        k.replace(".", "__"): v for k, v in overrides.items()})).trace  # fmt: skip
+    got = {
+        "turret_gyro": tr.rate_measured - tr.rate,
+        "hull_gyro": tr.hull_rate_measured - tr.hull_rate,
+        "relative_rate": tr.relative_rate_measured - tr.relative_rate,
+    }
+    want = expected_noise(4, len(tr), noise)
+    for channel in CHANNELS:
+        np.testing.assert_allclose(got[channel], want[channel], rtol=0, atol=1e-15, err_msg=channel)
+
+
+# --- the kept trace of a long run ----------------------------------------------------------
+
+
+def test_a_decimated_trace_through_run_is_every_nth_sample_of_the_full_one():
+    s = scenario("paper_fig5", duration=1.3, metrics_start=0.2)
+    full = run(s)
+    cut = run(s, max_trace_samples=3000)
+    step = math.ceil(13000 / 3000)
+    assert cut.trace.sample_step == step == 5
+    for (name, kept), (_, every) in zip(cut.trace.columns(), full.trace.columns(), strict=True):
+        np.testing.assert_array_equal(kept, every[::step], err_msg=name)
+    assert cut.metrics == full.metrics  # the metrics still come from every sample
+
+
+# --- friction with memory and MuJoCo's friction in the closed loop --------------------------
+
+
+def test_lugre_in_the_closed_loop_opposes_the_relative_rate_once_sliding():
+    """Sliding (|v_r| > 2e-3 rad/s, past the bristle's transient) LuGre's torque has the sign of v_r and
+    sits near its Stribeck curve: the loop's accelerations keep the bristle off its steady state by
+    up to 2.2% of the 0.06 N m peak (measured); the bound is twice that."""
+    result = run(scenario("paper_fig5_noisefree", duration=3.0, metrics_start=0.0, friction={"kind": "lugre"}))
+    tr = result.trace
+    model = result.scenario.friction
+    sliding = np.abs(tr.relative_rate) > 2e-3
+    assert sliding.mean() > 0.9
+    assert np.all(np.sign(tr.friction[sliding]) == np.sign(tr.relative_rate[sliding]))
+    steady = np.array([model.steady_state(float(x)) for x in tr.relative_rate[sliding]])
+    assert np.max(np.abs(tr.friction[sliding] - steady)) < 0.044 * 0.06
+
+
+# --- Friedland-Park beyond mu = 1 ------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mu", [0.5, 2.0])
+def test_friedland_park_error_follows_its_closed_form_for_any_mu(mu):
+    """Fixed base, s(v) constant: e = f - f_hat obeys e' = -k mu |v|^(mu - 1) e, so
+    e(t) = e0 exp(-integral of k mu |v|^(mu - 1) dt) along the plant's own v(t)."""
+    period, k, f = 1e-4, 20.0, 0.05
+    n = 6000
+    t = np.arange(n) * period
+    u = 0.3 * np.sin(2 * np.pi * 3.0 * t) + f
+    v = np.empty(n)
+    v[0] = 0.5
+    for i in range(1, n):
+        v[i] = v[i - 1] + period * (u[i - 1] - f)
+    obs = FriedlandParkSpec(name="fp", gain=k, mu=mu).build(period)
+    est = np.empty(n)
+    for i in range(n):
+        obs.update(u[i - 1] if i else 0.0, float(v[i]), 1.0)
+        est[i] = obs.f_hat
+    rate = k * mu * np.abs(v) ** (mu - 1.0)
+    closed = f * np.exp(-np.concatenate([[0.0], np.cumsum(rate[:-1]) * period]))
+    assert np.max(np.abs((f - est) - closed)) < 2e-3 * f
+    assert closed[-1] < 0.5 * f  # it converged measurably
+
+
+# --- the pre-check's rate estimators ---------------------------------------------------------
+
+
+def test_v_hat_feedback_adds_exactly_the_observer_pole_1_minus_t_k1():
+    """By hand: with v_hat of observer 2 fed back (s(v_r) = 0), v_hat / u = T / (z - 1) like the plant,
+    so the closed loop's characteristic polynomial is (z - 1 + T k1)(A(z)(z - 1) + T B(z))."""
+    measured = closed_loop_poles(scenario("paper_fig3")).poles
+    s = scenario("paper_fig5")
+    filtered = closed_loop_poles(s).poles
+    expected = np.concatenate([measured, [1.0 - s.sim.period * 90.0]])
+    np.testing.assert_allclose(np.sort_complex(filtered), np.sort_complex(expected), atol=1e-9)
+
+
+# --- validation generated from the parameter tables -----------------------------------------
+
+BASE = scenario("paper_fig5")
+VALID = {"name": "o", "gain": 20.0, "k1": 90.0, "k2": 1800.0, "bandwidth": 200.0}
+
+
+def _violations(cls: type) -> list[tuple[str, object, str]]:
+    """(field, a violating value, words of the message) for every range rule of ``cls``."""
+    out = []
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        if "unit" not in meta:
+            continue
+        integer = hints[f.name] is int
+        array = typing.get_origin(hints[f.name]) is tuple
+        if meta.get("gt") is not None:
+            bad = int(meta["gt"]) if integer else float(meta["gt"])
+            out.append((f.name, [bad] if array else bad, f"expected > {meta['gt']}"))
+        if meta.get("ge") is not None:
+            bad = int(meta["ge"]) - 1 if integer else float(meta["ge"]) - 1.0
+            out.append((f.name, [bad] if array else bad, f"expected >= {meta['ge']}"))
+        if meta.get("choices"):
+            out.append((f.name, "no_such_choice", "unknown value"))
+        if meta.get("nonempty"):
+            out.append((f.name, [], "must not be empty"))
+        if array:
+            out.append((f.name, [0.0] * (meta["max_items"] + 1), "too many values"))
+    return out
+
+
+def _cases():
+    cases = []
+    sections = {"sim": SimSpec, "sensors": SensorSpec, "compensation": CompensationSpec}
+    for section, cls in sections.items():
+        cases += [(f"{section}.{name}", {f"{section}.{name}": value}, words, section) for name, value, words in
+                  _violations(cls)]  # fmt: skip
+    for kind, cls in FRICTION_MODELS.items():
+        for name, value, words in _violations(cls):
+            cases.append((f"friction.{name}", {"friction": {"kind": kind, name: value}}, words, kind))
+    for kind, cls in HULL_PROFILES.items():
+        base = {"kind": kind, "amplitude": [0.01], "frequency": [1.0], "phase": [0.0]}
+        for name, value, words in _violations(cls):
+            table = {**base, name: value}
+            if name in ("amplitude", "frequency", "phase") and isinstance(value, list) and len(value) != 1:
+                table = {**base, **dict.fromkeys(("amplitude", "frequency", "phase"), value)}
+            cases.append((f"hull.{name}", {"hull": table}, words, kind))
+    for kind, cls in OBSERVERS.items():
+        fields = {f.name for f in dataclasses.fields(cls)}
+        valid = {k: v for k, v in VALID.items() if k in fields}
+        for name, value, words in _violations(cls):
+            table = {"kind": kind, **valid, name: value}
+            overrides = {"observer": [table], "compensation.observer": "", "controller.feedback": "measured"}
+            cases.append((f"observer[0].{name}", overrides, words, kind))
+    return cases
+
+
+CASES = _cases()
+
+
+def test_the_generated_cases_cover_every_component():
+    covered = {case[3] for case in CASES}
+    assert {"sim", "sensors", "compensation", *FRICTION_MODELS, *HULL_PROFILES, *OBSERVERS} <= covered
+
+
+@pytest.mark.parametrize(
+    ("field", "overrides", "words", "component"), CASES, ids=[f"{c[3]}-{c[0]}-{c[2][:12]}" for c in CASES]
+)
+def test_every_range_rule_of_every_component_refuses_a_violating_value(field, overrides, words, component):
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(SCENARIOS / "paper_fig5.toml", overrides)
+    assert any(f": {field}: " in line and words in line for line in exc.value.problems), exc.value.problems
+
+
+def test_the_lugre_defaults_are_its_documented_step_bound():
+    assert LuGreFriction().max_timestep(1.0) == pytest.approx(3.91e-3, rel=1e-3)
+    assert BASE.observer("obs2").k1 == 90.0
