@@ -165,6 +165,7 @@ def test_shipped_study_has_the_full_factorial_and_validates():
     assert study.seeds == 8
 
 
+@pytest.mark.processes
 def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
     text = STUDY.read_text().replace('base = "../paper_fig5.toml"', f'base = "{SCENARIOS / "paper_fig5.toml"}"')
     text = text.split("[factors.friction]")[0] + '[factors.friction]\npaper = { friction = { kind = "paper" } }\n'

@@ -115,6 +115,7 @@ def test_a_toml_syntax_error_names_line_and_column(tmp_path, capsys):
     assert "not valid TOML" in (err := capsys.readouterr().err) and "(at line 3, column 8)" in err
 
 
+@pytest.mark.processes
 def test_version_and_a_fast_help():
     proc = subprocess.run([sys.executable, "-m", "turret_stab", "--version"], capture_output=True, text=True)
     assert proc.stdout.strip() == f"turret-stab {turret_stab.__version__}"
@@ -129,6 +130,7 @@ def test_version_and_a_fast_help():
     assert elapsed < 5.0  # measured 0.1 s; a loaded CI machine gets room
 
 
+@pytest.mark.processes
 def test_a_non_empty_out_is_refused_before_mujoco_is_imported(tmp_path):
     (tmp_path / "o").mkdir()
     (tmp_path / "o" / "keep").write_text("x")

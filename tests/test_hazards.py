@@ -183,6 +183,7 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
+@pytest.mark.processes
 def test_ctrl_c_while_the_heavy_modules_load_exits_130_without_a_traceback(tmp_path):
     """Ctrl-C during the import of MuJoCo (the first second of a command) is handled like any other."""
     out = tmp_path / "out"
@@ -197,6 +198,7 @@ def test_ctrl_c_while_the_heavy_modules_load_exits_130_without_a_traceback(tmp_p
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.processes
 @pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT])
 def test_hangup_and_quit_leave_no_output(tmp_path, sig):
     from test_reliability import _interrupt

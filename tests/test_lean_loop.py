@@ -88,6 +88,7 @@ def test_friction_fast_path_equals_eq22():
         assert f.torque(v_r) == plain
 
 
+@pytest.mark.processes
 def test_benchmark_quick_mode_runs(tmp_path):
     import subprocess
     import sys

@@ -101,6 +101,7 @@ def test_unusable_out_is_exit_2_one_line_nothing_left(workdir, monkeypatch, caps
     assert listing(workdir) == before  # no partial folder, lock, created parent or stray file
 
 
+@pytest.mark.processes
 def test_two_commands_on_one_out_never_both_succeed():
     """20 times, two processes write the same --out at the same moment: one succeeds and --out holds
     its result; the other exits 2 (lock held, or the winner's folder is already there)."""

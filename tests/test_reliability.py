@@ -100,10 +100,12 @@ def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.processes
 def test_sigint_part_way_leaves_no_output_folder(tmp_path):
     _interrupt(tmp_path, signal.SIGINT, 130)
 
 
+@pytest.mark.processes
 def test_sigterm_part_way_leaves_no_output_folder(tmp_path):
     _interrupt(tmp_path, signal.SIGTERM, 128 + signal.SIGTERM)
 
@@ -171,6 +173,7 @@ def test_callbacks_are_restored_after_keyboard_interrupt_to_what_they_were():
         mujoco.set_mjcb_passive(None)
 
 
+@pytest.mark.processes
 def test_metrics_are_byte_identical_across_processes_and_in_process(tmp_path):
     path = short_toml(tmp_path)
     for out in ("a", "b"):

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -76,12 +74,6 @@ def test_cli_run_writes_metrics_json_and_prints_a_table(tmp_path, capsys):
     assert metrics["window"] == [2.0, 3.0]
     out = capsys.readouterr().out
     assert "rate_rms" in out and "rad/s" in out
-
-
-def test_console_script_help():
-    proc = subprocess.run([sys.executable, "-m", "turret_stab", "run", "--help"], capture_output=True, text=True)
-    assert proc.returncode == 0
-    assert "--out" in proc.stdout and "scenario" in proc.stdout.lower()
 
 
 def test_scenario_text_and_source_are_kept():
