@@ -111,3 +111,11 @@ def test_random_text_accepts_or_raises_scenario_error(text):
     with contextlib.suppress(ScenarioError):
         s = scenario_from_text(text, "fuzz.toml")
         _check_accepted(tomllib.loads(text), s)
+
+
+def test_an_absurd_timestep_found_by_the_fuzzer_is_a_scenario_error():
+    """Hypothesis found sim.timestep = 1.49e13: scipy's Tustin warned (LinAlgWarning) instead of the
+    loader reporting the problem."""
+    doc = copy.deepcopy(SHIPPED["paper_fig3"])
+    doc["sim"]["timestep"] = 14900246906106.0
+    _accepts_or_rejects(doc)

@@ -15,6 +15,7 @@ import os
 import re
 import stat
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -265,7 +266,8 @@ def _cross_check(
         hull.check_sampling(sim.timestep, "hull", problems)
     proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
     if sim is not None and proper:
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # scipy's LinAlgWarning for absurd periods: judged by the result
             b, a = tustin(controller.num, controller.den, sim.period)
         if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
             problems.add(
