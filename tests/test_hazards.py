@@ -145,12 +145,13 @@ def test_a_scenario_changed_in_python_is_validated_again():
         ("duration", -1.0, "duration: out of range"),
         ("seed", "x", "seed: wrong type"),
         ("metrics_start", 20.0, "metrics_start: must be before the end"),
-        ("observers", (), "compensation.observer: unknown observer"),
     ]:
         with pytest.raises(ScenarioError, match=re.escape(words)):
             dataclasses.replace(s, **{field: value})
+    with pytest.raises(ScenarioError, match=re.escape("compensation.observer: unknown observer")):
+        s.replace_axis(observers=())
     with pytest.raises(ScenarioError, match=re.escape("friction.coulomb: out of range (got -1.0")):
-        dataclasses.replace(s, friction=dataclasses.replace(s.friction, coulomb=-1.0))
+        s.replace_axis(friction=dataclasses.replace(s.friction, coulomb=-1.0))
 
 
 @pytest.mark.parametrize(

@@ -114,12 +114,11 @@ class _FailingFriction:
 
 
 def test_callbacks_are_removed_after_a_run_and_after_an_exception_inside_it():
-    import dataclasses
 
     assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
     s = scenario("paper_fig3_noisefree", duration=0.2, metrics_start=0.0)
     run(s)
     assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
     with pytest.raises(ZeroDivisionError, match="injected failure"):
-        run(dataclasses.replace(s, friction=_FailingFriction(100)))
+        run(s.replace_axis(friction=_FailingFriction(100)))
     assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None

@@ -102,7 +102,6 @@ def test_cli_writes_recording_by_default_and_skips_it_on_request(tmp_path, capsy
 
 
 def test_failed_run_leaves_no_recording(tmp_path):
-    import dataclasses
 
     class Failing:
         coulomb_level = 0.05
@@ -111,7 +110,7 @@ def test_failed_run_leaves_no_recording(tmp_path):
             raise RuntimeError("boom")
 
     path = tmp_path / "r.rrd"
-    s = dataclasses.replace(scenario("paper_fig3", duration=0.5, metrics_start=0.0), friction=Failing())
+    s = scenario("paper_fig3", duration=0.5, metrics_start=0.0).replace_axis(friction=Failing())
     with pytest.raises(RuntimeError, match="boom"):
         run(s, recording=path)
     assert not path.exists()

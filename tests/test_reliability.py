@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import signal
 import subprocess
@@ -164,7 +163,7 @@ def test_callbacks_are_restored_after_keyboard_interrupt_to_what_they_were():
 
     mujoco.set_mjcb_passive(outer_passive)
     try:
-        s = dataclasses.replace(scenario("paper_fig3", duration=0.5, metrics_start=0.0), friction=_Interrupting())
+        s = scenario("paper_fig3", duration=0.5, metrics_start=0.0).replace_axis(friction=_Interrupting())
         with pytest.raises(KeyboardInterrupt):
             run(s)
         assert mujoco.get_mjcb_passive() is outer_passive

@@ -27,11 +27,22 @@ def test_summary_is_the_sample_mean_std_and_student_t_interval():
     assert s.std == pytest.approx(np.std(xs, ddof=1), rel=1e-14)
     assert (s.ci95_low, s.ci95_high) == pytest.approx((np.mean(xs) - half, np.mean(xs) + half), rel=1e-14)
     assert half == pytest.approx(2.776445 * np.std(xs, ddof=1) / math.sqrt(5), rel=1e-6)  # t(0.975, 4) by table
-    one = summarize([2.0])
-    assert one.n == 1 and math.isnan(one.std) and math.isnan(one.ci95_low)
-    exact = summarize([2.0], exact=True)
-    assert (exact.std, exact.ci95_low, exact.ci95_high) == (0.0, 2.0, 2.0)
-    assert summarize([]).n == 0
+    assert not s.exact
+
+    def fields(x):
+        return [x.n, x.mean, x.std, x.ci95_low, x.ci95_high, x.exact]
+
+    nan = math.nan
+    np.testing.assert_equal(fields(summarize([2.0])), [1, 2.0, nan, nan, nan, False])
+    np.testing.assert_equal(fields(summarize([2.0, None], exact=True)), [1, 2.0, 0.0, 2.0, 2.0, True])
+    np.testing.assert_equal(fields(summarize([3.0, 5.0], exact=True)), [2, 4.0, 0.0, 4.0, 4.0, True])
+    np.testing.assert_equal(fields(summarize([None, nan])), [0, nan, nan, nan, nan, False])
+    np.testing.assert_equal(fields(summarize([], exact=True)), [0, nan, nan, nan, nan, True])
+    assert summarize([2.0]).as_dict() == {"n": 1, "mean": 2.0, "std": None, "ci95_low": None, "ci95_high": None,
+                                          "exact": False}  # fmt: skip
+    assert summarize([1.0, 3.0]).format(1e3) == f"2e+03 ± {math.sqrt(2) * 1e3:.2g}"
+    assert summarize([2.0], exact=True).format() == "2" and summarize([]).format() == "n/a"
+    assert summarize([2.0]).format() == "2"
 
 
 def test_the_95_percent_interval_covers_the_true_mean_95_percent_of_the_time():

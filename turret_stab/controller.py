@@ -2,10 +2,15 @@
 
 The default is the paper's lag compensator with integrator, Eq. (23):
 ``C(s) = 1.509e5 (s + 103.6) / (s (s + 603.5))``, acting on ``0 - feedback`` (prefilter P(s) = 1).
+The paper's plant has unit inertia; with ``per_unit_inertia`` (the default) C(s) is read per unit
+inertia and the torque is ``J C(s)[e]`` for the axis's inertia J, so the loop is the paper's for
+any J. A ``torque_limit`` clamps the motor torque, and the controller's state is updated with the
+torque actually applied (anti-windup, see :class:`DiscreteController`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +29,8 @@ class ControllerSpec:
     num: tuple[float, ...] = param(PAPER_NUM, doc="numerator of C(s), descending powers of s", nonempty=True)
     den: tuple[float, ...] = param(PAPER_DEN, doc="denominator of C(s), descending powers of s", nonempty=True)
     feedback: str = param("measured", doc='"measured" (v_m) or "observer:<name>" (that observer\'s v_hat)')
+    per_unit_inertia: bool = param(True, doc="C(s) is per unit inertia: the torque is J C(s)[e] (J of the axis)")
+    torque_limit: float | None = param(None, unit="N m", doc="motor torque limit |u| <= torque_limit", gt=0.0)
 
     def check(self, where: str, problems: Problems) -> None:
         """C(s) must be proper with a nonzero leading denominator coefficient."""
@@ -66,22 +73,31 @@ class DiscreteController:
     With ``b``, ``a`` in powers of z^-1 (``a[0] = 1``) and order n, each sample computes::
 
         y    = b[0] e + z[0]
-        z[i] = z[i+1] + b[i+1] e - a[i+1] y      (i = 0 .. n-1, z[n] = 0)
+        y_a  = min(max(y, low), high)                       (the output actually applied)
+        z[i] = z[i+1] + b[i+1] e - a[i+1] y_a      (i = 0 .. n-1, z[n] = 0)
 
-    ``update(e)`` is called once per control sample with the error e = 0 - feedback in rad/s and
-    returns the feedback torque u_f in N m, held until the next sample. For orders up to 2 (the
-    paper's Eq. 23) ``update`` is a specialized closure on plain floats: the same arithmetic in the
-    same order as the general loop, so results are identical.
+    ``update(e)`` (no limits) and ``update_limited(e, low, high)`` are called once per control sample
+    with the error e = 0 - feedback in rad/s and return the feedback torque in N m, held until the next
+    sample. Updating the state with the applied output is the anti-windup of a saturated loop: an
+    integrator's state then follows what the motor really gives instead of winding up. Without
+    limits (``low = -inf``, ``high = inf``) ``y_a = y`` exactly. For orders up to 2 (the paper's
+    Eq. 23) the updates are specialized closures on plain floats: the same arithmetic in the same
+    order as the general loop, so results are identical.
     """
 
     def __init__(self, b: np.ndarray, a: np.ndarray) -> None:
         self.b = [float(x) for x in b]
         self.a = [float(x) for x in a]
-        self.update, self._state = _difference_equation(self.b, self.a)
+        self.update_limited, self._state = _difference_equation(self.b, self.a)
+
+    def update(self, e: float) -> float:
+        return self.update_limited(e, -math.inf, math.inf)
 
     @classmethod
-    def from_spec(cls, spec: ControllerSpec, period: float) -> DiscreteController:
-        return cls(*tustin(spec.num, spec.den, period))
+    def from_spec(cls, spec: ControllerSpec, period: float, inertia: float = 1.0) -> DiscreteController:
+        """C(s) of ``spec`` at ``period`` s, times the axis ``inertia`` if the spec is per unit inertia."""
+        b, a = tustin(spec.num, spec.den, period)
+        return cls(b * inertia if spec.per_unit_inertia else b, a)
 
     @property
     def state(self) -> list[float]:
@@ -90,15 +106,16 @@ class DiscreteController:
 
 
 def _difference_equation(b: list[float], a: list[float]):
-    """(update, state) closures for the transposed direct form II of ``b``, ``a``."""
+    """(update_limited, state) closures for the transposed direct form II of ``b``, ``a``."""
     n = len(a) - 1
     if n == 2:
         b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
         z0 = z1 = 0.0
 
-        def update2(e: float) -> float:
+        def update2(e: float, low: float, high: float) -> float:
             nonlocal z0, z1
             y = b0 * e + z0
+            y = low if y < low else (high if y > high else y)
             z0 = z1 + b1 * e - a1 * y
             z1 = 0.0 + b2 * e - a2 * y
             return y
@@ -108,17 +125,19 @@ def _difference_equation(b: list[float], a: list[float]):
         b0, b1, a1 = b[0], b[1], a[1]
         z = 0.0
 
-        def update1(e: float) -> float:
+        def update1(e: float, low: float, high: float) -> float:
             nonlocal z
             y = b0 * e + z
+            y = low if y < low else (high if y > high else y)
             z = 0.0 + b1 * e - a1 * y
             return y
 
         return update1, lambda: [z]
     state = [0.0] * n
 
-    def update(e: float) -> float:
+    def update(e: float, low: float, high: float) -> float:
         y = b[0] * e + (state[0] if n else 0.0)
+        y = low if y < low else (high if y > high else y)
         for i in range(n):
             nxt = state[i + 1] if i + 1 < n else 0.0
             state[i] = nxt + b[i + 1] * e - a[i + 1] * y

@@ -2,15 +2,20 @@
 
 Per MuJoCo step (``mj_step``):
 
-* ``mjcb_passive`` adds the bearing friction ``-Fr(v_r)`` to ``qfrc_passive`` at the turret hinge
-  DOF; as a joint torque it acts between hull and turret, so the hull feels the reaction.
-* ``mjcb_control`` sets the hull drive torque ``I_hull (v_d(t + h) - v_hull) / h`` (a deadbeat rate
-  servo computed explicitly, so MuJoCo's constraint solver sees the hull's real acceleration; the
-  hull rate at every step start equals v_d up to the turret's reaction), and, once per control
-  sample k (derived from ``d.time``, so extra callback calls from ``mj_forward`` or multi-stage
-  integrators never advance a state), it reads the sensors, adds noise (Eq. 24), updates every
-  observer, runs the controller on ``0 - feedback`` and sets the motor torque
-  ``u = u_f + f_hat s(v_r)`` (Eq. 19), held until the next sample.
+* ``mjcb_passive`` adds each axis's bearing friction ``-Fr(v_r)`` to ``qfrc_passive`` at the axis's
+  joint DOF (a joint torque acts between the two bodies, so the base feels the reaction), and the
+  gun's equilibrator torque.
+* ``mjcb_control`` drives the hull: the steering yaw by the torque ``I_hull (v_d(t + h) - v_hull) / h``
+  (a deadbeat rate servo computed explicitly, so MuJoCo's constraint solver sees the hull's real
+  acceleration), and on the two-axis vehicle either the road forces on the suspension (terrain) or
+  deadbeat drives of bounce, pitch and roll with their gravity and Coriolis forces fed forward
+  (prescribed). Once per control sample k (derived from ``d.time``, so extra callback calls from
+  ``mj_forward`` or multi-stage integrators never advance a state) every stabilized axis reads its
+  sensors, adds noise (Eq. 24), updates its observers, runs its controller on ``0 - feedback`` and
+  sets its motor torque ``u = u_f + compensation`` (Eq. 19), clamped to the axis's torque limit
+  and held until the next sample.
+
+The axes are :class:`AxisLoop` objects built from the same code; the callbacks iterate over them.
 
 Under the default ``implicitfast`` integrator each step calls the callbacks once, at the state of
 the step's start. Under RK4 (4 calls per step) the sample of step n+1 is taken at RK4's last stage
@@ -24,6 +29,8 @@ observer estimate leaves the documented limits, or a MuJoCo instability, raises
 
 from __future__ import annotations
 
+import inspect
+import math
 from collections.abc import Callable, Sequence
 from math import tanh
 
@@ -32,10 +39,10 @@ import numpy as np
 
 from .controller import DiscreteController
 from .errors import SimulationError
-from .model import TurretModel, installed_callbacks
-from .scenario import Scenario
+from .model import AxisModel, TurretModel, installed_callbacks
+from .scenario import AxisSpec, Scenario, load_model
 from .sensors import CHANNELS, NoiseSource
-from .trace import Trace
+from .trace import AxisTrace, Trace
 
 Progress = Callable[[float, float], None]
 """Called as ``progress(simulated_time_s, duration_s)`` during a run."""
@@ -81,13 +88,13 @@ def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
 
 
 SAMPLED_COLUMNS = (
-    "rate", "hull_rate", "relative_rate", "angle", "hull_angle", "control_feedback", "control_compensation", "friction",
+    "rate", "hull_rate", "relative_rate", "angle", "control_feedback", "control_compensation", "friction",
 )  # fmt: skip
-"""Columns the control callback writes per sample; the rest are derived per block (``complete_block``)."""
+"""Axis columns the control callback writes per sample; the rest are derived per block (``complete_block``)."""
 
 
 def hull_rates(profile, times: np.ndarray) -> np.ndarray:
-    """Hull rate command v_d in rad/s at ``times``: the profile's vectorized ``rates`` if it has one."""
+    """Hull yaw rate command v_d in rad/s at ``times``: the profile's vectorized ``rates`` if it has one."""
     if hasattr(profile, "rates"):
         return np.asarray(profile.rates(times), dtype=float)
     return np.array([profile.rate(float(t)) for t in times])
@@ -107,6 +114,147 @@ def _reset_error(time: float) -> SimulationError:
     )
 
 
+def build_observer(spec, period: float, inertia: float):
+    """``spec.build(period, inertia)``; a user observer whose ``build`` takes only the period gets it alone
+    (and sees the paper's unit inertia)."""
+    if len(inspect.signature(spec.build).parameters) >= 2:
+        return spec.build(period, inertia)
+    return spec.build(period)
+
+
+class AxisLoop:
+    """One stabilized axis of the loop: its components, ids and per-step functions.
+
+    ``passive()`` (None for an ideal bearing or MuJoCo's own friction) is called in ``mjcb_passive``;
+    ``sample(k, j)`` once per control sample k, writing row j of ``block``.
+    """
+
+    def __init__(
+        self,
+        spec: AxisSpec,
+        am: AxisModel,
+        tm: TurretModel,
+        d: mujoco.MjData,
+        scenario: Scenario,
+        block: AxisTrace,
+        noise: dict[str, np.ndarray],
+        prefix: str,
+    ) -> None:
+        sim = scenario.sim
+        period = sim.period
+        self.spec, self.model = spec, am
+        self.block, self.noise_block = block, noise
+        m = tm.model
+        qvel, qfrc, ctrl, sensors = (memoryview(a) for a in (d.qvel, d.qfrc_passive, d.ctrl, d.sensordata))
+        dof, motor = am.dof, am.motor
+        gyro, gyro_sign, base, base_sign, rate = am.gyro, am.gyro_sign, am.base, am.base_sign, am.rate
+        inertia = am.inertia
+        friction = spec.friction
+        application = getattr(friction, "application", "memoryless") if friction is not None else "none"
+        if application == "mujoco":
+            friction.configure(m, dof)
+        friction_torque = (
+            friction.build(sim.timestep) if application == "stateful" else getattr(friction, "torque", None)
+        )
+        self.observers = observers = [build_observer(o, period, inertia) for o in spec.observers]
+        names = [o.name for o in observers]
+        comp_name = spec.compensation.observer
+        comp = observers[names.index(comp_name)] if comp_name else None
+        controller_spec = spec.controller
+        self.controller = controller = (
+            DiscreteController.from_spec(controller_spec, period, inertia) if controller_spec is not None else None
+        )
+        fb_name = controller_spec.feedback_observer if controller_spec is not None else None
+        fb = observers[names.index(fb_name)] if fb_name else None
+        limit = (controller_spec.torque_limit if controller_spec is not None else None) or math.inf
+        low, high = -limit, limit
+
+        n_v, n_vd, n_vr = (memoryview(noise[c]) for c in CHANNELS)
+        v_col, vd_col, vr_col, angle_col, uf_col, uc_col, fr_col = (
+            memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
+        )
+        obs_rows = tuple(
+            (
+                obs.update,
+                obs,
+                memoryview(block.estimate[obs.name]),
+                memoryview(block.rate_estimate[obs.name]) if rate_ok else None,
+            )
+            for obs, rate_ok in zip(observers, (type(o).provides_rate for o in spec.observers), strict=True)
+        )
+        update_controller = controller.update_limited if controller is not None else None
+        comp_signed = comp is not None and type(spec.observer(comp.name)).estimates == "coulomb"
+        sign_mode = ("measured", "smooth", "command").index(spec.compensation.sign)
+        sign_width = spec.compensation.sign_width
+        qpos = memoryview(d.qpos)
+        angle_qpos = am.qpos if tm.layout.name == "one_axis" else -1  # else: v is integrated per block
+        label = prefix
+        self.friction_now = 0.0
+        state = self
+
+        def passive() -> None:
+            f = friction_torque(qvel[dof])
+            qfrc[dof] = qfrc[dof] - f
+            state.friction_now = f
+
+        def passive_stateful() -> None:
+            f = friction_torque(qvel[dof], d.time)
+            qfrc[dof] = qfrc[dof] - f
+            state.friction_now = f
+
+        constraint, damper = memoryview(d.qfrc_constraint), memoryview(d.qfrc_damper)
+
+        def passive_mujoco() -> None:
+            state.friction_now = -(constraint[dof] + damper[dof])
+
+        u_prev = 0.0
+
+        def sample(k: int, j: int) -> None:
+            nonlocal u_prev
+            v = gyro_sign * sensors[gyro]
+            v_r = sensors[rate]
+            v_m = v + n_v[j]
+            v_rm = v_r + n_vr[j]
+            if sign_mode == 0:
+                s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
+            elif sign_mode == 1:
+                s = tanh(v_rm / sign_width)
+            else:
+                v_dm = base_sign * sensors[base] + n_vd[j]
+                s = -1.0 if v_dm > 0.0 else (1.0 if v_dm < 0.0 else 0.0)
+            for update, obs, est_col, rate_col in obs_rows:
+                update(u_prev, v_m, s)
+                est_col[j] = obs.f_hat
+                if rate_col is not None:
+                    rate_col[j] = obs.v_hat
+            if update_controller is not None:
+                u_c = (comp.f_hat * s if comp_signed else comp.f_hat) if comp is not None else 0.0
+                u_f = update_controller(-(fb.v_hat if fb is not None else v_m), low - u_c, high - u_c)
+                u = u_f + u_c
+                ctrl[motor] = u
+            else:
+                u_f = u_c = u = 0.0
+            u_prev = u
+            # Columns derived from these (time, measured rates, angle, u) are filled per block.
+            v_col[j] = v
+            vd_col[j] = base_sign * sensors[base]
+            vr_col[j] = v_r
+            if angle_qpos >= 0:
+                angle_col[j] = qpos[angle_qpos]  # relative; the hull angle is added per block
+            uf_col[j] = u_f
+            uc_col[j] = u_c
+            fr_col[j] = state.friction_now
+            if not (-RATE_LIMIT <= v <= RATE_LIMIT):
+                raise _divergence(k * period, f"{label}rate/v", v, RATE_LIMIT, "rad/s")
+            if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
+                raise _divergence(k * period, f"{label}control/u", u, TORQUE_LIMIT, "N m")
+
+        self.passive = {"memoryless": passive, "stateful": passive_stateful, "mujoco": passive_mujoco}.get(application)
+        self.sample = sample
+        self.integrate_angle = angle_qpos < 0
+        self.angle_offset = 0.0  # the integral of v up to the block's first sample (two-axis)
+
+
 class ClosedLoop:
     """One run's model, components and callbacks; :meth:`run` steps it to the end.
 
@@ -118,9 +266,11 @@ class ClosedLoop:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         sim = scenario.sim
-        self.turret = tm = TurretModel.load(sim.model, sim.timestep)
+        self.turret = tm = load_model(scenario)
         self.model = tm.model
         self.data = d = mujoco.MjData(tm.model)
+        for adr, value in tm.initial_qpos.items():
+            d.qpos[adr] = value
 
         period = sim.period
         self.n_samples = n_samples = round(scenario.duration / period)
@@ -128,93 +278,62 @@ class ClosedLoop:
         self.block_samples = block_samples = max(
             1, min(n_samples, round(BLOCK_S / period), MAX_BLOCK_STEPS // sim.steps_per_control)
         )
-        self.noise = NoiseSource(scenario.sensors.resolved(tm.sensor_noise()), np.random.default_rng(scenario.seed))
-        self.noise_block = {channel: np.zeros(block_samples) for channel in CHANNELS}
+        two_axis = tm.layout.name == "two_axis"
+        rng = np.random.default_rng(scenario.seed)
+        self.noise_sources = [
+            NoiseSource(spec.sensors.resolved(tm.sensor_noise(i)), rng) for i, spec in enumerate(scenario.axes)
+        ]
+        self.noise_blocks = [{channel: np.zeros(block_samples) for channel in CHANNELS} for _ in scenario.axes]
         self.block_start = 0  # index of the block's first sample (the callbacks use k % block_samples)
-
-        friction = scenario.friction
-        application = getattr(friction, "application", "memoryless")
-        if application == "mujoco":
-            friction.configure(tm.model, tm.turret_dof)
-        friction_torque = (
-            friction.build(sim.timestep) if application == "stateful" else getattr(friction, "torque", None)
-        )
         self.steps_per_block = steps_per_block = block_samples * sim.steps_per_control
-        # Hull rate command v_d at every step of the block (and one more), filled per block.
+        # Hull yaw rate command v_d at every step of the block (and one more), filled per block.
         self.command_block = np.zeros(steps_per_block + 1)
-        self.controller = controller = DiscreteController.from_spec(scenario.controller, period)
-        self.observers = observers = [spec.build(period) for spec in scenario.observers]
-        names = [o.name for o in observers]
-        comp = observers[names.index(scenario.compensation.observer)] if scenario.compensation.observer else None
-        fb_name = scenario.controller.feedback_observer
-        fb = observers[names.index(fb_name)] if fb_name else None
+        self.block = block = Trace.empty(
+            block_samples, {a.name: [o.name for o in a.observers] for a in scenario.axes}, vehicle=two_axis
+        )
+        one = len(scenario.axes) == 1  # the paper's turret: signal names without an axis prefix
+        self.axes = [
+            AxisLoop(spec, am, tm, d, scenario, block.axes[spec.name], noise, "" if one else f"{spec.name}/")
+            for spec, am, noise in zip(scenario.axes, tm.axes, self.noise_blocks, strict=True)
+        ]
+        self.observers = [o for axis in self.axes for o in axis.observers]
+        self.controller = self.axes[0].controller
 
-        self.block = block = Trace.empty(block_samples, names)
-
-        # The per-step path works on plain floats: MjData arrays, noise and the block are reached
-        # through memoryviews (3x cheaper than numpy scalar indexing), with no allocation.
-        qvel, qpos, qfrc = memoryview(d.qvel), memoryview(d.qpos), memoryview(d.qfrc_passive)
-        ctrl, sensors = memoryview(d.ctrl), memoryview(d.sensordata)
-        turret_dof, hull_qpos, turret_qpos = tm.turret_dof, tm.hull_qpos, tm.turret_qpos
-        hull_act, motor_act = tm.hull_actuator, tm.motor_actuator
-        hull_dof = tm.hull_dof
+        qvel, qpos, ctrl = memoryview(d.qvel), memoryview(d.qpos), memoryview(d.ctrl)
+        hull_act, hull_dof, hull_qpos = tm.hull_actuator, tm.hull_dof, tm.hull_qpos
         hull_gain = tm.hull_inertia() / sim.timestep  # N m per rad/s of rate error: deadbeat in one step
-        gyro_v, gyro_vd, rel_vr = tm.turret_gyro_z, tm.hull_gyro_z, tm.relative_rate
-        n_v, n_vd, n_vr = (memoryview(self.noise_block[c]) for c in CHANNELS)
         commands = memoryview(self.command_block)
-        v_col, vd_col, vr_col, angle_col, hull_angle_col, uf_col, uc_col, fr_col = (
-            memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
-        )
-        obs_rows = tuple(
-            (
-                obs.update,
-                obs,
-                memoryview(block.estimate[obs.name]),
-                memoryview(block.rate_estimate[obs.name]) if rate else None,
-            )
-            for obs, rate in zip(observers, (type(spec).provides_rate for spec in scenario.observers), strict=True)
-        )
-        update_controller = controller.update
-        comp_signed = comp is not None and type(scenario.observer(comp.name)).estimates == "coulomb"
-        sign_mode = ("measured", "smooth", "command").index(scenario.compensation.sign)
-        sign_width = scenario.compensation.sign_width
+        hull_angle_col = memoryview(block.hull_angle)
         timestep = sim.timestep
         inv_timestep = 1.0 / timestep
         steps_per_control = sim.steps_per_control
+        samples = tuple(axis.sample for axis in self.axes)
+        passives = tuple(axis.passive for axis in self.axes if axis.passive is not None)
+        self.vehicle = drive_vehicle = record_vehicle = None
+        if two_axis:
+            from .vehicle import VehicleLoop
+
+            self.vehicle = VehicleLoop(scenario, tm, d, block, steps_per_block)
+            drive_vehicle, record_vehicle = self.vehicle.drive, self.vehicle.record
+            passives = (*passives, *self.vehicle.passives)
 
         # Initial state: hull at its commanded rate, turret at rest in inertial space.
         self._fill_commands(0)
         v_d0 = self.command_block[0]
-        qvel[tm.hull_dof] = v_d0
-        qvel[turret_dof] = -v_d0
+        qvel[hull_dof] = v_d0
+        qvel[tm.axes[0].dof] = -v_d0
+        if self.vehicle is not None:
+            self.vehicle.initial_state()
 
-        friction_now = 0.0
         last_sample = -1
-        u_prev = 0.0
-
-        def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-            nonlocal friction_now
-            f = friction_torque(qvel[turret_dof])
-            qfrc[turret_dof] = qfrc[turret_dof] - f
-            friction_now = f
-
-        def passive_stateful(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-            nonlocal friction_now
-            f = friction_torque(qvel[turret_dof], _d.time)
-            qfrc[turret_dof] = qfrc[turret_dof] - f
-            friction_now = f
-
-        constraint, damper = memoryview(d.qfrc_constraint), memoryview(d.qfrc_damper)
-
-        def passive_mujoco(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-            nonlocal friction_now
-            friction_now = -(constraint[turret_dof] + damper[turret_dof])
 
         def control(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
-            nonlocal last_sample, u_prev
+            nonlocal last_sample
             step = int(_d.time * inv_timestep + STEP_ROUNDING)
             i = step % steps_per_block
             ctrl[hull_act] = hull_gain * (commands[i + 1] - qvel[hull_dof])  # hull at v_d(t + h) after the step
+            if drive_vehicle is not None:
+                drive_vehicle(i)
             k = step // steps_per_control
             if k == last_sample or k >= n_samples:
                 return
@@ -222,43 +341,31 @@ class ClosedLoop:
                 raise _reset_error(last_sample * period)
             last_sample = k
             j = k % block_samples
-            v = sensors[gyro_v]
-            v_r = sensors[rel_vr]
-            v_m = v + n_v[j]
-            v_rm = v_r + n_vr[j]
-            if sign_mode == 0:
-                s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
-            elif sign_mode == 1:
-                s = tanh(v_rm / sign_width)
-            else:
-                v_dm = sensors[gyro_vd] + n_vd[j]
-                s = -1.0 if v_dm > 0.0 else (1.0 if v_dm < 0.0 else 0.0)
-            for update, obs, est_col, rate_col in obs_rows:
-                update(u_prev, v_m, s)
-                est_col[j] = obs.f_hat
-                if rate_col is not None:
-                    rate_col[j] = obs.v_hat
-            u_f = update_controller(-(fb.v_hat if fb is not None else v_m))
-            u_c = (comp.f_hat * s if comp_signed else comp.f_hat) if comp is not None else 0.0
-            u = u_f + u_c
-            ctrl[motor_act] = u
-            u_prev = u
-            # Columns derived from these (time, measured rates, command, angle, u) are filled per block.
-            v_col[j] = v
-            vd_col[j] = sensors[gyro_vd]
-            vr_col[j] = v_r
+            for sample in samples:
+                sample(k, j)
             hull_angle_col[j] = qpos[hull_qpos]
-            angle_col[j] = qpos[turret_qpos]  # relative for now; the hull angle is added per block
-            uf_col[j] = u_f
-            uc_col[j] = u_c
-            fr_col[j] = friction_now
-            if not (-RATE_LIMIT <= v <= RATE_LIMIT):
-                raise _divergence(k * period, "rate/v", v, RATE_LIMIT, "rad/s")
-            if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
-                raise _divergence(k * period, "control/u", u, TORQUE_LIMIT, "N m")
+            if record_vehicle is not None:
+                record_vehicle(j)
 
-        self.passive = {"memoryless": passive, "stateful": passive_stateful, "mujoco": passive_mujoco}[application]
+        if len(passives) == 1:  # the paper's loop: one friction, called directly
+            only = passives[0]
+
+            def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+                only()
+
+        else:
+
+            def passive(_m: mujoco.MjModel, _d: mujoco.MjData) -> None:
+                for f in passives:
+                    f()
+
+        self.passive = passive
         self.control = control
+
+    @property
+    def noise_block(self) -> dict[str, np.ndarray]:
+        """The first axis's noise of the current block."""
+        return self.noise_blocks[0]
 
     def run(self, progress: Progress | None = None, sinks: Sequence[Sink] = ()) -> None:
         """Step to the end of the scenario with the callbacks installed, feeding each block to ``sinks``.
@@ -296,43 +403,57 @@ class ClosedLoop:
 
     def prepare_block(self, first_step: int = 0) -> None:
         """Draw the noise and compute the hull commands of the block that starts at step ``first_step``."""
-        self.noise.fill(self.noise_block)
+        for source, block in zip(self.noise_sources, self.noise_blocks, strict=True):
+            source.fill(block)
         self._fill_commands(first_step)
 
     def _fill_commands(self, first_step: int) -> None:
         times = (first_step + np.arange(self.steps_per_block + 1)) * self.scenario.sim.timestep
         self.command_block[:] = hull_rates(self.scenario.hull, times)
+        if self.vehicle is not None:
+            self.vehicle.fill(times)
 
     def _written_in_block(self) -> int:
         """Rows of the current block written so far (the rate column is NaN after them)."""
-        written = np.flatnonzero(~np.isnan(self.block.rate))
+        written = np.flatnonzero(~np.isnan(self.block.axes[self.scenario.axes[-1].name].rate))
         return int(written[-1]) + 1 if len(written) else 0
 
     def complete_block(self, rows: int) -> None:
         """Fill the derived columns of the block's first ``rows`` samples (the same arithmetic, vectorized)."""
         b, r = self.block, slice(0, rows)
-        noise = self.noise_block
-        b.time[r] = (self.block_start + np.arange(rows)) * self.scenario.sim.period
-        b.rate_measured[r] = b.rate[r] + noise["turret_gyro"][r]
-        b.hull_rate_command[r] = self.command_block[
-            0 : rows * self.scenario.sim.steps_per_control : self.scenario.sim.steps_per_control
-        ]
-        b.hull_rate_measured[r] = b.hull_rate[r] + noise["hull_gyro"][r]
-        b.relative_rate_measured[r] = b.relative_rate[r] + noise["relative_rate"][r]
-        b.angle[r] = b.hull_angle[r] + b.angle[r]
-        b.control[r] = b.control_feedback[r] + b.control_compensation[r]
+        sim = self.scenario.sim
+        b.time[r] = (self.block_start + np.arange(rows)) * sim.period
+        b.hull_rate_command[r] = self.command_block[0 : rows * sim.steps_per_control : sim.steps_per_control]
+        for axis, noise in zip(self.axes, self.noise_blocks, strict=True):
+            a = axis.block
+            a.rate_measured[r] = a.rate[r] + noise["turret_gyro"][r]
+            a.hull_rate_measured[r] = a.hull_rate[r] + noise["hull_gyro"][r]
+            a.relative_rate_measured[r] = a.relative_rate[r] + noise["relative_rate"][r]
+            if axis.integrate_angle:  # angle[k] = T sum_{j<k} v[j]
+                steps = np.concatenate([[0.0], np.cumsum(a.rate[r])[:-1]]) * sim.period
+                a.angle[r] = axis.angle_offset + steps
+                axis.angle_offset += sim.period * float(np.sum(a.rate[r]))
+            else:
+                a.angle[r] = b.hull_angle[r] + a.angle[r]
+            a.control[r] = a.control_feedback[r] + a.control_compensation[r]
 
     def _check_block(self, rows: int) -> None:
         """Per-block checks: every sample was taken, and no observer estimate left its limit."""
-        missing = np.flatnonzero(np.isnan(self.block.rate[:rows]))
-        if len(missing):
-            t = (self.block_start + int(missing[0])) * self.scenario.sim.period
-            raise SimulationError(f"sample at t = {t:.6g} s was never taken (the loop lost track of time)", t, "time")
-        for name, estimate in self.block.estimate.items():
-            bad = np.flatnonzero(~(np.abs(estimate[:rows]) <= ESTIMATE_LIMIT))
-            if len(bad):
-                t = float(self.block.time[bad[0]])
-                raise _divergence(t, f"friction/estimate/{name}", float(estimate[bad[0]]), ESTIMATE_LIMIT, "N m")
+        for name, axis in self.block.axes.items():
+            missing = np.flatnonzero(np.isnan(axis.rate[:rows]))
+            if len(missing):
+                t = (self.block_start + int(missing[0])) * self.scenario.sim.period
+                raise SimulationError(
+                    f"sample at t = {t:.6g} s was never taken (the loop lost track of time)", t, "time"
+                )
+            prefix = "" if len(self.block.axes) == 1 else f"{name}/"
+            for obs, estimate in axis.estimate.items():
+                bad = np.flatnonzero(~(np.abs(estimate[:rows]) <= ESTIMATE_LIMIT))
+                if len(bad):
+                    t = float(self.block.time[bad[0]])
+                    raise _divergence(
+                        t, f"{prefix}friction/estimate/{obs}", float(estimate[bad[0]]), ESTIMATE_LIMIT, "N m"
+                    )
 
     def _flush(self, sinks: Sequence[Sink], rows: int) -> None:
         view = self.block.view(slice(0, rows))

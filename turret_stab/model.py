@@ -1,10 +1,22 @@
 """The MuJoCo model of a turret on a hull: MJCF lookup, compilation and named access.
 
-Names the loop relies on (the MJCF contract): joints ``hull_yaw`` and ``turret_yaw``;
-actuators ``hull_drive`` and ``traverse_motor``, both torque motors (ctrl = torque in N m; the loop
-computes the hull torque as a rate servo, see :meth:`TurretModel.hull_inertia`); sensors
-``turret_gyro`` and ``hull_gyro`` (gyros, z = azimuth rate) and ``traverse_rate`` (jointvel of
-``turret_yaw``, the relative rate v_r).
+Two layouts, told apart by their joint names (the MJCF contract the loop relies on):
+
+* one axis (``turret_azimuth``, the paper): joints ``hull_yaw`` and ``turret_yaw``; torque motors
+  ``hull_drive`` and ``traverse_motor``; gyros ``turret_gyro`` and ``hull_gyro`` (z = azimuth rate)
+  and ``traverse_rate`` (jointvel of ``turret_yaw``, the relative rate v_r). Axis ``azimuth``.
+* two axes (``turret_two_axis``): joints ``hull_yaw``, ``hull_bounce``, ``hull_pitch``, ``hull_roll``,
+  ``azimuth`` and ``elevation``; torque motors ``hull_drive``, ``bounce_drive``, ``pitch_drive``,
+  ``roll_drive``, ``azimuth_motor`` and ``elevation_motor``; gyros ``hull_gyro``, ``turret_gyro`` and
+  ``gun_gyro``; jointvel ``azimuth_rate`` and ``elevation_rate``; accelerometer ``trunnion_accel``.
+  Axis ``azimuth`` stabilizes the turret's inertial rate about its own z (turret gyro z; its base
+  rate is the hull gyro's z), axis ``elevation`` the gun's about the trunnion (the elevation joint
+  turns about the gun's -y, so the rate is minus the gun gyro's y; its base is the turret gyro's -y).
+
+Each stabilized joint is an :class:`AxisModel` with its inertia J: the joint-space mass matrix entry
+M[dof, dof] at the initial pose, the inertia of the body and everything it carries about the joint
+axis (turret + gun about the azimuth axis), the J of ``J dv/dt = u - Fr``. The hull is moved by
+torques the loop computes (:meth:`TurretModel.drive_inertia`).
 """
 
 from __future__ import annotations
@@ -12,8 +24,9 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -21,9 +34,71 @@ import numpy as np
 from .errors import ConcurrentRunError, ModelError
 from .shipped import shipped_dir
 
-JOINTS = ("hull_yaw", "turret_yaw")
-ACTUATORS = ("hull_drive", "traverse_motor")
-SENSORS = ("turret_gyro", "hull_gyro", "traverse_rate")
+
+@dataclass(frozen=True)
+class AxisLayout:
+    """Names of one stabilized axis in an MJCF layout (see the module docstring)."""
+
+    name: str
+    joint: str
+    motor: str
+    gyro: str
+    gyro_component: int
+    gyro_sign: float
+    base_gyro: str
+    base_component: int
+    base_sign: float
+    rate_sensor: str
+
+
+@dataclass(frozen=True)
+class Layout:
+    """An MJCF contract: hull joints and drives, stabilized axes, extra sensors."""
+
+    name: str
+    hull_joints: tuple[str, ...]
+    hull_drives: tuple[str, ...]
+    axes: tuple[AxisLayout, ...]
+    sensors: tuple[str, ...] = ()
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        return (*self.hull_joints, *(a.joint for a in self.axes))
+
+    @property
+    def actuators(self) -> tuple[str, ...]:
+        return (*self.hull_drives, *(a.motor for a in self.axes))
+
+    @property
+    def all_sensors(self) -> tuple[str, ...]:
+        names = [s for a in self.axes for s in (a.gyro, a.base_gyro, a.rate_sensor)]
+        return tuple(dict.fromkeys([*names, *self.sensors]))
+
+
+ONE_AXIS = Layout(
+    name="one_axis",
+    hull_joints=("hull_yaw",),
+    hull_drives=("hull_drive",),
+    axes=(AxisLayout("azimuth", "turret_yaw", "traverse_motor", "turret_gyro", 2, 1.0, "hull_gyro", 2, 1.0,
+                     "traverse_rate"),),
+)  # fmt: skip
+TWO_AXIS = Layout(
+    name="two_axis",
+    hull_joints=("hull_yaw", "hull_bounce", "hull_pitch", "hull_roll"),
+    hull_drives=("hull_drive", "bounce_drive", "pitch_drive", "roll_drive"),
+    axes=(
+        AxisLayout("azimuth", "azimuth", "azimuth_motor", "turret_gyro", 2, 1.0, "hull_gyro", 2, 1.0, "azimuth_rate"),
+        AxisLayout("elevation", "elevation", "elevation_motor", "gun_gyro", 1, -1.0, "turret_gyro", 1, -1.0,
+                   "elevation_rate"),
+    ),
+    sensors=("trunnion_accel",),
+)  # fmt: skip
+VEHICLE_JOINTS = ("hull_bounce", "hull_pitch", "hull_roll")
+
+# The one-axis contract by name, as before (tests and user code import these).
+JOINTS = ONE_AXIS.joints
+ACTUATORS = ONE_AXIS.actuators
+SENSORS = ONE_AXIS.all_sensors
 
 
 MUJOCO_LOCK_TIMEOUT = 2.0
@@ -81,122 +156,189 @@ def resolve_mjcf(model: str) -> Path:
     return mjcf_dir() / f"{model}.xml"
 
 
+@dataclass(frozen=True)
+class AxisModel:
+    """One stabilized joint: its ids and sensor addresses, looked up once, and its inertia J."""
+
+    name: str
+    joint: int
+    dof: int
+    qpos: int
+    motor: int
+    gyro: int
+    """sensordata address of the gyro component about the joint axis"""
+    gyro_sign: float
+    base: int
+    """sensordata address of the base's gyro component about the joint axis (v_d)"""
+    base_sign: float
+    rate: int
+    """sensordata address of the jointvel sensor (v_r)"""
+    inertia: float
+    """J in kg m^2 (see the module docstring)"""
+    sensor_ids: tuple[int, int, int]
+
+
 @dataclass
 class TurretModel:
-    """A compiled model with the ids and sensor addresses the loop uses, looked up once."""
+    """A compiled model with the ids and sensor addresses the loop uses, looked up once.
+
+    ``edit`` (optional) changes the model before compilation: ``edit(spec)`` on its ``mujoco.MjSpec``
+    (the two-axis vehicle adds its suspension there, see :mod:`turret_stab.vehicle`).
+    """
 
     model: mujoco.MjModel
     path: Path
+    layout: Layout
     hull_dof: int
-    turret_dof: int
     hull_qpos: int
-    turret_qpos: int
     hull_actuator: int
-    motor_actuator: int
-    turret_gyro_z: int
-    hull_gyro_z: int
-    relative_rate: int
+    axes: tuple[AxisModel, ...]
+    initial_qpos: dict[int, float] = field(default_factory=dict)
+    """qpos address -> initial value (the gun's elevation0), applied by the loop and used for J"""
+    vehicle_dofs: tuple[int, ...] = ()
+    """dofs of hull_bounce, hull_pitch, hull_roll (two-axis layout)"""
+    vehicle_qpos: tuple[int, ...] = ()
+    vehicle_drives: tuple[int, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+    """layout-specific addresses: ``trunnion_accel`` (sensordata address), ``gun_body``, ..."""
 
     @classmethod
-    def load(cls, model: str, timestep: float) -> TurretModel:
-        """Compile MJCF ``model`` and set its timestep in s."""
+    def load(
+        cls, model: str, timestep: float, edit: Callable[[mujoco.MjSpec], None] | None = None,
+        initial: dict[str, float] | None = None,
+    ) -> TurretModel:  # fmt: skip
+        """Compile MJCF ``model`` (after ``edit``) and set its timestep in s; ``initial`` gives initial
+        joint positions by joint name (rad or m)."""
         path = resolve_mjcf(model)
         if not path.is_file():
             raise ModelError(f"MJCF model not found: {path}")
         try:
             with installed_callbacks(None, None, warnings=[]):
-                m = mujoco.MjModel.from_xml_path(str(path))
+                if edit is None:
+                    m = mujoco.MjModel.from_xml_path(str(path))
+                else:
+                    spec = mujoco.MjSpec.from_file(str(path))
+                    edit(spec)
+                    m = spec.compile()
         except ValueError as exc:
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else "compile error"
             raise ModelError(f"{path}: malformed MJCF ({first})") from None
         m.opt.timestep = timestep
-
-        obj = mujoco.mjtObj
-        ids = {
-            **{n: mujoco.mj_name2id(m, obj.mjOBJ_JOINT, n) for n in JOINTS},
-            **{n: mujoco.mj_name2id(m, obj.mjOBJ_ACTUATOR, n) for n in ACTUATORS},
-            **{n: mujoco.mj_name2id(m, obj.mjOBJ_SENSOR, n) for n in SENSORS},
-        }
-        kinds = {
-            **dict.fromkeys(JOINTS, "joint"),
-            **dict.fromkeys(ACTUATORS, "actuator"),
-            **dict.fromkeys(SENSORS, "sensor"),
-        }
-        missing = [f"{kinds[n]} '{n}'" for n, i in ids.items() if i < 0]
-        if missing:
-            raise ModelError(f"{path}: the loop needs {', '.join(missing)}, which the MJCF does not define")
-        problems = []
-        for n in JOINTS:
-            if m.jnt_type[ids[n]] != mujoco.mjtJoint.mjJNT_HINGE:
-                problems.append(f"joint '{n}' must be a hinge")
-        for act, joint in zip(ACTUATORS, JOINTS, strict=True):
-            a = ids[act]
-            if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[a, 0] != ids[joint]:
-                problems.append(f"actuator '{act}' must drive joint '{joint}'")
-            elif not _is_unit_torque_motor(m, a):
-                problems.append(f"actuator '{act}' must be a torque motor (<motor gear=\"1\">: ctrl in N m)")
-        expected = (mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL)
-        for n, t in zip(SENSORS, expected, strict=True):
-            if m.sensor_type[ids[n]] != t:
-                problems.append(f"sensor '{n}' must be of type {t.name.removeprefix('mjSENS_').lower()}")
-        if (
-            m.sensor_type[ids["traverse_rate"]] == expected[2]
-            and m.sensor_objid[ids["traverse_rate"]] != ids["turret_yaw"]
-        ):
-            problems.append("sensor 'traverse_rate' must measure joint 'turret_yaw'")
-        if not problems:
-            problems += _geometry_problems(m, ids)
+        layout = TWO_AXIS if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "azimuth") >= 0 else ONE_AXIS
+        ids = _check_contract(m, path, layout)
+        problems = _geometry_problems(m, ids, layout)
         if problems:
             raise ModelError(f"{path}: " + "; ".join(problems))
-        joints = [ids[n] for n in JOINTS]
-        acts = [ids[n] for n in ACTUATORS]
-        sens = [ids[n] for n in SENSORS]
-        return cls(
+        initial_qpos = {}
+        for joint, value in (initial or {}).items():
+            initial_qpos[int(m.jnt_qposadr[ids[joint]])] = float(value)
+        tm = cls(
             model=m,
             path=path,
-            hull_dof=int(m.jnt_dofadr[joints[0]]),
-            turret_dof=int(m.jnt_dofadr[joints[1]]),
-            hull_qpos=int(m.jnt_qposadr[joints[0]]),
-            turret_qpos=int(m.jnt_qposadr[joints[1]]),
-            hull_actuator=acts[0],
-            motor_actuator=acts[1],
-            turret_gyro_z=int(m.sensor_adr[sens[0]]) + 2,
-            hull_gyro_z=int(m.sensor_adr[sens[1]]) + 2,
-            relative_rate=int(m.sensor_adr[sens[2]]),
+            layout=layout,
+            hull_dof=int(m.jnt_dofadr[ids["hull_yaw"]]),
+            hull_qpos=int(m.jnt_qposadr[ids["hull_yaw"]]),
+            hull_actuator=ids["hull_drive"],
+            axes=(),
+            initial_qpos=initial_qpos,
+            vehicle_dofs=tuple(int(m.jnt_dofadr[ids[j]]) for j in layout.hull_joints[1:]),
+            vehicle_qpos=tuple(int(m.jnt_qposadr[ids[j]]) for j in layout.hull_joints[1:]),
+            vehicle_drives=tuple(ids[a] for a in layout.hull_drives[1:]),
         )
+        if layout is TWO_AXIS:
+            tm.extra["trunnion_accel"] = int(m.sensor_adr[ids["trunnion_accel"]])
+            tm.extra["gun_body"] = int(m.jnt_bodyid[ids["elevation"]])
+        mass = tm.mass_matrix()
+        tm.axes = tuple(
+            AxisModel(
+                name=a.name,
+                joint=ids[a.joint],
+                dof=int(m.jnt_dofadr[ids[a.joint]]),
+                qpos=int(m.jnt_qposadr[ids[a.joint]]),
+                motor=ids[a.motor],
+                gyro=int(m.sensor_adr[ids[a.gyro]]) + a.gyro_component,
+                gyro_sign=a.gyro_sign,
+                base=int(m.sensor_adr[ids[a.base_gyro]]) + a.base_component,
+                base_sign=a.base_sign,
+                rate=int(m.sensor_adr[ids[a.rate_sensor]]),
+                inertia=float(mass[m.jnt_dofadr[ids[a.joint]], m.jnt_dofadr[ids[a.joint]]]),
+                sensor_ids=(ids[a.gyro], ids[a.base_gyro], ids[a.rate_sensor]),
+            )
+            for a in layout.axes
+        )
+        return tm
 
-    def sensor_noise(self) -> dict[str, float]:
-        """The MJCF ``noise`` attributes (std, rad/s) of the three rate sensors, by channel."""
+    def axis(self, name: str) -> AxisModel:
+        for a in self.axes:
+            if a.name == name:
+                return a
+        raise KeyError(name)
+
+    # The first axis under the one-axis names (the paper's turret).
+    @property
+    def turret_dof(self) -> int:
+        return self.axes[0].dof
+
+    @property
+    def turret_qpos(self) -> int:
+        return self.axes[0].qpos
+
+    @property
+    def motor_actuator(self) -> int:
+        return self.axes[0].motor
+
+    @property
+    def turret_gyro_z(self) -> int:
+        return self.axes[0].gyro
+
+    @property
+    def hull_gyro_z(self) -> int:
+        return self.axes[0].base
+
+    @property
+    def relative_rate(self) -> int:
+        return self.axes[0].rate
+
+    def sensor_noise(self, axis: int = 0) -> dict[str, float]:
+        """The MJCF ``noise`` attributes (std) of an axis's three rate sensors, by channel."""
         m = self.model
-        ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, n) for n in SENSORS]
+        gyro, base, rate = self.axes[axis].sensor_ids
         return {
-            "turret_gyro": float(m.sensor_noise[ids[0]]),
-            "hull_gyro": float(m.sensor_noise[ids[1]]),
-            "relative_rate": float(m.sensor_noise[ids[2]]),
+            "turret_gyro": float(m.sensor_noise[gyro]),
+            "hull_gyro": float(m.sensor_noise[base]),
+            "relative_rate": float(m.sensor_noise[rate]),
         }
 
-    def mass_matrix(self) -> np.ndarray:
-        """Joint-space mass matrix M (nv x nv, kg m^2 for hinges) at the model's rest pose."""
+    def rest_data(self) -> mujoco.MjData:
+        """MjData at the initial pose (``initial_qpos``), positions and velocities computed."""
         d = mujoco.MjData(self.model)
+        for adr, value in self.initial_qpos.items():
+            d.qpos[adr] = value
         with installed_callbacks(None, None, warnings=[]):  # mj_forward would call another run's callbacks
             mujoco.mj_forward(self.model, d)
+        return d
+
+    def mass_matrix(self) -> np.ndarray:
+        """Joint-space mass matrix M (nv x nv; kg m^2 for hinges, kg for slides) at the initial pose."""
         full = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, d, full)
+        mujoco.mj_fullM(self.model, self.rest_data(), full)
         return full
 
     def turret_inertia(self) -> float:
-        """Turret inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""
+        """The first axis's inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""
         return float(self.mass_matrix()[self.turret_dof, self.turret_dof])
 
-    def hull_inertia(self) -> float:
-        """Inertia in kg m^2 that the hull drive accelerates: ``1 / (M^-1)[hull, hull]`` at the rest pose.
-
-        A torque tau on ``hull_yaw`` gives the hull ``tau / hull_inertia`` of angular acceleration
-        (the turret, on its own bearing, is not dragged along), so the loop's deadbeat rate servo is
-        ``tau = hull_inertia * (v_d(t + h) - v_hull) / h``.
-        """
+    def drive_inertia(self, dof: int) -> float:
+        """Inertia (kg m^2, or kg for a slide) that a torque on ``dof`` alone accelerates:
+        ``1 / (M^-1)[dof, dof]`` at the initial pose, so that a deadbeat rate servo is
+        ``tau = drive_inertia * (v_d(t + h) - v) / h``. On the paper's hull it is the hull body's Izz
+        (the turret, on its own bearing, is not dragged along)."""
         inverse = np.linalg.inv(self.mass_matrix())
-        return float(1.0 / inverse[self.hull_dof, self.hull_dof])
+        return float(1.0 / inverse[dof, dof])
+
+    def hull_inertia(self) -> float:
+        """:meth:`drive_inertia` of ``hull_yaw``."""
+        return self.drive_inertia(self.hull_dof)
 
     def visual_geoms(self) -> list[VisualGeom]:
         """Every box, cylinder and plane geom: for drawing the model outside MuJoCo (rerun)."""
@@ -245,28 +387,69 @@ class VisualGeom:
     rgba: tuple[float, ...]
 
 
-def _geometry_problems(m: mujoco.MjModel, ids: dict[str, int]) -> list[str]:
-    """The one-axis loop's geometry: both hinges and both gyros' z axes vertical at rest (coaxial turret,
-    z = azimuth rate), and a turret with inertia about its axis."""
+def _check_contract(m: mujoco.MjModel, path: Path, layout: Layout) -> dict[str, int]:
+    """Ids of every name of ``layout``, or ModelError naming what is missing or of the wrong kind."""
+    obj = mujoco.mjtObj
+    kinds = {
+        **{n: ("joint", obj.mjOBJ_JOINT) for n in layout.joints},
+        **{n: ("actuator", obj.mjOBJ_ACTUATOR) for n in layout.actuators},
+        **{n: ("sensor", obj.mjOBJ_SENSOR) for n in layout.all_sensors},
+    }
+    ids = {n: mujoco.mj_name2id(m, kind, n) for n, (_, kind) in kinds.items()}
+    missing = [f"{kinds[n][0]} '{n}'" for n, i in ids.items() if i < 0]
+    if missing:
+        raise ModelError(f"{path}: the loop needs {', '.join(missing)}, which the MJCF does not define")
+    problems = []
+    slides = {"hull_bounce"}
+    for n in layout.joints:
+        want = mujoco.mjtJoint.mjJNT_SLIDE if n in slides else mujoco.mjtJoint.mjJNT_HINGE
+        if m.jnt_type[ids[n]] != want:
+            problems.append(f"joint '{n}' must be a {'slide' if n in slides else 'hinge'}")
+    pairs = [*zip(layout.hull_drives, layout.hull_joints, strict=True), *((a.motor, a.joint) for a in layout.axes)]
+    for act, joint in pairs:
+        a = ids[act]
+        if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[a, 0] != ids[joint]:
+            problems.append(f"actuator '{act}' must drive joint '{joint}'")
+        elif not _is_unit_torque_motor(m, a):
+            problems.append(f"actuator '{act}' must be a torque motor (<motor gear=\"1\">: ctrl in N m)")
+    gyro, jointvel = mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL
+    for a in layout.axes:
+        for n, t in ((a.gyro, gyro), (a.base_gyro, gyro), (a.rate_sensor, jointvel)):
+            if m.sensor_type[ids[n]] != t:
+                problems.append(f"sensor '{n}' must be of type {t.name.removeprefix('mjSENS_').lower()}")
+        if m.sensor_type[ids[a.rate_sensor]] == jointvel and m.sensor_objid[ids[a.rate_sensor]] != ids[a.joint]:
+            problems.append(f"sensor '{a.rate_sensor}' must measure joint '{a.joint}'")
+    if problems:
+        raise ModelError(f"{path}: " + "; ".join(dict.fromkeys(problems)))
+    return ids
+
+
+def _geometry_problems(m: mujoco.MjModel, ids: dict[str, int], layout: Layout) -> list[str]:
+    """Each axis's joint turns about its gyro's measured axis (so the gyro component is the axis rate),
+    the one-axis turret and hull are coaxial and vertical, and every stabilized body has inertia."""
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)  # positions only: calls no callback
     problems = []
-    up = np.array([0.0, 0.0, 1.0])
-    for joint in JOINTS:
-        axis = d.xaxis[ids[joint]]
-        if not np.allclose(axis, up, atol=1e-9):
-            problems.append(
-                f"joint '{joint}' must turn about the vertical (got axis {np.round(axis, 6).tolist()} at rest)"
-            )
-    for gyro in ("turret_gyro", "hull_gyro"):
-        site = m.sensor_objid[ids[gyro]]
-        z = d.site_xmat[site].reshape(3, 3)[:, 2]
-        if not np.allclose(z, up, atol=1e-9):
-            problems.append(f"sensor '{gyro}' must have its z axis vertical (got {np.round(z, 6).tolist()} at rest)")
-    body = m.jnt_bodyid[ids["turret_yaw"]]
-    if not m.body_subtreemass[body] > 0.0 or not np.any(m.body_inertia[body] > 0.0):
-        problems.append("the turret body must have mass and inertia")
-    return problems
+    if layout is ONE_AXIS:
+        up = np.array([0.0, 0.0, 1.0])
+        for joint in layout.joints:
+            axis = d.xaxis[ids[joint]]
+            if not np.allclose(axis, up, atol=1e-9):
+                problems.append(
+                    f"joint '{joint}' must turn about the vertical (got axis {np.round(axis, 6).tolist()} at rest)"
+                )
+    for a in layout.axes:
+        axis = d.xaxis[ids[a.joint]]
+        for gyro, component, sign in ((a.gyro, a.gyro_component, a.gyro_sign), (a.base_gyro, a.base_component,
+                                                                               a.base_sign)):  # fmt: skip
+            measured = sign * d.site_xmat[m.sensor_objid[ids[gyro]]].reshape(3, 3)[:, component]
+            if not np.allclose(measured, axis, atol=1e-9):
+                what = "z axis vertical" if layout is ONE_AXIS else f"axis {component} along joint '{a.joint}'"
+                problems.append(f"sensor '{gyro}' must have its {what} (got {np.round(measured, 6).tolist()} at rest)")
+        body = m.jnt_bodyid[ids[a.joint]]
+        if not m.body_subtreemass[body] > 0.0 or not np.any(m.body_inertia[body] > 0.0):
+            problems.append(f"the body turned by '{a.joint}' must have mass and inertia")
+    return list(dict.fromkeys(problems))
 
 
 def _is_unit_torque_motor(m: mujoco.MjModel, actuator: int) -> bool:

@@ -13,8 +13,12 @@ and then exposes ``f_hat`` and ``v_hat`` (rate estimate, rad/s; NaN for observer
 forward Euler at the control period T, using the quantities of sample k-1 (an explicit, causal
 update).
 
+The paper's plant has unit inertia. Every observer here takes the axis's inertia J
+(``build(period, inertia)``) and observes ``J dv/dt = u - Fr``, scaled so that its error dynamics
+are the paper's for any J (for J = 1 the equations are the paper's, to the bit).
+
 To add an observer: a frozen dataclass spec with ``name``, ``param`` fields, a ``provides_rate``
-class attribute and ``build(period) -> Observer``, decorated with ``@register("kind")``.
+class attribute and ``build(period, inertia=1.0) -> Observer``, decorated with ``@register("kind")``.
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ class Observer(Protocol):
 @register("reduced_order")
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ReducedOrderSpec:
-    """Theorem 1, Eq. (6): ``f_hat' = -k f_hat + k s(v_r) (u - dv/dt)``; error decays as exp(-k t).
+    """Theorem 1, Eq. (6): ``f_hat' = -k f_hat + k s(v_r) (u - J dv/dt)``; error decays as exp(-k t).
 
     dv/dt is the backward difference of the measured rate, so noise on v_m is amplified by k / T.
     """
@@ -57,19 +61,20 @@ class ReducedOrderSpec:
     gain: float = param(unit="1/s", doc="observer gain k", gt=0.0)
     initial: float = param(0.0, unit="N m", doc="initial friction estimate")
 
-    def build(self, period: float) -> ReducedOrderObserver:
-        return ReducedOrderObserver(self.name, self.gain, self.initial, period)
+    def build(self, period: float, inertia: float = 1.0) -> ReducedOrderObserver:
+        return ReducedOrderObserver(self.name, self.gain, self.initial, period, inertia)
 
 
 class ReducedOrderObserver:
     """Forward-Euler Eq. (6) with dv/dt = (v_m[k] - v_m[k-1]) / T and s(v_r[k-1])."""
 
-    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "gain", "name", "period", "v_hat")
+    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "gain", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, gain: float, initial: float, period: float) -> None:
+    def __init__(self, name: str, gain: float, initial: float, period: float, inertia: float = 1.0) -> None:
         self.name = name
         self.gain = gain
         self.period = period
+        self.inertia = inertia
         self.f_hat = initial
         self.v_hat = math.nan
         self._v_prev = 0.0
@@ -78,7 +83,7 @@ class ReducedOrderObserver:
 
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
         if self._started:
-            accel = (v_meas - self._v_prev) / self.period
+            accel = self.inertia * ((v_meas - self._v_prev) / self.period)
             k = self.gain
             self.f_hat += self.period * (-k * self.f_hat + k * self._sign_prev * (u_prev - accel))
         self._started = True
@@ -91,9 +96,9 @@ class ReducedOrderObserver:
 class StateSpec:
     """Theorem 2, Eqs. (10)-(11): state and friction observer.
 
-    ``v_hat' = u - f_hat s(v_r) + k1 (v - v_hat)``, ``f_hat' = -k2 s(v_r) (v - v_hat)``.
-    Error dynamics ``s^2 + k1 s + k2`` (Eq. 17) while the sign holds; ``v_hat`` is a filtered rate
-    that can replace v_m as the controller's feedback (Fig. 5a).
+    ``v_hat' = (u - f_hat s(v_r)) / J + k1 (v - v_hat)``, ``f_hat' = -k2 J s(v_r) (v - v_hat)``.
+    Error dynamics ``s^2 + k1 s + k2`` (Eq. 17) while the sign holds, for any J; ``v_hat`` is a
+    filtered rate that can replace v_m as the controller's feedback (Fig. 5a).
     """
 
     provides_rate: ClassVar[bool] = True
@@ -103,28 +108,31 @@ class StateSpec:
     k2: float = param(unit="1/s^2", doc="friction gain k2", gt=0.0)
     initial: float = param(0.0, unit="N m", doc="initial friction estimate")
 
-    def build(self, period: float) -> StateObserver:
-        return StateObserver(self.name, self.k1, self.k2, self.initial, period)
+    def build(self, period: float, inertia: float = 1.0) -> StateObserver:
+        return StateObserver(self.name, self.k1, self.k2, self.initial, period, inertia)
 
-    def rate_estimator(self, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def rate_estimator(
+        self, period: float, inertia: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B_u, B_v, C) of the v_hat update with s(v_r) = 0, for the stability pre-check.
 
-        ``v_hat[k+1] = (1 - T k1) v_hat[k] + T u[k] + T k1 v[k]``; output ``v_hat``.
+        ``v_hat[k+1] = (1 - T k1) v_hat[k] + T u[k] / J + T k1 v[k]``; output ``v_hat``.
         """
         t = period
-        return np.array([[1 - t * self.k1]]), np.array([[t]]), np.array([[t * self.k1]]), np.array([1.0])
+        return np.array([[1 - t * self.k1]]), np.array([[t / inertia]]), np.array([[t * self.k1]]), np.array([1.0])
 
 
 class StateObserver:
     """Forward-Euler Eqs. (10)-(11) with u[k-1], v_m[k-1], s(v_r[k-1])."""
 
-    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "k1", "k2", "name", "period", "v_hat")
+    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "inertia", "k1", "k2", "name", "period", "v_hat")
 
-    def __init__(self, name: str, k1: float, k2: float, initial: float, period: float) -> None:
+    def __init__(self, name: str, k1: float, k2: float, initial: float, period: float, inertia: float = 1.0) -> None:
         self.name = name
         self.k1 = k1
         self.k2 = k2
         self.period = period
+        self.inertia = inertia
         self.f_hat = initial
         self.v_hat = 0.0
         self._v_prev = 0.0
@@ -133,8 +141,8 @@ class StateObserver:
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
         s = self._sign_prev
         rate_error = self._v_prev - self.v_hat
-        v_hat_dot = u_prev - self.f_hat * s + self.k1 * rate_error
-        f_hat_dot = -self.k2 * s * rate_error
+        v_hat_dot = (u_prev - self.f_hat * s) / self.inertia + self.k1 * rate_error
+        f_hat_dot = -(self.k2 * self.inertia) * s * rate_error
         self.v_hat += self.period * v_hat_dot
         self.f_hat += self.period * f_hat_dot
         self._v_prev = v_meas
@@ -146,7 +154,7 @@ class StateObserver:
 class FriedlandParkSpec:
     """Friedland & Park (1992), the fixed-base original of Theorem 1, applied as if the base were still.
 
-    ``f_hat = z - k |v|^mu``, ``z' = k mu |v|^(mu-1) (u - f_hat s(v)) s(v)``: it uses the sign and
+    ``f_hat = z - k |v|^mu``, ``z' = k mu |v|^(mu-1) (u - f_hat s(v)) s(v) / J``: it uses the sign and
     magnitude of the absolute rate v (v_m) where the moving base needs the relative rate v_r.
     Forward Euler from sample k-1. For a fixed base (v_r = v) and mu = 1 it is Eq. (6).
     """
@@ -158,17 +166,17 @@ class FriedlandParkSpec:
     mu: float = param(1.0, doc="exponent mu of |v| (Friedland & Park use mu >= 1)", gt=0.0)
     initial: float = param(0.0, unit="N m", doc="initial friction estimate")
 
-    def build(self, period: float) -> FriedlandParkObserver:
-        return FriedlandParkObserver(self.name, self.gain, self.mu, self.initial, period)
+    def build(self, period: float, inertia: float = 1.0) -> FriedlandParkObserver:
+        return FriedlandParkObserver(self.name, self.gain, self.mu, self.initial, period, inertia)
 
 
 class FriedlandParkObserver:
     """Forward-Euler Friedland-Park observer on the measured absolute rate."""
 
-    __slots__ = ("_started", "_v_prev", "_z", "f_hat", "gain", "mu", "name", "period", "v_hat")
+    __slots__ = ("_started", "_v_prev", "_z", "f_hat", "gain", "inertia", "mu", "name", "period", "v_hat")
 
-    def __init__(self, name: str, gain: float, mu: float, initial: float, period: float) -> None:
-        self.name, self.gain, self.mu, self.period = name, gain, mu, period
+    def __init__(self, name: str, gain: float, mu: float, initial: float, period: float, inertia: float = 1.0) -> None:
+        self.name, self.gain, self.mu, self.period, self.inertia = name, gain, mu, period, inertia
         self.f_hat = initial
         self.v_hat = math.nan
         self._z = 0.0
@@ -181,7 +189,7 @@ class FriedlandParkObserver:
             v = self._v_prev
             s = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
             slope = k * mu * abs(v) ** (mu - 1.0) if v != 0.0 or mu >= 1.0 else 0.0
-            self._z += self.period * slope * (u_prev - self.f_hat * s) * s
+            self._z += self.period * slope * ((u_prev - self.f_hat * s) / self.inertia) * s
         else:
             self._z = self.f_hat + k * abs(v_meas) ** mu
             self._started = True
@@ -202,7 +210,7 @@ def _binomial_lowpass(bandwidth: float, order: int) -> tuple[tuple[float, ...], 
 class DisturbanceObserverSpec:
     """Disturbance observer (Ohnishi): total disturbance torque from the inverse nominal plant.
 
-    With the nominal plant 1 / (J s), J = 1 kg m^2, and the low-pass ``Q(s) = (w / (s + w))^n``,
+    With the nominal plant 1 / (J s), J the axis's inertia, and the low-pass ``Q(s) = (w / (s + w))^n``,
     ``d_hat = Q(s) [u - J s v_m]``. Discretely, the plant from the held torque u[k-1] to v[k] is
     ``v[k] = v[k-1] + T (u[k-1] - d[k-1]) / J`` (exact for MuJoCo's semi-implicit Euler and a
     zero-order hold), so its inverse pairs u[k-1] with the backward difference ending at sample k::
@@ -220,18 +228,19 @@ class DisturbanceObserverSpec:
     bandwidth: float = param(unit="rad/s", doc="Q filter bandwidth w", gt=0.0)
     order: int = param(1, doc="Q filter order n", ge=1)
 
-    def build(self, period: float) -> DisturbanceObserver:
-        return DisturbanceObserver(self.name, self.bandwidth, self.order, period)
+    def build(self, period: float, inertia: float = 1.0) -> DisturbanceObserver:
+        return DisturbanceObserver(self.name, self.bandwidth, self.order, period, inertia)
 
 
 class DisturbanceObserver:
-    """Tustin Q on u[k-1] - (v_m[k] - v_m[k-1]) / T (unit inertia); 0 at the first sample."""
+    """Tustin Q on u[k-1] - J (v_m[k] - v_m[k-1]) / T; 0 at the first sample."""
 
-    __slots__ = ("_q", "_started", "_v_prev", "f_hat", "name", "period", "v_hat")
+    __slots__ = ("_q", "_started", "_v_prev", "f_hat", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, bandwidth: float, order: int, period: float) -> None:
+    def __init__(self, name: str, bandwidth: float, order: int, period: float, inertia: float = 1.0) -> None:
         self.name = name
         self.period = period
+        self.inertia = inertia
         self.f_hat = 0.0
         self.v_hat = math.nan
         self._q = DiscreteController(*tustin(*_binomial_lowpass(bandwidth, order), period)).update
@@ -239,7 +248,7 @@ class DisturbanceObserver:
         self._started = False
 
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        residual = u_prev - (v_meas - self._v_prev) / self.period if self._started else 0.0
+        residual = u_prev - self.inertia * ((v_meas - self._v_prev) / self.period) if self._started else 0.0
         self._started = True
         self._v_prev = v_meas
         self.f_hat = self._q(residual)
@@ -250,11 +259,11 @@ class DisturbanceObserver:
 class ExtendedStateObserverSpec:
     """Linear extended state observer (Gao 2003, bandwidth parameterization), the core of ADRC.
 
-    Plant ``v' = b0 u + x2`` with the total disturbance as extended state x2 (b0 = 1/J = 1)::
+    Plant ``v' = b0 u + x2`` with the total disturbance as extended state x2 (b0 = 1/J)::
 
         z1' = z2 + b0 u + beta1 (v_m - z1),   z2' = beta2 (v_m - z1),   beta1 = 2 w, beta2 = w^2
 
-    Error dynamics (s + w)^2 for a constant disturbance. ``f_hat`` holds d_hat = -z2 (friction
+    Error dynamics (s + w)^2 for a constant disturbance. ``f_hat`` holds d_hat = -J z2 (friction
     torque estimate, N m), compensated directly: ``u = u_f + d_hat``; ``v_hat`` = z1 can be fed back.
     Forward Euler from sample k-1.
     """
@@ -264,23 +273,25 @@ class ExtendedStateObserverSpec:
     name: str = param(doc="unique observer name")
     bandwidth: float = param(unit="rad/s", doc="observer bandwidth w", gt=0.0)
 
-    def build(self, period: float) -> ExtendedStateObserver:
-        return ExtendedStateObserver(self.name, self.bandwidth, period)
+    def build(self, period: float, inertia: float = 1.0) -> ExtendedStateObserver:
+        return ExtendedStateObserver(self.name, self.bandwidth, period, inertia)
 
-    def rate_estimator(self, period: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def rate_estimator(
+        self, period: float, inertia: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(A, B_u, B_v, C) of the (z1, z2) update, for the stability pre-check."""
         t, b1, b2 = period, 2.0 * self.bandwidth, self.bandwidth**2
         a = np.array([[1.0 - t * b1, t], [-t * b2, 1.0]])
-        return a, np.array([[t], [0.0]]), np.array([[t * b1], [t * b2]]), np.array([1.0, 0.0])
+        return a, np.array([[t / inertia], [0.0]]), np.array([[t * b1], [t * b2]]), np.array([1.0, 0.0])
 
 
 class ExtendedStateObserver:
     """Forward-Euler linear ESO with u[k-1], v_m[k-1]."""
 
-    __slots__ = ("_v_prev", "_z2", "beta1", "beta2", "f_hat", "name", "period", "v_hat")
+    __slots__ = ("_v_prev", "_z2", "beta1", "beta2", "f_hat", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, bandwidth: float, period: float) -> None:
-        self.name, self.period = name, period
+    def __init__(self, name: str, bandwidth: float, period: float, inertia: float = 1.0) -> None:
+        self.name, self.period, self.inertia = name, period, inertia
         self.beta1, self.beta2 = 2.0 * bandwidth, bandwidth * bandwidth
         self.v_hat = 0.0
         self._z2 = 0.0
@@ -289,8 +300,8 @@ class ExtendedStateObserver:
 
     def update(self, u_prev: float, v_meas: float, sign: float) -> None:
         error = self._v_prev - self.v_hat
-        z1_dot = self._z2 + u_prev + self.beta1 * error
+        z1_dot = self._z2 + u_prev / self.inertia + self.beta1 * error
         self._z2 += self.period * self.beta2 * error
         self.v_hat += self.period * z1_dot
-        self.f_hat = -self._z2
+        self.f_hat = -self.inertia * self._z2
         self._v_prev = v_meas

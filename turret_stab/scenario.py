@@ -90,57 +90,31 @@ class CompensationSpec:
 
 
 @dataclass(frozen=True)
-class Scenario:
-    """A validated scenario. ``friction`` and ``hull`` are component parameter objects."""
+class AxisSpec:
+    """One stabilized axis: the bearing's friction, the sensors' noise, the controller, the observers
+    and the compensation (exactly the paper's loop, one per axis).
 
-    name: str
-    duration: float
-    description: str = ""
-    seed: int = 0
-    metrics_start: float = 0.0
-    sim: SimSpec = field(default_factory=SimSpec)
-    hull: Any = None
+    ``controller = None`` is a passive axis: no motor torque (and, with ``friction = None``, an ideal
+    bearing). ``prefix`` is where the axis's tables are in the file ("" for the one-axis schema's top
+    level, "azimuth." for a two-axis scenario's [azimuth] table), for messages.
+    """
+
+    name: str = "azimuth"
     friction: Any = None
     sensors: SensorSpec = field(default_factory=SensorSpec)
-    controller: ControllerSpec = field(default_factory=ControllerSpec)
+    controller: ControllerSpec | None = field(default_factory=ControllerSpec)
     observers: tuple = ()
     compensation: CompensationSpec = field(default_factory=CompensationSpec)
-    source: str = ""
-    text: str = ""
+    prefix: str = ""
 
     def __post_init__(self) -> None:
-        """Validate every field (types, ranges, cross-field rules) however the scenario was made:
-        parsed from TOML, constructed in Python, or changed with ``dataclasses.replace``."""
-        problems = Problems()
-        where = self.source or "<scenario>"
         if isinstance(self.observers, list):
             object.__setattr__(self, "observers", tuple(self.observers))
-        top = _Top(
-            name=self.name, description=self.description, duration=self.duration, seed=self.seed,
-            metrics_start=self.metrics_start,
-        )  # fmt: skip
-        check(top, "", problems)
-        parts = {
-            "sim": self.sim,
-            "sensors": self.sensors,
-            "controller": self.controller,
-            "compensation": self.compensation,
-        }
-        for name, part in parts.items():
-            check(part, name, problems)
-        for name in ("hull", "friction"):
-            if getattr(self, name) is None:
-                problems.add(name, f"missing (expected a {name} component)")
-            else:
-                check(getattr(self, name), name, problems)
-        for i, spec in enumerate(self.observers):
-            check(spec, f"observer[{i}]", problems)
-        if not problems:
-            names = [spec.name for spec in self.observers]
-            _cross_check(top, self.sim, self.hull, self.friction, self.controller, self.compensation,
-                         list(self.observers), names, problems)  # fmt: skip
-        if problems:
-            raise ScenarioError([f"{where}: {m}" for m in problems.messages])
+
+    @property
+    def passive(self) -> bool:
+        """No motor torque on this axis."""
+        return self.controller is None
 
     def observer(self, name: str) -> Any:
         """The observer spec called ``name``."""
@@ -150,7 +124,109 @@ class Scenario:
         raise KeyError(name)
 
 
-_SECTIONS = ("sim", "hull", "friction", "sensors", "controller", "observer", "compensation")
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario: the run's settings, the hull motion, and one :class:`AxisSpec` per axis.
+
+    ``friction``, ``sensors``, ``controller``, ``observers``, ``compensation`` and :meth:`observer`
+    are the first axis's (the paper's turret); :meth:`replace_axis` changes one axis.
+    """
+
+    name: str
+    duration: float
+    description: str = ""
+    seed: int = 0
+    metrics_start: float = 0.0
+    sim: SimSpec = field(default_factory=SimSpec)
+    hull: Any = None
+    axes: tuple = (AxisSpec(),)
+    gun: Any = None
+    vehicle: Any = None
+    source: str = ""
+    text: str = ""
+
+    def __post_init__(self) -> None:
+        """Validate every field (types, ranges, cross-field rules) however the scenario was made:
+        parsed from TOML, constructed in Python, or changed with ``dataclasses.replace``."""
+        problems = Problems()
+        where = self.source or "<scenario>"
+        if isinstance(self.axes, list):
+            object.__setattr__(self, "axes", tuple(self.axes))
+        top = _Top(
+            name=self.name, description=self.description, duration=self.duration, seed=self.seed,
+            metrics_start=self.metrics_start,
+        )  # fmt: skip
+        check(top, "", problems)
+        check(self.sim, "sim", problems)
+        if self.hull is None:
+            problems.add("hull", "missing (expected a hull component)")
+        else:
+            check(self.hull, "hull", problems)
+        for part in ("gun", "vehicle"):
+            if getattr(self, part) is not None:
+                check(getattr(self, part), part, problems)
+        if not self.axes:
+            problems.add("axes", "missing (expected at least one axis)")
+        for axis in self.axes:
+            _check_axis_fields(axis, problems)
+        if not problems:
+            declared = {a.name: [o.name for o in a.observers] for a in self.axes}
+            _cross_check(top, self.sim, self.hull, self.axes, declared, problems, gun=self.gun, vehicle=self.vehicle)
+        if problems:
+            raise ScenarioError([f"{where}: {m}" for m in problems.messages])
+
+    def axis(self, name: str) -> AxisSpec:
+        """The axis called ``name``."""
+        for axis in self.axes:
+            if axis.name == name:
+                return axis
+        raise KeyError(name)
+
+    def replace_axis(self, name: str | None = None, **changes: Any) -> Scenario:
+        """A copy with axis ``name`` (default: the first) changed, validated like any scenario."""
+        name = name or self.axes[0].name
+        axes = tuple(dataclasses.replace(a, **changes) if a.name == name else a for a in self.axes)
+        return dataclasses.replace(self, axes=axes)
+
+    @property
+    def friction(self) -> Any:
+        return self.axes[0].friction
+
+    @property
+    def sensors(self) -> SensorSpec:
+        return self.axes[0].sensors
+
+    @property
+    def controller(self) -> ControllerSpec | None:
+        return self.axes[0].controller
+
+    @property
+    def observers(self) -> tuple:
+        return self.axes[0].observers
+
+    @property
+    def compensation(self) -> CompensationSpec:
+        return self.axes[0].compensation
+
+    def observer(self, name: str) -> Any:
+        """The first axis's observer spec called ``name``."""
+        return self.axes[0].observer(name)
+
+
+def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
+    pre = axis.prefix
+    check(axis.sensors, f"{pre}sensors", problems)
+    check(axis.compensation, f"{pre}compensation", problems)
+    if axis.controller is not None:
+        check(axis.controller, f"{pre}controller", problems)
+    if axis.friction is not None:
+        check(axis.friction, f"{pre}friction", problems)
+    for i, spec in enumerate(axis.observers):
+        check(spec, f"{pre}observer[{i}]", problems)
+
+
+AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation")
+_SECTIONS = ("sim", "hull", *AXIS_TABLES, "azimuth", "elevation", "gun", "vehicle")
 
 
 def _kind_table(table: Any, where: str, registry: dict, default: str | None, problems: Problems) -> Any:
@@ -183,34 +259,105 @@ def _resolve_model_path(sim: SimSpec, source: str) -> SimSpec:
     return dataclasses.replace(sim, model=model)
 
 
-def _check_friction_timestep(friction: Any, sim: SimSpec, turret: TurretModel, where: str, problems: Problems) -> None:
+def load_model(scenario: Scenario) -> TurretModel:
+    """The scenario's compiled model: its MJCF with the vehicle's suspension and the gun's unbalance."""
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun)
+
+
+def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any) -> TurretModel:
+    from .vehicle import model_edit
+
+    edit, initial = model_edit(hull, vehicle, gun)
+    return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial)
+
+
+def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:
     """A friction model with ``max_timestep(inertia)`` (explicit force coupling) bounds the timestep."""
     if not hasattr(friction, "max_timestep"):
         return
-    inertia = turret.turret_inertia()
     limit = friction.max_timestep(inertia)
     if not sim.timestep < limit:
         problems.add(
             where,
             f"too long for {friction.kind} friction (got {sim.timestep:g} s, expected < {limit:.4g} s, the "
-            f"stability bound of its explicit force coupling on the {inertia:g} kg m^2 turret)",
+            f"stability bound of its explicit force coupling on the {inertia:g} kg m^2 axis)",
         )
+
+
+def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model: TurretModel | None,
+                problems: Problems) -> None:  # fmt: skip
+    """An axis's own rules: observer names, references between its tables, its friction's step bound
+    and its controller's sampling. ``declared``: the observer names its file declares."""
+    pre = axis.prefix
+    observers = list(axis.observers)
+    if len(observers) > MAX_OBSERVERS:
+        problems.add(f"{pre}observer", f"too many observers (got {len(observers)}, expected at most {MAX_OBSERVERS})")
+    for i, spec in enumerate(observers):
+        if not OBSERVER_NAME.fullmatch(spec.name):
+            problems.add(
+                f"{pre}observer[{i}].name",
+                f"not a usable name (got {short_repr(spec.name)}, expected 1-64 letters, digits, '_', '.' or '-', "
+                "not starting with '.' or '-')",
+            )
+    names = [o.name for o in observers]
+    for name in sorted({n for n in names if names.count(n) > 1}):
+        problems.add(f"{pre}observer.name", f"duplicate observer name (got {name!r} twice, expected unique names)")
+    if model is not None and axis.friction is not None and sim is not None:
+        try:
+            inertia = model.axis(axis.name).inertia
+        except KeyError:
+            inertia = None
+        if inertia is not None:
+            _check_friction_timestep(axis.friction, sim, inertia, "sim.timestep", problems)
+    controller, compensation = axis.controller, axis.compensation
+    proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
+    if sim is not None and proper:
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # scipy's LinAlgWarning for absurd periods: judged by the result
+            b, a = tustin(controller.num, controller.den, sim.period)
+        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
+            problems.add(
+                f"{pre}controller.num",
+                f"C(s) cannot be sampled at T = {sim.period:g} s (its Tustin coefficients overflow; got num = "
+                f"{short_repr(list(controller.num))}, den = {short_repr(list(controller.den))})",
+            )
+    known = ", ".join(declared) or "none defined"
+    if compensation.observer and compensation.observer not in declared:
+        problems.add(
+            f"{pre}compensation.observer",
+            f"unknown observer (got {compensation.observer!r}, expected one of: {known})",
+        )
+    if compensation.observer and controller is None:
+        problems.add(f"{pre}compensation.observer", "a passive axis (no [controller]) applies no compensation")
+    if controller is not None and controller.feedback_observer is not None:
+        fb = controller.feedback_observer
+        if fb not in declared:
+            problems.add(f"{pre}controller.feedback", f"unknown observer (got {fb!r}, expected one of: {known})")
+        elif fb in names and not type(observers[names.index(fb)]).provides_rate:
+            problems.add(
+                f"{pre}controller.feedback",
+                f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
+                f"{', '.join(k for k, c in OBSERVERS.items() if c.provides_rate)})",
+            )
 
 
 def _cross_check(
     top: _Top | None,
     sim: SimSpec | None,
     hull: Any,
-    friction: Any,
-    controller: ControllerSpec | None,
-    compensation: CompensationSpec | None,
-    observers: list[Any],
-    declared: list[str],
+    axes: tuple[AxisSpec, ...] | list[AxisSpec],
+    declared: dict[str, list[str]],
     problems: Problems,
+    gun: Any = None,
+    vehicle: Any = None,
+    model: TurretModel | None = None,
+    match_axes: bool = True,
+    load: bool = True,
 ) -> None:
-    """Rules between fields and against the model; any part may be None (invalid), its rules skipped.
+    """Rules between fields and against the model; a part may be None (invalid), its rules skipped.
 
-    ``declared`` are the observer names the file declares (valid tables or not).
+    ``declared`` are the observer names the file declares per axis (valid tables or not); ``model``
+    the compiled model if the caller has it.
     """
     if top is not None:
         if top.metrics_start >= top.duration:
@@ -222,19 +369,6 @@ def _cross_check(
             problems.add(
                 "name", f"must be printable text of at most {MAX_NAME_CHARS} characters (got {short_repr(top.name)})"
             )
-    if len(observers) > MAX_OBSERVERS:
-        problems.add("observer", f"too many observers (got {len(observers)}, expected at most {MAX_OBSERVERS})")
-    for i, spec in enumerate(observers):
-        if not OBSERVER_NAME.fullmatch(spec.name):
-            problems.add(
-                f"observer[{i}].name",
-                f"not a usable name (got {short_repr(spec.name)}, expected 1-64 letters, digits, '_', '.' or '-', "
-                "not starting with '.' or '-')",
-            )
-    names = [o.name for o in observers]
-    for name in sorted({n for n in names if names.count(n) > 1}):
-        problems.add("observer.name", f"duplicate observer name (got {name!r} twice, expected unique names)")
-    turret = None
     if sim is not None:
         if sim.control_period is not None:
             ratio = sim.control_period / sim.timestep
@@ -256,44 +390,62 @@ def _cross_check(
                     f"too many steps (got duration / timestep = {steps:.3g}, expected at most {MAX_STEPS:.0e}: "
                     f"{MAX_STEPS * sim.timestep:.3g} s at this timestep)",
                 )
-        try:
-            turret = TurretModel.load(sim.model, sim.timestep)
-        except ModelError as exc:
-            problems.add("sim.model", str(exc))
-    if turret is not None and friction is not None:
-        _check_friction_timestep(friction, sim, turret, "sim.timestep", problems)
+        if model is None and load:
+            try:
+                model = _load_model(sim, hull, vehicle, gun)
+            except ModelError as exc:
+                problems.add("sim.model", str(exc))
+    if model is not None and match_axes:
+        wanted = [a.name for a in model.layout.axes]
+        got = [a.name for a in axes]
+        if got != wanted:
+            problems.add("axes", f"do not match the model (got {', '.join(got)}, expected {', '.join(wanted)})")
     if sim is not None and hull is not None and hasattr(hull, "check_sampling"):
         hull.check_sampling(sim.timestep, "hull", problems)
-    proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
-    if sim is not None and proper:
-        with np.errstate(all="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # scipy's LinAlgWarning for absurd periods: judged by the result
-            b, a = tustin(controller.num, controller.den, sim.period)
-        if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
-            problems.add(
-                "controller.num",
-                f"C(s) cannot be sampled at T = {sim.period:g} s (its Tustin coefficients overflow; got num = "
-                f"{short_repr(list(controller.num))}, den = {short_repr(list(controller.den))})",
-            )
-    known = ", ".join(declared) or "none defined"
-    if compensation is not None and compensation.observer and compensation.observer not in declared:
-        problems.add(
-            "compensation.observer", f"unknown observer (got {compensation.observer!r}, expected one of: {known})"
-        )
-    if controller is not None and controller.feedback_observer is not None:
-        fb = controller.feedback_observer
-        if fb not in declared:
-            problems.add("controller.feedback", f"unknown observer (got {fb!r}, expected one of: {known})")
-        elif fb in names and not type(observers[names.index(fb)]).provides_rate:
-            problems.add(
-                "controller.feedback",
-                f"observer {fb!r} has no rate estimate v_hat (expected an observer of kind "
-                f"{', '.join(k for k, c in OBSERVERS.items() if c.provides_rate)})",
-            )
+    if model is not None and hull is not None and hasattr(hull, "check_model"):
+        hull.check_model(model, "hull", problems)
+    for axis in axes:
+        _check_axis(axis, declared.get(axis.name, [o.name for o in axis.observers]), sim, model, problems)
+
+
+def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tuple[AxisSpec | None, list[str]]:
+    """An axis from its tables in ``doc`` (the file's top level, or its [azimuth] table); returns the
+    axis (None if a table was invalid) and the observer names declared."""
+    friction = _kind_table(doc.get("friction", {}), at(f"{prefix}friction"), FRICTION_MODELS, "paper", problems)
+    sensors = build(SensorSpec, doc.get("sensors", {}), at(f"{prefix}sensors"), problems)
+    controller = build(ControllerSpec, doc.get("controller", {}), at(f"{prefix}controller"), problems)
+    if controller is not None:
+        controller.check(at(f"{prefix}controller"), problems)
+    compensation = build(CompensationSpec, doc.get("compensation", {}), at(f"{prefix}compensation"), problems)
+    observers = []
+    raw_observers = doc.get("observer", [])
+    declared_tables = raw_observers if isinstance(raw_observers, list) else [raw_observers]
+    if not isinstance(raw_observers, list):
+        got = "a table" if isinstance(raw_observers, dict) else type(raw_observers).__name__
+        problems.add(at(f"{prefix}observer"), f"must be an array of tables (got {got}, expected [[observer]])")
+        raw_observers = []
+    ok = True
+    for i, table in enumerate(raw_observers):
+        spec = _kind_table(table, at(f"{prefix}observer[{i}]"), OBSERVERS, None, problems)
+        if spec is not None:
+            observers.append(spec)
+        else:
+            ok = False
+    # Names of invalid observer tables too, so that one bad table does not cascade into more errors.
+    declared = list(
+        dict.fromkeys(t["name"] for t in declared_tables if isinstance(t, dict) and isinstance(t.get("name"), str))
+    )
+    if friction is None or sensors is None or controller is None or compensation is None or not ok:
+        return None, declared
+    axis = AxisSpec(name=name, friction=friction, sensors=sensors, controller=controller,
+                    observers=tuple(observers), compensation=compensation, prefix=prefix)  # fmt: skip
+    return axis, declared
 
 
 def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
     """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem."""
+    from .vehicle import GunSpec, VehicleSpec
+
     if "base" in doc and "duration" not in doc:
         raise ScenarioError([f"{source}: this is a study, not a scenario: run it with turret-stab compare {source}"])
     problems = Problems()
@@ -311,33 +463,51 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
         problems.add(at("hull"), "missing required table (expected [hull] with amplitude and frequency)")
     else:
         hull = _kind_table(doc["hull"], at("hull"), HULL_PROFILES, "harmonics", problems)
-    friction = _kind_table(doc.get("friction", {}), at("friction"), FRICTION_MODELS, "paper", problems)
-    sensors = build(SensorSpec, doc.get("sensors", {}), at("sensors"), problems)
-    controller = build(ControllerSpec, doc.get("controller", {}), at("controller"), problems)
-    if controller is not None:
-        controller.check(at("controller"), problems)
-    compensation = build(CompensationSpec, doc.get("compensation", {}), at("compensation"), problems)
-
-    observers = []
-    raw_observers = doc.get("observer", [])
-    declared_tables = raw_observers if isinstance(raw_observers, list) else [raw_observers]
-    if not isinstance(raw_observers, list):
-        got = "a table" if isinstance(raw_observers, dict) else type(raw_observers).__name__
-        problems.add(at("observer"), f"must be an array of tables (got {got}, expected [[observer]])")
-        raw_observers = []
-    for i, table in enumerate(raw_observers):
-        spec = _kind_table(table, at(f"observer[{i}]"), OBSERVERS, None, problems)
-        if spec is not None:
-            observers.append(spec)
-
-    # Names of invalid observer tables too, so that one bad table does not cascade into more errors.
-    declared = list(
-        dict.fromkeys(t["name"] for t in declared_tables if isinstance(t, dict) and isinstance(t.get("name"), str))
-    )
+    gun = build(GunSpec, doc["gun"], at("gun"), problems) if "gun" in doc else None
+    vehicle = build(VehicleSpec, doc["vehicle"], at("vehicle"), problems) if "vehicle" in doc else None
     if sim is not None:
         sim = _resolve_model_path(sim, source)
+    model = None
+    tables_ok = (gun is not None or "gun" not in doc) and (vehicle is not None or "vehicle" not in doc)
+    if sim is not None and tables_ok:
+        try:
+            model = _load_model(sim, hull, vehicle, gun)
+        except ModelError as exc:
+            problems.add(at("sim.model"), str(exc))
+    names = [a.name for a in model.layout.axes] if model is not None else ["azimuth"]
+    axes: list[AxisSpec | None] = []
+    declared: dict[str, list[str]] = {}
+    if names == ["azimuth"]:  # the one-axis schema: the axis's tables at the top level
+        for name in ("azimuth", "elevation", "gun", "vehicle"):
+            if name in doc:
+                problems.add(at(name), f"not in a one-axis model (got [{name}], expected the tables at the top level)")
+        axis, declared["azimuth"] = _parse_axis(doc, "azimuth", "", at, problems)
+        axes.append(axis)
+    else:
+        for table in AXIS_TABLES:
+            if table in doc:
+                problems.add(
+                    at(table),
+                    f"belongs to an axis in a two-axis model (expected [{names[0]}.{table}] or [{names[1]}.{table}])",
+                )
+        for name in names:
+            raw = doc.get(name)
+            if raw is None:  # a passive axis: no motor torque, an ideal bearing
+                axes.append(AxisSpec(name=name, friction=None, controller=None, prefix=f"{name}."))
+                declared[name] = []
+                continue
+            if not isinstance(raw, dict):
+                problems.add(at(name), f"must be a table (got {type(raw).__name__}, expected [{name}])")
+                continue
+            for key in raw:
+                if key not in AXIS_TABLES:
+                    problems.add(at(f"{name}.{key}"), f"unknown key (expected one of {', '.join(AXIS_TABLES)})")
+            axis, declared[name] = _parse_axis(raw, name, f"{name}.", at, problems)
+            axes.append(axis)
     local = Problems()
-    _cross_check(top, sim, hull, friction, controller, compensation, observers, declared, local)
+    valid_axes = [a for a in axes if a is not None]
+    _cross_check(top, sim, hull, valid_axes, declared, local, gun=gun, vehicle=vehicle, model=model,
+                 match_axes=len(valid_axes) == len(axes), load=False)  # fmt: skip
     problems.messages += [f"{pre}: {m}" for m in local.messages]
 
     if problems:
@@ -350,11 +520,9 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
         metrics_start=top.metrics_start,
         sim=sim,
         hull=hull,
-        friction=friction,
-        sensors=sensors,
-        controller=controller,
-        observers=tuple(observers),
-        compensation=compensation,
+        axes=tuple(axes),
+        gun=gun,
+        vehicle=vehicle,
         source=source,
         text=text,
     )
