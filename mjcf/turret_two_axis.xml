@@ -11,14 +11,16 @@
   Masses and inertias: a 55 t tracked vehicle (main battle tank class).
   - hull 39,000 kg, a 7.5 x 3.5 x 1.2 m box: I = m/12 (b^2 + c^2) gives Ixx 44,490, Iyy 187,500,
     Izz 222,600 kg m^2.
-  - turret 14,000 kg, centre of mass on the azimuth axis 0.5 m above the ring: Izz 15,000 kg m^2
-    (0.5 m r^2 of a 1.46 m radius disc), Ixx = Iyy 9,700 kg m^2.
+  - turret 14,000 kg, centre of mass 0.5 m above the ring and 0.1429 m behind the azimuth axis, so
+    that with the gun (2,000 kg, 1.0 m ahead) the rotating mass is balanced about the axis, as a turret
+    bustle is designed to do (else the turret swings like a pendulum whenever the hull rolls):
+    Izz 15,000 kg m^2 about its centre of mass (0.5 m r^2 of a 1.46 m radius disc), Ixx = Iyy 9,700.
   - gun 2,000 kg (barrel, breech, cradle), balanced about the trunnion unless a scenario sets
     [gun] unbalance: Iyy = Izz 3,400 kg m^2 about the trunnion (the public figure for a main gun's
     elevation inertia), Ixx 80 kg m^2 about the bore.
-  - About the azimuth axis the turret and gun give 15,000 + 3,400 + 2,000 x 1.0^2 = 20,400 kg m^2
-    (a public MBT stabilizer model quotes up to 24,480); the loop reads both axes' inertias from the
-    joint-space mass matrix at the initial pose.
+  - About the azimuth axis the turret and gun give 15,000 + 14,000 x 0.1429^2 + 3,400 + 2,000 x 1.0^2
+    = 20,686 kg m^2 (a public MBT stabilizer model quotes up to 24,480); the loop reads both axes'
+    inertias from the joint-space mass matrix at the initial pose.
   - hull_base 2,000 kg: the frame the hull yaws with (it carries no suspension mass).
 
   The suspension is not in this file: turret_stab adds one fixed tendon per road-wheel station,
@@ -87,7 +89,7 @@
         <site name="hull_imu" pos="0 0 0"/>
 
         <body name="turret" pos="0 0 0.6">
-          <inertial pos="0 0 0.5" mass="14000" diaginertia="9700 9700 15000"/>
+          <inertial pos="-0.142857 0 0.5" mass="14000" diaginertia="9700 9700 15000"/>
           <joint name="azimuth" type="hinge" axis="0 0 1"/>
           <geom name="turret_ring" type="cylinder" pos="0 0 0.05" size="1.2 0.05" material="turret"/>
           <geom name="turret_body" type="box" pos="-0.2 0 0.5" size="1.6 1.3 0.45" material="turret"/>

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 
 import numpy as np
@@ -254,8 +255,11 @@ def _violations(cls: type) -> list[tuple[str, object, str]]:
         meta = f.metadata
         if "unit" not in meta:
             continue
-        integer = hints[f.name] is int
-        array = typing.get_origin(hints[f.name]) is tuple
+        hint = hints[f.name]
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):
+            hint = next(a for a in typing.get_args(hint) if a is not type(None))
+        integer = hint is int
+        array = typing.get_origin(hint) is tuple
         if meta.get("gt") is not None:
             bad = int(meta["gt"]) if integer else float(meta["gt"])
             out.append((f.name, [bad] if array else bad, f"expected > {meta['gt']}"))
@@ -280,11 +284,15 @@ def _cases():
     for kind, cls in FRICTION_MODELS.items():
         for name, value, words in _violations(cls):
             cases.append((f"friction.{name}", {"friction": {"kind": kind, name: value}}, words, kind))
+    bases = {
+        "harmonics": {"amplitude": [0.01], "frequency": [1.0], "phase": [0.0]},
+        "recorded": {"path": str(SCENARIOS / "data" / "hull_recorded.csv")},
+    }
     for kind, cls in HULL_PROFILES.items():
-        base = {"kind": kind, "amplitude": [0.01], "frequency": [1.0], "phase": [0.0]}
+        base = {"kind": kind, **bases.get(kind, {})}
         for name, value, words in _violations(cls):
             table = {**base, name: value}
-            if name in ("amplitude", "frequency", "phase") and isinstance(value, list) and len(value) != 1:
+            if kind == "harmonics" and name in ("amplitude", "frequency", "phase") and len(value) != 1:
                 table = {**base, **dict.fromkeys(("amplitude", "frequency", "phase"), value)}
             cases.append((f"hull.{name}", {"hull": table}, words, kind))
     for kind, cls in OBSERVERS.items():
@@ -302,7 +310,10 @@ CASES = _cases()
 
 def test_the_generated_cases_cover_every_component():
     covered = {case[3] for case in CASES}
-    assert {"sim", "sensors", "compensation", *FRICTION_MODELS, *HULL_PROFILES, *OBSERVERS} <= covered
+    ranged = {kind for registry in (FRICTION_MODELS, HULL_PROFILES, OBSERVERS) for kind, cls in registry.items()
+              if _violations(cls)}  # fmt: skip
+    assert {"sim", "sensors", "compensation", *ranged} <= covered
+    assert set(FRICTION_MODELS) | set(OBSERVERS) <= ranged  # every friction model and observer has range rules
 
 
 @pytest.mark.parametrize(

@@ -55,6 +55,30 @@ def _progress_printer(label: str):
     return show
 
 
+def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
+    """The printed table of a two-axis run: line of sight, each axis, the hull."""
+
+    def num(x: float | None, fmt: str = ".4g") -> str:
+        return "n/a" if x is None else format(x, fmt)
+
+    start, end = metrics["window"]
+    los, hull = metrics["los"], metrics["hull"]
+    lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s",
+             f"  line of sight: rms {num(los['rms_mrad'])} mrad, peak {num(los['peak_mrad'])} mrad (traverse "
+             f"{num(los['traverse_rms_mrad'])}, elevation {num(los['elevation_rms_mrad'])} mrad rms)"]  # fmt: skip
+    for name, a in metrics["axes"].items():
+        lines.append(f"  {name}: rate_rms {num(a['rate_rms'])} rad/s, isolation {num(a['isolation_db'], '.1f')} dB, "
+                     f"control_rms {num(a['control_rms'])} N m")  # fmt: skip
+        for obs, o in a["observers"].items():
+            lines.append(
+                f"    {obs}: estimate mean {num(o['estimate_mean'])}, error rms {num(o['estimate_error_rms'])} N m"
+            )
+    bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
+    lines.append(f"  hull: pitch {num(hull['pitch_rate_rms'])}, roll {num(hull['roll_rate_rms'])} rad/s rms; bounce "
+                 f"{bounce} m/s, {accel} m/s^2 rms")  # fmt: skip
+    return "\n".join(lines)
+
+
 def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
     """A short human-readable table of a run's metrics.
 
@@ -62,6 +86,8 @@ def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
     observers (DOB, ESO), whose estimate is a signed torque, show only its error against the
     applied friction.
     """
+    if "axes" in metrics and scenario is not None:
+        return format_vehicle_metrics(metrics, scenario)
 
     def num(x: float | None, fmt: str = ".4g") -> str:
         return "n/a" if x is None else format(x, fmt)

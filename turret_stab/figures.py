@@ -192,9 +192,75 @@ def draw_summary(result: RunResult) -> Figure:
     return fig
 
 
+def draw_vehicle_summary(result: RunResult) -> Figure:
+    """A two-axis run: line-of-sight error, each axis's inertial rate (and its base's), each axis's torques
+    and friction, and the hull's rates."""
+    from .metrics import line_of_sight
+
+    tr, m = result.trace, result.metrics
+    names = list(tr.axes)
+    fig = Figure(figsize=(11, 2.3 * (2 + 2 * len(names)) + 0.6), layout="constrained")
+    axes = fig.subplots(2 + 2 * len(names), 1, sharex=True)
+    v = tr.vehicle
+    bore = np.column_stack([v["bore_x"], v["bore_y"], v["bore_z"]])
+    window = tr.time >= result.scenario.metrics_start - 1e-12
+    ref = bore[np.flatnonzero(window)[0]] if window.any() else bore[0]
+    _, traverse, elevation = line_of_sight(bore, ref)
+    ax = axes[0]
+    _line(
+        ax,
+        tr.time,
+        traverse * MRAD,
+        lw=0.8,
+        color="C0",
+        label=f"traverse: rms {m['los']['traverse_rms_mrad']:.3g} mrad",
+    )
+    _line(
+        ax,
+        tr.time,
+        elevation * MRAD,
+        lw=0.8,
+        color="C3",
+        label=f"elevation: rms {m['los']['elevation_rms_mrad']:.3g} mrad",
+    )
+    ax.set_ylabel("LOS error (mrad)")
+    ax.set_title(f"Line of sight against its direction at the window's start: rms {m['los']['rms_mrad']:.3g} mrad, "
+                 f"peak {m['los']['peak_mrad']:.3g} mrad", fontsize=10)  # fmt: skip
+    for i, name in enumerate(names):
+        a, am = tr.axes[name], m["axes"][name]
+        ax = axes[1 + 2 * i]
+        _line(ax, tr.time, a.rate * MRAD, lw=0.7, color="C0", label="v (inertial rate about the axis)")
+        _line(ax, tr.time, a.hull_rate * MRAD, lw=0.7, color="C1", alpha=0.7, label="v_d (its base's rate)")
+        iso = am["isolation_db"]
+        ax.set_title(f"{name}: rate_rms {am['rate_rms'] * MRAD:.3g} mrad/s, isolation "
+                     f"{iso:.1f} dB" if iso is not None else name, fontsize=10)  # fmt: skip
+        ax.set_ylabel("rate (mrad/s)")
+        ax = axes[2 + 2 * i]
+        _line(ax, tr.time, a.control, lw=0.6, color="C0", label="u (motor)")
+        _line(ax, tr.time, a.control_compensation, lw=0.6, color="C2", alpha=0.8, label="compensation")
+        _line(ax, tr.time, a.friction, lw=0.6, color="0.5", alpha=0.8, label="friction Fr(v_r)")
+        ax.set_ylabel("torque (N m)")
+        ax.set_title(f"{name}: torques (control_rms {am['control_rms']:.3g} N m)", fontsize=10)
+    ax = axes[-1]
+    first = tr.axes[names[0]]
+    _line(ax, tr.time, first.hull_rate * MRAD, lw=0.7, color="C1", label="yaw")
+    _line(ax, tr.time, v["hull_pitch_rate"] * MRAD, lw=0.7, color="C2", label="pitch")
+    _line(ax, tr.time, v["hull_roll_rate"] * MRAD, lw=0.7, color="C4", label="roll")
+    ax.set_ylabel("hull rate (mrad/s)")
+    ax.set_xlabel("time (s)")
+    hull = m["hull"]
+    ax.set_title(f"Hull: pitch {hull['pitch_rate_rms'] * MRAD:.3g}, roll {hull['roll_rate_rms'] * MRAD:.3g} mrad/s "
+                 f"rms; bounce acceleration {hull['bounce_acceleration_rms']:.3g} m/s^2 rms", fontsize=10)  # fmt: skip
+    for ax in axes:
+        _finish(ax, result)
+    fig.suptitle(result.scenario.name, fontsize=12)
+    return fig
+
+
 def summary(result: RunResult, path: str | Path) -> Path:
-    """summary.png of a run (see :func:`draw_summary`)."""
-    return _save(draw_summary(result), path)
+    """summary.png of a run (see :func:`draw_summary`, or :func:`draw_vehicle_summary` for two axes)."""
+    draw = draw_vehicle_summary if len(result.trace.axes) > 1 else draw_summary
+    return _save(draw(result), path)
 
 
 # --- the paper's figures -----------------------------------------------------------------------

@@ -62,46 +62,44 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-class MetricsAccumulator:
-    """A sink (``add(block, start)``) that accumulates the metrics of a run."""
+class _AxisMetrics:
+    """The paper's metrics of one axis, accumulated block by block."""
 
-    def __init__(self, scenario: Scenario) -> None:
-        self.scenario = scenario
-        self.coulomb = scenario.friction.coulomb_level
+    def __init__(self, axis, period: float, hull_tracking: bool) -> None:
+        self.coulomb = axis.friction.coulomb_level if axis.friction is not None else 0.0
         keys = ("rate", "angle", "control", "hull", "tracking", "noise", "noise_angle")
         self.moments = {key: _Moments() for key in keys}
-        self.period = scenario.sim.period
+        self.period = period
+        self.hull_tracking = hull_tracking
         self.noise_angle = 0.0  # integral of the gyro noise up to the next block's first sample, rad
-        self.estimates = {spec.name: (_Moments(), _Moments()) for spec in scenario.observers}
+        self.estimates = {spec.name: (_Moments(), _Moments()) for spec in axis.observers}
         # Coulomb estimators are scored against the true Coulomb level, disturbance observers
         # (signed torque estimates) against the applied friction torque.
-        self.against_friction = {s.name for s in scenario.observers if type(s).estimates == "disturbance"}
+        self.against_friction = {s.name for s in axis.observers if type(s).estimates == "disturbance"}
 
-    def add(self, block: Trace, start: int = 0) -> None:
-        noise = block.rate_measured - block.rate
+    def add(self, a, command: np.ndarray, window: np.ndarray) -> None:
+        noise = a.rate_measured - a.rate
         # W[k] = T sum_{j<k} n[j]: the angle that integrating v_m instead of v adds by sample k
         noise_angle = self.noise_angle + self.period * (np.cumsum(noise) - noise)
         self.noise_angle += self.period * float(np.sum(noise))
-        window = block.time >= self.scenario.metrics_start - 1e-12
         if not window.any():
             return
-        v = block.rate[window]
-        hull = block.hull_rate[window]
+        v = a.rate[window]
+        hull = a.hull_rate[window]
         m = self.moments
         m["rate"].add(v)
-        m["angle"].add(block.angle[window])
-        m["control"].add(block.control[window])
+        m["angle"].add(a.angle[window])
+        m["control"].add(a.control[window])
         m["hull"].add(hull)
-        m["tracking"].add(hull - block.hull_rate_command[window])
+        m["tracking"].add(hull - command[window])
         m["noise"].add(noise[window])
         m["noise_angle"].add(noise_angle[window])
         for name, (estimate, error) in self.estimates.items():
-            e = block.estimate[name][window]
+            e = a.estimate[name][window]
             estimate.add(e)
-            error.add(e - (block.friction[window] if name in self.against_friction else self.coulomb))
+            error.add(e - (a.friction[window] if name in self.against_friction else self.coulomb))
 
     def result(self) -> dict[str, Any]:
-        """Metrics (see README, "Metrics"); keys and units are part of the product."""
         m = self.moments
         rate_rms = m["rate"].rms
         hull_rms = m["hull"].rms
@@ -114,9 +112,7 @@ class MetricsAccumulator:
             }
             for name, (estimate, error) in self.estimates.items()
         }
-        return {
-            "scenario": self.scenario.name,
-            "window": [float(self.scenario.metrics_start), float(self.scenario.duration)],
+        out = {
             "rate_rms": _finite(rate_rms),
             "rate_peak": _finite(m["rate"].peak_abs),
             "angle_rms": _finite(math.sqrt(m["angle"].m2 / m["angle"].n) if m["angle"].n else math.nan),
@@ -128,3 +124,89 @@ class MetricsAccumulator:
             "gyro_noise_angle_rms": _finite(m["noise_angle"].std),
             "observers": observers,
         }
+        if not self.hull_tracking:
+            del out["hull_tracking_error"]
+        return out
+
+
+class MetricsAccumulator:
+    """A sink (``add(block, start)``) that accumulates the metrics of a run.
+
+    The paper's one-axis turret gives the keys of the README's table at the top level. A two-axis run
+    gives them per axis under ``axes.<name>`` (without ``hull_tracking_error``, which moves to ``hull``),
+    and ``los`` (line of sight) and ``hull`` (the hull's motion) sections.
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.multi = len(scenario.axes) > 1
+        self.axes = {a.name: _AxisMetrics(a, scenario.sim.period, not self.multi) for a in scenario.axes}
+        self.reference: np.ndarray | None = None  # the bore at the window's first sample
+        keys = ("los", "traverse", "elevation", "yaw", "pitch", "roll", "bounce", "bounce_acc", "tracking")
+        self.vehicle = {key: _Moments() for key in keys}
+
+    def add(self, block: Trace, start: int = 0) -> None:
+        window = block.time >= self.scenario.metrics_start - 1e-12
+        for name, acc in self.axes.items():
+            acc.add(block.axes[name], block.hull_rate_command, window)
+        if self.multi and window.any():
+            self._add_vehicle(block, window)
+
+    def _add_vehicle(self, block: Trace, window: np.ndarray) -> None:
+        v = block.vehicle
+        bore = np.column_stack([v["bore_x"][window], v["bore_y"][window], v["bore_z"][window]])
+        if self.reference is None:
+            self.reference = bore[0].copy()
+        los, traverse, elevation = line_of_sight(bore, self.reference)
+        m = self.vehicle
+        m["los"].add(los)
+        m["traverse"].add(traverse)
+        m["elevation"].add(elevation)
+        hull_yaw = block.axes[self.scenario.axes[0].name].hull_rate[window]
+        m["yaw"].add(hull_yaw)
+        m["tracking"].add(hull_yaw - block.hull_rate_command[window])
+        m["pitch"].add(v["hull_pitch_rate"][window])
+        m["roll"].add(v["hull_roll_rate"][window])
+        m["bounce"].add(v["hull_bounce_velocity"][window])
+        m["bounce_acc"].add(v["hull_bounce_acceleration"][window])
+
+    def result(self) -> dict[str, Any]:
+        """Metrics (see README, "Metrics"); keys and units are part of the product."""
+        head = {
+            "scenario": self.scenario.name,
+            "window": [float(self.scenario.metrics_start), float(self.scenario.duration)],
+        }
+        if not self.multi:
+            return {**head, **next(iter(self.axes.values())).result()}
+        m = self.vehicle
+        mrad = 1e3
+        return {
+            **head,
+            "axes": {name: acc.result() for name, acc in self.axes.items()},
+            "los": {
+                "rms_mrad": _finite(m["los"].rms * mrad),
+                "peak_mrad": _finite(m["los"].peak_abs * mrad),
+                "traverse_rms_mrad": _finite(m["traverse"].rms * mrad),
+                "elevation_rms_mrad": _finite(m["elevation"].rms * mrad),
+            },
+            "hull": {
+                "yaw_rate_rms": _finite(m["yaw"].rms),
+                "pitch_rate_rms": _finite(m["pitch"].rms),
+                "roll_rate_rms": _finite(m["roll"].rms),
+                "bounce_velocity_rms": _finite(m["bounce"].rms),
+                "bounce_acceleration_rms": _finite(m["bounce_acc"].rms),
+                "yaw_tracking_error": _finite(m["tracking"].rms),
+            },
+        }
+
+
+def line_of_sight(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(angle, traverse, elevation) in rad of the unit bore vectors ``bore`` (n, 3) against ``reference``:
+    the angle between them (a target at infinity), the difference of their azimuths in the horizontal
+    plane, and the difference of their elevations above it."""
+    cross = np.cross(bore, reference)
+    angle = np.arctan2(np.linalg.norm(cross, axis=1), bore @ reference)
+    azimuth = np.arctan2(bore[:, 1], bore[:, 0])
+    traverse = (azimuth - math.atan2(reference[1], reference[0]) + math.pi) % (2 * math.pi) - math.pi
+    elevation = np.arcsin(np.clip(bore[:, 2], -1, 1)) - math.asin(max(-1.0, min(1.0, float(reference[2]))))
+    return angle, traverse, elevation

@@ -78,6 +78,9 @@ class Problems:
 
 
 def _describe(tp: Any) -> str:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return f"{_describe(args[0])} (or no value)"
     if tp is float:
         return "a number"
     if tp is int:

@@ -57,52 +57,118 @@ _BLUE, _ORANGE, _GREEN, _RED, _GREY, _PURPLE = (
 _OBSERVER_COLORS = [(148, 103, 189), (23, 190, 207), (188, 189, 34), (227, 119, 194), (140, 86, 75)]
 
 
+def _prefix(scenario: Scenario, axis) -> str:
+    """Entity prefix of an axis: none for the paper's one-axis turret, ``<axis>/`` on the two-axis vehicle."""
+    return "" if len(scenario.axes) == 1 else f"{axis.name}/"
+
+
 def series_styles(scenario: Scenario) -> dict[str, tuple[list[str], list[tuple[int, int, int]]]]:
     """Time-series entities of a run: path -> (series names, colors)."""
-    out = {
-        "rate/v": (["v"], [_BLUE]),
-        "rate/v_meas": (["v_m"], [_GREY]),
-        "rate/v_d": (["v_d commanded", "v_d actual"], [_ORANGE, _RED]),
-        "rate/v_r": (["v_r"], [_GREEN]),
-        "friction/true": (["Fr(v_r)"], [_GREY]),
-        "friction/coulomb": (["f_r true"], [(0, 0, 0)]),
-        "control/u": (["u"], [_BLUE]),
-        "control/u_feedback": (["u_f"], [_ORANGE]),
-        "control/u_compensation": (["f_hat s(v_r)"], [_GREEN]),
-        "angle/pointing": (["turret azimuth"], [_PURPLE]),
-    }
-    for i, spec in enumerate(scenario.observers):
-        color = _OBSERVER_COLORS[i % len(_OBSERVER_COLORS)]
-        out[f"friction/estimate/{spec.name}"] = ([f"f_hat {spec.name}"], [color])
-        if type(spec).provides_rate:
-            out[f"rate/v_hat/{spec.name}"] = ([f"v_hat {spec.name}"], [color])
+    out = {}
+    for axis in scenario.axes:
+        p = _prefix(scenario, axis)
+        comp = "f_hat s(v_r)"
+        if axis.compensation.observer and type(axis.observer(axis.compensation.observer)).estimates != "coulomb":
+            comp = "d_hat"
+        out.update({
+            f"{p}rate/v": (["v"], [_BLUE]),
+            f"{p}rate/v_meas": (["v_m"], [_GREY]),
+            f"{p}rate/v_d": (["v_d commanded", "v_d actual"] if not p else ["v_d"], [_ORANGE, _RED] if not p else
+                             [_RED]),
+            f"{p}rate/v_r": (["v_r"], [_GREEN]),
+            f"{p}friction/true": (["Fr(v_r)"], [_GREY]),
+            f"{p}friction/coulomb": (["f_r true"], [(0, 0, 0)]),
+            f"{p}control/u": (["u"], [_BLUE]),
+            f"{p}control/u_feedback": (["u_f"], [_ORANGE]),
+            f"{p}control/u_compensation": ([comp], [_GREEN]),
+            f"{p}angle/pointing": (["turret azimuth" if not p else f"{axis.name} angle"], [_PURPLE]),
+        })  # fmt: skip
+        for i, spec in enumerate(axis.observers):
+            color = _OBSERVER_COLORS[i % len(_OBSERVER_COLORS)]
+            out[f"{p}friction/estimate/{spec.name}"] = ([f"f_hat {spec.name}"], [color])
+            if type(spec).provides_rate:
+                out[f"{p}rate/v_hat/{spec.name}"] = ([f"v_hat {spec.name}"], [color])
+    if len(scenario.axes) > 1:
+        out["los/error"] = (["traverse", "elevation"], [_BLUE, _RED])
+        out["hull/rates"] = (["yaw", "pitch", "roll"], [_ORANGE, _GREEN, _PURPLE])
+        out["hull/bounce_velocity"] = (["bounce velocity"], [_GREY])
+        out["hull/trunnion_accel_z"] = (["trunnion a_z (specific force)"], [_RED])
     return out
 
 
 def series_values(tr: Trace, scenario: Scenario) -> dict[str, np.ndarray]:
     """Values of every entity of :func:`series_styles` for the rows of ``tr``: (n,) or (n, k)."""
-    out = {
-        "rate/v": tr.rate,
-        "rate/v_meas": tr.rate_measured,
-        "rate/v_d": np.column_stack([tr.hull_rate_command, tr.hull_rate]),
-        "rate/v_r": tr.relative_rate,
-        "friction/true": tr.friction,
-        "friction/coulomb": np.full(len(tr), scenario.friction.coulomb_level),
-        "control/u": tr.control,
-        "control/u_feedback": tr.control_feedback,
-        "control/u_compensation": tr.control_compensation,
-        "angle/pointing": tr.angle,
-    }
-    for spec in scenario.observers:
-        out[f"friction/estimate/{spec.name}"] = tr.estimate[spec.name]
-        if type(spec).provides_rate:
-            out[f"rate/v_hat/{spec.name}"] = tr.rate_estimate[spec.name]
+    out = {}
+    for axis in scenario.axes:
+        p = _prefix(scenario, axis)
+        a = tr.axes[axis.name]
+        coulomb = axis.friction.coulomb_level if axis.friction is not None else 0.0
+        out.update({
+            f"{p}rate/v": a.rate,
+            f"{p}rate/v_meas": a.rate_measured,
+            f"{p}rate/v_d": np.column_stack([tr.hull_rate_command, a.hull_rate]) if not p else a.hull_rate,
+            f"{p}rate/v_r": a.relative_rate,
+            f"{p}friction/true": a.friction,
+            f"{p}friction/coulomb": np.full(len(tr), coulomb),
+            f"{p}control/u": a.control,
+            f"{p}control/u_feedback": a.control_feedback,
+            f"{p}control/u_compensation": a.control_compensation,
+            f"{p}angle/pointing": a.angle,
+        })  # fmt: skip
+        for spec in axis.observers:
+            out[f"{p}friction/estimate/{spec.name}"] = a.estimate[spec.name]
+            if type(spec).provides_rate:
+                out[f"{p}rate/v_hat/{spec.name}"] = a.rate_estimate[spec.name]
+    if len(scenario.axes) > 1:
+        from .metrics import line_of_sight
+
+        v = tr.vehicle
+        bore = np.column_stack([v["bore_x"], v["bore_y"], v["bore_z"]])
+        _, traverse, elevation = line_of_sight(bore, np.array([1.0, 0.0, 0.0]))
+        out["los/error"] = np.column_stack([traverse, elevation])
+        first = tr.axes[scenario.axes[0].name]
+        out["hull/rates"] = np.column_stack([first.hull_rate, v["hull_pitch_rate"], v["hull_roll_rate"]])
+        out["hull/bounce_velocity"] = v["hull_bounce_velocity"]
+        out["hull/trunnion_accel_z"] = v["trunnion_accel_z"]
     return out
 
 
-def blueprint() -> rrb.Blueprint:
-    """Tabs: Fig. 3 (rates), Fig. 4 (estimates), Fig. 5 (compensated rate, v_hat), control, 3D, text."""
+def blueprint(scenario: Scenario | None = None) -> rrb.Blueprint:
+    """One-axis tabs: Fig. 3 (rates), Fig. 4 (estimates), Fig. 5 (compensated rate, v_hat), control, 3D,
+    text. Two-axis tabs: one per axis, the line of sight and the hull, 3D, text."""
     ts = rrb.TimeSeriesView
+    if scenario is not None and len(scenario.axes) > 1:
+        tabs = [
+            rrb.Vertical(
+                ts(name=f"{a.name}: inertial rate v and v_hat (rad/s)", origin=a.name,
+                   contents=[f"{a.name}/rate/v", f"{a.name}/rate/v_hat/**"]),
+                ts(name=f"{a.name}: base and relative rate (rad/s)", origin=a.name,
+                   contents=[f"{a.name}/rate/v_d", f"{a.name}/rate/v_r"]),
+                ts(name=f"{a.name}: torques (N m)", origin=f"{a.name}/control"),
+                ts(name=f"{a.name}: friction and estimates (N m)", origin=f"{a.name}/friction"),
+                name=a.name.capitalize(),
+            )
+            for a in scenario.axes
+        ]  # fmt: skip
+        tabs.append(
+            rrb.Vertical(
+                ts(name="Line-of-sight error: traverse, elevation (rad)", origin="los"),
+                ts(name="Hull rates: yaw, pitch, roll (rad/s)", origin="hull", contents=["hull/rates"]),
+                ts(name="Trunnion accelerometer z (m/s^2)", origin="hull", contents=["hull/trunnion_accel_z"]),
+                name="Line of sight",
+            )
+        )
+        return rrb.Blueprint(
+            rrb.Tabs(
+                *tabs,
+                rrb.Spatial3DView(name="3D", origin="world"),
+                rrb.Horizontal(
+                    rrb.TextDocumentView(name="Scenario", origin="scenario"),
+                    rrb.TextDocumentView(name="Metrics", origin="metrics"),
+                    name="Scenario and metrics",
+                ),
+            )
+        )
     return rrb.Blueprint(
         rrb.Tabs(
             rrb.Vertical(
@@ -190,9 +256,17 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+BODY_PATHS = {
+    "one_axis": {"world": "world", "hull": "world/hull", "turret": "world/hull/turret"},
+    "two_axis": {"world": "world", "hull": "world/hull", "turret": "world/turret", "gun": "world/gun"},
+}
+"""Entity of each drawn body: the one-axis turret nested in its hull (relative transforms); the two-axis
+vehicle's bodies side by side, each with its world pose from MuJoCo's kinematics."""
+
+
 def _log_geometry(rec: rr.RecordingStream, tm: TurretModel) -> dict[str, str]:
     """Static geoms under their bodies' entities; returns body name -> entity path."""
-    paths = {"world": "world", "hull": "world/hull", "turret": "world/hull/turret"}
+    paths = BODY_PATHS[tm.layout.name]
     for g in tm.visual_geoms():
         if g.body not in paths:
             continue
@@ -248,18 +322,25 @@ class Recorder:
         self.path = Path(path)
         self.scenario = scenario
         self.every = every
-        self.turret = turret if turret is not None else TurretModel.load(scenario.sim.model, scenario.sim.timestep)
+        if turret is None:
+            from .scenario import load_model
+
+            turret = load_model(scenario)
+        self.turret = turret
+        self.two_axis = turret.layout.name == "two_axis"
         self._frame_step = max(1, round(1.0 / (FRAMES_PER_SECOND * scenario.sim.period)))
         self._styles = series_styles(scenario)
         self._frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
         self.rec = rec = rr.RecordingStream("turret_stab", recording_id=f"{scenario.name}-seed{scenario.seed}")
         rec.set_sinks(rr.FileSink(str(self.path)))
-        rec.send_blueprint(blueprint())
+        rec.send_blueprint(blueprint(scenario))
         rec.send_recording_name(scenario.name)
         rec.send_property("scenario", rr.AnyValues(name=scenario.name, seed=scenario.seed))
         for entity, (names, colors) in self._styles.items():
             rec.log(entity, rr.SeriesLines(names=names, colors=colors, widths=[1.5] * len(names)), static=True)
         _log_geometry(rec, self.turret)
+        if self.two_axis and getattr(scenario.hull, "kind", "") == "terrain":
+            self._log_road()
         rec.log("scenario", rr.TextDocument(scenario.text or scenario.name, media_type="text/plain"), static=True)
 
     def append(self, block: Trace, start: int = 0) -> None:
@@ -282,10 +363,63 @@ class Recorder:
         # Body poses at ~60 frames per simulated second, kept (small) and sent at the end.
         first = -(-start // self._frame_step) * self._frame_step - start
         idx = np.arange(first, len(frames), self._frame_step)
+        if self.two_axis:
+            v = frames.vehicle
+            joints = ("hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint")
+            self._frames.append((frames.time[idx].copy(), frames.hull_angle[idx].copy(),
+                                 np.column_stack([v[j][idx] for j in joints])))  # fmt: skip
+            return
         self._frames.append((frames.time[idx].copy(), frames.hull_angle[idx].copy(), frames.angle[idx].copy()))
+
+    def _log_road(self) -> None:
+        """Both tracks' road profiles as static lines; the road entity moves back at the vehicle's speed."""
+        from .vehicle import RoadInput, VehicleSpec
+
+        vehicle = self.scenario.vehicle or VehicleSpec()
+        road = RoadInput(self.scenario, vehicle)
+        every = max(1, round(0.2 / road.SPACING))
+        s = road.grid[::every]
+        strips = [
+            np.column_stack([s, np.full_like(s, y), road.heights[side][::every]])
+            for side, y in (("l", vehicle.track_half_width), ("r", -vehicle.track_half_width))
+        ]
+        self.rec.log("world/road", rr.LineStrips3D(strips, colors=[[140, 120, 90]], radii=0.03), static=True)
+        self._road_speed = road.speed
+
+    def _send_vehicle_frames(self, time: np.ndarray, hull_angle: np.ndarray, joints: np.ndarray) -> None:
+        """World poses of hull, turret and gun per frame, from MuJoCo's kinematics of the recorded joints."""
+        import mujoco
+
+        m = self.turret.model
+        d = mujoco.MjData(m)
+        tm = self.turret
+        qpos = [tm.hull_qpos, *tm.vehicle_qpos, tm.axis("azimuth").qpos, tm.axis("elevation").qpos]
+        bodies = {name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name) for name in ("hull", "turret", "gun")}
+        pos = {name: np.empty((len(time), 3)) for name in bodies}
+        quat = {name: np.empty((len(time), 4)) for name in bodies}
+        for i in range(len(time)):
+            d.qpos[qpos] = [hull_angle[i], *joints[i]]
+            mujoco.mj_kinematics(m, d)  # positions only: calls no callback
+            for name, b in bodies.items():
+                pos[name][i] = d.xpos[b]
+                w, x, y, z = d.xquat[b]
+                quat[name][i] = (x, y, z, w)
+        frame_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(time))
+        for name in bodies:
+            columns = rr.Transform3D.columns(translation=pos[name], quaternion=quat[name])
+            rr.send_columns(f"world/{name}", indexes=[frame_time], columns=columns, recording=self.rec)
+        if hasattr(self, "_road_speed"):
+            shift = np.column_stack([-self._road_speed * time, np.zeros_like(time), np.zeros_like(time)])
+            rr.send_columns("world/road", indexes=[frame_time], columns=rr.Transform3D.columns(translation=shift),
+                            recording=self.rec)  # fmt: skip
 
     def _send_frames(self) -> None:
         if not self._frames:
+            return
+        if self.two_axis:
+            time, hull_angle, joints = (np.concatenate(parts) for parts in zip(*self._frames, strict=True))
+            self._send_vehicle_frames(time, hull_angle, joints)
+            self._frames = []
             return
         time, hull_angle, angle = (np.concatenate(parts) for parts in zip(*self._frames, strict=True))
         frame_time = rr.TimeColumn(TIMELINE, duration=_nanoseconds(time))

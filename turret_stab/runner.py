@@ -60,7 +60,12 @@ def run(
         )
     _check_arguments(progress, recording, max_trace_samples, record_every)
     loop = ClosedLoop(scenario)
-    keeper = TraceKeeper(loop.n_samples, [spec.name for spec in scenario.observers], max_trace_samples)
+    keeper = TraceKeeper(
+        loop.n_samples,
+        {a.name: [o.name for o in a.observers] for a in scenario.axes},
+        max_trace_samples,
+        vehicle=loop.vehicle is not None,
+    )
     metrics = MetricsAccumulator(scenario)
     sinks = [keeper.add, metrics.add]
     recorder = None

@@ -404,6 +404,15 @@ def _cross_check(
         hull.check_sampling(sim.timestep, "hull", problems)
     if model is not None and hull is not None and hasattr(hull, "check_model"):
         hull.check_model(model, "hull", problems)
+    if top is not None and hull is not None and hasattr(hull, "covers"):
+        try:
+            covered = hull.covers(top.duration)
+        except (OSError, ValueError):
+            covered = True  # unreadable: reported by the hull's own check
+        if not covered:
+            problems.add(
+                "hull.path", f"the recording does not cover the run (expected times from 0 to {top.duration} s)"
+            )
     for axis in axes:
         _check_axis(axis, declared.get(axis.name, [o.name for o in axis.observers]), sim, model, problems)
 
@@ -462,7 +471,10 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
     if "hull" not in doc:
         problems.add(at("hull"), "missing required table (expected [hull] with amplitude and frequency)")
     else:
-        hull = _kind_table(doc["hull"], at("hull"), HULL_PROFILES, "harmonics", problems)
+        hull_table = doc["hull"]
+        if isinstance(hull_table, dict) and hull_table.get("kind") == "recorded" and "base" not in hull_table:
+            hull_table = {**hull_table, "base": str(Path(source).parent)}  # its CSV is relative to the file
+        hull = _kind_table(hull_table, at("hull"), HULL_PROFILES, "harmonics", problems)
     gun = build(GunSpec, doc["gun"], at("gun"), problems) if "gun" in doc else None
     vehicle = build(VehicleSpec, doc["vehicle"], at("vehicle"), problems) if "vehicle" in doc else None
     if sim is not None:

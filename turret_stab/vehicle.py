@@ -25,6 +25,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from .params import Problems, param
 
 GRAVITY = 9.81
@@ -106,8 +108,8 @@ def add_suspension(spec, vehicle: VehicleSpec) -> None:
         tendon.wrap_joint("hull_bounce", 1.0)
         tendon.wrap_joint("hull_pitch", -x)
         tendon.wrap_joint("hull_roll", y)
-        tendon.stiffness = vehicle.spring
-        tendon.damping = vehicle.damper
+        tendon.stiffness = [vehicle.spring, 0.0, 0.0]  # MuJoCo 4: (linear, and two higher-order terms)
+        tendon.damping = [vehicle.damper, 0.0, 0.0]
         actuator = spec.add_actuator()
         actuator.name = f"road_{name.removeprefix('station_')}"
         actuator.target = name
@@ -119,3 +121,169 @@ def pitch_frequency(vehicle: VehicleSpec, pitch_inertia: float) -> float:
     """Hz: the linear pitch frequency of the suspension on ``pitch_inertia`` kg m^2."""
     sum_x2 = 2 * sum(x * x for x in vehicle.station_x)
     return math.sqrt(vehicle.spring * sum_x2 / pitch_inertia) / (2 * math.pi)
+
+
+class VehicleLoop:
+    """The two-axis vehicle's part of the loop: hull drives or road forces per step, the equilibrator in
+    the passive callback, and the shared columns per sample (hull rates, bore, trunnion accelerometer).
+
+    * prescribed hull (kinds ``prescribed``, ``recorded``, and ``harmonics``, which moves the yaw only):
+      bounce, pitch and roll follow their commands by deadbeat drives
+      ``tau = I_eff (v_cmd(t + h) - v) / h + qfrc_bias`` (gravity and Coriolis fed forward; I_eff from
+      :meth:`~turret_stab.model.TurretModel.drive_inertia`), explicit like the steering's.
+    * terrain: every station's road actuator gets ``k (u_j + L0_j) + c du_j/dt`` at the step's start,
+      u_j the road height under it; the preloads L0_j hold the vehicle's weight at the rest pose.
+    """
+
+    def __init__(self, scenario, tm, d, block, steps_per_block: int) -> None:
+        import mujoco
+
+        self.scenario, self.tm, self.d = scenario, tm, d
+        m = tm.model
+        h = scenario.sim.timestep
+        self.terrain = getattr(scenario.hull, "kind", "") == "terrain"
+        self.vehicle_spec = scenario.vehicle or VehicleSpec()
+        qvel, ctrl, qfrc_bias = memoryview(d.qvel), memoryview(d.ctrl), memoryview(d.qfrc_bias)
+        qpos, qacc, qfrc = memoryview(d.qpos), memoryview(d.qacc), memoryview(d.qfrc_passive)
+        sensors, xmat = memoryview(d.sensordata), memoryview(d.xmat.reshape(-1))
+        dofs = tm.vehicle_dofs
+        n = steps_per_block + 1
+        self.passives = []
+        if self.terrain:
+            stations = self.vehicle_spec.stations()
+            self.road_actuators = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"road_{s[0][8:]}")
+                                   for s in stations]  # fmt: skip
+            first = self.road_actuators[0]
+            if self.road_actuators != list(range(first, first + len(stations))):
+                raise RuntimeError("road actuators must be consecutive")
+            self.station_x = np.array([s[1] for s in stations])
+            self.station_y = np.array([s[2] for s in stations])
+            self.preload = static_preload(tm, self.vehicle_spec)
+            self._road = RoadInput(scenario, self.vehicle_spec)
+            width = len(stations)
+            self.road_block = np.zeros(n * width)
+            road = memoryview(self.road_block)
+            last = first + width
+
+            def drive(i: int) -> None:
+                ctrl[first:last] = road[i * width : (i + 1) * width]
+
+        else:
+            self.vehicle_block = np.zeros(n * 3)
+            commands = memoryview(self.vehicle_block)
+            gains = [tm.drive_inertia(dof) / h for dof in dofs]
+            (d0, d1, d2), (a0, a1, a2), (g0, g1, g2) = dofs, tm.vehicle_drives, gains
+
+            def drive(i: int) -> None:
+                c = 3 * (i + 1)
+                ctrl[a0] = g0 * (commands[c] - qvel[d0]) + qfrc_bias[d0]
+                ctrl[a1] = g1 * (commands[c + 1] - qvel[d1]) + qfrc_bias[d1]
+                ctrl[a2] = g2 * (commands[c + 2] - qvel[d2]) + qfrc_bias[d2]
+
+        self.drive = drive
+        gun = scenario.gun
+        el = tm.axis("elevation")
+        if gun is not None and gun.unbalance and gun.equilibrator:
+            moment = m.body_mass[tm.extra["gun_body"]] * gun.unbalance * GRAVITY
+            el_dof, el_qpos = el.dof, el.qpos
+
+            def equilibrator() -> None:
+                qfrc[el_dof] = qfrc[el_dof] + moment * math.cos(qpos[el_qpos])
+
+            self.passives.append(equilibrator)
+        v = block.vehicle
+        cols = [memoryview(v[name]) for name in ("hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate",
+                                                 "hull_bounce_acceleration", "bore_x", "bore_y", "bore_z",
+                                                 "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll",
+                                                 "azimuth_joint", "elevation_joint")]  # fmt: skip
+        bounce_c, pitch_c, roll_c, acc_c, bx_c, by_c, bz_c, tz_c, qb_c, qp_c, qr_c, qa_c, qe_c = cols
+        gun_row = 9 * tm.extra["gun_body"]
+        accel_z = tm.extra["trunnion_accel"] + 2
+        d_bounce, d_pitch, d_roll = dofs
+        p_bounce, p_pitch, p_roll = tm.vehicle_qpos
+        p_az, p_el = tm.axis("azimuth").qpos, el.qpos
+
+        def record(j: int) -> None:
+            bounce_c[j] = qvel[d_bounce]
+            pitch_c[j] = qvel[d_pitch]
+            roll_c[j] = qvel[d_roll]
+            acc_c[j] = qacc[d_bounce]  # of the step before the sample
+            bx_c[j] = xmat[gun_row]
+            by_c[j] = xmat[gun_row + 3]
+            bz_c[j] = xmat[gun_row + 6]
+            tz_c[j] = sensors[accel_z]  # one step old: MuJoCo's accelerometer is computed after the callback
+            qb_c[j] = qpos[p_bounce]
+            qp_c[j] = qpos[p_pitch]
+            qr_c[j] = qpos[p_roll]
+            qa_c[j] = qpos[p_az]
+            qe_c[j] = qpos[p_el]
+
+        self.record = record
+
+    def fill(self, times: np.ndarray) -> None:
+        """The block's per-step commands at ``times`` (the block's steps and one more)."""
+        if self.terrain:
+            k, c = self.vehicle_spec.spring, self.vehicle_spec.damper
+            u, du = self._road.at(times)
+            self.road_block[:] = (k * (u + self.preload[None, :]) + c * du).ravel()
+        else:
+            self.vehicle_block[:] = self.scenario.hull.vehicle_rates(times).ravel() if hasattr(
+                self.scenario.hull, "vehicle_rates") else 0.0  # fmt: skip
+
+    def initial_state(self) -> None:
+        """Hull at its commanded initial rates (prescribed) or at rest on its springs (terrain)."""
+        if not self.terrain and hasattr(self.scenario.hull, "vehicle_rates"):
+            rates = self.scenario.hull.vehicle_rates(np.array([0.0]))[0]
+            for dof, value in zip(self.tm.vehicle_dofs, rates, strict=True):
+                self.d.qvel[dof] = value
+
+
+def static_preload(tm, vehicle: VehicleSpec) -> np.ndarray:
+    """Per station, the static spring deflection L0_j (m) whose forces k L0_j hold the vehicle at its rest
+    pose: ``sum_j J_j k L0_j = qfrc_bias`` (gravity) over bounce, pitch, roll, with L0_j affine in the
+    station's coefficients J_j = (1, -x_j, y_j)."""
+    d = tm.rest_data()
+    gravity = np.array([d.qfrc_bias[dof] for dof in tm.vehicle_dofs])
+    jac = np.array([[1.0, -x, y] for _, x, y in vehicle.stations()])
+    coefficients = np.linalg.lstsq(vehicle.spring * (jac.T @ jac), gravity, rcond=None)[0]
+    return jac @ coefficients
+
+
+class RoadInput:
+    """Road height u_j (m) and rate du_j/dt (m/s) under every station over time, from an ISO 8608 profile
+    per track (see :class:`turret_stab.disturbance.Terrain`)."""
+
+    SPACING = 0.05
+    """m between the profile's grid points (the band's upper end must be below 1 / (2 spacing))."""
+
+    def __init__(self, scenario, vehicle: VehicleSpec) -> None:
+        from .road import profile
+
+        terrain = scenario.hull
+        seed = terrain.road_seed if terrain.road_seed is not None else scenario.seed
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 8608])))
+        x = np.array(vehicle.station_x)
+        self.behind = float(min(0.0, x.min())) - terrain.ramp  # the grid starts behind the rearmost station
+        length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0
+        left = profile(terrain.road_class, length, self.SPACING, tuple(terrain.band), terrain.waviness, rng)
+        right = left if terrain.tracks == "identical" else profile(
+            terrain.road_class, length, self.SPACING, tuple(terrain.band), terrain.waviness, rng)  # fmt: skip
+        s = self.behind + self.SPACING * np.arange(len(left))
+        fade = np.clip(s / terrain.ramp, 0.0, 1.0) if terrain.ramp > 0 else (s >= 0).astype(float)
+        fade = fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the road begins
+        self.grid = s
+        self.heights = {"l": left * fade, "r": right * fade}
+        self.slopes = {side: np.gradient(h, self.SPACING) for side, h in self.heights.items()}
+        self.speed = terrain.speed
+        self.stations = vehicle.stations()
+
+    def at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(u, du/dt), each (len(times), stations)."""
+        u = np.empty((len(times), len(self.stations)))
+        du = np.empty_like(u)
+        for j, (name, x, _) in enumerate(self.stations):
+            side = name[8]
+            s = self.speed * times + x
+            u[:, j] = np.interp(s, self.grid, self.heights[side])
+            du[:, j] = self.speed * np.interp(s, self.grid, self.slopes[side])
+        return u, du
