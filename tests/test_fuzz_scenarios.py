@@ -85,11 +85,13 @@ def _check_accepted(doc: dict, s) -> None:
     assert s.seed == doc.get("seed", 0) >= 0
     sim = doc.get("sim", {})
     assert s.sim.timestep == sim.get("timestep", 1e-4) > 0 and s.sim.period <= s.duration
-    names = [o.name for o in s.observers]
-    assert len(set(names)) == len(names) and names == [o["name"] for o in doc.get("observer", [])]
-    assert s.compensation.observer in ("", *names)
-    fb = s.controller.feedback_observer
-    assert fb is None or type(s.observer(fb)).provides_rate
+    for axis in s.axes:
+        tables = doc if len(s.axes) == 1 else doc.get(axis.name, {})
+        names = [o.name for o in axis.observers]
+        assert len(set(names)) == len(names) and names == [o["name"] for o in tables.get("observer", [])]
+        assert axis.compensation.observer in ("", *names)
+        fb = axis.controller.feedback_observer if axis.controller is not None else None
+        assert fb is None or type(axis.observer(fb)).provides_rate
     assert s.duration / s.sim.timestep <= 1e9
     assert s == type(s)(**{f: getattr(s, f) for f in s.__dataclass_fields__})  # it validates again
 

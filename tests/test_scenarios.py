@@ -19,7 +19,7 @@ METRIC_KEYS = {
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()
 
 
-@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("*.toml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("paper_*.toml")), ids=lambda p: p.stem)
 def test_shipped_scenarios_load_with_every_value_the_file_gives(path):
     import tomllib
 
@@ -80,3 +80,19 @@ def test_scenario_text_and_source_are_kept():
     s = load_scenario(SCENARIOS / "paper_fig3.toml")
     assert Path(s.source).name == "paper_fig3.toml"
     assert 'name = "paper-fig3"' in s.text
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS.glob("two_axis_*.toml")), ids=lambda p: p.stem)
+def test_shipped_two_axis_scenarios_load_per_axis(path):
+    import tomllib
+
+    doc = tomllib.loads(path.read_text())
+    s = load_scenario(path)
+    assert [a.name for a in s.axes] == ["azimuth", "elevation"] and s.hull.kind == doc["hull"]["kind"]
+    for axis in s.axes:
+        table = doc[axis.name]
+        for key, value in table["friction"].items():
+            assert (axis.friction.kind if key == "kind" else getattr(axis.friction, key)) == value
+        assert axis.controller.torque_limit == table["controller"]["torque_limit"]
+        assert [o.name for o in axis.observers] == [o["name"] for o in table.get("observer", [])]
+        assert axis.compensation.observer == table["compensation"]["observer"]

@@ -231,6 +231,8 @@ class TurretModel:
             raise ModelError(f"{path}: " + "; ".join(problems))
         initial_qpos = {}
         for joint, value in (initial or {}).items():
+            if joint not in ids:
+                raise ModelError(f"{path}: has no joint '{joint}' to start at {value} (a two-axis setting)")
             initial_qpos[int(m.jnt_qposadr[ids[joint]])] = float(value)
         tm = cls(
             model=m,

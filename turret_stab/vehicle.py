@@ -11,11 +11,11 @@
   and the initial elevation ``elevation0``.
 
 Defaults: 6 stations per side at 2.25, 1.35, 0.45, -0.45, -1.35, -2.25 m, track half width 1.45 m
-(sum of x_j^2 over the 12 stations: 28.35 m^2). With the model's pitch inertia 222,185 kg m^2 (turret
+(sum of x_j^2 over the 12 stations: 28.35 m^2). With the model's pitch inertia 222,470 kg m^2 (turret
 and gun held), a spring of 309,400 N/m per station gives a pitch frequency of
-sqrt(309,400 x 28.35 / 222,185) / (2 pi) = 1.00 Hz, and a damper of 29,500 N s/m a pitch damping
-ratio of 29,500 x 28.35 / (2 x 222,185 x 2 pi x 1.00) = 0.30. Bounce (55,000 kg) is then at 1.31 Hz
-and roll (73,855 kg m^2) at 1.64 Hz.
+sqrt(309,400 x 28.35 / 222,470) / (2 pi) = 1.00 Hz, and a damper of 29,500 N s/m a pitch damping
+ratio of 29,500 x 28.35 / (2 x 222,470 x 2 pi x 1.00) = 0.30. Bounce (55,000 kg) is then at 1.31 Hz
+and roll (about 74,000 kg m^2) at 1.63 Hz.
 """
 
 from __future__ import annotations
@@ -87,11 +87,10 @@ def model_edit(hull: Any, vehicle: VehicleSpec | None, gun: GunSpec | None) -> t
         return None, {}
     vehicle = vehicle or VehicleSpec()
 
-    def edit(spec) -> None:
-        if gun is not None and gun.unbalance:
-            body = spec.body("gun")
-            body.ipos = [gun.unbalance, 0.0, 0.0]
-        if suspended:
+    def edit(spec) -> None:  # a model without the vehicle's bodies is left as it is (validation says why)
+        if gun is not None and gun.unbalance and spec.body("gun") is not None:
+            spec.body("gun").ipos = [gun.unbalance, 0.0, 0.0]
+        if suspended and spec.joint("hull_bounce") is not None:
             add_suspension(spec, vehicle)
 
     initial = {"elevation": gun.elevation0} if gun is not None else {}
@@ -273,7 +272,8 @@ class RoadInput:
         fade = fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the road begins
         self.grid = s
         self.heights = {"l": left * fade, "r": right * fade}
-        self.slopes = {side: np.gradient(h, self.SPACING) for side, h in self.heights.items()}
+        # the exact derivative of the linear interpolation: each grid segment's slope
+        self.slopes = {side: np.append(np.diff(h), 0.0) / self.SPACING for side, h in self.heights.items()}
         self.speed = terrain.speed
         self.stations = vehicle.stations()
 
@@ -285,5 +285,6 @@ class RoadInput:
             side = name[8]
             s = self.speed * times + x
             u[:, j] = np.interp(s, self.grid, self.heights[side])
-            du[:, j] = self.speed * np.interp(s, self.grid, self.slopes[side])
+            segment = np.clip(((s - self.grid[0]) / self.SPACING).astype(int), 0, len(self.grid) - 1)
+            du[:, j] = self.speed * self.slopes[side][segment]
         return u, du

@@ -1,0 +1,300 @@
+"""The two-axis vehicle: suspension modes, ISO 8608 roads, hull response, kinematic leaks, unbalance,
+and the paper's one-axis results unchanged by the per-axis loop."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from conftest import ROOT, SCENARIOS
+from scipy import signal
+
+from turret_stab import ScenarioError, load_scenario, road, run
+from turret_stab.loop import ClosedLoop
+from turret_stab.model import installed_callbacks
+from turret_stab.scenario import load_model, scenario_from_text
+from turret_stab.vehicle import RoadInput, VehicleSpec, pitch_frequency
+
+TWO_AXIS = """
+name = "vehicle-test"
+duration = {duration}
+metrics_start = {start}
+seed = {seed}
+[sim]
+model = "turret_two_axis"
+"""
+
+
+def two_axis(hull: str, duration: float = 2.0, start: float = 0.0, seed: int = 1, extra: str = ""):
+    text = TWO_AXIS.format(duration=duration, start=start, seed=seed) + "[hull]\n" + hull + "\n" + extra
+    return scenario_from_text(text, "vehicle-test.toml")
+
+
+def effective_mass(tm) -> np.ndarray:
+    """Bounce, pitch, roll block of M with the (free, frictionless) azimuth and elevation joints eliminated."""
+    m = tm.mass_matrix()
+    v = list(tm.vehicle_dofs)
+    f = [tm.axis("azimuth").dof, tm.axis("elevation").dof]
+    return m[np.ix_(v, v)] - m[np.ix_(v, f)] @ np.linalg.solve(m[np.ix_(f, f)], m[np.ix_(f, v)])
+
+
+def suspension_matrices(vehicle: VehicleSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    jac = np.array([[1.0, -x, y] for _, x, y in vehicle.stations()])
+    return jac, vehicle.spring * jac.T @ jac, vehicle.damper * jac.T @ jac
+
+
+# --- the road ------------------------------------------------------------------------------
+
+
+def test_iso_8608_class_means_are_16e_6_times_4_to_the_class():
+    assert [road.class_psd(c) for c in "ABCDEFGH"] == pytest.approx([16e-6 * 4**i for i in range(8)], rel=1e-15)
+    assert road.psd(np.array([0.1, 0.2, 1.0]), "E") == pytest.approx([4096e-6, 1024e-6, 40.96e-6], rel=1e-12)
+    # the closed-form band rms against the numerical integral of the PSD (NOTES: D 14.2 mm, E 28.4 mm)
+    n = np.geomspace(0.05, 3.0, 200_001)
+    assert road.band_rms("D", (0.05, 3.0)) == pytest.approx(math.sqrt(np.trapezoid(road.psd(n, "D"), n)), rel=1e-6)
+    assert road.band_rms("E", (0.05, 3.0)) == pytest.approx(0.02838, rel=1e-3)
+
+
+@pytest.mark.parametrize("road_class", ["C", "E", "G"])
+def test_the_generated_road_has_the_class_psd_over_the_band(road_class):
+    """Welch over 3.3 km of road: the PSD's mean ratio to the class mean within 15% over the band, and the
+    profile's rms within 5% of the band's closed form."""
+    spacing, band = 0.05, (0.011, 2.83)
+    heights = road.profile(road_class, 3000.0, spacing, band, 2.0, np.random.default_rng(5))
+    f, p = signal.welch(heights, fs=1 / spacing, nperseg=8192)
+    inside = (f > 0.05) & (f < 2.5)
+    assert np.mean(p[inside] / road.psd(f[inside], road_class)) == pytest.approx(1.0, abs=0.15)
+    assert np.std(heights) == pytest.approx(road.band_rms(road_class, band), rel=0.05)
+
+
+def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():
+    s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0\nramp = 0.0', duration=3.0)
+    r = RoadInput(s, VehicleSpec())
+    front = next(j for j, st in enumerate(r.stations) if st[0] == "station_l1")  # x = 2.25 m
+    back = next(j for j, st in enumerate(r.stations) if st[0] == "station_l6")  # x = -2.25 m
+    delay = 4.5 / 8.0
+    t = np.linspace(1.0, 2.5, 1501)
+    np.testing.assert_allclose(r.at(t)[0][:, back], r.at(t - delay)[0][:, front], rtol=0, atol=1e-15)
+    u, du = r.at(t)
+    eps = 1e-7  # du/dt is the exact derivative of the interpolated road (away from the grid's points)
+    ahead = (r.at(t + eps)[0][:, front] - u[:, front]) / eps
+    same_segment = np.floor((8.0 * t + 2.25 - r.grid[0]) / r.SPACING) == np.floor(
+        (8.0 * (t + eps) + 2.25 - r.grid[0]) / r.SPACING)  # fmt: skip
+    np.testing.assert_allclose(du[same_segment, front], ahead[same_segment], rtol=1e-4, atol=1e-9)
+    assert np.std(u[:, front]) > 0.01  # a real class E road: centimetres
+
+
+# --- the suspension --------------------------------------------------------------------------
+
+
+def test_default_suspension_is_the_documented_one_hertz_pitch():
+    tm = load_model(two_axis('kind = "terrain"'))
+    pitch_inertia = tm.mass_matrix()[tm.vehicle_dofs[1], tm.vehicle_dofs[1]]
+    assert pitch_inertia == pytest.approx(222_470, rel=1e-3)  # the number the defaults were computed from
+    assert pitch_frequency(VehicleSpec(), pitch_inertia) == pytest.approx(1.0, abs=0.005)
+
+
+def test_free_decay_matches_the_linear_modes_of_the_suspension(monkeypatch):
+    """Flat road, the hull released pitched by 10 mrad: its pitch oscillation has the frequency and decay of
+    the linear model's pitch mode (K, C from the stations; M from MuJoCo, turret and gun free), within 2%."""
+    monkeypatch.setattr(RoadInput, "at", lambda self, t: (np.zeros((len(t), 12)), np.zeros((len(t), 12))))
+    s = two_axis('kind = "terrain"', duration=4.0)
+    loop = ClosedLoop(s)
+    tm, d = loop.turret, loop.data
+    d.qpos[tm.vehicle_qpos[1]] = 0.01
+    pitch = []
+    with installed_callbacks(loop.passive, loop.control):
+        for _ in range(40):
+            loop.prepare_block(round(d.time / s.sim.timestep))
+            mujoco.mj_step(loop.model, d, nstep=1000)
+            pitch.append(float(d.qpos[tm.vehicle_qpos[1]]))
+    pitch = np.array(pitch)
+    _, k, c = suspension_matrices(VehicleSpec())
+    mass = effective_mass(tm)
+    state = np.block([[np.zeros((3, 3)), np.eye(3)], [-np.linalg.solve(mass, k), -np.linalg.solve(mass, c)]])
+    modes = np.linalg.eigvals(state)
+    pitch_mode = min((m for m in modes if m.imag > 0), key=lambda m: abs(m.imag - 2 * np.pi))
+    t = 0.1 * np.arange(1, 41)
+    a, b = np.linalg.lstsq(  # fit theta = exp(sigma t) (A cos(w t) + B sin(w t)) with the mode's w, sigma
+        np.column_stack([np.exp(pitch_mode.real * t) * np.cos(pitch_mode.imag * t),
+                         np.exp(pitch_mode.real * t) * np.sin(pitch_mode.imag * t)]), pitch, rcond=None)[0]  # fmt: skip
+    fitted = np.exp(pitch_mode.real * t) * (a * np.cos(pitch_mode.imag * t) + b * np.sin(pitch_mode.imag * t))
+    assert np.max(np.abs(pitch - fitted)) < 0.02 * 0.01
+    assert pitch_mode.imag / (2 * np.pi) == pytest.approx(0.96, abs=0.05)  # near 1 Hz, damped
+    assert -pitch_mode.real / abs(pitch_mode) == pytest.approx(0.3, abs=0.02)  # damping ratio near 0.3
+
+
+def test_hull_rates_on_a_class_e_road_match_the_linear_frequency_domain_prediction():
+    """Bounce velocity, pitch and roll rate rms over two road seeds (15 s each, from 2 s) against the linear
+    model excited by the class E PSD through every station's delay, independent tracks (within 12%)."""
+    speed = 10.0
+    sims = []
+    for seed in (1, 2):
+        s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=15.0, start=2.0, seed=seed)
+        h = run(s).metrics["hull"]
+        sims.append([h["bounce_velocity_rms"], h["pitch_rate_rms"], h["roll_rate_rms"]])
+    sim = np.sqrt(np.mean(np.square(sims), axis=0))
+    vehicle = VehicleSpec()
+    jac, k, c = suspension_matrices(vehicle)
+    mass = effective_mass(load_model(s))
+    stations = vehicle.stations()
+    f = np.linspace(speed * 0.011, speed * 2.83, 3000)
+    psd = np.zeros((len(f), 3))
+    for side in ("l", "r"):
+        rows = [i for i, st in enumerate(stations) if st[0][8] == side]
+        for i, fi in enumerate(f):
+            w = 2 * np.pi * fi
+            force = sum(jac[j] * (vehicle.spring + 1j * w * vehicle.damper) * np.exp(1j * w * stations[j][1] / speed)
+                        for j in rows)  # fmt: skip
+            x = np.linalg.solve(k - w * w * mass + 1j * w * c, force)
+            psd[i] += w * w * np.abs(x) ** 2 * road.psd(fi / speed, "E") / speed
+    predicted = np.sqrt(np.trapezoid(psd, f, axis=0))
+    np.testing.assert_allclose(sim, predicted, rtol=0.12)
+    assert predicted[1] == pytest.approx(0.07, rel=0.1)  # NOTES: about 0.07 rad/s pitch on class E at 10 m/s
+
+
+# --- kinematics: what a passive turret and gun pick up ------------------------------------
+
+
+@pytest.mark.parametrize("motion", ["roll", "pitch", "bounce", "yaw"])
+def test_a_frictionless_passive_turret_and_gun_keep_their_attitude_up_to_the_mass_coupling(motion):
+    """Prescribed hull motion, ideal bearings, no motors: the azimuth joint keeps its generalized momentum
+    M_az . qdot = 0, so the turret's inertial rate about its axis is -M[az, hull] qdot_hull / M[az, az] (0
+    for yaw, pitch and bounce; 0.48% of the roll rate with the balanced turret), and the balanced gun
+    stays still about its trunnion."""
+    unit = "0.1" if motion == "bounce" else "0.06"
+    hull = f'kind = "prescribed"\n{motion}_amplitude = [{unit}]\n{motion}_frequency = [1.3]'
+    result = run(two_axis(hull))
+    tr = result.trace
+    tm = load_model(result.scenario)
+    m = tm.mass_matrix()
+    az = tm.axis("azimuth").dof
+    v = tr.vehicle
+    rates = {"bounce": v["hull_bounce_velocity"], "pitch": v["hull_pitch_rate"], "roll": v["hull_roll_rate"]}
+    leak = -sum(m[az, dof] * rates[name] for name, dof in zip(("bounce", "pitch", "roll"), tm.vehicle_dofs,
+                                                                strict=True)) / m[az, az]  # fmt: skip
+    turret = tr.axes["azimuth"].rate
+    # M at the rest pose: the pose's change over the run moves the leak by 0.05% of it (measured 1.3e-7 rad/s)
+    np.testing.assert_allclose(turret, leak, atol=5e-7)
+    if motion == "roll":
+        assert np.max(np.abs(turret)) == pytest.approx(100 / 20686 * 0.06, rel=0.02)
+    gun = np.max(np.abs(tr.axes["elevation"].rate))
+    if motion in ("pitch", "bounce"):  # translation and pitch do not torque a balanced gun about its trunnion
+        assert gun < 1e-6 * float(unit)  # measured 5e-8 of it
+    else:  # roll and yaw turn it only through second-order (gyroscopic) terms: measured 2.8e-4 of the roll rate
+        assert gun < 1e-3 * float(unit)
+
+
+@pytest.mark.parametrize("elevation", [0.0, 0.2])
+def test_the_bore_traverse_rate_picks_up_sin_el_times_the_turret_roll_rate(elevation):
+    """Gun at elevation el on a rolling, yawing hull: the gun's rate about its own z (the bore's traverse
+    direction) is -sin(el) p + cos(el) r for the turret's roll rate p and azimuth rate r, so a perfectly
+    stabilized azimuth (r = 0) still leaves -sin(el) p in the line of sight."""
+    hull = 'kind = "prescribed"\nroll_amplitude = [0.06]\nroll_frequency = [1.3]\nyaw_amplitude = [0.05]\n' \
+           'yaw_frequency = [0.7]'  # fmt: skip
+    s = two_axis(hull, extra=f"[gun]\nelevation0 = {elevation}\n")
+    loop = ClosedLoop(s)
+    m, d = loop.model, loop.data
+    gun = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "gun_gyro")]
+    turret = m.sensor_adr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SENSOR, "turret_gyro")]
+    worst, seen = 0.0, 0.0
+    with installed_callbacks(loop.passive, loop.control):
+        for _ in range(20):
+            loop.prepare_block(round(d.time / s.sim.timestep))
+            mujoco.mj_step(m, d, nstep=500)
+            mujoco.mj_forward(m, d)  # sensors of the new state (after mj_step they hold the step's start)
+            el = d.qpos[loop.turret.axis("elevation").qpos]
+            p, r = d.sensordata[turret], d.sensordata[turret + 2]
+            worst = max(worst, abs(d.sensordata[gun + 2] - (-math.sin(el) * p + math.cos(el) * r)))
+            seen = max(seen, abs(math.sin(el) * p))
+    assert worst < 1e-12
+    assert (seen > 1e-3) == (elevation > 0)
+
+
+# --- gun unbalance -------------------------------------------------------------------------
+
+
+def test_the_unbalance_torque_is_m_e_a_z_from_the_trunnion_accelerometer():
+    """Passive, frictionless gun with its centre of mass 0.1 m ahead of the trunnion and the equilibrator on,
+    on a heaving and pitching hull: J dw/dt of the gun about the trunnion equals -m e (f_z - g cos(el)), f_z
+    the trunnion accelerometer's specific force along the gun's z (the static m e g cos(el) cancelled)."""
+    hull = 'kind = "prescribed"\nbounce_amplitude = [0.15]\nbounce_frequency = [1.5]\npitch_amplitude = [0.03]\n' \
+           'pitch_frequency = [0.9]'  # fmt: skip
+    s = two_axis(hull, duration=2.0, extra="[gun]\nunbalance = 0.1\nequilibrator = true\n")
+    result = run(s)
+    tr = result.trace
+    tm = load_model(s)
+    inertia = tm.axis("elevation").inertia
+    assert inertia == pytest.approx(3400 + 2000 * 0.1**2, rel=1e-9)  # parallel axis: J grows by m e^2
+    el = tr.axes["elevation"]
+    accel = np.gradient(el.rate, s.sim.period)
+    f_z = tr.vehicle["trunnion_accel_z"]
+    torque = -2000 * 0.1 * (f_z - 9.81 * np.cos(tr.vehicle["elevation_joint"]))
+    inside = slice(200, -200)
+    assert np.std(torque[inside]) > 100.0  # hundreds of N m: the dynamic unbalance is real
+    np.testing.assert_allclose(inertia * accel[inside], torque[inside], atol=0.02 * np.max(np.abs(torque)))
+
+
+def test_without_the_equilibrator_the_static_moment_m_e_g_remains():
+    s = two_axis('kind = "prescribed"', duration=0.2, extra="[gun]\nunbalance = 0.1\nequilibrator = false\n")
+    el = run(s).trace.axes["elevation"]
+    inertia = load_model(s).axis("elevation").inertia
+    accel = (el.rate[100] - el.rate[50]) / (50 * s.sim.period)
+    assert inertia * accel == pytest.approx(-2000 * 0.1 * 9.81, rel=0.01)  # muzzle-heavy: it drops
+
+
+# --- the paper's turret is unchanged --------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["paper_fig3", "paper_fig3_noisefree", "paper_fig5", "paper_fig5_noisefree"])
+def test_the_paper_scenarios_give_the_metrics_of_the_one_axis_loop_before_the_axes_refactor(name):
+    """Metrics recorded with the one-axis loop before it became per-axis (tests/data/...): identical."""
+    before = json.loads((ROOT / "tests" / "data" / "paper_metrics_before_axes.json").read_text())[name]
+    now = run(SCENARIOS / f"{name}.toml").metrics
+    for key, value in before.items():
+        assert now[key] == value, key
+
+
+# --- validation of the two-axis keys ------------------------------------------------------
+
+BAD = [
+    ("[gun]\nunbalance = 3.0\n", "gun.unbalance: out of range"),
+    ("[gun]\nelevation0 = 2.0\n", "gun.elevation0: out of range"),
+    ("[vehicle]\nspring = 0.0\n", "vehicle.spring: out of range"),
+    ("[vehicle]\nstation_x = [1.0]\n", "vehicle.station_x: needs stations at two different x"),
+    ("[azimuth]\nfrictoin = {}\n", "azimuth.frictoin: unknown key"),
+    ('[friction]\nkind = "paper"\n', "friction: belongs to an axis in a two-axis model"),
+    ("[azimuth.controller]\ntorque_limit = -5.0\n", "azimuth.controller.torque_limit: out of range"),
+]
+
+
+@pytest.mark.parametrize(("extra", "words"), BAD, ids=[b[1].split(":")[0] for b in BAD])
+def test_two_axis_keys_are_validated_with_one_line_each(extra, words):
+    with pytest.raises(ScenarioError) as exc:
+        two_axis('kind = "terrain"', extra=extra)
+    assert any(words in line for line in exc.value.problems), exc.value.problems
+
+
+def test_vehicle_hulls_and_tables_need_the_two_axis_model():
+    base = (SCENARIOS / "paper_fig3.toml").read_text()
+    with pytest.raises(ScenarioError, match="terrain needs the two-axis vehicle"):
+        scenario_from_text(base.split("[hull]")[0] + '[hull]\nkind = "terrain"\n', "x.toml")
+    with pytest.raises(ScenarioError, match=r"elevation: not in a one-axis model"):
+        scenario_from_text(base + "\n[elevation]\n", "x.toml")
+    with pytest.raises(ScenarioError, match=r"hull\.road_class: unknown value"):
+        two_axis('kind = "terrain"\nroad_class = "Z"')
+
+
+def test_a_recording_must_cover_the_run(tmp_path):
+    path = tmp_path / "short.csv"
+    path.write_text("time,yaw_rate,pitch_rate,roll_rate\n0,0,0,0\n1,0.01,0.01,0.01\n")
+    with pytest.raises(ScenarioError, match="does not cover the run"):
+        two_axis(f'kind = "recorded"\npath = "{path}"', duration=2.0)
+    path.write_text("time,yaw_rate,pitch_rate\n0,0,0\n")
+    with pytest.raises(ScenarioError, match="missing columns roll_rate"):
+        two_axis(f'kind = "recorded"\npath = "{path}"', duration=2.0)
+    shipped = load_scenario(SCENARIOS / "two_axis_recorded.toml", duration=1.0)
+    assert shipped.hull.covers(11.99)
