@@ -10,6 +10,8 @@ Cases, run interleaved in one process (each repeat runs a, b, c, d in turn):
   (b) the paper's Fig. 5 loop: friction callback, controller, both observers, noise, trace, metrics
   (c) the same with the rerun recording
   (d) ``turret_stab.reference``: plain-Python integration of the same one-axis equations
+  (e) bare ``mj_step`` of the two-axis vehicle on its suspension (``two_axis_terrain``'s model)
+  (f) the two-axis terrain loop (``two_axis_terrain``): both axes, road forces, LOS columns, metrics
 
 (b)-(d) are timed as a user pays for them: a whole ``turret_stab.run`` (model compile included).
 Results also go to ``runs/benchmarks/bench_loop.json`` (untracked; ``--out PATH`` elsewhere). It
@@ -35,6 +37,7 @@ from turret_stab.model import TurretModel
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "paper_fig5.toml"
+TWO_AXIS = ROOT / "scenarios" / "two_axis_terrain.toml"
 
 
 def scenario_for(duration: float):
@@ -52,6 +55,23 @@ def bare_steps(duration: float, timestep: float) -> float:
     return time.perf_counter() - start
 
 
+def bare_two_axis(duration: float) -> float:
+    """Wall time of bare mj_step of the two-axis model with its suspension, held by constant road forces."""
+    from turret_stab.scenario import load_model
+    from turret_stab.vehicle import VehicleSpec, static_preload
+
+    s = load_scenario(TWO_AXIS, duration=duration)
+    tm = load_model(s)
+    d = mujoco.MjData(tm.model)
+    preload = static_preload(tm, VehicleSpec())
+    first = tm.model.nu - len(preload)
+    d.ctrl[first:] = VehicleSpec().spring * preload
+    n = round(duration / s.sim.timestep)
+    start = time.perf_counter()
+    mujoco.mj_step(tm.model, d, nstep=n)
+    return time.perf_counter() - start
+
+
 def timed(fn) -> float:
     start = time.perf_counter()
     fn()
@@ -61,7 +81,11 @@ def timed(fn) -> float:
 def measure(duration: float, repeats: int) -> dict:
     s = scenario_for(duration)
     steps = round(duration / s.sim.timestep)
-    times: dict[str, list[float]] = {"a_bare": [], "b_loop": [], "c_loop_recording": [], "d_plain_python": []}
+    times: dict[str, list[float]] = {
+        "a_bare": [], "b_loop": [], "c_loop_recording": [], "d_plain_python": [], "e_bare_two_axis": [],
+        "f_two_axis_loop": [],
+    }  # fmt: skip
+    two_axis = load_scenario(TWO_AXIS, duration=duration)
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "bench.rrd"
         run(scenario_for(min(duration, 0.1)))  # warm-up: imports, first compile
@@ -70,6 +94,8 @@ def measure(duration: float, repeats: int) -> dict:
             times["b_loop"].append(timed(lambda: run(s)))
             times["c_loop_recording"].append(timed(lambda: run(s, recording=rrd)))
             times["d_plain_python"].append(timed(lambda: reference.integrate(s)))
+            times["e_bare_two_axis"].append(bare_two_axis(duration))
+            times["f_two_axis_loop"].append(timed(lambda: run(two_axis)))
     median = {k: statistics.median(v) for k, v in times.items()}
     rate = {k: steps / v for k, v in median.items()}
     return {
@@ -78,8 +104,11 @@ def measure(duration: float, repeats: int) -> dict:
         "repeats": repeats,
         "median_wall_s": median,
         "steps_per_s": rate,
-        "ratio_to_bare": {k: rate[k] / rate["a_bare"] for k in rate if k != "a_bare"},
-        "real_time_factor": {k: duration / median[k] for k in ("b_loop", "c_loop_recording")},
+        "ratio_to_bare": {
+            **{k: rate[k] / rate["a_bare"] for k in ("b_loop", "c_loop_recording", "d_plain_python")},
+            "f_two_axis_loop": rate["f_two_axis_loop"] / rate["e_bare_two_axis"],  # against its own model
+        },
+        "real_time_factor": {k: duration / median[k] for k in ("b_loop", "c_loop_recording", "f_two_axis_loop")},
         "recording_overhead": median["c_loop_recording"] / median["b_loop"] - 1.0,
     }
 
@@ -109,15 +138,16 @@ def one(duration: float) -> dict:
 
 def print_table(result: dict) -> None:
     names = {"a_bare": "(a) bare mj_step", "b_loop": "(b) Fig. 5 loop", "c_loop_recording": "(c) loop + recording",
-             "d_plain_python": "(d) plain Python"}  # fmt: skip
+             "d_plain_python": "(d) plain Python", "e_bare_two_axis": "(e) bare, two-axis model",
+             "f_two_axis_loop": "(f) two-axis terrain loop"}  # fmt: skip
     print(f"{result['steps']:,} steps ({result['duration_s']:g} s simulated), median of {result['repeats']}")
-    print(f"  {'case':<24}{'steps/s':>12}{'ratio to (a)':>14}{'real-time x':>13}")
+    print(f"  {'case':<28}{'steps/s':>12}{'ratio to bare':>14}{'real-time x':>13}   (f) against (e)")
     for key, label in names.items():
         ratio = result["ratio_to_bare"].get(key)
         rtf = result["real_time_factor"].get(key)
         ratio_text = f"{ratio:.3f}" if ratio is not None else "1"
         rtf_text = f"{rtf:.1f}" if rtf is not None else ""
-        print(f"  {label:<24}{result['steps_per_s'][key]:>12,.0f}{ratio_text:>14}{rtf_text:>13}")
+        print(f"  {label:<28}{result['steps_per_s'][key]:>12,.0f}{ratio_text:>14}{rtf_text:>13}")
     print(f"  recording overhead: {100 * result['recording_overhead']:.1f}% of the loop's wall time")
 
 

@@ -97,4 +97,5 @@ def test_benchmark_quick_mode_runs(tmp_path):
     script = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_loop.py"
     proc = subprocess.run([sys.executable, str(script), "--quick"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "(a) bare mj_step" in proc.stdout and "ratio to (a)" in proc.stdout
+    assert "(a) bare mj_step" in proc.stdout and "ratio to bare" in proc.stdout
+    assert "(f) two-axis terrain loop" in proc.stdout

@@ -298,3 +298,75 @@ def test_a_recording_must_cover_the_run(tmp_path):
         two_axis(f'kind = "recorded"\npath = "{path}"', duration=2.0)
     shipped = load_scenario(SCENARIOS / "two_axis_recorded.toml", duration=1.0)
     assert shipped.hull.covers(11.99)
+
+
+# --- line of sight, torque limits, recording ---------------------------------------------------
+
+
+def test_line_of_sight_angles_by_hand():
+    from turret_stab.metrics import line_of_sight
+
+    ref = np.array([1.0, 0.0, 0.0])
+    a, b = 0.003, -0.002  # 3 mrad left, 2 mrad down
+    bore = np.array([[math.cos(b) * math.cos(a), math.cos(b) * math.sin(a), math.sin(b)], ref])
+    angle, traverse, elevation = line_of_sight(bore, ref)
+    assert traverse[0] == pytest.approx(a, rel=1e-12) and elevation[0] == pytest.approx(b, rel=1e-12)
+    assert angle[0] == pytest.approx(math.acos(math.cos(a) * math.cos(b)), rel=1e-9)
+    assert angle[1] == traverse[1] == elevation[1] == 0.0
+
+
+def test_coning_of_the_hull_drifts_the_line_of_sight_in_traverse_by_half_omega_a_squared():
+    """Pitch and roll of amplitude A in quadrature at w (coning): a turret held at zero rate about its own
+    (tilted) axis turns in world azimuth at the mean rate A^2 w / 2 (psi' ~ theta' phi for small angles),
+    although its axis rate error is tiny: on rough ground the traverse error is geometry, not friction."""
+    w, rate = 2 * np.pi, 0.06
+    hull = (f'kind = "prescribed"\npitch_amplitude = [{rate}]\npitch_frequency = [1.0]\nroll_amplitude = [{rate}]\n'
+            'roll_frequency = [1.0]\nroll_phase = [1.5707963267948966]')  # fmt: skip
+    axis = '[{0}.controller]\n[{0}.friction]\nkind = "paper"\ncoulomb = 0.0\nviscous = 0.0\nstribeck = 0.0\n'
+    s = two_axis(hull, duration=6.0, start=2.0, extra=axis.format("azimuth") + axis.format("elevation"))
+    result = run(s)
+    tr = result.trace
+    v = tr.vehicle
+    azimuth = np.unwrap(np.arctan2(v["bore_y"], v["bore_x"]))
+    window = tr.time >= 2.0
+    slope = np.polyfit(tr.time[window], azimuth[window], 1)[0]
+    amplitude = rate / w
+    assert slope == pytest.approx(amplitude**2 * w / 2, rel=0.1)
+    assert result.metrics["axes"]["azimuth"]["rate_rms"] < 0.05 * slope  # the axis itself is held
+
+
+def test_a_torque_limit_clamps_the_motor_and_the_controller_does_not_wind_up():
+    """Elevation limited to 50 N m against a 0.1 m unbalance without equilibrator (196 N m to hold): the
+    motor stays at the limit; once the limit is lifted in a second phase the integrator has not wound up,
+    so u leaves the limit at once instead of staying saturated while a wound-up state unwinds."""
+    from turret_stab.controller import DiscreteController, tustin
+
+    extra = '[gun]\nunbalance = 0.1\nequilibrator = false\n[elevation.controller]\ntorque_limit = 50.0\n' \
+            '[elevation.friction]\nkind = "paper"\ncoulomb = 0.0\nviscous = 0.0\nstribeck = 0.0\n'  # fmt: skip
+    result = run(two_axis('kind = "prescribed"', duration=0.5, extra=extra))
+    u = result.trace.axes["elevation"].control
+    assert np.max(np.abs(u)) <= 50.0 + 1e-12 and np.mean(np.abs(u[1000:]) > 49.999) > 0.99
+    b, a = tustin((1.509e5, 1.509e5 * 103.6), (1.0, 603.5, 0.0), 1e-4)
+    limited, free = DiscreteController(b, a), DiscreteController(b, a)
+    for _ in range(2000):  # a constant error that the limited loop cannot null
+        y_limited = limited.update_limited(1.0, -50.0, 50.0)
+        free.update(1.0)
+    assert y_limited == 50.0
+    after = [limited.update_limited(-1e-3, -50.0, 50.0) for _ in range(3)]
+    assert after[-1] < 50.0  # leaves saturation as soon as the error reverses: no windup
+    assert free.state[0] > 1e3 * abs(limited.state[0])  # the unlimited state ran away
+
+
+def test_a_two_axis_recording_has_each_axis_the_line_of_sight_and_the_vehicle(tmp_path):
+    from turret_stab import recording
+
+    path = tmp_path / "two.rrd"
+    result = run(load_scenario(SCENARIOS / "two_axis_terrain.toml", duration=0.6), recording=path)
+    data = recording.load(path)
+    for axis in ("azimuth", "elevation"):
+        np.testing.assert_array_equal(data[f"{axis}/rate/v"]["values"], result.trace.axes[axis].rate)
+        np.testing.assert_array_equal(data[f"{axis}/control/u"]["values"], result.trace.axes[axis].control)
+    assert data["los/error"]["values"].shape == (len(result.trace), 2)
+    counts = recording.row_counts(path)
+    for body in ("world/hull", "world/turret", "world/gun", "world/road"):
+        assert counts[body]["timed"] > 0, body

@@ -255,8 +255,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
         write_results(study, rows, tmp)
     print(format_table(study, rows))
-    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, runs.csv, "
-          f"rate_rms.png, angle_rms.png in {out}")  # fmt: skip
+    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, runs.csv and the "
+          f"charts in {out}")  # fmt: skip
     return 0
 
 
@@ -354,7 +354,7 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="run a study: a base scenario and its variants, over noise seeds",
         description="Run every variant of a study over its noise seeds and write results.csv (mean, std, "
-        "95%% interval per variant), runs.csv (one row per run), results.json, rate_rms.png and angle_rms.png "
+        "95%% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
         "into DIR; print the table.",
     )
     p_cmp.add_argument("study", help="study TOML file, or the name of a shipped one (turret-stab list)")

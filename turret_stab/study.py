@@ -222,10 +222,10 @@ def run_study(
     def done(i: int, seed: int, metrics: dict[str, Any]) -> None:
         results[(i, seed)] = metrics
         if report is not None:
-            report(
-                f"[{len(results)}/{len(tasks)}] {study.variants[i].name} seed {seed}: "
-                f"rate_rms {metrics['rate_rms']:.4g} rad/s"
-            )
+            key = headline_metrics([{"runs": [{"metrics": metrics}]}])[0]
+            value = scalar_metrics(metrics)[key]
+            shown = "n/a" if value is None else f"{value:.4g}"
+            report(f"[{len(results)}/{len(tasks)}] {study.variants[i].name} seed {seed}: {key} {shown}")
 
     if jobs <= 1:
         for i, seed in tasks:
@@ -269,11 +269,31 @@ METRIC_COLUMNS = (
 
 
 def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
-    """Every scalar metric of a run: the top-level ones and ``<observer>.<metric>``."""
-    out: dict[str, float | None] = {k: metrics[k] for k in METRIC_COLUMNS}
-    for name, obs in metrics["observers"].items():
-        out.update({f"{name}.{k}": v for k, v in obs.items()})
+    """Every scalar metric of a run: the top-level ones and ``<observer>.<metric>``; for a two-axis run
+    ``los.<metric>``, ``hull.<metric>``, ``<axis>.<metric>`` and ``<axis>.<observer>.<metric>``."""
+    if "axes" not in metrics:
+        out: dict[str, float | None] = {k: metrics[k] for k in METRIC_COLUMNS}
+        for name, obs in metrics["observers"].items():
+            out.update({f"{name}.{k}": v for k, v in obs.items()})
+        return out
+    out = {f"{section}.{k}": v for section in ("los", "hull") for k, v in metrics[section].items()}
+    for axis, values in metrics["axes"].items():
+        for key, value in values.items():
+            if key == "observers":
+                for name, obs in value.items():
+                    out.update({f"{axis}.{name}.{k}": v for k, v in obs.items()})
+            else:
+                out[f"{axis}.{key}"] = value
     return out
+
+
+def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
+    """The metrics a study's table, charts and paired ratios show: the paper's rate_rms and angle_rms, or
+    a two-axis run's line-of-sight rms and each axis's rate_rms."""
+    metrics = rows[0]["runs"][0]["metrics"]
+    if "axes" not in metrics:
+        return ("rate_rms", "angle_rms")
+    return ("los.rms_mrad", *(f"{axis}.rate_rms" for axis in metrics["axes"]))
 
 
 def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:
@@ -282,11 +302,8 @@ def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summ
     return {k: summarize((f[k] for f in flat), exact=exact) for k in flat[0]}
 
 
-RATIO_METRICS = ("rate_rms", "angle_rms")
-
-
 def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Summary]:
-    """``reference / variant`` per seed (the same seeds, hence paired) for ``RATIO_METRICS``.
+    """``reference / variant`` per seed (the same seeds, hence paired) for the :func:`headline_metrics`.
 
     A deterministic side is paired with every seed of the other; both deterministic gives an exact ratio.
     """
@@ -298,8 +315,11 @@ def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, S
         own = dict.fromkeys(ref, next(iter(own.values())))
     seeds = [s for s in own if s in ref]
     out = {}
-    for key in RATIO_METRICS:
-        ratios = [ref[s][key] / own[s][key] if ref[s][key] is not None and own[s][key] else None for s in seeds]
+    for key in headline_metrics([row]):
+        ratios = []
+        for s in seeds:
+            a, b = scalar_metrics(ref[s]).get(key), scalar_metrics(own[s]).get(key)
+            ratios.append(a / b if a is not None and b else None)
         out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"])
     return out
 
@@ -317,7 +337,7 @@ def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
 
 
 def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
-    """results.json, results.csv, rate_rms.png and angle_rms.png in folder ``out``."""
+    """results.json, results.csv, runs.csv and a chart per headline metric (``rate_rms.png``, ...) in ``out``."""
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
     (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
@@ -327,8 +347,8 @@ def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
         for run_ in r["runs"]
     ]
     _write_csv(out / "runs.csv", per_run)
-    for metric in CHART_UNITS:
-        bar_chart(study, rows, metric, out / f"{metric}.png")
+    for metric in headline_metrics(rows):
+        bar_chart(study, rows, metric, out / f"{metric.replace('.', '_')}.png")
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -354,7 +374,13 @@ def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[s
     return bars, groups, table
 
 
-CHART_UNITS = {"rate_rms": ("mrad/s", 1e3), "angle_rms": ("urad", 1e6)}
+def chart_unit(metric: str) -> tuple[str, float]:
+    """(unit, scale from SI) a chart or table shows ``metric`` in."""
+    if metric.endswith("_mrad"):
+        return "mrad", 1.0
+    if metric.endswith("angle_rms"):
+        return "urad", 1e6
+    return "mrad/s", 1e3
 
 
 def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, path: Path) -> Path:
@@ -367,7 +393,7 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
     """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
     combination of the other factors; the reference level drawn as a dashed line across its group and
     each bar labelled with its paired ratio to it (reference / bar: above 1 is better)."""
-    unit, scale = CHART_UNITS[metric]
+    unit, scale = chart_unit(metric)
     bars, groups, table = _groups(study, rows)
     fig = Figure(figsize=(max(8.0, 0.45 * len(groups) * max(1, len(bars)) + 3.0), 5.5), layout="constrained")
     ax = fig.subplots()
@@ -407,25 +433,23 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
 
 
 def format_table(study: Study, rows: list[dict[str, Any]]) -> str:
-    """The printed table: per variant its runs, rate_rms and angle_rms (mean ± std over seeds) and their
+    """The printed table: per variant its runs, the headline metrics (mean ± std over seeds) and their
     paired ratios to the reference (reference / variant: mean and 95% interval)."""
     ref = study.reference or "reference"
+    keys = headline_metrics(rows)
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
-    lines = [
-        f"  {'variant':<{w}}{'runs':>5}{'rate_rms (mrad/s)':>20}{'angle_rms (urad)':>18}  {ref} / variant:",
-        f"  {'':<{w + 43}}{'rate_rms':<28}angle_rms",
-    ]
+    heads = [f"{k} ({chart_unit(k)[0]})" for k in keys]
+    cw = max(20, *(len(h) + 2 for h in heads))
+    lines = [f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + f"  {ref} / variant:",
+             f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys)]  # fmt: skip
     for row in rows:
-        rate = _summary(row["summary"]["rate_rms"]).format(1e3)
-        angle = _summary(row["summary"]["angle_rms"]).format(1e6)
-        ratios = (
-            ["(reference)", ""]
-            if row["variant"] == study.reference
-            or (study.factors and row["levels"].get(study.factors[0]) == study.reference)
-            else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in RATIO_METRICS]
+        values = [_summary(row["summary"][k]).format(chart_unit(k)[1]) if k in row["summary"] else "-" for k in keys]
+        is_ref = row["variant"] == study.reference or (
+            study.factors and row["levels"].get(study.factors[0]) == study.reference
         )
-        line = f"  {row['variant']:<{w}}{len(row['runs']):>5}{rate:>20}{angle:>18}  {ratios[0]:<28}{ratios[1]}"
-        lines.append(line.rstrip())
+        ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
+        line = f"  {row['variant']:<{w}}{len(row['runs']):>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
+        lines.append((line + "".join(f"{r:<28}" for r in ratios)).rstrip())
     return "\n".join(lines)
 
 
