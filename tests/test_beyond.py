@@ -90,14 +90,14 @@ T = 1e-4
 D = 0.05  # constant disturbance / Coulomb level, N m
 
 
-def synthetic(n: int, disturbance_sign: float = 1.0):
-    """v' = u - D s with s fixed (v stays positive), u a sine; exact at the samples."""
+def synthetic(n: int, disturbance_sign: float = 1.0, inertia: float = 1.0):
+    """J v' = u - D s with s fixed (v stays positive), u a sine; exact at the samples."""
     t = np.arange(n) * T
     u = 0.3 * np.sin(2 * np.pi * 3.0 * t) + D
     v = np.zeros(n)
     v[0] = 0.5
     for k in range(1, n):
-        v[k] = v[k - 1] + T * (u[k - 1] - D * disturbance_sign)
+        v[k] = v[k - 1] + T * (u[k - 1] - D * disturbance_sign) / inertia
     return t, u, v
 
 
@@ -115,14 +115,16 @@ def test_friedland_park_error_decays_as_exp_minus_k_t_on_a_fixed_base():
     assert np.max(np.abs((D - est) - D * np.exp(-20.0 * t))) < 2e-3 * D
 
 
+@pytest.mark.parametrize("inertia", [1.0, 2.5])
 @pytest.mark.parametrize("order", [1, 2, 3])
-def test_dob_estimate_follows_the_step_response_of_q(order):
-    """Constant disturbance D: d_hat is D times the step response of (w / (s + w))^n,
+def test_dob_estimate_follows_the_step_response_of_q(order, inertia):
+    """Constant disturbance D on inertia J: d_hat is D times the step response of (w / (s + w))^n,
     1 - exp(-w t) sum_{i<n} (w t)^i / i!, starting one sample late (d[k-1] is seen at k)."""
-    t, u, v = synthetic(4000)
+    t, u, v = synthetic(4000, inertia=inertia)
     v = v - v[0]  # start at rest: the filters assume a quiet past
     for bandwidth in (50.0, 200.0):
-        est = replay(DisturbanceObserverSpec(name="dob", bandwidth=bandwidth, order=order).build(T), u, v)
+        spec = DisturbanceObserverSpec(name="dob", bandwidth=bandwidth, order=order)
+        est = replay(spec.build(T, inertia), u, v)
         wt = bandwidth * np.maximum(t - T, 0.0)
         closed = D * (1.0 - np.exp(-wt) * sum(wt**i / math.factorial(i) for i in range(order)))
         assert np.max(np.abs(est - closed)) < 0.01 * D, bandwidth
@@ -142,15 +144,17 @@ def test_dob_does_not_leak_the_known_input(order):
     assert np.max(np.abs(est)) < 1e-6 * np.sqrt(np.mean(u**2))
 
 
-def test_eso_error_follows_s_plus_w_squared():
-    t, u, v = synthetic(4000)
+@pytest.mark.parametrize("inertia", [1.0, 2.5])
+def test_eso_error_follows_s_plus_w_squared(inertia):
+    """z1 tracks v, z2 tracks -D / J (the disturbance per unit inertia); f_hat = -J z2 is in N m."""
+    t, u, v = synthetic(4000, inertia=inertia)
     w = 150.0
-    obs = ExtendedStateObserverSpec(name="eso", bandwidth=w).build(T)
+    obs = ExtendedStateObserverSpec(name="eso", bandwidth=w).build(T, inertia)
     v = v - v[0]  # start at rest so that z1(0) = v(0) = 0
     est = replay(obs, u, v)
-    a = np.array([[-2 * w, 1.0], [-(w**2), 0.0]])  # e = (v - z1, -d - z2)
-    e2 = np.array([(expm(a * ti) @ np.array([0.0, -D]))[1] for ti in t[::40]])
-    assert np.max(np.abs(est[::40] - (D + e2))) < 0.01 * D
+    a = np.array([[-2 * w, 1.0], [-(w**2), 0.0]])  # e = (v - z1, -d / J - z2)
+    e2 = np.array([(expm(a * ti) @ np.array([0.0, -D / inertia]))[1] for ti in t[::40]])
+    assert np.max(np.abs(est[::40] - (D + inertia * e2))) < 0.01 * D
 
 
 # --- Studies -------------------------------------------------------------------------------

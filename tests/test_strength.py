@@ -17,12 +17,12 @@ from scipy import signal
 from turret_stab import ScenarioError, load_scenario, run
 from turret_stab.controller import DiscreteController, tustin
 from turret_stab.disturbance import HULL_PROFILES, Harmonics
-from turret_stab.friction import FRICTION_MODELS, LuGreFriction
+from turret_stab.friction import FRICTION_MODELS, LuGreFriction, sign
 from turret_stab.metrics import MetricsAccumulator
 from turret_stab.observers import OBSERVERS, FriedlandParkSpec
 from turret_stab.scenario import CompensationSpec, SimSpec
 from turret_stab.sensors import CHANNELS, SensorSpec
-from turret_stab.stability import closed_loop_poles
+from turret_stab.stability import axis_poles, closed_loop_poles
 from turret_stab.trace import Trace
 
 # --- metrics against a hand calculation on synthetic traces ----------------------------------
@@ -205,27 +205,41 @@ def test_lugre_in_the_closed_loop_opposes_the_relative_rate_once_sliding():
 # --- Friedland-Park beyond mu = 1 ------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mu", [0.5, 2.0])
-def test_friedland_park_error_follows_its_closed_form_for_any_mu(mu):
-    """Fixed base, s(v) constant: e = f - f_hat obeys e' = -k mu |v|^(mu - 1) e, so
-    e(t) = e0 exp(-integral of k mu |v|^(mu - 1) dt) along the plant's own v(t)."""
-    period, k, f = 1e-4, 20.0, 0.05
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+@pytest.mark.parametrize("mu", [0.5, 1.0, 2.0])
+def test_friedland_park_error_follows_its_closed_form_for_any_mu(mu, direction):
+    """Fixed base, s(v) constant, inertia J: e = f - f_hat obeys e' = -(k mu |v|^(mu - 1) / J) e, so
+    e(t) = e0 exp(-integral of k mu |v|^(mu - 1) / J dt) along the plant's own v(t), for either sign
+    of v (the plant J v' = u - f s(v) mirrored). v starts at exactly 1 rad/s."""
+    period, k, f, inertia = 1e-4, 20.0, 0.05, 2.5
     n = 6000
     t = np.arange(n) * period
-    u = 0.3 * np.sin(2 * np.pi * 3.0 * t) + f
+    u = direction * (0.3 * np.sin(2 * np.pi * 3.0 * t) + f)
     v = np.empty(n)
-    v[0] = 0.5
+    v[0] = direction * 1.0
     for i in range(1, n):
-        v[i] = v[i - 1] + period * (u[i - 1] - f)
-    obs = FriedlandParkSpec(name="fp", gain=k, mu=mu).build(period)
+        v[i] = v[i - 1] + period * (u[i - 1] - f * direction) / inertia
+    assert np.all(np.sign(v) == direction)
+    obs = FriedlandParkSpec(name="fp", gain=k, mu=mu).build(period, inertia)
     est = np.empty(n)
     for i in range(n):
-        obs.update(u[i - 1] if i else 0.0, float(v[i]), 1.0)
+        obs.update(u[i - 1] if i else 0.0, float(v[i]), 0.0)  # F-P takes its sign from v, not from the source
         est[i] = obs.f_hat
-    rate = k * mu * np.abs(v) ** (mu - 1.0)
+    rate = k * mu * np.abs(v) ** (mu - 1.0) / inertia
     closed = f * np.exp(-np.concatenate([[0.0], np.cumsum(rate[:-1]) * period]))
     assert np.max(np.abs((f - est) - closed)) < 2e-3 * f
-    assert closed[-1] < 0.5 * f  # it converged measurably
+    assert closed[-1] < 0.6 * f  # it converged measurably
+
+
+@pytest.mark.parametrize("mu", [0.5, 1.0, 2.0])
+def test_friedland_park_holds_its_estimate_while_the_rate_is_exactly_zero(mu):
+    """At v = 0 the sign is undefined (s = 0): the estimate must not move, whatever the torque, and
+    |v|^(mu - 1) must not be evaluated for mu < 1 (it is infinite there)."""
+    obs = FriedlandParkSpec(name="fp", gain=20.0, mu=mu, initial=0.03).build(1e-4, 2.5)
+    obs.update(0.0, 0.0, 1.0)
+    for _ in range(50):
+        obs.update(0.7, 0.0, 1.0)
+        assert obs.f_hat == 0.03
 
 
 # --- the pre-check's rate estimators ---------------------------------------------------------
@@ -239,6 +253,79 @@ def test_v_hat_feedback_adds_exactly_the_observer_pole_1_minus_t_k1():
     filtered = closed_loop_poles(s).poles
     expected = np.concatenate([measured, [1.0 - s.sim.period * 90.0]])
     np.testing.assert_allclose(np.sort_complex(filtered), np.sort_complex(expected), atol=1e-9)
+
+
+def test_eso_feedback_adds_exactly_its_error_poles_for_any_inertia():
+    """Separation principle, by hand: the ESO's error (v - z1, -d/J - z2) evolves on its own with
+    [[1 - 2 T w, T], [-T w^2, 1]], a double root at z = 1 - T w, so feeding back v_hat = z1 instead
+    of v_m adds exactly that pair to the measured-feedback poles, for any inertia J."""
+    w = 200.0
+    base = scenario("paper_fig5", observer=[{"name": "eso", "kind": "eso", "bandwidth": w}],
+                    compensation__observer="eso", controller__feedback="measured")  # fmt: skip
+    fed = dataclasses.replace(base.axes[0], controller=dataclasses.replace(
+        base.axes[0].controller, feedback="observer:eso"))  # fmt: skip
+    period = base.sim.period
+    for inertia in (1.0, 2.5):
+        measured = axis_poles(base.axes[0], period, inertia).poles
+        poles = axis_poles(fed, period, inertia).poles
+        expected = np.concatenate([measured, [1.0 - period * w] * 2])
+        # a double root moves by sqrt(eps) under rounding
+        np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(expected), atol=1e-6)
+
+
+def test_precheck_message_names_the_verdict():
+    assert " is stable: " in closed_loop_poles(scenario("paper_fig5")).message()
+    unstable = closed_loop_poles(scenario("paper_fig5", controller__num=[1.509e9, 15633240.0e4]))
+    assert not unstable.stable and " is UNSTABLE: " in unstable.message()
+
+
+# --- observers: the interface contract and edge cases -----------------------------------------
+
+
+@pytest.mark.parametrize("kind", sorted(OBSERVERS))
+def test_every_observer_keeps_its_name_and_reports_nan_v_hat_only_when_it_has_none(kind):
+    cls = OBSERVERS[kind]
+    fields = {f.name for f in dataclasses.fields(cls)}
+    spec = cls(**{k: v for k, v in VALID.items() if k in fields})
+    obs = spec.build(1e-4, 2.5)
+    assert obs.name == spec.name
+    for _ in range(3):
+        obs.update(0.1, 0.3, 1.0)
+    assert math.isfinite(obs.f_hat)
+    assert math.isfinite(obs.v_hat) == spec.provides_rate
+
+
+def test_dob_sees_no_disturbance_on_a_body_coasting_at_constant_rate():
+    """No torque, no disturbance, v_m = 0.4 rad/s from the first sample: the backward difference is
+    zero from the start (the first sample has no predecessor, not a predecessor at rest)."""
+    obs = OBSERVERS["dob"](name="dob", bandwidth=200.0, order=2).build(1e-4, 2.5)
+    for _ in range(100):
+        obs.update(0.0, 0.4, 1.0)
+        assert obs.f_hat == 0.0
+
+
+# --- the sign function and friction at rest ---------------------------------------------------
+
+
+def test_sign_is_zero_at_zero_and_odd():
+    assert sign(0.0) == 0.0 and sign(-0.0) == 0.0
+    for x in (1e-300, 0.5, 1.0, 2.0, math.inf):
+        assert sign(x) == 1.0 and sign(-x) == -1.0
+
+
+@pytest.mark.parametrize("kind", sorted(k for k, cls in FRICTION_MODELS.items() if hasattr(cls, "torque")))
+def test_memoryless_friction_is_zero_at_zero_relative_rate_and_odd(kind):
+    model = FRICTION_MODELS[kind]()
+    assert model.torque(0.0) == 0.0
+    for x in (1e-4, 0.01, 0.3):
+        assert model.torque(-x) == -model.torque(x) != 0.0
+
+
+def test_lugre_steady_state_is_zero_at_rest_and_odd():
+    model = LuGreFriction()
+    assert model.steady_state(0.0) == 0.0
+    for x in (1e-4, 0.01, 0.3):
+        assert model.steady_state(-x) == -model.steady_state(x) > -math.inf
 
 
 # --- validation generated from the parameter tables -----------------------------------------

@@ -70,7 +70,7 @@ class ReducedOrderObserver:
 
     __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "gain", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, gain: float, initial: float, period: float, inertia: float = 1.0) -> None:
+    def __init__(self, name: str, gain: float, initial: float, period: float, inertia: float) -> None:
         self.name = name
         self.gain = gain
         self.period = period
@@ -127,7 +127,7 @@ class StateObserver:
 
     __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "inertia", "k1", "k2", "name", "period", "v_hat")
 
-    def __init__(self, name: str, k1: float, k2: float, initial: float, period: float, inertia: float = 1.0) -> None:
+    def __init__(self, name: str, k1: float, k2: float, initial: float, period: float, inertia: float) -> None:
         self.name = name
         self.k1 = k1
         self.k2 = k2
@@ -175,7 +175,7 @@ class FriedlandParkObserver:
 
     __slots__ = ("_started", "_v_prev", "_z", "f_hat", "gain", "inertia", "mu", "name", "period", "v_hat")
 
-    def __init__(self, name: str, gain: float, mu: float, initial: float, period: float, inertia: float = 1.0) -> None:
+    def __init__(self, name: str, gain: float, mu: float, initial: float, period: float, inertia: float) -> None:
         self.name, self.gain, self.mu, self.period, self.inertia = name, gain, mu, period, inertia
         self.f_hat = initial
         self.v_hat = math.nan
@@ -237,7 +237,7 @@ class DisturbanceObserver:
 
     __slots__ = ("_q", "_started", "_v_prev", "f_hat", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, bandwidth: float, order: int, period: float, inertia: float = 1.0) -> None:
+    def __init__(self, name: str, bandwidth: float, order: int, period: float, inertia: float) -> None:
         self.name = name
         self.period = period
         self.inertia = inertia
@@ -290,7 +290,7 @@ class ExtendedStateObserver:
 
     __slots__ = ("_v_prev", "_z2", "beta1", "beta2", "f_hat", "inertia", "name", "period", "v_hat")
 
-    def __init__(self, name: str, bandwidth: float, period: float, inertia: float = 1.0) -> None:
+    def __init__(self, name: str, bandwidth: float, period: float, inertia: float) -> None:
         self.name, self.period, self.inertia = name, period, inertia
         self.beta1, self.beta2 = 2.0 * bandwidth, bandwidth * bandwidth
         self.v_hat = 0.0
