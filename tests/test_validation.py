@@ -141,4 +141,4 @@ def test_every_problem_is_reported_not_only_the_first(tmp_path, capsys):
 def test_messages_say_what_was_got_and_expected():
     with pytest.raises(ScenarioError) as exc:
         scenario_from_text(edit("k1 = 90.0", "k1 = -5.0"), "x.toml")
-    assert exc.value.problems == ["x.toml: observer[1].k1: out of range (got -5.0, expected > 0.0)"]
+    assert exc.value.problems == ["x.toml: observer[1].k1: out of range (got -5.0, expected > 0.0 1/s)"]

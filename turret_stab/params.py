@@ -33,9 +33,16 @@ class Registry(dict):
         self.table = table
 
     def register(self, kind: str):
-        """Class decorator: make ``cls`` selectable as ``kind`` (sets ``cls.kind``)."""
+        """Class decorator: make ``cls`` selectable as ``kind`` (sets ``cls.kind``). A kind is registered
+        once: a second class under the same kind (a user model named like a built-in) is refused."""
 
         def add(cls: type) -> type:
+            if kind in self:
+                old = self[kind]
+                raise ValueError(
+                    f"{self.table} kind {kind!r} is already registered by {old.__module__}.{old.__qualname__}; "
+                    "choose another name"
+                )
             cls.kind = kind
             self[kind] = cls
             return cls
@@ -119,6 +126,7 @@ def _convert(tp: Any, value: Any) -> tuple[bool, Any]:
 
 def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None:
     values = value if isinstance(value, tuple) else (value,)
+    unit = f" {meta['unit']}" if meta.get("unit") else ""
     if meta.get("nonempty") and isinstance(value, tuple) and not value:
         problems.add(where, "must not be empty (got [], expected at least one value)")
     if isinstance(value, tuple) and len(value) > meta.get("max_items", MAX_ITEMS):
@@ -129,10 +137,10 @@ def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None
             problems.add(where, f"must be finite (got {v!r}, expected a finite number)")
             return
         if meta.get("gt") is not None and not v > meta["gt"]:
-            problems.add(where, f"out of range (got {v!r}, expected > {meta['gt']})")
+            problems.add(where, f"out of range (got {v!r}, expected > {meta['gt']}{unit})")
             return
         if meta.get("ge") is not None and not v >= meta["ge"]:
-            problems.add(where, f"out of range (got {v!r}, expected >= {meta['ge']})")
+            problems.add(where, f"out of range (got {v!r}, expected >= {meta['ge']}{unit})")
             return
     choices = meta.get("choices")
     if choices and value not in choices:
