@@ -225,21 +225,22 @@ def test_a_bad_variant_is_reported_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("inertia", [1.0, 4.0])
 @pytest.mark.parametrize(("sigma0", "sigma1"), [(1e5, 316.0), (1e5, 0.0), (1e5, 1.5e4), (1e6, 100.0)])
-def test_lugre_pre_sliding_is_stable_below_its_step_bound_and_rings_above(sigma0, sigma1):
-    """Released at 1e-4 rad/s with no force: 3% under max_timestep() the motion dies out (over at least
-    3 s, for the slow overdamped mode k / c of large sigma1); 3% over it a limit cycle remains (the
-    bristle saturates into sliding, so it stays bounded)."""
+def test_lugre_pre_sliding_is_stable_below_its_step_bound_and_rings_above(sigma0, sigma1, inertia):
+    """Released at 1e-4 rad/s with no force on inertia J: 3% under max_timestep(J) the motion dies out
+    (over at least 3 s, for the slow overdamped mode k / c of large sigma1); 3% over it a limit cycle
+    remains (the bristle saturates into sliding, so it stays bounded)."""
     model = LuGreFriction(sigma0=sigma0, sigma1=sigma1)
-    k, c = sigma0, sigma1 + model.sigma2
-    bound = model.max_timestep(1.0)
+    k, c = sigma0 / inertia, (sigma1 + model.sigma2) / inertia
+    bound = model.max_timestep(inertia)
     assert bound == pytest.approx((math.sqrt(c * c + 4 * k) - c) / k, rel=1e-12)  # the Jury bound, other form
 
     def peaks(dt: float) -> tuple[float, float]:
         torque = model.build(dt)
         v, out = 1e-4, np.empty(max(4000, math.ceil(3.0 / dt)))
         for n in range(len(out)):
-            v -= dt * torque(v, n * dt)
+            v -= dt * torque(v, n * dt) / inertia
             out[n] = v
         return float(np.max(np.abs(out[:100]))), float(np.max(np.abs(out[-100:])))
 

@@ -6,7 +6,9 @@ from __future__ import annotations
 import importlib
 import re
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -15,6 +17,9 @@ from conftest import scenario
 from turret_stab import ScenarioError, run
 from turret_stab.friction import FRICTION_MODELS, PaperFriction
 from turret_stab.observers import OBSERVERS
+from turret_stab.params import param
+from turret_stab.scenario import load_model
+from turret_stab.stability import axis_poles
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -60,3 +65,52 @@ def test_a_kind_is_registered_once(coulomb_only):
         OBSERVERS.register("dob")(coulomb_only)
     assert FRICTION_MODELS["paper"] is PaperFriction and PaperFriction.kind == "paper"
     assert coulomb_only.kind == "coulomb_only"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class UnitInertiaObserver:
+    """A user's observer 2 written for the paper's unit inertia: ``build(period)`` and
+    ``rate_estimator(period)`` only, so the loop and the pre-check give it J = 1."""
+
+    provides_rate: ClassVar[bool] = True
+    estimates: ClassVar[str] = "coulomb"
+    name: str = param(doc="unique observer name")
+    k1: float = param(90.0, unit="1/s", doc="rate gain", gt=0.0)
+
+    def build(self, period: float):
+        return OBSERVERS["state"](name=self.name, k1=self.k1, k2=1800.0).build(period)
+
+    def rate_estimator(self, period: float):
+        t = period
+        return np.array([[1 - t * self.k1]]), np.array([[t]]), np.array([[t * self.k1]]), np.array([1.0])
+
+
+@pytest.fixture
+def unit_inertia_observer():
+    OBSERVERS.register("unit_inertia_obs2")(UnitInertiaObserver)
+    try:
+        yield UnitInertiaObserver
+    finally:
+        OBSERVERS.pop("unit_inertia_obs2", None)
+
+
+def test_a_user_rate_estimator_for_unit_inertia_is_checked_as_written(unit_inertia_observer):
+    """On the vehicle's azimuth (J = 20,686 kg m^2) the user's v_hat model assumes J_o = 1: the
+    pre-check must use it as written, so its poles are those of the mismatched loop, by hand
+    (tests/test_strength.py's polynomial with J_o = 1), not the separated ones."""
+    from test_strength import _closed_loop_polynomial
+
+    s = scenario(
+        "two_axis_terrain",
+        azimuth__observer=[{"name": "mine", "kind": "unit_inertia_obs2", "k1": 90.0}],
+        azimuth__compensation__observer="",
+        azimuth__controller__feedback="observer:mine",
+        azimuth__controller__per_unit_inertia=False,
+    )
+    axis = s.axis("azimuth")
+    inertia = load_model(s).axis("azimuth").inertia
+    poles = axis_poles(axis, s.sim.period, inertia).poles
+    mismatched = np.roots(_closed_loop_polynomial(axis, s.sim.period, inertia, estimator_inertia=1.0))
+    separated = np.roots(_closed_loop_polynomial(axis, s.sim.period, inertia))
+    np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(mismatched), atol=1e-7)
+    assert np.max(np.abs(np.sort_complex(mismatched) - np.sort_complex(separated))) > 1e-3

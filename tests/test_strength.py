@@ -20,7 +20,7 @@ from turret_stab.disturbance import HULL_PROFILES, Harmonics
 from turret_stab.friction import FRICTION_MODELS, LuGreFriction, sign
 from turret_stab.metrics import MetricsAccumulator
 from turret_stab.observers import OBSERVERS, FriedlandParkSpec
-from turret_stab.scenario import CompensationSpec, SimSpec
+from turret_stab.scenario import CompensationSpec, SimSpec, load_model
 from turret_stab.sensors import CHANNELS, SensorSpec
 from turret_stab.stability import axis_poles, closed_loop_poles
 from turret_stab.trace import Trace
@@ -277,6 +277,76 @@ def test_precheck_message_names_the_verdict():
     assert " is stable: " in closed_loop_poles(scenario("paper_fig5")).message()
     unstable = closed_loop_poles(scenario("paper_fig5", controller__num=[1.509e9, 15633240.0e4]))
     assert not unstable.stable and " is UNSTABLE: " in unstable.message()
+
+
+def _closed_loop_polynomial(axis, period: float, inertia: float, estimator_inertia: float | None = None):
+    """Characteristic polynomial by hand, from transfer functions: plant v = (T / J) / (z - 1) u,
+    controller u = -g C(z) y with g = J when per unit inertia, C by scipy's bilinear transform, and y
+    either v or observer 2's v_hat[k+1] = (1 - T k1) v_hat[k] + T u[k] / J_o + T k1 v[k] (J_o the
+    inertia the observer assumes):
+    (z - 1 + T k1) (z - 1) a + g b (T / J_o (z - 1) + T^2 k1 / J), else (z - 1) a + g (T / J) b."""
+    b, a = signal.bilinear(axis.controller.num, axis.controller.den, fs=1.0 / period)
+    b = np.concatenate([np.zeros(len(a) - len(b)), b]) * (inertia if axis.controller.per_unit_inertia else 1.0)
+    z_1 = np.array([1.0, -1.0])
+    if axis.controller.feedback == "measured":
+        return np.polyadd(np.polymul(z_1, a), period / inertia * b)
+    k1 = axis.observer(axis.controller.feedback_observer).k1
+    j_o = inertia if estimator_inertia is None else estimator_inertia
+    pole = np.array([1.0, -1.0 + period * k1])
+    return np.polyadd(np.polymul(pole, np.polymul(z_1, a)),
+                      np.polymul(b, np.polyadd(period / j_o * z_1, [period**2 * k1 / inertia])))  # fmt: skip
+
+
+@pytest.mark.parametrize("per_unit_inertia", [True, False])
+@pytest.mark.parametrize("feedback", ["observer:obs2", "measured"])
+def test_precheck_poles_of_each_vehicle_axis_match_the_polynomial_by_hand(per_unit_inertia, feedback):
+    s = scenario("two_axis_terrain", azimuth__controller__per_unit_inertia=per_unit_inertia,
+                 elevation__controller__per_unit_inertia=per_unit_inertia,
+                 azimuth__controller__feedback=feedback, elevation__controller__feedback=feedback)  # fmt: skip
+    model = load_model(s)
+    largest = 0.0
+    for axis in s.axes:
+        inertia = model.axis(axis.name).inertia
+        assert inertia > 1000.0  # kg m^2: a J != 1 case
+        poles = axis_poles(axis, s.sim.period, inertia).poles
+        expected = np.roots(_closed_loop_polynomial(axis, s.sim.period, inertia))
+        np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(expected), atol=1e-7)
+        largest = max(largest, float(np.max(np.abs(expected))))
+    assert closed_loop_poles(s).max_magnitude == pytest.approx(largest, abs=1e-9)
+
+
+@pytest.mark.parametrize("unstable", ["azimuth", "elevation"])
+def test_precheck_reports_the_worst_axis_by_name(unstable):
+    s = scenario("two_axis_terrain", **{f"{unstable}__controller__num": [1.509e9, 15633240.0e4]})
+    report = closed_loop_poles(s)
+    assert not report.stable and report.feedback.startswith(f"{unstable}: ")
+    other = next(a for a in s.axes if a.name != unstable)
+    assert axis_poles(other, s.sim.period, load_model(s).axis(other.name).inertia).stable
+    assert report.max_magnitude > 1.0
+
+
+def test_rate_estimators_default_to_the_papers_unit_inertia():
+    for spec in (OBSERVERS["state"](name="o", k1=90.0, k2=1800.0), OBSERVERS["eso"](name="o", bandwidth=200.0)):
+        for default, unit in zip(spec.rate_estimator(1e-4), spec.rate_estimator(1e-4, 1.0), strict=True):
+            np.testing.assert_array_equal(default, unit)
+
+
+def test_lugre_starts_in_steady_sliding_at_its_first_rate():
+    """z(0) = g(v0) s(v0) / sigma0 makes dz/dt = 0, so the first torque is the Stribeck curve's."""
+    model = LuGreFriction()
+    for v0 in (1e-3, 0.3, 2.0):
+        for v in (v0, -v0):
+            assert model.build(1e-4)(v, 0.0) == pytest.approx(model.steady_state(v), rel=1e-12)
+    assert model.build(1e-4)(0.0, 0.0) == 0.0
+
+
+@pytest.mark.parametrize("name", ["two_axis_prescribed", "two_axis_terrain"])
+def test_hull_yaw_command_follows_its_harmonics_with_their_phases(name):
+    s = scenario(name, duration=0.05, metrics_start=0.0, hull__yaw_amplitude=[0.02, 0.01],
+                 hull__yaw_frequency=[0.3, 7.0], hull__yaw_phase=[0.7, -1.2])  # fmt: skip
+    tr = run(s).trace
+    expected = 0.02 * np.sin(2 * np.pi * 0.3 * tr.time + 0.7) + 0.01 * np.sin(2 * np.pi * 7.0 * tr.time - 1.2)
+    np.testing.assert_allclose(tr.hull_rate_command, expected, rtol=0, atol=1e-15)
 
 
 # --- observers: the interface contract and edge cases -----------------------------------------
