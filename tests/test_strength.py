@@ -89,6 +89,62 @@ def test_every_metric_equals_its_hand_calculation_across_blocks_and_a_window_sta
     assert set(m) == {*expected, "window", "scenario", "observers"}
 
 
+def test_two_axis_metrics_by_hand_on_a_synthetic_trace():
+    """Every key of a two-axis run's metrics against a hand calculation: random columns, a bore that
+    wanders around a reference far from +x (azimuth 0.9 rad, elevation 0.2 rad), several blocks and a
+    window that starts inside the second. The reference is the bore at the window's first sample."""
+    s = load_scenario(SCENARIOS / "two_axis_terrain.toml", {"metrics_start": 0.00137})
+    names = {a.name: [o.name for o in a.observers] for a in s.axes}
+    n, period = 101, s.sim.period
+    rng = np.random.default_rng(12)
+    full = Trace.empty(n, names, vehicle=True)
+    full.time[:] = np.arange(n) * period
+    for name, array in full.columns():
+        if name != "time":
+            array[:] = rng.normal(0.3, 1.0, n) * 1e-2
+    az = 0.9 + rng.normal(0.0, 0.05, n)
+    el = 0.2 + rng.normal(0.0, 0.05, n)
+    full.vehicle["bore_x"][:] = np.cos(el) * np.cos(az)
+    full.vehicle["bore_y"][:] = np.cos(el) * np.sin(az)
+    full.vehicle["bore_z"][:] = np.sin(el)
+    acc = MetricsAccumulator(s)
+    start = 0
+    for size in (7, 13, 1, 40, 40):
+        acc.add(full.view(slice(start, start + size)), start)
+        start += size
+    m = acc.result()
+    w = full.time >= 0.00137 - 1e-12
+    first = int(np.flatnonzero(w)[0])
+    assert 7 < first < 20
+
+    def rms(x):
+        return math.sqrt(sum(v * v for v in x) / len(x))
+
+    bore = np.column_stack([full.vehicle[f"bore_{c}"] for c in "xyz"])[w]
+    ref = bore[0]
+    angle = [math.acos(min(1.0, float(b @ ref))) for b in bore]
+    traverse = [(a - az[first] + math.pi) % (2 * math.pi) - math.pi for a in az[w]]
+    elevation = [e - el[first] for e in el[w]]
+    assert m["los"] == pytest.approx({
+        "rms_mrad": 1e3 * rms(angle), "peak_mrad": 1e3 * max(angle),
+        "traverse_rms_mrad": 1e3 * rms(traverse), "elevation_rms_mrad": 1e3 * rms(elevation),
+    }, rel=1e-7)  # fmt: skip
+    v, yaw = full.vehicle, full.axes["azimuth"].hull_rate[w]
+    assert m["hull"] == pytest.approx({
+        "yaw_rate_rms": rms(yaw), "pitch_rate_rms": rms(v["hull_pitch_rate"][w]),
+        "roll_rate_rms": rms(v["hull_roll_rate"][w]), "bounce_velocity_rms": rms(v["hull_bounce_velocity"][w]),
+        "bounce_acceleration_rms": rms(v["hull_bounce_acceleration"][w]),
+        "yaw_tracking_error": rms(yaw - full.hull_rate_command[w]),
+    }, rel=1e-9)  # fmt: skip
+    for name, axis in full.axes.items():
+        got = m["axes"][name]
+        assert "hull_tracking_error" not in got
+        assert got["rate_rms"] == pytest.approx(rms(axis.rate[w]), rel=1e-9)
+        assert got["control_rms"] == pytest.approx(rms(axis.control[w]), rel=1e-9)
+        assert got["isolation_db"] == pytest.approx(20 * math.log10(rms(axis.hull_rate[w]) / rms(axis.rate[w])))
+    assert set(m) == {"scenario", "window", "axes", "los", "hull"}
+
+
 def test_a_turret_that_never_moved_has_null_isolation():
     s = load_scenario(SCENARIOS / "paper_fig3_noisefree.toml", {"metrics_start": 0.0})
     tr = Trace.empty(5, [])

@@ -300,6 +300,91 @@ def test_a_recording_must_cover_the_run(tmp_path):
     assert shipped.hull.covers(11.99)
 
 
+HEADER = "time,yaw_rate,pitch_rate,roll_rate\n"
+
+
+@pytest.mark.parametrize(
+    ("body", "words"),
+    [
+        ("0,0,0,0\n1,0.01,0,0\n", None),  # two rows that cover the run: enough
+        ("0,0,0,0\n", "time must increase strictly"),
+        ("0,0,0,0\n0.5,0,0,0\n0.5,0,0,0\n1,0,0,0\n", "time must increase strictly"),
+        ("0.5,0,0,0\n1,0,0,0\n", "does not cover the run"),
+        ("0,0,0,0\n1,10.0,0,0\n", None),  # exactly the 10 rad/s limit is allowed
+        ("0,0,0,0\n1,0,-10.001,0\n", "column 'pitch_rate' exceeds 10"),
+        ("# made by hand\n0,0,0,0\n1,0,x,0\n", "line 4 is not numbers"),
+        ("0,0,0,0\n1,0,0\n", "line 3 has 3 values, expected 4"),
+        ("0,0,0,0\n1,0,nan,0\n", "column 'pitch_rate' has values that are not finite"),
+    ],
+)
+def test_a_recorded_csv_is_checked_at_its_boundaries(tmp_path, body, words):
+    path = tmp_path / "hull.csv"
+    path.write_text(HEADER + body)
+    problems = [p for p in _problems_of(path) if "hull.path" in p]
+    if words is None:
+        assert problems == []
+    else:
+        assert any(words in p for p in problems), problems
+
+
+def _problems_of(path, duration: float = 1.0) -> list[str]:
+    try:
+        two_axis(f'kind = "recorded"\npath = "{path}"', duration=duration)
+    except ScenarioError as exc:
+        return exc.problems
+    return []
+
+
+def test_recorded_missing_columns_are_named_and_so_are_those_found(tmp_path):
+    path = tmp_path / "hull.csv"
+    path.write_text("time, yaw_rate\n0,0\n1,0\n")
+    (problem,) = _problems_of(path)
+    assert problem.endswith("(missing columns pitch_rate, roll_rate (got time, yaw_rate))")
+
+
+def test_recorded_files_are_told_apart_even_with_the_same_modification_time(tmp_path):
+    """The reading cache is keyed by path and mtime: a second file with the same mtime is not the first."""
+    import os
+
+    from turret_stab.disturbance import Recorded
+
+    one, two = tmp_path / "one.csv", tmp_path / "two.csv"
+    one.write_text(HEADER + "0,0.01,0,0\n1,0.01,0,0\n")
+    two.write_text(HEADER + "0,0.02,0,0\n1,0.02,0,0\n")
+    os.utime(two, ns=(os.stat(one).st_atime_ns, os.stat(one).st_mtime_ns))
+    assert Recorded(path=str(one)).rate(0.5) == 0.01
+    assert Recorded(path=str(two)).rate(0.5) == 0.02
+    assert Recorded(path=str(one)).rate(0.5) == 0.01
+
+
+def test_a_recorded_file_over_50_mib_is_refused_before_it_is_read(tmp_path):
+    path = tmp_path / "huge.csv"
+    with open(path, "wb") as f:
+        f.truncate((50 << 20) + 1)  # sparse: nothing is written
+    (problem,) = _problems_of(path)
+    assert "larger than 50 MiB" in problem
+    with open(path, "wb") as f:
+        f.truncate(50 << 20)
+    (problem,) = _problems_of(path)
+    assert "50 MiB" not in problem and "not a CSV file" in problem  # at the limit it is read
+
+
+def test_a_relative_recorded_path_is_relative_to_the_scenario_file(tmp_path, monkeypatch):
+    """Resolved against the scenario's folder, not the working folder; the command is the CSV
+    interpolated linearly."""
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "hull.csv").write_text(HEADER + "0,0.0,0,0\n0.1,0.02,0,0\n")
+    text = TWO_AXIS.format(duration=0.05, start=0.0, seed=1) + '[hull]\nkind = "recorded"\npath = "hull.csv"\n'
+    (folder / "s.toml").write_text(text)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "hull.csv").write_text(HEADER + "0,0.5,0,0\n0.1,0.5,0,0\n")  # a decoy
+    monkeypatch.chdir(elsewhere)
+    tr = run(load_scenario(folder / "s.toml")).trace
+    np.testing.assert_allclose(tr.hull_rate_command, 0.2 * tr.time, rtol=1e-12, atol=1e-15)
+
+
 # --- line of sight, torque limits, recording ---------------------------------------------------
 
 

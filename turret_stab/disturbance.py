@@ -224,9 +224,12 @@ def _read_recorded(path) -> dict[str, np.ndarray]:
     key = (str(path), os.stat(path).st_mtime)
     if key not in _RECORDED_CACHE:
         if os.stat(path).st_size > 50 << 20:
-            raise ValueError("larger than 50 MB")
+            raise ValueError("larger than 50 MiB")
         with open(path, newline="", encoding="utf-8") as f:
-            lines = [(i, row) for i, row in enumerate(csv.reader(f), start=1) if row and not row[0].startswith("#")]
+            try:
+                lines = [(i, row) for i, row in enumerate(csv.reader(f), start=1) if row and not row[0].startswith("#")]
+            except csv.Error as exc:
+                raise ValueError(f"not a CSV file: {exc}") from None
         if not lines:
             raise ValueError("no header line")
         names = [name.strip() for name in lines[0][1]]
