@@ -278,6 +278,49 @@ def test_two_axis_keys_are_validated_with_one_line_each(extra, words):
     assert any(words in line for line in exc.value.problems), exc.value.problems
 
 
+HULL_BAD = [
+    ('kind = "prescribed"\npitch_amplitude = [0.1, 0.1]\npitch_frequency = [1.0]',
+     "hull.pitch_frequency: length differs from pitch_amplitude (got 1 values, expected 2)"),
+    ('kind = "prescribed"\nroll_amplitude = [0.1]\nroll_frequency = [1.0]\nroll_phase = [0.0, 1.0]',
+     "hull.roll_phase: length differs from roll_amplitude (got 2 values, expected 1)"),
+    ('kind = "prescribed"\nbounce_amplitude = [0.1]\nbounce_frequency = [5000.0]',
+     "hull.bounce_frequency: above the Nyquist frequency of the timestep (got 5000 Hz, expected < 5000 Hz)"),
+    ('kind = "terrain"\nyaw_amplitude = [0.1]\nyaw_frequency = [1.0, 2.0]',
+     "hull.yaw_frequency: length differs from yaw_amplitude (got 2 values, expected 1)"),
+    ('kind = "terrain"\nband = [0.0, 2.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nband = [0.1, 2.0, 3.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nband = [2.0, 0.1]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nspeed = 40.5', "hull.speed: out of range (got 40.5, expected <= 40 m/s)"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("hull", "words"), HULL_BAD, ids=[b[1].split(":")[0] + str(i) for i, b in enumerate(HULL_BAD)])
+def test_vehicle_hull_cross_checks_name_the_field(hull, words):
+    with pytest.raises(ScenarioError) as exc:
+        two_axis(hull)
+    assert any(line.endswith(words) or f": {words}" in line for line in exc.value.problems), exc.value.problems
+
+
+def test_vehicle_hull_limits_are_inclusive_where_documented():
+    """Just under Nyquist, a band reaching 10 cycles/m and 40 m/s are accepted."""
+    two_axis('kind = "prescribed"\nbounce_amplitude = [0.01]\nbounce_frequency = [4999.0]')
+    two_axis('kind = "terrain"\nband = [0.011, 10.0]\nspeed = 40.0')
+
+
+def test_prescribed_vehicle_motion_needs_the_two_axis_model():
+    base = (SCENARIOS / "paper_fig3.toml").read_text().split("[hull]")[0]
+    with pytest.raises(ScenarioError) as exc:
+        scenario_from_text(base + '[hull]\nkind = "prescribed"\npitch_amplitude = [0.1]\npitch_frequency = [1.0]\n',
+                           "x.toml")  # fmt: skip
+    assert exc.value.problems == [
+        'x.toml: hull: pitch, roll and bounce need the two-axis vehicle (sim.model = "turret_two_axis")'
+    ]
+    scenario_from_text(base + '[hull]\nkind = "prescribed"\nyaw_amplitude = [0.1]\nyaw_frequency = [1.0]\n', "x.toml")
+    with pytest.raises(ScenarioError) as exc:
+        scenario_from_text(base + '[hull]\nkind = "terrain"\n', "x.toml")
+    assert 'x.toml: hull: terrain needs the two-axis vehicle (sim.model = "turret_two_axis")' in exc.value.problems
+
+
 def test_vehicle_hulls_and_tables_need_the_two_axis_model():
     base = (SCENARIOS / "paper_fig3.toml").read_text()
     with pytest.raises(ScenarioError, match="terrain needs the two-axis vehicle"):
