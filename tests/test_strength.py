@@ -473,12 +473,13 @@ def _violations(cls: type) -> list[tuple[str, object, str]]:
             hint = next(a for a in typing.get_args(hint) if a is not type(None))
         integer = hint is int
         array = typing.get_origin(hint) is tuple
+        unit = f" {meta['unit']}" if meta["unit"] else ""  # the message quotes the unit, if any
         if meta.get("gt") is not None:
             bad = int(meta["gt"]) if integer else float(meta["gt"])
-            out.append((f.name, [bad] if array else bad, f"expected > {meta['gt']}"))
+            out.append((f.name, [bad] if array else bad, f"expected > {meta['gt']}{unit})"))
         if meta.get("ge") is not None:
             bad = int(meta["ge"]) - 1 if integer else float(meta["ge"]) - 1.0
-            out.append((f.name, [bad] if array else bad, f"expected >= {meta['ge']}"))
+            out.append((f.name, [bad] if array else bad, f"expected >= {meta['ge']}{unit})"))
         if meta.get("choices"):
             out.append((f.name, "no_such_choice", "unknown value"))
         if meta.get("nonempty"):
