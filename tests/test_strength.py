@@ -191,6 +191,15 @@ def test_harmonics_rate_and_rates_agree_with_the_formula():
     assert Harmonics(amplitude=(0.1,), frequency=(2.0,)).phase == (0.0,)
 
 
+def test_harmonics_built_in_python_with_mismatched_lengths_raise_instead_of_dropping_one():
+    """Scenario validation names the field; a Harmonics made directly must not silently drop a term."""
+    lopsided = Harmonics(amplitude=(0.02, 0.01), frequency=(1.0,))
+    with pytest.raises(ValueError):
+        lopsided.rate(0.3)
+    with pytest.raises(ValueError):
+        lopsided.rates(np.array([0.3]))
+
+
 # --- noise: every channel from its own seeded stream ------------------------------------------
 
 

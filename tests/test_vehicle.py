@@ -498,3 +498,21 @@ def test_a_two_axis_recording_has_each_axis_the_line_of_sight_and_the_vehicle(tm
     counts = recording.row_counts(path)
     for body in ("world/hull", "world/turret", "world/gun", "world/road"):
         assert counts[body]["timed"] > 0, body
+
+
+def test_recorded_vehicle_rates_interpolate_each_column_and_bounce_is_optional(tmp_path):
+    """Columns (bounce, pitch, roll) interpolated linearly by hand; a file without bounce_velocity
+    gives zero bounce, and the column is read when present (in any order)."""
+    from turret_stab.disturbance import Recorded
+
+    without = tmp_path / "without.csv"
+    without.write_text(HEADER + "0,0,0.1,-0.2\n1,0,0.3,0.4\n")
+    with_bounce = tmp_path / "with.csv"
+    columns = "bounce_velocity, roll_rate, time, pitch_rate, yaw_rate\n"
+    with_bounce.write_text(columns + "0.5,-0.2,0,0.1,0\n-0.5,0.4,1,0.3,0\n")
+    times = np.array([0.0, 0.25, 1.0])
+    expected_pitch, expected_roll = 0.1 + 0.2 * times, -0.2 + 0.6 * times
+    np.testing.assert_allclose(Recorded(path=str(without)).vehicle_rates(times),
+                               np.column_stack([0 * times, expected_pitch, expected_roll]), rtol=1e-15)  # fmt: skip
+    np.testing.assert_allclose(Recorded(path=str(with_bounce)).vehicle_rates(times),
+                               np.column_stack([0.5 - times, expected_pitch, expected_roll]), rtol=1e-15)  # fmt: skip
