@@ -2,9 +2,10 @@
 
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a linear closed loop
 that the stability pre-check finds unstable; one line per problem on stderr); 3 the simulation
-diverged (no results written); 130 interrupted (SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT
-(no results written). MuJoCo, numpy and matplotlib are imported only once the arguments and
-``--out`` have been checked, inside the handlers of these exits.
+diverged (no results written); 4 a study finished but some of its runs failed (each named on stderr,
+left out of the results); 130 interrupted (SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT (no
+results written; a study keeps its finished runs in results.jsonl for ``--resume``). MuJoCo, numpy
+and matplotlib are imported only once the arguments and ``--out`` have been checked, inside the handlers of these exits.
 """
 
 from __future__ import annotations
@@ -18,13 +19,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import ModelError, OutputError, PrecheckError, ScenarioError, SimulationError, safe_text
-from .outputs import RECORDING_FILE, atomic_dir, check_target
+from .outputs import RECORDING_FILE, atomic_dir, check_study_target, check_target
 
 if TYPE_CHECKING:
     from .scenario import Scenario
 
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
+EXIT_RUNS_FAILED = 4
 EXIT_INTERRUPTED = 130
 TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
@@ -234,29 +236,40 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from .shipped import resolve
 
     protect = [resolve(args.study, "study"), *_shipped()]
-    check_target(args.out, args.force, protect)
-    from .scenario import load_scenario
-    from .stability import closed_loop_poles
-    from .study import format_table, load_study, run_study, write_results
+    check_study_target(args.out, args.force, args.resume, protect)
+    from .execution import ProgressLine, local_executor
+    from .outputs import STUDY_JOURNAL, study_dir
+    from .study import failed_runs, format_table, load_study, run_study, write_results
 
     study = load_study(args.study, allow_large=args.allow_large, seeds=args.seeds)
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
-    unstable = []
-    for variant in study.variants:
-        check = closed_loop_poles(load_scenario(study.base, variant.overrides))
-        if not check.stable:
-            unstable.append(f"{args.study}: variant {variant.name!r}: {check.message()}")
-    if unstable and not args.allow_unstable:
-        raise PrecheckError("\n".join([*unstable, "use --allow-unstable to run them anyway"]))
-    report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, {args.jobs} job(s)")
-    with atomic_dir(out, force=args.force, protect=[*protect, study.base]) as tmp:
-        rows = run_study(study, jobs=args.jobs, duration=args.duration, report=report)
-        write_results(study, rows, tmp)
+    executor = local_executor(args.jobs, warn=report)
+    report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, "
+           f"{executor.workers} worker(s)")  # fmt: skip
+    progress = ProgressLine()
+    with study_dir(out, force=args.force, resume=args.resume, protect=[*protect, study.base]) as folder:
+        try:
+            rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
+                             journal=folder / STUDY_JOURNAL, resume=args.resume,
+                             allow_unstable=args.allow_unstable)  # fmt: skip
+        except (KeyboardInterrupt, SystemExit) as exc:
+            print(f"turret-stab: stopped with {progress.done} of {progress.total} runs saved in "
+                  f"{folder / STUDY_JOURNAL}; --resume finishes the study", file=sys.stderr)  # fmt: skip
+            if isinstance(exc, KeyboardInterrupt):
+                return EXIT_INTERRUPTED
+            raise
+        write_results(study, rows, folder)
     print(format_table(study, rows))
     print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, runs.csv and the "
           f"charts in {out}")  # fmt: skip
+    failed = failed_runs(rows)
+    if failed:
+        for line in failed:
+            print(f"turret-stab: failed run: {safe_text(line)}", file=sys.stderr)
+        print(f"turret-stab: {len(failed)} run(s) failed; the results leave them out", file=sys.stderr)
+        return EXIT_RUNS_FAILED
     return 0
 
 
@@ -308,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo. "
         "Scenarios and studies are TOML files, or the name of a shipped one (turret-stab list).",
         epilog="Exit codes: 0 success, 2 bad input (scenario, study, MJCF, --out, unstable linear loop), "
-        "3 the simulation diverged, 130 interrupted, 128 + n on signal n. Outputs appear only when complete.",
+        "3 the simulation diverged, 4 some runs of a study failed, 130 interrupted, 128 + n on signal n. Outputs "
+        "appear only when complete; an interrupted study keeps its finished runs for --resume.",
     )
     parser.add_argument("--version", action="version", version=f"turret-stab {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -355,11 +369,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a study: a base scenario and its variants, over noise seeds",
         description="Run every variant of a study over its noise seeds and write results.csv (mean, std, "
         "95%% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
-        "into DIR; print the table.",
+        "into DIR; print the table. Each run is saved to DIR/results.jsonl as it finishes: a run that diverges, "
+        "raises or is refused by the stability pre-check is recorded with its status and the study goes on "
+        "(exit code 4 at the end); an interrupted study is finished with --resume.",
     )
     p_cmp.add_argument("study", help="study TOML file, or the name of a shipped one (turret-stab list)")
-    _output_options(p_cmp, unstable=True)
-    p_cmp.add_argument("--jobs", type=_positive_int, default=1, metavar="N", help="parallel processes (default 1)")
+    p_cmp.add_argument("--out", required=True, metavar="DIR", help="study folder (created if missing)")
+    p_cmp.add_argument("--force", action="store_true", help="delete DIR's contents first if it is not empty")
+    p_cmp.add_argument("--resume", action="store_true", help="go on with the partial study in DIR: run only the "
+                       "runs its results.jsonl lacks (the study, seeds and --duration must be the same)")  # fmt: skip
+    p_cmp.add_argument("--duration", type=_positive_float, metavar="S", help=DURATION_HELP)
+    p_cmp.add_argument("--allow-unstable", action="store_true", help="run the variants the stability pre-check "
+                       "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
+    p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
+                       "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
     )

@@ -217,6 +217,65 @@ def atomic_dir(out: str | Path, force: bool = False, protect: Iterable[str | Pat
                     break
 
 
+STUDY_JOURNAL = "results.jsonl"
+STUDY_RESULTS = "results.json"
+
+
+def check_study_target(
+    out: str | Path, force: bool = False, resume: bool = False, protect: Iterable[str | Path] = ()
+) -> tuple[Path, list[Path]]:
+    """(the study folder for ``--out``, what it holds), or :class:`OutputError` saying why it cannot be used
+    (see :func:`study_dir`). Cheap: run it before loading anything heavy."""
+    target = check_target(out, True, protect)
+    try:
+        entries = list(target.iterdir()) if target.is_dir() else []
+    except OSError as exc:
+        raise OutputError(f"--out {out} cannot be read ({_describe(exc)})") from None
+    journal = target / STUDY_JOURNAL
+    if entries and resume and not journal.is_file():
+        raise OutputError(f"--out {out} holds no study journal ({STUDY_JOURNAL}): there is nothing to resume")
+    if entries and not resume and not force:
+        if journal.is_file() and not (target / STUDY_RESULTS).exists():
+            raise OutputError(f"--out {out} holds a partial study: --resume finishes it, --force starts it over")
+        raise OutputError(f"--out {out} exists and is not empty (use --force to replace it)")
+    return target, entries
+
+
+@contextmanager
+def study_dir(
+    out: str | Path, force: bool = False, resume: bool = False, protect: Iterable[str | Path] = ()
+) -> Iterator[Path]:
+    """Yield the study folder ``out`` itself, claimed with the same lock and refusals as :func:`atomic_dir`.
+
+    A study writes its journal (``results.jsonl``) there run by run and its results at the end,
+    ``results.json`` last: a folder without results.json is a partial study, which ``resume`` goes on
+    with. A non-empty folder is refused unless ``resume`` (it must then hold a journal) or ``force``
+    (its contents are deleted first). Parents created for ``out`` are removed if nothing was written.
+    """
+    protect = list(protect)
+    target, _ = check_study_target(out, force, resume, protect)
+    created: list[Path] = []
+    try:
+        created = _make_parents(target.parent)
+        with _lock(target):
+            target, entries = check_study_target(out, force, resume, protect)
+            if entries and not resume:
+                for entry in entries:
+                    shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
+            target.mkdir(mode=0o777, exist_ok=True)
+            created = []
+            yield target
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise OutputError(f"cannot write --out {out}: {_describe(exc)}{where}") from None
+    finally:
+        for folder in created:
+            try:
+                folder.rmdir()
+            except OSError:
+                break
+
+
 def write_metrics(metrics: dict, path: Path) -> Path:
     """Metrics as indented JSON with a trailing newline."""
     path.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")

@@ -21,8 +21,9 @@ explicit list::
 
 Override keys are dotted paths (quote them in TOML: ``"sensors.turret_gyro_noise"``); a table
 value replaces the whole table (``friction = { kind = "lugre" }`` starts from LuGre's defaults).
-Each run is exactly ``turret_stab.run(load_scenario(base, overrides))``: the study layer adds
-nothing to the physics.
+Each run is exactly ``turret_stab.run(load_scenario(base, overrides))``, after the stability
+pre-check: the study layer adds nothing to the physics. Runs go through :mod:`turret_stab.execution`
+(workers, failures recorded as statuses, the results.jsonl journal, resuming).
 
 ``seeds = N`` (default 1) runs every variant with N noise seeds, ``seed = s0, s0 + 1, ...`` from the
 variant's own seed s0; results give per variant and metric the mean, the sample std and a 95%
@@ -37,10 +38,7 @@ import csv
 import itertools
 import json
 import math
-import multiprocessing
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +46,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .errors import ScenarioError, short_repr
+from .execution import Executor, Journal, Outcome, ProgressLine, RunSpec, fingerprint, local_executor
 from .model import TurretModel
 from .runner import run
 from .scenario import Scenario, load_scenario, parse_toml, read_text_file
@@ -199,49 +198,80 @@ def variant_seeds(study: Study, variant: Variant) -> tuple[list[int], bool]:
 def run_variant(
     base: Path, overrides: dict[str, Any], duration: float | None = None, seed: int | None = None
 ) -> dict[str, Any]:
-    """Metrics of one run of a variant (a process-pool task: one MuJoCo run per process at a time)."""
+    """Metrics of one run of a variant, in this process."""
     overrides = overrides if seed is None else {**overrides, "seed": seed}
     return run(load_scenario(base, overrides, duration=duration)).metrics
 
 
+def run_key(variant: Variant, seed: int) -> str:
+    """The name of one run of a study (unique: variant names are)."""
+    return f"{variant.name}/seed={seed}"
+
+
+def plan_runs(
+    study: Study, duration: float | None = None, allow_unstable: bool = False
+) -> tuple[list[tuple[list[int], bool]], list[RunSpec]]:
+    """(per variant: its seeds and whether it is deterministic, every run of the study as a RunSpec)."""
+    plan = [variant_seeds(study, v) for v in study.variants]
+    specs = [
+        RunSpec(run_key(v, seed), str(study.base), {**v.overrides, "seed": seed}, duration, allow_unstable)
+        for v, (seeds, _) in zip(study.variants, plan, strict=True)
+        for seed in seeds
+    ]
+    return plan, specs
+
+
 def run_study(
     study: Study,
-    jobs: int = 1,
+    jobs: int | None = 1,
     duration: float | None = None,
-    report: Callable[[str], None] | None = None,
+    progress: ProgressLine | None = None,
+    executor: Executor | None = None,
+    journal: Path | None = None,
+    resume: bool = False,
+    allow_unstable: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run every variant over its seeds (in ``jobs`` spawned processes when > 1); one row per variant.
+    """Run every variant over its seeds; one row per variant, in the study's order.
 
-    A row holds the variant's ``runs`` (seed and metrics each), ``summary`` (:func:`summaries`) and,
-    when the study has a reference, ``vs_reference`` (paired ratios, :func:`paired_ratios`).
+    Runs go to ``executor`` (default :func:`~turret_stab.execution.local_executor` of ``jobs``); each
+    outcome updates ``progress`` and is appended to ``journal`` (a results.jsonl path) as it
+    arrives. With ``resume`` the runs already in the journal are not run again. A row holds the
+    variant's successful ``runs`` (seed and metrics each), its ``failures`` (seed, status, message),
+    ``summary`` (:func:`summaries` over the successful runs) and, when the study has a reference,
+    ``vs_reference`` (paired ratios, :func:`paired_ratios`). Rows are made from the JSON the journal
+    holds, so a resumed study gives the same rows as an uninterrupted one.
     """
-    plan = [variant_seeds(study, v) for v in study.variants]
-    tasks = [(i, seed) for i, (seeds, _) in enumerate(plan) for seed in seeds]
-    results: dict[tuple[int, int], dict[str, Any]] = {}
+    plan, specs = plan_runs(study, duration, allow_unstable)
+    executor = executor if executor is not None else local_executor(jobs)
+    outcomes: dict[str, Outcome] = {}
+    book = None
+    if journal is not None:
+        book = Journal(journal, fingerprint(specs, {"study": study.name, "base": str(study.base)}))
+        if resume and journal.exists():
+            outcomes = book.load()
+    missing = [s for s in specs if s.key not in outcomes]
+    if progress is not None:
+        progress.begin(len(specs), len(specs) - len(missing))
+    f = book.open(resume) if book is not None else None
+    try:
 
-    def done(i: int, seed: int, metrics: dict[str, Any]) -> None:
-        results[(i, seed)] = metrics
-        if report is not None:
-            key = headline_metrics([{"runs": [{"metrics": metrics}]}])[0]
-            value = scalar_metrics(metrics)[key]
-            shown = "n/a" if value is None else f"{value:.4g}"
-            report(f"[{len(results)}/{len(tasks)}] {study.variants[i].name} seed {seed}: {key} {shown}")
+        def done(outcome: Outcome) -> None:
+            if f is not None:
+                book.append(f, outcome)
+            outcomes[outcome.key] = Outcome(**json.loads(json.dumps(asdict(outcome))))  # as the journal has it
+            if progress is not None:
+                progress.update(outcome)
 
-    if jobs <= 1:
-        for i, seed in tasks:
-            done(i, seed, run_variant(study.base, study.variants[i].overrides, duration, seed))
-    else:
-        # Spawned, not forked: MuJoCo callbacks are process-global and forked children inherit them.
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = {
-                pool.submit(run_variant, study.base, study.variants[i].overrides, duration, seed): (i, seed)
-                for i, seed in tasks
-            }
-            for future in as_completed(futures):
-                done(*futures[future], future.result())
+        if missing:
+            executor.execute(missing, done)
+    finally:
+        if f is not None:
+            f.close()
     rows = []
-    for i, (v, (seeds, exact)) in enumerate(zip(study.variants, plan, strict=True)):
-        runs = [{"seed": seed, "metrics": results[(i, seed)]} for seed in seeds]
+    for v, (seeds, exact) in zip(study.variants, plan, strict=True):
+        got = [(seed, outcomes[run_key(v, seed)]) for seed in seeds]
+        runs = [{"seed": seed, "metrics": o.metrics} for seed, o in got if o.ok]
+        failures = [{"seed": seed, "status": o.status, "message": o.message} for seed, o in got if not o.ok]
         rows.append(
             {
                 "variant": v.name,
@@ -249,6 +279,7 @@ def run_study(
                 "overrides": v.overrides,
                 "deterministic": exact,
                 "runs": runs,
+                "failures": failures,
                 "summary": {k: x.as_dict() for k, x in summaries(runs, exact).items()},
             }
         )
@@ -260,6 +291,11 @@ def run_study(
                 {k: x.as_dict() for k, x in paired_ratios(ref, row).items()} if ref is not None else None
             )
     return rows
+
+
+def failed_runs(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per failed run of a study's rows: ``variant seed S: status: message``."""
+    return [f"{r['variant']} seed {x['seed']}: {x['status']}: {x['message']}" for r in rows for x in r["failures"]]
 
 
 METRIC_COLUMNS = (
@@ -290,7 +326,10 @@ def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
 def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
     """The metrics a study's table, charts and paired ratios show: the paper's rate_rms and angle_rms, or
     a two-axis run's line-of-sight rms and each axis's rate_rms."""
-    metrics = rows[0]["runs"][0]["metrics"]
+    with_runs = [r for r in rows if r["runs"]]
+    if not with_runs:
+        return ("rate_rms", "angle_rms")
+    metrics = with_runs[0]["runs"][0]["metrics"]
     if "axes" not in metrics:
         return ("rate_rms", "angle_rms")
     return ("los.rms_mrad", *(f"{axis}.rate_rms" for axis in metrics["axes"]))
@@ -299,6 +338,8 @@ def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
 def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:
     """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant."""
     flat = [scalar_metrics(r["metrics"]) for r in runs]
+    if not flat:
+        return {}
     return {k: summarize((f[k] for f in flat), exact=exact) for k in flat[0]}
 
 
@@ -329,6 +370,7 @@ def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
     out: dict[str, Any] = {"variant": row["variant"]}
     out.update({f: row["levels"].get(f, "") for f in factors})
     out["runs"] = len(row["runs"])
+    out["failed"] = len(row["failures"])
     for key, x in row["summary"].items():
         out.update({f"{key}.{part}": x[part] for part in ("mean", "std", "ci95_low", "ci95_high")})
     for key, x in (row.get("vs_reference") or {}).items():
@@ -337,26 +379,41 @@ def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
 
 
 def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
-    """results.json, results.csv, runs.csv and a chart per headline metric (``rate_rms.png``, ...) in ``out``."""
-    doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
-    (out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
+    """results.json, results.csv, runs.csv (failed runs included, with their status) and a chart per
+    headline metric (``rate_rms.png``, ...) in ``out``. Each file is written beside its name and renamed
+    into place, results.json last: a folder with results.json holds a finished study."""
     per_run = [
-        {"variant": r["variant"], "seed": run_["seed"], **scalar_metrics(run_["metrics"])}
+        {"variant": r["variant"], "seed": run_["seed"], "status": "ok", **scalar_metrics(run_["metrics"])}
         for r in rows
         for run_ in r["runs"]
     ]
+    per_run += [
+        {"variant": r["variant"], "seed": x["seed"], "status": x["status"], "message": x["message"]}
+        for r in rows
+        for x in r["failures"]
+    ]
+    _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
     _write_csv(out / "runs.csv", per_run)
     for metric in headline_metrics(rows):
-        bar_chart(study, rows, metric, out / f"{metric.replace('.', '_')}.png")
+        path = out / f"{metric.replace('.', '_')}.png"
+        draw_bar_chart(study, rows, metric).savefig(_partial(path), dpi=110, format="png")
+        _partial(path).replace(path)
+    doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
+    _partial(out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    _partial(out / "results.json").replace(out / "results.json")
+
+
+def _partial(path: Path) -> Path:
+    return path.with_name(f".{path.name}.partial")
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     columns = list(dict.fromkeys(k for r in rows for k in r))
-    with path.open("w", newline="", encoding="utf-8") as f:
+    with _partial(path).open("w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
+    _partial(path).replace(path)
 
 
 def _group_of(study: Study, row: dict[str, Any]) -> str:
@@ -383,12 +440,6 @@ def chart_unit(metric: str) -> tuple[str, float]:
     return "mrad/s", 1e3
 
 
-def bar_chart(study: Study, rows: list[dict[str, Any]], metric: str, path: Path) -> Path:
-    """``metric``'s chart (:func:`draw_bar_chart`) saved as ``path``."""
-    draw_bar_chart(study, rows, metric).savefig(path, dpi=110)
-    return path
-
-
 def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Figure:
     """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
     combination of the other factors; the reference level drawn as a dashed line across its group and
@@ -401,7 +452,7 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
     x = np.arange(len(groups))
     for i, bar in enumerate(bars):
         cells = [table.get((bar, g)) for g in groups]
-        summary = [c["summary"][metric] if c else None for c in cells]
+        summary = [c["summary"].get(metric) if c else None for c in cells]
         mean = np.array([s["mean"] * scale if s and s["mean"] is not None else np.nan for s in summary])
         low = np.array([s["ci95_low"] * scale if s and s["ci95_low"] is not None else np.nan for s in summary])
         high = np.array([s["ci95_high"] * scale if s and s["ci95_high"] is not None else np.nan for s in summary])
@@ -418,7 +469,7 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
     if study.reference in bars:
         for gi, g in enumerate(groups):
             ref = table.get((study.reference, g))
-            if ref is not None and ref["summary"][metric]["mean"] is not None:
+            if ref is not None and (ref["summary"].get(metric) or {}).get("mean") is not None:
                 ax.hlines(ref["summary"][metric]["mean"] * scale, gi - 0.45, gi + 0.45, colors="k", linestyles="--",
                           linewidth=1.2)  # fmt: skip
         ax.plot([], [], "k--", label=f"{study.reference} (reference)")
@@ -433,8 +484,8 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
 
 
 def format_table(study: Study, rows: list[dict[str, Any]]) -> str:
-    """The printed table: per variant its runs, the headline metrics (mean ± std over seeds) and their
-    paired ratios to the reference (reference / variant: mean and 95% interval)."""
+    """The printed table: per variant its successful runs (and failed ones), the headline metrics (mean ± std
+    over seeds) and their paired ratios to the reference (reference / variant: mean and 95% interval)."""
     ref = study.reference or "reference"
     keys = headline_metrics(rows)
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
@@ -448,7 +499,8 @@ def format_table(study: Study, rows: list[dict[str, Any]]) -> str:
             study.factors and row["levels"].get(study.factors[0]) == study.reference
         )
         ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
-        line = f"  {row['variant']:<{w}}{len(row['runs']):>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
+        runs = f"{len(row['runs'])}" + (f" ({len(row['failures'])} failed)" if row["failures"] else "")
+        line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
         lines.append((line + "".join(f"{r:<28}" for r in ratios)).rstrip())
     return "\n".join(lines)
 

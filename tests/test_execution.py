@@ -1,0 +1,286 @@
+"""Fault-tolerant study execution: failed runs recorded, dead workers replaced, interrupted studies resumed,
+the same results from every executor."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import SCENARIOS
+
+from turret_stab.errors import ScenarioError
+from turret_stab.execution import (
+    STOP_TIMEOUT,
+    InProcess,
+    Journal,
+    LocalPool,
+    Outcome,
+    ProgressLine,
+    RunSpec,
+    _worker_main,
+    local_executor,
+    perform,
+)
+from turret_stab.study import load_study, run_study
+
+FIG5 = str(SCENARIOS / "paper_fig5.toml")
+UNSTABLE = {"controller.num": [1.509e8, 1.509e8 * 103.6]}  # 1000x the paper's gain
+SHORT = 0.05  # s of simulated time per run: these tests are about execution, not physics
+
+
+def spec(key: str, **overrides) -> RunSpec:
+    return RunSpec(key, FIG5, overrides, SHORT)
+
+
+def test_perform_records_each_kind_of_failure_with_its_message():
+    ok = perform(spec("ok"))
+    assert ok.status == "ok" and ok.metrics["window"] == pytest.approx([0.01, SHORT])
+    refused = perform(spec("unstable", **UNSTABLE))
+    assert refused.status == "refused" and "UNSTABLE" in refused.message and refused.metrics is None
+    bad = perform(spec("bad", **{"controller.gain": -1.0}))
+    assert bad.status == "error" and "controller.gain: unknown key" in bad.message
+    diverged = perform(RunSpec("diverged", FIG5, UNSTABLE, SHORT, allow_unstable=True))
+    assert diverged.status == "diverged" and "diverged" in diverged.message.lower()
+
+
+def test_local_executor_uses_the_cores_and_caps_jobs_above_them_with_a_warning():
+    cores = len(os.sched_getaffinity(0))
+    warnings: list[str] = []
+    assert local_executor(None).workers == cores
+    assert local_executor(cores + 3, warn=warnings.append).workers == cores
+    assert warnings == [f"--jobs {cores + 3} is more than the {cores} available cores: using {cores}"]
+    assert isinstance(local_executor(1), InProcess)
+    with pytest.raises(ValueError, match="workers: expected an integer >= 1"):
+        LocalPool(0)
+
+
+def _collect(executor, specs) -> dict[str, Outcome]:
+    got: dict[str, Outcome] = {}
+    executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    return got
+
+
+def _dying_worker(conn) -> None:
+    """A worker that dies (SIGKILL) whenever it is handed the run named "doomed"."""
+
+    class Conn:
+        def recv(self):
+            item = conn.recv()
+            if item is not None and item.key == "doomed":
+                os.kill(os.getpid(), signal.SIGKILL)
+            return item
+
+        def send(self, x):
+            conn.send(x)
+
+    _worker_main(Conn())
+
+
+class DyingPool(LocalPool):
+    worker_main = staticmethod(_dying_worker)
+
+
+@pytest.mark.processes
+def test_a_run_that_kills_its_worker_twice_is_recorded_and_the_others_finish():
+    specs = [spec("a", seed=1), spec("doomed"), spec("b", seed=2), spec("c", seed=3)]
+    got = _collect(DyingPool(2), specs)
+    assert set(got) == {"a", "doomed", "b", "c"}
+    assert got["doomed"].status == "killed" and got["doomed"].attempts == 2
+    assert got["doomed"].message == "its worker died twice (killed by SIGKILL)"
+    reference = _collect(InProcess(), [s for s in specs if s.key != "doomed"])
+    for key in "abc":
+        assert got[key].ok and got[key].metrics == reference[key].metrics
+
+
+@pytest.mark.processes
+def test_a_worker_killed_from_outside_costs_one_retry_and_changes_no_result():
+    import multiprocessing
+
+    specs = [spec(f"s{i}", seed=i) for i in range(6)]
+    got: dict[str, Outcome] = {}
+    killed = []
+
+    def done(outcome: Outcome) -> None:
+        got[outcome.key] = outcome
+        if not killed:  # after the first result, SIGKILL every worker: the busy ones lose their run
+            for child in multiprocessing.active_children():
+                os.kill(child.pid, signal.SIGKILL)
+                killed.append(child.pid)
+
+    LocalPool(2).execute(specs, done)
+    assert killed and set(got) == {s.key for s in specs}
+    assert all(o.ok for o in got.values())
+    assert 1 <= sum(o.attempts == 2 for o in got.values()) <= 2  # at most the runs in flight were retried
+    reference = _collect(InProcess(), specs)
+    assert {k: o.metrics for k, o in got.items()} == {k: o.metrics for k, o in reference.items()}
+    assert multiprocessing.active_children() == []  # every worker stopped
+
+
+def test_the_journal_resumes_only_its_own_study_and_drops_a_line_cut_by_a_kill(tmp_path):
+    path = tmp_path / "results.jsonl"
+    journal = Journal(path, "abc")
+    with journal.open(resume=False) as f:
+        journal.append(f, Outcome("one", "ok", metrics={"rate_rms": 0.1}))
+        journal.append(f, Outcome("two", "diverged", message="boom"))
+    path.write_text(path.read_text() + '{"key": "three", "sta')  # killed while writing
+    loaded = journal.load()
+    assert loaded == {
+        "one": Outcome("one", "ok", metrics={"rate_rms": 0.1}),
+        "two": Outcome("two", "diverged", message="boom"),
+    }
+    with journal.open(resume=True) as f:
+        journal.append(f, Outcome("three", "ok", metrics={}))
+    lines = path.read_text().splitlines()
+    assert len(lines) == 4 and json.loads(lines[3])["key"] == "three"
+    with pytest.raises(ScenarioError, match="belongs to a different study"):
+        Journal(path, "other").load()
+    path.write_text(path.read_text().replace('"two"', '"two", "extra": 1'))
+    with pytest.raises(ScenarioError, match="line 3 is not a run record"):
+        journal.load()
+
+
+def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monkeypatch):
+    import io
+
+    clock = iter([-5.0, 0.0, 10.0, 20.0])
+    monkeypatch.setattr(time, "monotonic", lambda: next(clock))
+    stream = io.StringIO()
+    line = ProgressLine(stream, every=0.0)
+    line.begin(total=12, already=2)  # t = 0
+    line.update(Outcome("a", "ok"))  # t = 10: 1 run in 10 s, 9 to go
+    line.update(Outcome("b", "refused", message="UNSTABLE"))  # t = 20
+    assert stream.getvalue().splitlines() == [
+        "turret-stab: [3/12], elapsed 0m10s, ETA 1m30s",
+        "turret-stab: run b refused: UNSTABLE",
+        "turret-stab: [4/12], 1 failed, elapsed 0m20s, ETA 1m20s",
+    ]
+
+
+STUDY = """name = "exec"
+base = "{base}"
+reference = "plain"
+seeds = {seeds}
+
+[[variant]]
+name = "plain"
+overrides = {{}}
+
+[[variant]]
+name = "unstable"
+overrides = {{ "controller.num" = [1.509e8, 1.5633e10] }}
+
+[[variant]]
+name = "feedback"
+overrides = {{ "compensation.observer" = "", "controller.feedback" = "measured" }}
+"""
+
+
+def write_study(folder: Path, seeds: int = 2) -> Path:
+    path = folder / "study.toml"
+    path.write_text(STUDY.format(base=FIG5, seeds=seeds))
+    return path
+
+
+def test_refused_runs_are_rows_with_failures_and_the_rest_is_summarized(tmp_path):
+    rows = {r["variant"]: r for r in run_study(load_study(write_study(tmp_path)), duration=SHORT)}
+    assert rows["unstable"]["runs"] == [] and rows["unstable"]["summary"] == {}
+    assert [(f["seed"], f["status"]) for f in rows["unstable"]["failures"]] == [(1, "refused"), (2, "refused")]
+    assert len(rows["plain"]["runs"]) == 2 and rows["plain"]["failures"] == []
+    assert rows["plain"]["summary"]["rate_rms"]["n"] == 2
+    assert rows["unstable"]["vs_reference"]["rate_rms"]["n"] == 0
+
+
+def cli(*args: str, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "turret_stab", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=300, **kwargs)  # fmt: skip
+
+
+@pytest.mark.processes
+def test_a_study_with_failed_runs_writes_its_results_names_them_and_exits_4(tmp_path):
+    study = write_study(tmp_path)
+    done = cli("compare", str(study), "--out", "out", "--duration", str(SHORT), "--jobs", "2", cwd=tmp_path)
+    assert done.returncode == 4, done.stderr
+    assert "failed run: unstable seed 1: refused: closed loop" in done.stderr
+    assert "2 run(s) failed; the results leave them out" in done.stderr
+    runs = (tmp_path / "out" / "runs.csv").read_text().splitlines()
+    assert sum(",refused," in r for r in runs) == 2 and len(runs) == 1 + 6
+    assert "2 (2 failed)" not in done.stdout and "0 (2 failed)" in done.stdout
+
+
+def _interrupt_after(args: list[str], cwd: Path, journal: Path, lines: int, sig: int) -> tuple[int, str, float]:
+    """Start ``turret-stab *args`` in a session of its own, send ``sig`` once ``journal`` has ``lines`` lines;
+    (exit code, stderr, seconds from the signal to the exit)."""
+    proc = subprocess.Popen([sys.executable, "-m", "turret_stab", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # fmt: skip
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < lines):
+        time.sleep(0.02)
+    os.kill(proc.pid, sig)
+    sent = time.monotonic()
+    _, err = proc.communicate(timeout=60)
+    stopped = time.monotonic() - sent
+    assert _session_processes(proc.pid) == []  # nothing of its session is left running
+    return proc.returncode, err, stopped
+
+
+@pytest.mark.processes
+def test_an_interrupted_study_stops_its_workers_fast_and_resumes_to_the_uninterrupted_result(tmp_path):
+    """Ctrl-C, then SIGTERM during the resumed study, then a last resume: the files equal those of a study
+    run in one go in this process (--jobs 1), byte for byte."""
+    study = write_study(tmp_path, seeds=4)
+    args = ["compare", str(study), "--duration", "0.3"]
+    whole = cli(*args, "--out", "whole", "--jobs", "1", cwd=tmp_path)
+    assert whole.returncode == 4, whole.stderr
+    journal = tmp_path / "part" / "results.jsonl"
+    code, err, stopped = _interrupt_after([*args, "--out", "part", "--jobs", "2"], tmp_path, journal, 3, signal.SIGINT)
+    assert code == 130 and stopped < STOP_TIMEOUT + 1.0, err  # workers terminated, not waited for
+    assert "--resume finishes the study" in err
+    first = len(journal.read_text().splitlines()) - 1
+    assert 2 <= first < 12 and not (tmp_path / "part" / "results.json").exists()
+    refused = cli(*args, "--out", "part", cwd=tmp_path)
+    assert refused.returncode == 2 and "holds a partial study: --resume finishes it" in refused.stderr
+    resume = [*args, "--out", "part", "--jobs", "2", "--resume"]
+    if first < 10:
+        code, err, stopped = _interrupt_after(resume, tmp_path, journal, first + 3, signal.SIGTERM)
+        assert code == 143 and stopped < STOP_TIMEOUT + 1.0, err
+        assert f"[{first + 1}/12]" in err  # the runs resumed from the journal count as done
+    done = cli(*resume, cwd=tmp_path)
+    assert done.returncode == 4, done.stderr
+    lines = journal.read_text().splitlines()
+    assert len(lines) == 1 + 12 and len({json.loads(x)["key"] for x in lines[1:]}) == 12  # each run once
+    for name in ("results.json", "results.csv", "runs.csv"):
+        assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
+
+
+def _session_processes(session: int, wait: float = 1.0) -> list[str]:
+    """The processes of ``session`` still running after ``wait`` s (multiprocessing's resource tracker
+    leaves when it sees its parent's pipe close, a moment after the parent)."""
+    deadline = time.monotonic() + wait
+    while True:
+        ps = subprocess.run(["ps", "-o", "stat=,args=", "-s", str(session)], capture_output=True, text=True)
+        left = [line for line in ps.stdout.splitlines() if not line.startswith("Z")]  # zombies have ended
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(0.05)
+
+
+def test_resume_refuses_a_folder_without_a_journal_and_force_starts_over(tmp_path, monkeypatch):
+    from turret_stab.cli import main
+
+    study = write_study(tmp_path, seeds=1)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "notes.txt").write_text("mine")
+    monkeypatch.chdir(tmp_path)
+    assert main(["compare", str(study), "--out", "out", "--resume", "--duration", str(SHORT), "--jobs", "1"]) == 2
+    assert (tmp_path / "out" / "notes.txt").exists()
+    assert main(["compare", str(study), "--out", "out", "--force", "--duration", str(SHORT), "--jobs", "1"]) == 4
+    assert not (tmp_path / "out" / "notes.txt").exists() and (tmp_path / "out" / "results.json").exists()
+    other = cli("compare", str(study), "--out", "out", "--resume", "--seeds", "3", "--duration", str(SHORT),
+                "--jobs", "1", cwd=tmp_path)  # fmt: skip
+    assert other.returncode == 2 and "belongs to a different study or settings" in other.stderr

@@ -1,0 +1,356 @@
+"""Running many scenario runs: in this process, on spawned local workers, with a journal and progress.
+
+A study is a list of :class:`RunSpec` (a scenario path, its overrides, a duration): this module runs
+them and hands back one :class:`Outcome` per spec, whatever happens to the runs:
+
+* A run that the stability pre-check refuses (``refused``), that diverges (``diverged``) or that
+  raises (``error``) is an outcome with its status and message; the others go on.
+* Local workers are spawned processes (MuJoCo's callbacks are process-global, so never threads or
+  forks), each running one run at a time. A worker that dies (SIGKILL, out of memory, a crash in C)
+  costs only the run it held: the worker is replaced and the run retried once, then recorded as
+  ``killed``.
+* Ctrl-C or SIGTERM reaches the caller as usual (KeyboardInterrupt, SystemExit); on the way out
+  every worker is terminated, then killed, within :data:`STOP_TIMEOUT` s.
+* A :class:`Journal` (``results.jsonl``) gets every outcome as soon as it is known, one flushed and
+  fsynced line each, so an interrupted study loses no finished run and can be resumed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing
+import os
+import signal
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from multiprocessing.connection import wait
+from pathlib import Path
+from typing import Any, Protocol, TextIO
+
+from .errors import ScenarioError, short_repr
+
+STATUSES = ("ok", "refused", "diverged", "error", "killed")
+"""What became of a run: ran; refused by the stability pre-check; diverged (SimulationError); raised
+anything else; its worker died twice."""
+STOP_TIMEOUT = 2.0
+"""s: how long stopping the workers may take (terminate, then kill)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run: ``load_scenario(base, overrides, duration=duration)``, pre-checked unless ``allow_unstable``.
+
+    ``key`` names the run uniquely within its study (``variant/seed=3``).
+    """
+
+    key: str
+    base: str
+    overrides: dict[str, Any]
+    duration: float | None = None
+    allow_unstable: bool = False
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What a run gave: ``status`` (one of :data:`STATUSES`), its metrics when ``ok``, else a message."""
+
+    key: str
+    status: str
+    metrics: dict[str, Any] | None = None
+    message: str = ""
+    attempts: int = 1
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def perform(spec: RunSpec) -> Outcome:
+    """Run ``spec`` here and now; every failure but an interruption becomes an outcome."""
+    from .errors import SimulationError
+    from .runner import run
+    from .scenario import load_scenario
+    from .stability import closed_loop_poles
+
+    try:
+        scenario = load_scenario(spec.base, spec.overrides, duration=spec.duration)
+        if not spec.allow_unstable:
+            check = closed_loop_poles(scenario)
+            if not check.stable:
+                return Outcome(spec.key, "refused", message=check.message())
+        return Outcome(spec.key, "ok", metrics=run(scenario).metrics)
+    except SimulationError as exc:
+        return Outcome(spec.key, "diverged", message=str(exc))
+    except ScenarioError as exc:
+        return Outcome(spec.key, "error", message="; ".join(exc.problems))
+    except Exception as exc:  # a study records any failure of one run and goes on
+        return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+
+
+class Executor(Protocol):
+    """Runs specs and calls ``done`` with each outcome as it arrives (in any order)."""
+
+    workers: int
+
+    def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None: ...
+
+
+class InProcess:
+    """Every run in this process, one after the other (``--jobs 1``)."""
+
+    workers = 1
+
+    def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
+        for spec in specs:
+            done(perform(spec))
+
+
+def _worker_main(conn: Any) -> None:
+    """A local worker: receive a spec, send back its outcome, until told to stop or the parent goes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    while True:
+        try:
+            spec = conn.recv()
+        except (EOFError, OSError):
+            return
+        if spec is None:
+            return
+        conn.send(perform(spec))
+
+
+@dataclass
+class _Worker:
+    process: Any
+    conn: Any
+    spec: RunSpec | None = None
+
+
+def _death(process: Any) -> str:
+    code = process.exitcode
+    if code is not None and code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+class LocalPool:
+    """``workers`` spawned processes, one run each at a time; a dead worker is replaced and its run retried
+    once. The processes live for one :meth:`execute` and are always stopped on the way out."""
+
+    def __init__(self, workers: int) -> None:
+        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+            raise ValueError(f"workers: expected an integer >= 1 (got {short_repr(workers)})")
+        self.workers = workers
+        self._context = multiprocessing.get_context("spawn")
+
+    worker_main = staticmethod(_worker_main)
+    """What each worker process runs (a module-level function of one Connection)."""
+
+    def _start(self) -> _Worker:
+        parent, child = self._context.Pipe()
+        process = self._context.Process(target=self.worker_main, args=(child,), daemon=True)
+        process.start()
+        child.close()
+        return _Worker(process, parent)
+
+    def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
+        queue = deque(specs)
+        attempts: dict[str, int] = {}
+        pool: list[_Worker] = []
+        try:
+            pool = [self._start() for _ in range(min(self.workers, len(queue)))]
+            while queue or any(w.spec is not None for w in pool):
+                for w in pool:
+                    if w.spec is None and queue:
+                        w.spec = queue.popleft()
+                        attempts[w.spec.key] = attempts.get(w.spec.key, 0) + 1
+                        w.conn.send(w.spec)
+                busy = [w for w in pool if w.spec is not None]
+                ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0))
+                for i, w in enumerate(pool):
+                    if w.spec is None or not (w.conn in ready or w.process.sentinel in ready):
+                        continue
+                    spec, w.spec = w.spec, None
+                    try:
+                        outcome = w.conn.recv() if w.conn.poll() else None
+                    except (EOFError, OSError):
+                        outcome = None
+                    if outcome is not None:
+                        done(Outcome(**{**asdict(outcome), "attempts": attempts[spec.key]}))
+                        continue
+                    w.process.join(STOP_TIMEOUT)
+                    why = _death(w.process)
+                    w.conn.close()
+                    pool[i] = self._start()
+                    if attempts[spec.key] < 2:
+                        queue.appendleft(spec)
+                    else:
+                        done(Outcome(spec.key, "killed", message=f"its worker died twice ({why})", attempts=2))
+        finally:
+            _stop(pool)
+
+
+def _stop(pool: Iterable[_Worker]) -> None:
+    """Tell idle workers to leave, terminate busy ones, kill whatever is left after STOP_TIMEOUT."""
+    pool = list(pool)
+    for w in pool:
+        try:
+            if w.spec is None:
+                w.conn.send(None)
+            else:
+                w.process.terminate()
+        except (OSError, ValueError):
+            pass
+    deadline = time.monotonic() + STOP_TIMEOUT / 2
+    for w in pool:
+        w.process.join(max(0.0, deadline - time.monotonic()))
+    for w in pool:
+        if w.process.is_alive():
+            w.process.terminate()
+    deadline = time.monotonic() + STOP_TIMEOUT / 2
+    for w in pool:
+        w.process.join(max(0.0, deadline - time.monotonic()))
+        if w.process.is_alive():
+            w.process.kill()
+            w.process.join(0.1)
+        w.conn.close()
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def local_executor(jobs: int | None, warn: Callable[[str], None] | None = None) -> Executor:
+    """``jobs`` local workers (default: the available cores; more than that is capped, with a warning);
+    one job runs in this process."""
+    cores = available_cores()
+    if jobs is None:
+        jobs = cores
+    elif jobs > cores:
+        if warn is not None:
+            warn(f"--jobs {jobs} is more than the {cores} available cores: using {cores}")
+        jobs = cores
+    return InProcess() if jobs <= 1 else LocalPool(jobs)
+
+
+def fingerprint(specs: Sequence[RunSpec], about: dict[str, Any]) -> str:
+    """sha256 of what the runs are (every spec, and ``about``): a journal is resumed only by the same study."""
+    doc = {"about": about, "specs": [asdict(s) for s in specs]}
+    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
+
+
+class Journal:
+    """``results.jsonl``: a header line (``fingerprint``), then one line per outcome, flushed and fsynced.
+
+    :meth:`load` gives the outcomes already there (a truncated last line, from a kill mid-write, is
+    dropped); a journal of a different study is a :class:`ScenarioError`.
+    """
+
+    def __init__(self, path: Path, fingerprint: str) -> None:
+        self.path = Path(path)
+        self.fingerprint = fingerprint
+
+    def load(self) -> dict[str, Outcome]:
+        lines = self.path.read_text(encoding="utf-8").splitlines(keepends=True)
+        if not lines:
+            return {}
+        try:
+            header = json.loads(lines[0])
+        except json.JSONDecodeError:
+            header = None
+        if not isinstance(header, dict) or header.get("fingerprint") != self.fingerprint:
+            why = "the journal belongs to a different study or settings (its runs, seeds or duration differ)"
+            raise ScenarioError([f"{self.path}: {why}: --force starts the study over"])
+        out: dict[str, Outcome] = {}
+        for number, line in enumerate(lines[1:], start=2):
+            try:
+                record = json.loads(line)
+                outcome = Outcome(**record)
+            except (json.JSONDecodeError, TypeError) as exc:
+                if number == len(lines) and not line.endswith("\n"):
+                    break  # cut short by a kill while it was written: that run is simply missing
+                raise ScenarioError([f"{self.path}: line {number} is not a run record ({exc})"]) from None
+            out[outcome.key] = outcome
+        return out
+
+    def open(self, resume: bool) -> TextIO:
+        """The journal for appending; a fresh one (with its header) unless ``resume``."""
+        if resume and self.path.exists() and self.path.stat().st_size > 0:
+            text = self.path.read_text(encoding="utf-8")
+            f = self.path.open("a", encoding="utf-8")
+            if not text.endswith("\n"):  # drop the cut line so the next record starts clean
+                f.close()
+                self.path.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
+                f = self.path.open("a", encoding="utf-8")
+            return f
+        f = self.path.open("w", encoding="utf-8")
+        self._write(f, {"fingerprint": self.fingerprint})
+        return f
+
+    @staticmethod
+    def _write(f: TextIO, record: dict[str, Any]) -> None:
+        f.write(json.dumps(record, allow_nan=False) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+    def append(self, f: TextIO, outcome: Outcome) -> None:
+        self._write(f, asdict(outcome))
+
+
+def _clock(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = round(seconds)
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+class ProgressLine:
+    """``done/total``, failures and an ETA on one live line (a terminal), or a line every ``every`` s;
+    a failed run gets a line of its own with its status and message."""
+
+    def __init__(self, stream: TextIO | None = None, every: float = 10.0) -> None:
+        self.stream = stream if stream is not None else sys.stderr
+        self.every = every
+        self.live = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.begin(0, 0)
+
+    def begin(self, total: int, already: int = 0) -> None:
+        """``total`` runs, ``already`` of them finished before (resumed: done, but not in the rate)."""
+        self.total, self.already, self.done, self.failed = total, already, already, 0
+        self.start = time.monotonic()
+        self._last = -math.inf
+
+    def text(self, now: float | None = None) -> str:
+        ran = self.done - self.already
+        elapsed = (time.monotonic() if now is None else now) - self.start
+        eta = elapsed / ran * (self.total - self.done) if ran else math.nan
+        failed = f", {self.failed} failed" if self.failed else ""
+        return f"[{self.done}/{self.total}]{failed}, elapsed {_clock(elapsed)}, ETA {_clock(eta)}"
+
+    def update(self, outcome: Outcome) -> None:
+        self.done += 1
+        self.failed += not outcome.ok
+        if not outcome.ok:
+            self._print(f"run {outcome.key} {outcome.status}: {outcome.message}", newline=True)
+        now = time.monotonic()
+        if self.live or now - self._last >= self.every or self.done == self.total:
+            self._last = now
+            self._print(self.text(now), newline=not self.live or self.done == self.total)
+
+    def _print(self, line: str, newline: bool) -> None:
+        prefix = "\r\x1b[2K" if self.live else ""
+        self.stream.write(f"{prefix}turret-stab: {line}" + ("\n" if newline else ""))
+        self.stream.flush()
