@@ -49,11 +49,13 @@ from .errors import ScenarioError, short_repr
 from .execution import Executor, Journal, Outcome, ProgressLine, RunSpec, fingerprint, local_executor
 from .model import TurretModel
 from .runner import run
-from .scenario import Scenario, load_scenario, parse_toml, read_text_file
+from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
 from .shipped import other_kind, resolve
 from .stats import Summary, summarize
+from .uncertainty import Uncertain, lookup, parse_uncertain
 
-STUDY_KEYS = ("name", "description", "base", "reference", "seeds", "factors", "variant")
+STUDY_KEYS = ("name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain")
+KINDS = ("grid", "monte_carlo")
 MAX_SEEDS = 10_000
 
 
@@ -75,7 +77,25 @@ class Study:
     reference: str = ""
     description: str = ""
     seeds: int = 1
-    """Noise seeds per variant."""
+    """Noise seeds per variant (replicates of a Monte Carlo)."""
+    kind: str = "grid"
+    uncertain: list[Uncertain] = field(default_factory=list)
+    """Scenario keys drawn per replicate (``kind = "monte_carlo"``)."""
+
+    def replicate_overrides(self, variant: Variant, seed: int) -> dict[str, Any]:
+        """The overrides of replicate ``seed`` of ``variant``: its own, the seed and the drawn parameters."""
+        doc = apply_overrides(_document(self.base), variant.overrides) if self.uncertain else {}
+        return {**variant.overrides, "seed": seed, **{u.key: u.value(seed, doc) for u in self.uncertain}}
+
+
+_DOCUMENTS: dict[Path, dict[str, Any]] = {}
+
+
+def _document(path: Path) -> dict[str, Any]:
+    """The TOML document of a base scenario (read once per process)."""
+    if path not in _DOCUMENTS:
+        _DOCUMENTS[path] = parse_toml(read_text_file(path, "scenario"), str(path))
+    return _DOCUMENTS[path]
 
 
 MAX_VARIANTS = 1000
@@ -114,6 +134,18 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(
             f"{path}: seeds: out of range (got {short_repr(seeds)}, expected an integer from 1 to {MAX_SEEDS})"
         )
+    kind = doc.get("kind", "grid")
+    if kind not in KINDS:
+        problems.append(f"{path}: kind: unknown (got {short_repr(kind)}, expected one of {', '.join(KINDS)})")
+    uncertain: list[Uncertain] = []
+    if "uncertain" in doc:
+        if kind != "monte_carlo":
+            problems.append(f'{path}: uncertain: only a kind = "monte_carlo" study draws parameters')
+        else:
+            uncertain, found = parse_uncertain(doc["uncertain"], f"{path}: uncertain")
+            problems += found
+    if kind == "monte_carlo" and isinstance(seeds, int) and seeds == 1:
+        problems.append(f"{path}: seeds: a Monte Carlo needs at least 2 replicates (got 1)")
     factors = doc.get("factors", {})
     if not isinstance(factors, dict) or not all(
         isinstance(levels, dict) and levels and all(isinstance(o, dict) for o in levels.values())
@@ -169,16 +201,30 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         raise ScenarioError(problems)
     base = path.parent / doc["base"]
     base = (base if base.exists() else resolve(doc["base"], "scenario")).resolve()
-    for variant in variants:  # validate every variant before running any
+    study = Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""), seeds, kind,
+                  uncertain)  # fmt: skip
+    for variant in variants:  # validate every variant (its first replicate) before running any
         try:
-            load_scenario(base, variant.overrides)
+            vdoc = apply_overrides(_document(base), variant.overrides)
+            for u in uncertain:
+                at = lookup(vdoc, u.key)
+                number = isinstance(at, (int, float)) and not isinstance(at, bool) and math.isfinite(at)
+                if u.relative and not number:
+                    problems.append(
+                        f"{path}: uncertain.{u.key}.relative: the variant {variant.name!r} sets no number there to "
+                        f"scale (got {short_repr(at)}): set it in the base scenario"
+                    )
+            if problems:
+                continue
+            first = load_scenario(base, variant.overrides).seed
+            load_scenario(base, study.replicate_overrides(variant, first))
         except ScenarioError as exc:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
             if len(problems) > 200:
                 break
     if problems:
         raise ScenarioError(problems)
-    return Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""), seeds)
+    return study
 
 
 def is_deterministic(scenario: Scenario) -> bool:
@@ -190,7 +236,7 @@ def is_deterministic(scenario: Scenario) -> bool:
 def variant_seeds(study: Study, variant: Variant) -> tuple[list[int], bool]:
     """(seeds to run, deterministic) for ``variant``: one seed if it has no noise, else ``study.seeds``."""
     scenario = load_scenario(study.base, variant.overrides)
-    if is_deterministic(scenario):
+    if is_deterministic(scenario) and not study.uncertain:
         return [scenario.seed], True
     return [scenario.seed + i for i in range(study.seeds)], False
 
@@ -214,7 +260,7 @@ def plan_runs(
     """(per variant: its seeds and whether it is deterministic, every run of the study as a RunSpec)."""
     plan = [variant_seeds(study, v) for v in study.variants]
     specs = [
-        RunSpec(run_key(v, seed), str(study.base), {**v.overrides, "seed": seed}, duration, allow_unstable)
+        RunSpec(run_key(v, seed), str(study.base), study.replicate_overrides(v, seed), duration, allow_unstable)
         for v, (seeds, _) in zip(study.variants, plan, strict=True)
         for seed in seeds
     ]
@@ -270,7 +316,7 @@ def run_study(
     rows = []
     for v, (seeds, exact) in zip(study.variants, plan, strict=True):
         got = [(seed, outcomes[run_key(v, seed)]) for seed in seeds]
-        runs = [{"seed": seed, "metrics": o.metrics} for seed, o in got if o.ok]
+        runs = [{"seed": seed, "metrics": o.metrics, **_drawn(study, v, seed)} for seed, o in got if o.ok]
         failures = [{"seed": seed, "status": o.status, "message": o.message} for seed, o in got if not o.ok]
         rows.append(
             {
@@ -291,6 +337,14 @@ def run_study(
                 {k: x.as_dict() for k, x in paired_ratios(ref, row).items()} if ref is not None else None
             )
     return rows
+
+
+def _drawn(study: Study, variant: Variant, seed: int) -> dict[str, Any]:
+    """``{"parameters": {key: value}}`` of a Monte Carlo replicate, or nothing."""
+    if not study.uncertain:
+        return {}
+    overrides = study.replicate_overrides(variant, seed)
+    return {"parameters": {u.key: overrides[u.key] for u in study.uncertain}}
 
 
 def failed_runs(rows: list[dict[str, Any]]) -> list[str]:
@@ -383,7 +437,13 @@ def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
     headline metric (``rate_rms.png``, ...) in ``out``. Each file is written beside its name and renamed
     into place, results.json last: a folder with results.json holds a finished study."""
     per_run = [
-        {"variant": r["variant"], "seed": run_["seed"], "status": "ok", **scalar_metrics(run_["metrics"])}
+        {
+            "variant": r["variant"],
+            "seed": run_["seed"],
+            "status": "ok",
+            **{f"parameter:{k}": x for k, x in run_.get("parameters", {}).items()},
+            **scalar_metrics(run_["metrics"]),
+        }
         for r in rows
         for run_ in r["runs"]
     ]
