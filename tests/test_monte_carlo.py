@@ -130,7 +130,7 @@ def test_kind_and_replicates_are_checked(tmp_path):
     for kind, seeds, problem in [
         ("grid", 4, 'uncertain: only a kind = "monte_carlo" study draws parameters'),
         ("monte_carlo", 1, "seeds: a Monte Carlo needs at least 2 replicates (got 1)"),
-        ("montecarlo", 4, "kind: unknown (got 'montecarlo', expected one of grid, monte_carlo)"),
+        ("montecarlo", 4, "kind: unknown (got 'montecarlo', expected one of grid, monte_carlo, sweep, tune)"),
     ]:
         with pytest.raises(ScenarioError) as info:
             load_study(write(tmp_path, body, seeds=seeds, kind=kind))

@@ -262,8 +262,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise
         write_results(study, rows, folder)
     print(format_table(study, rows))
-    print(f"wall time {time.perf_counter() - start:.1f} s; wrote results.csv, results.json, runs.csv and the "
-          f"charts in {out}")  # fmt: skip
+    wrote = ("results.json, trials.csv, best.toml and the history and importance charts" if study.kind == "tune"
+             else "results.csv, results.json, runs.csv and the charts")  # fmt: skip
+    print(f"wall time {time.perf_counter() - start:.1f} s; wrote {wrote} in {out}")
     failed = failed_runs(rows)
     if failed:
         for line in failed:

@@ -309,6 +309,52 @@ class Journal:
         self._write(f, asdict(outcome))
 
 
+class JournaledRuns:
+    """Runs specs on an executor, each outcome journaled as it arrives and reported to ``progress``; with
+    ``resume`` the outcomes already in the journal are reused instead of run again. Use as a context
+    manager (the journal is closed on the way out, whatever happens)."""
+
+    def __init__(
+        self,
+        executor: Executor,
+        journal: Path | None = None,
+        fingerprint: str = "",
+        resume: bool = False,
+        progress: ProgressLine | None = None,
+    ) -> None:
+        self.executor, self.progress = executor, progress
+        self.book = Journal(journal, fingerprint) if journal is not None else None
+        self.outcomes: dict[str, Outcome] = {}
+        if self.book is not None and resume and self.book.path.exists():
+            self.outcomes = self.book.load()
+        self._file = self.book.open(resume) if self.book is not None else None
+
+    def __enter__(self) -> JournaledRuns:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._file is not None:
+            self._file.close()
+
+    def begin(self, total: int, already: int = 0) -> None:
+        if self.progress is not None:
+            self.progress.begin(total, already)
+
+    def run(self, specs: Sequence[RunSpec]) -> dict[str, Outcome]:
+        """The outcome of every spec (run now unless already known), keyed by spec key."""
+        missing = [s for s in specs if s.key not in self.outcomes]
+        if missing:
+            self.executor.execute(missing, self._done)
+        return {s.key: self.outcomes[s.key] for s in specs}
+
+    def _done(self, outcome: Outcome) -> None:
+        if self._file is not None:
+            self.book.append(self._file, outcome)
+        self.outcomes[outcome.key] = Outcome(**json.loads(json.dumps(asdict(outcome))))  # as the journal has it
+        if self.progress is not None:
+            self.progress.update(outcome)
+
+
 def _clock(seconds: float) -> str:
     if not math.isfinite(seconds):
         return "?"

@@ -11,6 +11,8 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import json
+import math
 import os
 import re
 import stat
@@ -598,7 +600,8 @@ def read_text_file(path: str | Path, what: str) -> str:
 def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
     """A copy of TOML document ``doc`` with dotted keys set (``{"sensors.turret_gyro_noise": 0.0}``).
 
-    A value of ``None`` removes the key; ``"observer"`` replaces the whole observer list.
+    A value of ``None`` removes the key; ``"observer"`` replaces the whole observer list, and
+    ``"observer.obs2.k1"`` sets one key of the entry named ``obs2`` of a list of tables.
     """
     if not isinstance(overrides, dict):
         raise ScenarioError([f"overrides: expected a table of dotted keys (got {short_repr(overrides)})"])
@@ -609,9 +612,18 @@ def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
         *tables, key = dotted.split(".")
         node = out
         for name in tables:
+            if isinstance(node, list):
+                named = [x for x in node if isinstance(x, dict) and x.get("name") == name]
+                if not named:
+                    names = ", ".join(str(x.get("name")) for x in node if isinstance(x, dict))
+                    raise ScenarioError([f"override {dotted}: no entry named {name!r} (got {names or 'none'})"])
+                node = named[0]
+                continue
             node = node.setdefault(name, {})
-            if not isinstance(node, dict):
+            if not isinstance(node, (dict, list)):
                 raise ScenarioError([f"override {dotted}: {name} is not a table"])
+        if isinstance(node, list):
+            raise ScenarioError([f"override {dotted}: {tables[-1]} is a list: name one of its entries"])
         if value is None:
             node.pop(key, None)
         else:
@@ -646,3 +658,47 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, dur
         )
     path = resolve(path, "scenario")
     return scenario_from_text(read_text_file(path, "scenario"), str(path), overrides)
+
+
+def to_toml(doc: dict[str, Any]) -> str:
+    """A TOML document (as :func:`parse_toml` reads it) as TOML text: ``tomllib.loads(to_toml(d)) == d``."""
+    lines: list[str] = []
+    _toml_table(doc, [], lines)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _is_table_array(value: Any) -> bool:
+    return isinstance(value, list) and bool(value) and all(isinstance(x, dict) for x in value)
+
+
+def _toml_table(table: dict[str, Any], path: list[str], lines: list[str]) -> None:
+    nested = {k: v for k, v in table.items() if isinstance(v, dict) or _is_table_array(v)}
+    lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in table.items() if k not in nested]
+    for key, value in nested.items():
+        if isinstance(value, dict):
+            lines += ["", f"[{'.'.join(map(_toml_key, [*path, key]))}]"]
+            _toml_table(value, [*path, key], lines)
+        else:
+            for item in value:
+                lines += ["", f"[[{'.'.join(map(_toml_key, [*path, key]))}]]"]
+                _toml_table(item, [*path, key], lines)
+
+
+def _toml_key(key: str) -> str:
+    return key if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key) else json.dumps(key)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return ("-inf" if value < 0 else "inf") if math.isinf(value) else "nan" if math.isnan(value) else repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise ValueError(f"not a TOML value: {short_repr(value)}")

@@ -35,10 +35,11 @@ once and its statistics are exact.
 from __future__ import annotations
 
 import csv
+import difflib
 import itertools
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,16 +47,21 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .errors import ScenarioError, short_repr
-from .execution import Executor, Journal, Outcome, ProgressLine, RunSpec, fingerprint, local_executor
+from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor
 from .model import TurretModel
 from .runner import run
 from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
 from .shipped import other_kind, resolve
 from .stats import Summary, summarize
+from .sweep import SweepAxis, draw_sweep, draw_sweep_map, parse_sweep, sweep_variants
+from .tune import TUNE_KEYS, TuneSettings, format_tune, parse_tune, run_tune, write_tune_results
 from .uncertainty import Uncertain, lookup, parse_uncertain
 
-STUDY_KEYS = ("name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain")
-KINDS = ("grid", "monte_carlo")
+STUDY_KEYS = (
+    "name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain", "sweep", "metric",
+    *TUNE_KEYS,
+)  # fmt: skip
+KINDS = ("grid", "monte_carlo", "sweep", "tune")
 MAX_SEEDS = 10_000
 
 
@@ -81,6 +87,12 @@ class Study:
     kind: str = "grid"
     uncertain: list[Uncertain] = field(default_factory=list)
     """Scenario keys drawn per replicate (``kind = "monte_carlo"``)."""
+    sweep: list[SweepAxis] = field(default_factory=list)
+    """The swept keys (``kind = "sweep"``)."""
+    metric: str = ""
+    """The metric a sweep draws (default: the first headline metric), or a tuning minimizes."""
+    tune: TuneSettings | None = None
+    """The search (``kind = "tune"``)."""
 
     def replicate_overrides(self, variant: Variant, seed: int) -> dict[str, Any]:
         """The overrides of replicate ``seed`` of ``variant``: its own, the seed and the drawn parameters."""
@@ -146,6 +158,27 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             problems += found
     if kind == "monte_carlo" and isinstance(seeds, int) and seeds == 1:
         problems.append(f"{path}: seeds: a Monte Carlo needs at least 2 replicates (got 1)")
+    axes: list[SweepAxis] = []
+    if kind == "sweep":
+        problems += [f"{path}: {k}: a sweep's variants are its [[sweep]] values" for k in ("factors", "variant")
+                     if k in doc]  # fmt: skip
+        axes, found = parse_sweep(doc.get("sweep"), f"{path}: sweep")
+        problems += found
+    elif "sweep" in doc:
+        problems.append(f'{path}: sweep: only a kind = "sweep" study has [[sweep]] axes')
+    settings = None
+    if kind == "tune":
+        problems += [f"{path}: {k}: a tuning's trials come from its [space]" for k in ("factors", "variant")
+                     if k in doc]  # fmt: skip
+        settings, found = parse_tune(doc, str(path))
+        problems += found
+        if "metric" not in doc:
+            problems.append(f"{path}: metric: missing (a tuning minimizes it: rate_rms, los.rms_mrad, ...)")
+    else:
+        problems += [f'{path}: {k}: only a kind = "tune" study has it' for k in TUNE_KEYS if k in doc]
+    metric = doc.get("metric", "")
+    if not isinstance(metric, str):
+        problems.append(f"{path}: metric: wrong type (got {short_repr(metric)}, expected a metric name)")
     factors = doc.get("factors", {})
     if not isinstance(factors, dict) or not all(
         isinstance(levels, dict) and levels and all(isinstance(o, dict) for o in levels.values())
@@ -158,6 +191,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(f"{path}: variant: expected [[variant]] tables (got {short_repr(explicit)})")
         explicit = []
     count = math.prod(len(levels) for levels in factors.values()) * bool(factors) + len(explicit)
+    count += math.prod(len(a.values) for a in axes) * bool(axes)
     if count > MAX_VARIANTS and not allow_large:
         problems.append(
             f"{path}: too many variants (got {count}, expected at most {MAX_VARIANTS}; --allow-large runs it anyway)"
@@ -189,6 +223,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             )
             continue
         variants.append(Variant(entry["name"], {}, dict(entry.get("overrides", {}))))
+    variants += [Variant(name, levels, overrides) for name, levels, overrides in sweep_variants(axes)]
     if not variants and not problems:
         variants.append(Variant("base", {}, {}))  # the base scenario alone (over its seeds)
     names = [v.name for v in variants]
@@ -201,8 +236,16 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         raise ScenarioError(problems)
     base = path.parent / doc["base"]
     base = (base if base.exists() else resolve(doc["base"], "scenario")).resolve()
-    study = Study(doc["name"], base, variants, list(factors), reference, doc.get("description", ""), seeds, kind,
-                  uncertain)  # fmt: skip
+    keys = list(factors) or [a.key for a in axes]
+    study = Study(doc["name"], base, variants, keys, reference, doc.get("description", ""), seeds, kind, uncertain,
+                  axes, metric, settings)  # fmt: skip
+    if settings is not None:  # every searched key, at its low end (first choice) and at the start
+        corner = {d.key: d.choices[0] if d.type == "choice" else d.low for d in settings.space}
+        for what, overrides in (("space", corner), ("start", {**corner, **settings.start})):
+            try:
+                load_scenario(base, overrides)
+            except ScenarioError as exc:
+                problems += [f"{path}: {what}: {line}" for line in exc.problems]
     for variant in variants:  # validate every variant (its first replicate) before running any
         try:
             vdoc = apply_overrides(_document(base), variant.overrides)
@@ -222,9 +265,22 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
             if len(problems) > 200:
                 break
+    if metric and not problems:
+        known = metric_names(load_scenario(base, variants[0].overrides))
+        if metric not in known:
+            close = difflib.get_close_matches(metric, known, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else f" (expected one of {', '.join(known)})"
+            problems.append(f"{path}: metric: unknown metric {metric!r}{hint}")
     if problems:
         raise ScenarioError(problems)
     return study
+
+
+def metric_names(scenario: Scenario) -> list[str]:
+    """The scalar metrics a run of ``scenario`` reports (:func:`scalar_metrics`' keys)."""
+    from .metrics import MetricsAccumulator
+
+    return list(scalar_metrics(MetricsAccumulator(scenario).result()))
 
 
 def is_deterministic(scenario: Scenario) -> bool:
@@ -287,32 +343,17 @@ def run_study(
     ``vs_reference`` (paired ratios, :func:`paired_ratios`). Rows are made from the JSON the journal
     holds, so a resumed study gives the same rows as an uninterrupted one.
     """
-    plan, specs = plan_runs(study, duration, allow_unstable)
     executor = executor if executor is not None else local_executor(jobs)
-    outcomes: dict[str, Outcome] = {}
-    book = None
-    if journal is not None:
-        book = Journal(journal, fingerprint(specs, {"study": study.name, "base": str(study.base)}))
-        if resume and journal.exists():
-            outcomes = book.load()
-    missing = [s for s in specs if s.key not in outcomes]
-    if progress is not None:
-        progress.begin(len(specs), len(specs) - len(missing))
-    f = book.open(resume) if book is not None else None
-    try:
-
-        def done(outcome: Outcome) -> None:
-            if f is not None:
-                book.append(f, outcome)
-            outcomes[outcome.key] = Outcome(**json.loads(json.dumps(asdict(outcome))))  # as the journal has it
-            if progress is not None:
-                progress.update(outcome)
-
-        if missing:
-            executor.execute(missing, done)
-    finally:
-        if f is not None:
-            f.close()
+    about = {"study": study.name, "base": str(study.base)}
+    if study.kind == "tune":  # the trials are not known before they run: the journal is keyed by the settings
+        about.update(settings=repr(study.tune), seeds=study.seeds, metric=study.metric, duration=duration,
+                     allow_unstable=allow_unstable)  # fmt: skip
+        with JournaledRuns(executor, journal, fingerprint([], about), resume, progress) as runs:
+            return run_tune(study, runs, duration, allow_unstable)
+    plan, specs = plan_runs(study, duration, allow_unstable)
+    with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress) as runs:
+        runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
+        outcomes = runs.run(specs)
     rows = []
     for v, (seeds, exact) in zip(study.variants, plan, strict=True):
         got = [(seed, outcomes[run_key(v, seed)]) for seed in seeds]
@@ -347,8 +388,11 @@ def _drawn(study: Study, variant: Variant, seed: int) -> dict[str, Any]:
     return {"parameters": {u.key: overrides[u.key] for u in study.uncertain}}
 
 
-def failed_runs(rows: list[dict[str, Any]]) -> list[str]:
-    """One line per failed run of a study's rows: ``variant seed S: status: message``."""
+def failed_runs(rows: Any) -> list[str]:
+    """One line per failed run of a study's rows: ``variant seed S: status: message``. A tuning's
+    infeasible and failed trials are part of its search: it fails only if no trial completed."""
+    if isinstance(rows, dict):
+        return [] if rows["best"] is not None else ["tuning: no trial completed (all infeasible or failed)"]
     return [f"{r['variant']} seed {x['seed']}: {x['status']}: {x['message']}" for r in rows for x in r["failures"]]
 
 
@@ -432,21 +476,20 @@ def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
     return out
 
 
-def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
-    """results.json, results.csv, runs.csv (failed runs included, with their status) and a chart per
-    headline metric (``rate_rms.png``, ...) in ``out``. Each file is written beside its name and renamed
-    into place, results.json last: a folder with results.json holds a finished study."""
+def write_results(study: Study, rows: Any, out: Path) -> None:
+    """A tuning's files (:func:`~turret_stab.tune.write_tune_results`); or results.json, results.csv,
+    runs.csv (failed runs included, with their status) and a chart per headline metric (``rate_rms.png``,
+    ...) in ``out``. Each file is written beside its name and renamed into place, results.json last: a
+    folder with results.json holds a finished study."""
+    if study.kind == "tune":
+        write_tune_results(study, rows, out)
+        return
     per_run = [
-        {
-            "variant": r["variant"],
-            "seed": run_["seed"],
-            "status": "ok",
-            **{f"parameter:{k}": x for k, x in run_.get("parameters", {}).items()},
-            **scalar_metrics(run_["metrics"]),
-        }
+        {"variant": r["variant"], "seed": run_["seed"], "status": "ok",
+         **{f"parameter:{k}": x for k, x in run_.get("parameters", {}).items()}, **scalar_metrics(run_["metrics"])}
         for r in rows
         for run_ in r["runs"]
-    ]
+    ]  # fmt: skip
     per_run += [
         {"variant": r["variant"], "seed": x["seed"], "status": x["status"], "message": x["message"]}
         for r in rows
@@ -455,12 +498,22 @@ def write_results(study: Study, rows: list[dict[str, Any]], out: Path) -> None:
     _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
     _write_csv(out / "runs.csv", per_run)
     for metric in headline_metrics(rows):
-        path = out / f"{metric.replace('.', '_')}.png"
-        draw_bar_chart(study, rows, metric).savefig(_partial(path), dpi=110, format="png")
-        _partial(path).replace(path)
+        _save(draw_bar_chart(study, rows, metric), out / f"{metric.replace('.', '_')}.png")
+    if study.sweep:
+        metric = study.metric or headline_metrics(rows)[0]
+        unit, scale = chart_unit(metric)
+        name = f"sweep_{metric.replace('.', '_')}"
+        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}.png")
+        if len(study.sweep) == 2:
+            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
     _partial(out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     _partial(out / "results.json").replace(out / "results.json")
+
+
+def _save(fig: Figure, path: Path) -> None:
+    fig.savefig(_partial(path), dpi=110, format="png")
+    _partial(path).replace(path)
 
 
 def _partial(path: Path) -> Path:
@@ -543,9 +596,11 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
     return fig
 
 
-def format_table(study: Study, rows: list[dict[str, Any]]) -> str:
+def format_table(study: Study, rows: Any) -> str:
     """The printed table: per variant its successful runs (and failed ones), the headline metrics (mean ± std
     over seeds) and their paired ratios to the reference (reference / variant: mean and 95% interval)."""
+    if study.kind == "tune":
+        return format_tune(study, rows)
     ref = study.reference or "reference"
     keys = headline_metrics(rows)
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2

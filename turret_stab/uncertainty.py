@@ -56,12 +56,18 @@ class Uncertain:
 
 
 def lookup(doc: dict[str, Any], dotted: str) -> Any:
-    """The value at ``dotted`` in a scenario document, or None if it is not set there."""
+    """The value at ``dotted`` in a scenario document (``observer.obs2.k1`` names a list entry), or None
+    if it is not set there."""
     node: Any = doc
     for part in dotted.split("."):
-        if not isinstance(node, dict) or part not in node:
+        if isinstance(node, list):  # a list of named tables: the entry of that name
+            node = next((x for x in node if isinstance(x, dict) and x.get("name") == part), None)
+        elif isinstance(node, dict):
+            node = node.get(part)
+        else:
             return None
-        node = node[part]
+        if node is None:
+            return None
     return node
 
 
