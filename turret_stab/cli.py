@@ -245,9 +245,15 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
-    executor = local_executor(args.jobs, warn=report)
-    report(f"study {study.name}: {len(study.variants)} variants, {study.seeds} seed(s) each, "
-           f"{executor.workers} worker(s)")  # fmt: skip
+    if args.cluster:
+        from .execution import DaskCluster
+
+        executor = DaskCluster(args.cluster)
+    else:
+        executor = local_executor(args.jobs, warn=report)
+    what = (f"{study.tune.trials} trials of {study.seeds} seed(s)" if study.tune is not None
+            else f"{len(study.variants)} variants, {study.seeds} seed(s) each")  # fmt: skip
+    report(f"study {study.name}: {what}, {executor.workers} worker(s)")
     progress = ProgressLine()
     with study_dir(out, force=args.force, resume=args.resume, protect=[*protect, study.base]) as folder:
         try:
@@ -260,6 +266,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
             if isinstance(exc, KeyboardInterrupt):
                 return EXIT_INTERRUPTED
             raise
+        finally:
+            if args.cluster:
+                executor.close()
         write_results(study, rows, folder)
     print(format_table(study, rows))
     wrote = ("results.json, trials.csv, best.toml and the history and importance charts" if study.kind == "tune"
@@ -384,6 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
+    p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
+                       "workers, e.g. tcp://host:8786 (pip install 'turret-stab[cluster]'; workers need "
+                       "--nthreads 1)")  # fmt: skip
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
     )

@@ -400,3 +400,64 @@ class ProgressLine:
         prefix = "\r\x1b[2K" if self.live else ""
         self.stream.write(f"{prefix}turret-stab: {line}" + ("\n" if newline else ""))
         self.stream.flush()
+
+
+def check_workers(versions: dict[str, str], threads: dict[str, int], expected: str) -> list[str]:
+    """Problems with a cluster's workers: none at all, a package version other than ``expected``, more than
+    one thread (MuJoCo's callbacks are process-global: one run per worker process at a time)."""
+    if not versions:
+        return ["the cluster has no workers (start some: dask worker tcp://SCHEDULER:8786 --nthreads 1)"]
+    problems = [f"worker {w} runs turret-stab {v}, expected {expected} (install the same version everywhere)"
+                for w, v in sorted(versions.items()) if v != expected]  # fmt: skip
+    problems += [f"worker {w} has {n} threads, expected 1 (start it with --nthreads 1)"
+                 for w, n in sorted(threads.items()) if n != 1]  # fmt: skip
+    return problems
+
+
+def _package_version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+class DaskCluster:
+    """Runs on a dask.distributed cluster (``--cluster tcp://host:8786``, or a ``LocalCluster``): one task
+    per run, at most one run per worker at a time (workers must have one thread). The workers' package
+    version is checked at the start. A worker that dies loses its task to another worker (dask retries
+    it up to the scheduler's ``allowed-failures``, 3 by default), then the run is recorded as ``killed``.
+    On an interruption the pending runs are cancelled; a run already on a worker finishes there."""
+
+    def __init__(self, address: Any) -> None:
+        try:
+            from distributed import Client
+        except ImportError:
+            raise ScenarioError(
+                ["--cluster needs dask.distributed, an optional extra: pip install 'turret-stab[cluster]'"]
+            ) from None
+        try:
+            self.client = Client(address, timeout=10, set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise ScenarioError([f"--cluster {address}: cannot connect to the scheduler ({exc})"]) from None
+        versions = self.client.run(_package_version)
+        problems = check_workers(versions, self.client.nthreads(), _package_version())
+        if problems:
+            self.client.close()
+            raise ScenarioError([f"--cluster {address}: {p}" for p in problems])
+        self.workers = len(versions)
+
+    def close(self) -> None:
+        self.client.close()
+
+    def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
+        from distributed import as_completed
+
+        futures = {self.client.submit(perform, spec, pure=False): spec for spec in specs}
+        try:
+            for future in as_completed(futures, loop=self.client.loop):
+                spec = futures[future]
+                try:
+                    done(future.result())
+                except Exception as exc:  # KilledWorker: every worker that took it died
+                    done(Outcome(spec.key, "killed", message=f"{type(exc).__name__}: {exc}"))
+        finally:
+            self.client.cancel([f for f in futures if not f.done()])
