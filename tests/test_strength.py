@@ -551,3 +551,97 @@ def test_every_range_rule_of_every_component_refuses_a_violating_value(field, ov
 def test_the_lugre_defaults_are_its_documented_step_bound():
     assert LuGreFriction().max_timestep(1.0) == pytest.approx(3.91e-3, rel=1e-3)
     assert BASE.observer("obs2").k1 == 90.0
+
+
+# --- observer updates by hand, with J != 1 and a fractional (smooth) sign ----------------------
+
+
+def test_reduced_order_update_by_hand_with_a_fractional_sign_and_inertia():
+    """Eq. (6) as forward Euler: the first sample only stores v_m and s; then
+    f_hat += T (-k f_hat + k s_prev (u_prev - J (v_m - v_prev) / T))."""
+    from turret_stab.observers import ReducedOrderSpec
+
+    inertia, period, k = 2.5, 1e-3, 20.0
+    o = ReducedOrderSpec(name="o", gain=k, initial=0.04).build(period, inertia)
+    o.update(0.3, 0.7, 0.5)
+    assert o.f_hat == 0.04  # nothing to difference yet
+    f1 = 0.04 + period * (-k * 0.04 + k * 0.5 * (0.2 - inertia * (0.9 - 0.7) / period))
+    o.update(0.2, 0.9, -0.25)
+    assert o.f_hat == pytest.approx(f1, rel=1e-14)
+    f2 = f1 + period * (-k * f1 - k * 0.25 * (0.1 - inertia * (0.8 - 0.9) / period))
+    o.update(0.1, 0.8, 1.0)
+    assert o.f_hat == pytest.approx(f2, rel=1e-14)
+
+
+def test_state_observer_update_by_hand_with_a_fractional_sign_and_inertia():
+    """Eqs. (10)-(11) as forward Euler from sample k-1: v_hat' = (u - f_hat s) / J + k1 (v - v_hat),
+    f_hat' = -k2 J s (v - v_hat); before the first sample v_hat = v = s = 0."""
+    from turret_stab.observers import StateSpec
+
+    inertia, period, k1, k2 = 2.5, 1e-3, 90.0, 1800.0
+    o = StateSpec(name="o", k1=k1, k2=k2, initial=0.05).build(period, inertia)
+    o.update(0.3, 0.7, 0.5)
+    v1 = period * 0.3 / inertia  # s = 0 and no rate error yet: only the input moves v_hat
+    assert (o.v_hat, o.f_hat) == (pytest.approx(v1, rel=1e-14), 0.05)
+    o.update(0.2, 0.9, -0.25)
+    e = 0.7 - v1
+    v2 = v1 + period * ((0.2 - 0.05 * 0.5) / inertia + k1 * e)
+    f2 = 0.05 + period * (-k2 * inertia * 0.5 * e)
+    assert (o.v_hat, o.f_hat) == (pytest.approx(v2, rel=1e-14), pytest.approx(f2, rel=1e-14))
+
+
+# --- pre-check: controllers of order 0 and 3 against the characteristic polynomial -------------
+
+
+@pytest.mark.parametrize(
+    ("num", "den"),
+    [([20.0], [1.0]), ([3e5, 4e7, 1e9], [1.0, 900.0, 2e5, 0.0])],
+    ids=["order0", "order3"],
+)
+def test_precheck_poles_of_a_static_and_a_third_order_controller(num, den):
+    """Measured feedback, plant T / (z - 1): the poles are the roots of A(z)(z - 1) + T B(z)."""
+    s = scenario("paper_fig3", controller__num=num, controller__den=den)
+    b, a = tustin(tuple(num), tuple(den), s.sim.period)
+    expected = np.sort_complex(np.roots(np.polyadd(np.polymul(a, [1.0, -1.0]), s.sim.period * b)))
+    report = closed_loop_poles(s)
+    assert np.sort_complex(report.poles) == pytest.approx(expected, abs=1e-9)
+    assert report.max_magnitude == pytest.approx(np.max(np.abs(expected)), rel=1e-9)  # roots near 1: 3e-12 apart
+
+
+def test_precheck_message_of_one_axis_names_the_feedback_without_an_axis():
+    report = closed_loop_poles(scenario("paper_fig5"))
+    assert report.feedback == "observer:obs2"
+    assert report.message().startswith(
+        "closed loop (plant 1/s, C(s) by Tustin at T = 0.0001 s, feedback observer:obs2, friction ignored) is stable"
+    )
+
+
+# --- line of sight across the +-pi seam, and hull profiles on integer times ---------------------
+
+
+def test_traverse_is_wrapped_across_the_azimuth_seam():
+    """Reference azimuth 3.0 rad, bore azimuth -3.0 rad: 0.283 rad apart, not -6 or 3.42."""
+    from turret_stab.metrics import line_of_sight
+
+    reference = np.array([math.cos(3.0), math.sin(3.0), 0.0])
+    bore = np.array([[math.cos(-3.0), math.sin(-3.0), 0.0], [math.cos(2.9), math.sin(2.9), 0.0]])
+    angle, traverse, elevation = line_of_sight(bore, reference)
+    np.testing.assert_allclose(traverse, [2 * math.pi - 6.0, -0.1], rtol=1e-12)
+    np.testing.assert_allclose(angle, [2 * math.pi - 6.0, 0.1], rtol=1e-12)
+    np.testing.assert_allclose(elevation, 0.0, atol=1e-15)
+    up = np.array([[0.0, 0.0, 1.0 + 2e-16]])  # a unit vector that rounding put just above 1
+    assert line_of_sight(up, np.array([1.0, 0.0, 0.0]))[2][0] == pytest.approx(math.pi / 2, rel=1e-15)
+
+
+def test_harmonics_on_an_integer_time_array_are_floats():
+    h = Harmonics(amplitude=(0.02,), frequency=(0.25,))
+    np.testing.assert_allclose(h.rates(np.arange(3)), 0.02 * np.sin(2 * np.pi * 0.25 * np.arange(3)), atol=1e-17)
+
+
+def test_a_problem_without_a_field_is_its_message_alone():
+    from turret_stab.params import Problems
+
+    problems = Problems()
+    problems.add("", "hull: something")
+    problems.add("a.b", "wrong")
+    assert problems.messages == ["hull: something", "a.b: wrong"]

@@ -290,6 +290,8 @@ HULL_BAD = [
     ('kind = "terrain"\nband = [0.0, 2.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
     ('kind = "terrain"\nband = [0.1, 2.0, 3.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
     ('kind = "terrain"\nband = [2.0, 0.1]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nband = [2.0, 2.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nband = [0.1, 10.5]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
     ('kind = "terrain"\nspeed = 40.5', "hull.speed: out of range (got 40.5, expected <= 40 m/s)"),
 ]  # fmt: skip
 
@@ -302,8 +304,10 @@ def test_vehicle_hull_cross_checks_name_the_field(hull, words):
 
 
 def test_vehicle_hull_limits_are_inclusive_where_documented():
-    """Just under Nyquist, a band reaching 10 cycles/m and 40 m/s are accepted."""
+    """Just under Nyquist, a band reaching 10 cycles/m, 40 m/s and harmonics peaking at exactly 10 rad/s are
+    accepted."""
     two_axis('kind = "prescribed"\nbounce_amplitude = [0.01]\nbounce_frequency = [4999.0]')
+    two_axis('kind = "prescribed"\npitch_amplitude = [6.0, 4.0]\npitch_frequency = [1.0, 2.0]')
     two_axis('kind = "terrain"\nband = [0.011, 10.0]\nspeed = 40.0')
 
 
@@ -352,7 +356,7 @@ HEADER = "time,yaw_rate,pitch_rate,roll_rate\n"
         ("0,0,0,0\n1,0.01,0,0\n", None),  # two rows that cover the run: enough
         ("0,0,0,0\n", "time must increase strictly"),
         ("0,0,0,0\n0.5,0,0,0\n0.5,0,0,0\n1,0,0,0\n", "time must increase strictly"),
-        ("0.5,0,0,0\n1,0,0,0\n", "does not cover the run"),
+        ("0.5,0,0,0\n1,0,0,0\n", "the recording does not cover the run"),
         ("0,0,0,0\n1,10.0,0,0\n", None),  # exactly the 10 rad/s limit is allowed
         ("0,0,0,0\n1,0,-10.001,0\n", "column 'pitch_rate' exceeds 10"),
         ("# made by hand\n0,0,0,0\n1,0,x,0\n", "line 4 is not numbers"),
@@ -366,8 +370,8 @@ def test_a_recorded_csv_is_checked_at_its_boundaries(tmp_path, body, words):
     problems = [p for p in _problems_of(path) if "hull.path" in p]
     if words is None:
         assert problems == []
-    else:
-        assert any(words in p for p in problems), problems
+    else:  # the words open the message or its reason, as written
+        assert any(f"hull.path: {words}" in p or f"({words}" in p for p in problems), problems
 
 
 def _problems_of(path, duration: float = 1.0) -> list[str]:
@@ -405,7 +409,7 @@ def test_a_recorded_file_over_50_mib_is_refused_before_it_is_read(tmp_path):
     with open(path, "wb") as f:
         f.truncate((50 << 20) + 1)  # sparse: nothing is written
     (problem,) = _problems_of(path)
-    assert "larger than 50 MiB" in problem
+    assert problem.endswith(f"hull.path: cannot use '{path}' (larger than 50 MiB)"), problem
     with open(path, "wb") as f:
         f.truncate(50 << 20)
     (problem,) = _problems_of(path)
