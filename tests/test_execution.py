@@ -270,6 +270,7 @@ def _session_processes(session: int, wait: float = 1.0) -> list[str]:
         time.sleep(0.05)
 
 
+@pytest.mark.processes
 def test_resume_refuses_a_folder_without_a_journal_and_force_starts_over(tmp_path, monkeypatch):
     from turret_stab.cli import main
 
