@@ -31,6 +31,8 @@ def test_values_linspace_and_geomspace_expand_as_written_and_cross_first_axis_sl
     assert problems == []
     assert axes[0].values == pytest.approx((10.0, 100.0, 1000.0), rel=1e-14) and axes[0].log
     assert axes[1].values == pytest.approx((0.0, 5e-4, 1e-3), abs=1e-18) and not axes[1].log
+    exponents, _ = parse_sweep([{"key": "a.b", "logspace": [-3.0, -1.0, 3]}], "s")
+    assert exponents[0].values == pytest.approx((1e-3, 1e-2, 1e-1), rel=1e-14) and exponents[0].log
     study_axes, _ = parse_sweep([{"key": "compensation.sign", "values": ["measured", "smooth"]}], "s")
     assert study_axes[0].values == ("measured", "smooth")
 
@@ -79,9 +81,9 @@ def test_a_dotted_key_reaches_a_named_list_entry_and_says_which_names_exist():
         ('[[sweep]]\nkey = "a.b"\nvalues = [1]\n[[sweep]]\nkey = "c.d"\nvalues = [1]\n[[sweep]]\nkey = "e.f"\n'
          "values = [1]\n", "sweep: expected one or two [[sweep]] tables"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\n',
-         "sweep[0]: expected exactly one of values, linspace, geomspace (got none)"),
+         "sweep[0]: expected exactly one of values, linspace, geomspace, logspace (got none)"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0]\nlinspace = [1.0, 2.0, 2]\n',
-         "sweep[0]: expected exactly one of values, linspace, geomspace (got values, linspace)"),
+         "sweep[0]: expected exactly one of values, linspace, geomspace, logspace (got values, linspace)"),
         ('[[sweep]]\nkey = "observer..k1"\nvalues = [1.0]\n', "sweep[0].key: missing or not a dotted scenario key"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = []\n', "sweep[0].values: expected a non-empty list"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0, 1.0]\n', "sweep[0].values: values repeat"),
@@ -94,7 +96,7 @@ def test_a_dotted_key_reaches_a_named_list_entry_and_says_which_names_exist():
         ('[[sweep]]\nkey = "observer.obs2.k1"\nlinspace = [3.0, 3.0, 4]\n',
          "sweep[0].linspace: start equals stop (got 3)"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0]\nstep = 2\n',
-         "sweep[0].step: unknown key (expected key, values, linspace, geomspace)"),
+         "sweep[0].step: unknown key (expected key, values, linspace, geomspace, logspace)"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0]\n[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [2.0]\n',
          "sweep: the two axes sweep the same key 'observer.obs2.k1'"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0]\n[[sweep]]\nkey = "observer.obs1.k1"\nvalues = [2.0]\n',

@@ -10,6 +10,9 @@ A study of ``kind = "sweep"`` has one or two ``[[sweep]]`` axes, each a dotted k
     key = "sensors.turret_gyro_noise" # rad/s
     values = [0.0, 5e-4, 1.62e-3]     # or linspace = [start, stop, count]
 
+``logspace = [a, b, count]`` follows numpy: exponents, ``10^a`` to ``10^b`` (``geomspace`` takes the end
+values themselves).
+
 The variants are every combination (``k1=10-turret_gyro_noise=0``, ...), each over the study's
 seeds. ``metric`` (default: the first headline metric) is drawn against the first key with its 95%
 interval, one line per value of the second key, and for two keys also as a heat map of its mean.
@@ -29,7 +32,7 @@ from matplotlib.ticker import FuncFormatter
 from .errors import short_repr
 
 MAX_SWEEP_VALUES = 1000
-SPACINGS = ("values", "linspace", "geomspace")
+SPACINGS = ("values", "linspace", "geomspace", "logspace")
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,7 @@ def parse_sweep(table: Any, where: str) -> tuple[list[SweepAxis], list[str]]:
         if problem:
             problems.append(f"{at}.{spacing}: {problem}")
             continue
-        axes.append(SweepAxis(key, values, spacing == "geomspace"))
+        axes.append(SweepAxis(key, values, spacing in ("geomspace", "logspace")))
     keys = [a.key for a in axes]
     if len(set(keys)) < len(keys):
         problems.append(f"{where}: the two axes sweep the same key {keys[0]!r}")
@@ -103,6 +106,8 @@ def _values(spacing: str, spec: Any) -> tuple[tuple[Any, ...], str]:
         return (), f"count out of range (got {count}, expected 2 to {MAX_SWEEP_VALUES})"
     if start == stop:
         return (), f"start equals stop (got {start:g})"
+    if spacing == "logspace":
+        return tuple(float(x) for x in np.logspace(start, stop, count)), ""
     if spacing == "geomspace":
         if not (start > 0 and stop > 0):
             return (), f"geometric values need start > 0 and stop > 0 (got {start:g}, {stop:g})"
