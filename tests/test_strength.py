@@ -645,3 +645,63 @@ def test_a_problem_without_a_field_is_its_message_alone():
     problems.add("", "hull: something")
     problems.add("a.b", "wrong")
     assert problems.messages == ["hull: something", "a.b: wrong"]
+
+
+# --- type messages name the expected type as the docs do ----------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [
+        ("friction.coulomb", "a", "a number"),
+        ("observer.obs2.name", 3, "a string"),
+        ("controller.per_unit_inertia", 1, "true or false"),
+        ("controller.num", "x", "an array of numbers"),
+        ("controller.torque_limit", "x", "a number (or no value)"),
+        ("sensors.turret_gyro_noise", [1.0], "a number (or no value)"),
+        ("seed", 1.5, "an integer"),
+    ],
+)
+def test_a_wrong_type_names_the_expected_type(key, value, expected):
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(SCENARIOS / "paper_fig5.toml", {key: value})
+    field = key.replace("observer.obs2", "observer[1]").rsplit(".", 1)
+    ends = f"(got {value!r}, expected {expected})"
+    assert any(p.endswith(ends) and field[-1] in p for p in exc.value.problems), exc.value.problems
+
+
+def test_a_missing_required_field_names_its_type():
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(SCENARIOS / "paper_fig5.toml", {"observer.obs2.k1": None})
+    assert any(p.endswith("k1: missing required field (expected a number)") for p in exc.value.problems), (
+        exc.value.problems
+    )
+
+
+# --- the controller: per unit inertia or not, and clamping on both sides ------------------------
+
+
+def test_controller_gain_scales_with_inertia_only_per_unit():
+    from turret_stab.controller import ControllerSpec
+
+    num, den = (1.509e5, 15633240.0), (1.0, 603.5, 0.0)
+    b, a = tustin(num, den, 1e-4)
+    for per_unit, factor in ((True, 2.5), (False, 1.0)):
+        c = DiscreteController.from_spec(ControllerSpec(num=num, den=den, per_unit_inertia=per_unit), 1e-4, 2.5)
+        np.testing.assert_allclose(c.b, b * factor, rtol=1e-15)
+        np.testing.assert_allclose(c.a, a, rtol=1e-15)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_a_limited_controller_clamps_both_ways_and_its_state_follows_the_applied_output(order):
+    """y = b0 e + z[0] clamped to [low, high]; z[i] = z[i+1] + b[i+1] e - a[i+1] y_applied, by hand."""
+    b = [0.5, 0.3, -0.2, 0.1][: order + 1]
+    a = [1.0, -0.9, 0.2, -0.05][: order + 1]
+    c = DiscreteController(np.array(b), np.array(a))
+    z = [0.0] * order
+    for e, low, high in [(-10.0, -1.0, 1.0), (10.0, -1.0, 1.0), (0.4, -1.0, 1.0), (-3.0, -2.0, 0.5)]:
+        y = min(max(b[0] * e + z[0], low), high)
+        z = [(z[i + 1] if i + 1 < order else 0.0) + b[i + 1] * e - a[i + 1] * y for i in range(order)]
+        assert c.update_limited(e, low, high) == pytest.approx(y, rel=1e-15, abs=1e-15)
+        np.testing.assert_allclose(c.state, z, rtol=1e-14, atol=1e-15)
+    assert c.update_limited(-100.0, -1.0, 1.0) == -1.0
