@@ -629,8 +629,9 @@ def test_traverse_is_wrapped_across_the_azimuth_seam():
     np.testing.assert_allclose(traverse, [2 * math.pi - 6.0, -0.1], rtol=1e-12)
     np.testing.assert_allclose(angle, [2 * math.pi - 6.0, 0.1], rtol=1e-12)
     np.testing.assert_allclose(elevation, 0.0, atol=1e-15)
-    up = np.array([[0.0, 0.0, 1.0 + 2e-16]])  # a unit vector that rounding put just above 1
-    assert line_of_sight(up, np.array([1.0, 0.0, 0.0]))[2][0] == pytest.approx(math.pi / 2, rel=1e-15)
+    up_down = np.array([[0.0, 0.0, 1.0 + 2e-16], [0.0, 0.0, -1.0 - 2e-16]])  # unit vectors rounded past +-1
+    np.testing.assert_allclose(line_of_sight(up_down, np.array([1.0, 0.0, 0.0]))[2], [math.pi / 2, -math.pi / 2],
+                               rtol=1e-15)  # fmt: skip
 
 
 def test_harmonics_on_an_integer_time_array_are_floats():
