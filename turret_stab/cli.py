@@ -11,6 +11,7 @@ and matplotlib are imported only once the arguments and ``--out`` have been chec
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -427,6 +428,8 @@ def _terminate(signum: int, _frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(name, "1")  # before numpy loads: one run gains nothing from BLAS threads (15% slower)
     main_thread = threading.current_thread() is threading.main_thread()
     previous = {sig: signal.signal(sig, _terminate) for sig in TERMINATING_SIGNALS} if main_thread else {}
     try:

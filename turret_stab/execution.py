@@ -37,6 +37,9 @@ from .errors import ScenarioError, short_repr
 STATUSES = ("ok", "refused", "diverged", "error", "killed")
 """What became of a run: ran; refused by the stability pre-check; diverged (SimulationError); raised
 anything else; its worker died twice."""
+SINGLE_THREADED = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+"""The environment of a local worker: one BLAS thread. A run's matrices are tiny, and BLAS threads
+that spin on every core made two workers on two cores no faster than one (measured: 0.79x)."""
 STOP_TIMEOUT = 2.0
 """s: how long stopping the workers may take (terminate, then kill)."""
 
@@ -157,7 +160,16 @@ class LocalPool:
     def _start(self) -> _Worker:
         parent, child = self._context.Pipe()
         process = self._context.Process(target=self.worker_main, args=(child,), daemon=True)
-        process.start()
+        saved = {k: os.environ.get(k) for k in SINGLE_THREADED}
+        os.environ.update(SINGLE_THREADED)  # inherited by the spawned interpreter before it imports numpy
+        try:
+            process.start()
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         child.close()
         return _Worker(process, parent)
 
