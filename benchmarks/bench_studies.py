@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import time
 from pathlib import Path
 
-from turret_stab.execution import InProcess, LocalPool, available_cores
-from turret_stab.study import load_study, run_study
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")  # as the CLI does, before numpy loads: the in-process case is fair
+
+from turret_stab.execution import InProcess, LocalPool, available_cores  # noqa: E402
+from turret_stab.study import load_study, run_study  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -52,7 +56,12 @@ def timed(study, duration: float, make) -> tuple[float, dict]:
 def executors():
     """(name, factory) of each executor; a factory returns (executor, cleanup)."""
     yield "jobs1", lambda: (InProcess(), lambda: None)
-    yield "jobs2", lambda: (LocalPool(2), lambda: None)
+
+    def pool():
+        executor = LocalPool(2)
+        return executor, executor.close
+
+    yield "jobs2", pool
     try:
         import distributed
     except ImportError:

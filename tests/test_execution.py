@@ -62,7 +62,10 @@ def test_local_executor_uses_the_cores_and_caps_jobs_above_them_with_a_warning()
 
 def _collect(executor, specs) -> dict[str, Outcome]:
     got: dict[str, Outcome] = {}
-    executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    try:
+        executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    finally:
+        executor.close()
     return got
 
 
@@ -113,7 +116,9 @@ def test_a_worker_killed_from_outside_costs_one_retry_and_changes_no_result():
                 os.kill(child.pid, signal.SIGKILL)
                 killed.append(child.pid)
 
-    LocalPool(2).execute(specs, done)
+    with LocalPool(2) as pool:
+        pool.execute(specs, done)
+        assert len(multiprocessing.active_children()) >= 2  # the workers stay for the next execute
     assert killed and set(got) == {s.key for s in specs}
     assert all(o.ok for o in got.values())
     assert 1 <= sum(o.attempts == 2 for o in got.values()) <= 2  # at most the runs in flight were retried

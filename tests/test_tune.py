@@ -99,7 +99,8 @@ def test_a_refused_trial_is_infeasible_and_every_executor_gives_the_same_trials(
     feasible = [t for t in here["trials"] if t["state"] == "complete"]
     assert feasible and all(t["params"]["observer.obs2.k1"] < 5e4 for t in feasible)
     assert here["best"]["number"] != 0
-    pooled = run_study(study, duration=0.05, executor=LocalPool(2))
+    with LocalPool(2) as pool:  # the same two workers for every batch
+        pooled = run_study(study, duration=0.05, executor=pool)
     assert json.dumps(pooled) == json.dumps(here)
 
 

@@ -268,8 +268,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
                 return EXIT_INTERRUPTED
             raise
         finally:
-            if args.cluster:
-                executor.close()
+            executor.close()
         write_results(study, rows, folder)
     print(format_table(study, rows))
     wrote = ("results.json, trials.csv, best.toml and the history and importance charts" if study.kind == "tune"

@@ -102,6 +102,8 @@ class Executor(Protocol):
 
     def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None: ...
 
+    def close(self) -> None: ...
+
 
 class InProcess:
     """Every run in this process, one after the other (``--jobs 1``)."""
@@ -111,6 +113,9 @@ class InProcess:
     def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
         for spec in specs:
             done(perform(spec))
+
+    def close(self) -> None:
+        pass
 
 
 def _worker_main(conn: Any) -> None:
@@ -146,13 +151,16 @@ def _death(process: Any) -> str:
 
 class LocalPool:
     """``workers`` spawned processes, one run each at a time; a dead worker is replaced and its run retried
-    once. The processes live for one :meth:`execute` and are always stopped on the way out."""
+    once. The processes start with the first :meth:`execute` and stay for the next ones (a tuning's
+    batches) until :meth:`close` (or the end of a ``with`` block); an interrupted or failed
+    :meth:`execute` stops them all on the way out."""
 
     def __init__(self, workers: int) -> None:
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ValueError(f"workers: expected an integer >= 1 (got {short_repr(workers)})")
         self.workers = workers
         self._context = multiprocessing.get_context("spawn")
+        self._pool: list[_Worker] = []
 
     worker_main = staticmethod(_worker_main)
     """What each worker process runs (a module-level function of one Connection)."""
@@ -176,9 +184,10 @@ class LocalPool:
     def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
         queue = deque(specs)
         attempts: dict[str, int] = {}
-        pool: list[_Worker] = []
+        pool = self._pool
         try:
-            pool = [self._start() for _ in range(min(self.workers, len(queue)))]
+            while len(pool) < min(self.workers, len(queue)):
+                pool.append(self._start())
             while queue or any(w.spec is not None for w in pool):
                 for w in pool:
                     if w.spec is None and queue:
@@ -206,8 +215,20 @@ class LocalPool:
                         queue.appendleft(spec)
                     else:
                         done(Outcome(spec.key, "killed", message=f"its worker died twice ({why})", attempts=2))
-        finally:
-            _stop(pool)
+        except BaseException:
+            self.close()  # interrupted or failed: no worker outlives it
+            raise
+
+    def close(self) -> None:
+        """Stop the workers (they are kept between :meth:`execute` calls, e.g. a tuning's batches)."""
+        _stop(self._pool)
+        self._pool.clear()
+
+    def __enter__(self) -> LocalPool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def _stop(pool: Iterable[_Worker]) -> None:

@@ -343,7 +343,12 @@ def run_study(
     ``vs_reference`` (paired ratios, :func:`paired_ratios`). Rows are made from the JSON the journal
     holds, so a resumed study gives the same rows as an uninterrupted one.
     """
-    executor = executor if executor is not None else local_executor(jobs)
+    if executor is None:
+        with_own = local_executor(jobs)
+        try:
+            return run_study(study, jobs, duration, progress, with_own, journal, resume, allow_unstable)
+        finally:
+            with_own.close()
     about = {"study": study.name, "base": str(study.base)}
     if study.kind == "tune":  # the trials are not known before they run: the journal is keyed by the settings
         about.update(settings=repr(study.tune), seeds=study.seeds, metric=study.metric, duration=duration,
