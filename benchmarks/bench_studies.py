@@ -3,12 +3,13 @@
     python benchmarks/bench_studies.py              # 200 runs of 1 s (paper_monte_carlo, 100 seeds)
     python benchmarks/bench_studies.py --quick      # 20 runs of 0.1 s (a smoke run)
 
-Measures, for ``--jobs 1`` (in this process), ``--jobs 2`` (two spawned workers) and a two-worker
-dask ``LocalCluster`` (if dask is installed): the wall time of the whole study (worker start-up
-included), the speed-up against ``--jobs 1``, the overhead per run and the start-up (the slope and
-intercept of the wall time of studies of 10-step runs against their number of runs; such a run
-is nearly all overhead: scenario loading, pre-check, model compilation, dispatch), and the peak
-memory (max RSS) of the study process and of each worker. Results go to
+Measures (median of ``--repeats`` interleaved repeats, 3 by default), for ``--jobs 1`` (in this
+process), ``--jobs 2`` (two spawned workers) and a two-worker dask ``LocalCluster`` (if dask is
+installed): the wall time of the whole study (worker start-up included), the speed-up against
+``--jobs 1``, the overhead per run and the start-up (the slope and intercept of the wall time of
+studies of 10-step runs against their number of runs; such a run is nearly all overhead: scenario
+loading, pre-check, model compilation, dispatch), and the peak memory (max RSS) of the study process
+and of each worker. Results go to
 ``runs/benchmarks/bench_studies.json`` (untracked; ``--out PATH`` elsewhere). It asserts nothing.
 """
 
@@ -19,6 +20,7 @@ import json
 import os
 import platform
 import resource
+import statistics
 import time
 from pathlib import Path
 
@@ -85,6 +87,7 @@ def executors():
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="20 runs of 0.1 s")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the median is reported")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "benchmarks" / "bench_studies.json")
     args = parser.parse_args()
     seeds, duration = (10, 0.1) if args.quick else (100, 1.0)
@@ -94,8 +97,15 @@ def main() -> None:
                "python": platform.python_version(), "cases": {}}  # fmt: skip
     tiny = 10 * 1e-4  # 10 steps: a run that is nearly all overhead
     small, large = load_study("paper_monte_carlo", seeds=seeds // 2), study
-    for name, make in executors():
-        wall, facts = timed(study, duration, make)
+    cases = list(executors())
+    walls: dict[str, list[float]] = {name: [] for name, _ in cases}
+    facts_of: dict[str, dict] = {}
+    for _ in range(args.repeats):  # interleaved: a slow spell of the machine hits every case alike
+        for name, make in cases:
+            wall, facts_of[name] = timed(study, duration, make)
+            walls[name].append(wall)
+    for name, make in cases:
+        wall, facts = statistics.median(walls[name]), facts_of[name]
         # per-run overhead = the slope of the wall time of 10-step studies against their run count; the
         # intercept is the start-up (spawning the workers, importing MuJoCo there)
         w_small, _ = timed(small, tiny, make)
@@ -103,7 +113,8 @@ def main() -> None:
         n_small = len(small.variants) * small.seeds
         workers = 1 if name == "jobs1" else 2
         per_run = (w_large - w_small) / (runs - n_small)
-        case = {"wall_s": wall, "per_run_ms": 1e3 * wall / runs, "overhead_per_run_ms": 1e3 * per_run * workers,
+        case = {"wall_s": wall, "wall_s_repeats": walls[name], "per_run_ms": 1e3 * wall / runs,
+                "overhead_per_run_ms": 1e3 * per_run * workers,
                 "startup_s": w_small - per_run * n_small, **facts}  # fmt: skip
         results["cases"][name] = case
         overhead = case["overhead_per_run_ms"]
