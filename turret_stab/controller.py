@@ -14,7 +14,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal
 
 from .params import Problems, param
 
@@ -60,6 +59,8 @@ def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tup
     """
     if not any(num):  # C(s) = 0: no feedback (scipy warns on an all-zero numerator)
         return np.zeros(len(den)), np.concatenate([[1.0], np.zeros(len(den) - 1)])
+    from scipy import signal  # here, not at import: scipy.signal takes 0.85 s to load (every worker pays it)
+
     bz, az, _ = signal.cont2discrete((list(num), list(den)), period, method="bilinear")
     b = np.atleast_1d(np.squeeze(bz))
     a = np.atleast_1d(np.squeeze(az))
