@@ -43,7 +43,7 @@ def test_a_path_that_exists_wins_over_a_shipped_name(elsewhere):
 def test_shipped_scenarios_and_studies_run_by_name_from_anywhere_through_the_cli(elsewhere, capsys):
     assert main(["run", "paper_fig5", "--out", "a", "--duration", "0.2", *FAST]) == 0
     assert json.loads((elsewhere / "a" / "metrics.json").read_text())["scenario"] == "paper-fig5"
-    assert main(["compare", "paper_seeds", "--out", "b", "--duration", "0.2", "--seeds", "2"]) == 0
+    assert main(["compare", "paper_seeds", "--out", "b", "--duration", "0.2", "--seeds", "2", "--jobs", "1"]) == 0
     assert len(json.loads((elsewhere / "b" / "results.json").read_text())["rows"]) == 2
 
 
