@@ -595,11 +595,13 @@ def test_state_observer_update_by_hand_with_a_fractional_sign_and_inertia():
 
 @pytest.mark.parametrize(
     ("num", "den"),
-    [([20.0], [1.0]), ([3e5, 4e7, 1e9], [1.0, 900.0, 2e5, 0.0])],
-    ids=["order0", "order3"],
+    [([0.0], [1.0]), ([20.0], [1.0]), ([3e5, 4e7, 1e9], [1.0, 900.0, 2e5, 0.0])],
+    ids=["zero", "static", "order3"],
 )
 def test_precheck_poles_of_a_static_and_a_third_order_controller(num, den):
-    """Measured feedback, plant T / (z - 1): the poles are the roots of A(z)(z - 1) + T B(z)."""
+    """Measured feedback, plant T / (z - 1): the poles are the roots of A(z)(z - 1) + T B(z). C(s) = 0
+    is the only order-0 controller (scipy's Tustin of a static gain is first order, with a pole-zero
+    pair at z = 1); its loop is the plant's integrator alone, a pole at 1."""
     s = scenario("paper_fig3", controller__num=num, controller__den=den)
     b, a = tustin(tuple(num), tuple(den), s.sim.period)
     expected = np.sort_complex(np.roots(np.polyadd(np.polymul(a, [1.0, -1.0]), s.sim.period * b)))
@@ -706,3 +708,23 @@ def test_a_limited_controller_clamps_both_ways_and_its_state_follows_the_applied
         assert c.update_limited(e, low, high) == pytest.approx(y, rel=1e-15, abs=1e-15)
         np.testing.assert_allclose(c.state, z, rtol=1e-14, atol=1e-15)
     assert c.update_limited(-100.0, -1.0, 1.0) == -1.0
+
+
+def test_vehicle_harmonics_on_integer_times_are_floats_and_mismatched_lengths_raise():
+    from turret_stab.disturbance import Prescribed
+
+    p = Prescribed(yaw_amplitude=(0.02,), yaw_frequency=(0.25,), pitch_amplitude=(0.01,), pitch_frequency=(0.25,))
+    t = np.arange(3)
+    np.testing.assert_allclose(p.rates(t), 0.02 * np.sin(2 * np.pi * 0.25 * t), atol=1e-17)
+    np.testing.assert_allclose(p.vehicle_rates(t)[:, 1], 0.01 * np.sin(2 * np.pi * 0.25 * t), atol=1e-17)
+    with pytest.raises(ValueError):  # built in Python, unvalidated: a harmonic is not silently dropped
+        Prescribed(yaw_amplitude=(0.02, 0.01), yaw_frequency=(0.25,)).rates(np.array([0.1]))
+
+
+def test_a_reference_bore_rounded_past_a_pole_is_clamped():
+    from turret_stab.metrics import line_of_sight
+
+    bore = np.array([[1.0, 0.0, 0.0]])
+    for z in (1.0 + 2e-16, -1.0 - 2e-16):
+        elevation = line_of_sight(bore, np.array([0.0, 0.0, z]))[2][0]
+        assert elevation == pytest.approx(-math.copysign(math.pi / 2, z), rel=1e-15)
