@@ -728,3 +728,15 @@ def test_a_reference_bore_rounded_past_a_pole_is_clamped():
     for z in (1.0 + 2e-16, -1.0 - 2e-16):
         elevation = line_of_sight(bore, np.array([0.0, 0.0, z]))[2][0]
         assert elevation == pytest.approx(-math.copysign(math.pi / 2, z), rel=1e-15)
+
+
+def test_defaults_of_inertia_are_unit_inertia():
+    """``axis_poles`` and the observers' ``build`` default to J = 1 (the paper's plant)."""
+    from turret_stab.observers import ExtendedStateObserverSpec
+
+    axis = scenario("paper_fig5", controller__per_unit_inertia=False).axes[0]  # per unit, J would cancel
+    np.testing.assert_array_equal(axis_poles(axis, 1e-4).poles, axis_poles(axis, 1e-4, 1.0).poles)
+    assert not np.allclose(
+        np.sort_complex(axis_poles(axis, 1e-4, 2.0).poles), np.sort_complex(axis_poles(axis, 1e-4).poles)
+    )
+    assert ExtendedStateObserverSpec(name="e", bandwidth=200.0).build(1e-4).inertia == 1.0
