@@ -1,11 +1,12 @@
 """Command line: ``turret-stab run``, ``turret-stab reproduce`` and ``turret-stab compare``.
 
-Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a linear closed loop
-that the stability pre-check finds unstable; one line per problem on stderr); 3 the simulation
-diverged (no results written); 4 a study finished but some of its runs failed (each named on stderr,
-left out of the results); 130 interrupted (SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT (no
-results written; a study keeps its finished runs in results.jsonl for ``--resume``). MuJoCo, numpy
-and matplotlib are imported only once the arguments and ``--out`` have been checked, inside the handlers of these exits.
+Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a scenario whose
+linear closed loop the stability pre-check finds unstable; one line per problem on stderr); 3 the
+simulation diverged (no results written); 4 a study finished but some of its runs failed (each named
+on stderr, a study's unstable variants among them, left out of the results); 130 interrupted
+(SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT (no results written; a study keeps its finished runs
+in results.jsonl for ``--resume``). MuJoCo, numpy and matplotlib are imported only once the
+arguments and ``--out`` have been checked, inside the handlers of these exits.
 """
 
 from __future__ import annotations
