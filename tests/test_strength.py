@@ -740,3 +740,10 @@ def test_defaults_of_inertia_are_unit_inertia():
         np.sort_complex(axis_poles(axis, 1e-4, 2.0).poles), np.sort_complex(axis_poles(axis, 1e-4).poles)
     )
     assert ExtendedStateObserverSpec(name="e", bandwidth=200.0).build(1e-4).inertia == 1.0
+
+
+def test_a_zero_leading_denominator_is_named_as_written():
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(SCENARIOS / "paper_fig5.toml", {"controller.den": [0.0, 603.5, 0.0]})
+    assert any(p.endswith("controller.den: leading coefficient is zero (got 0.0, expected nonzero)")
+               for p in exc.value.problems), exc.value.problems  # fmt: skip
