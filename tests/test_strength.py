@@ -747,3 +747,10 @@ def test_a_zero_leading_denominator_is_named_as_written():
         load_scenario(SCENARIOS / "paper_fig5.toml", {"controller.den": [0.0, 603.5, 0.0]})
     assert any(p.endswith("controller.den: leading coefficient is zero (got 0.0, expected nonzero)")
                for p in exc.value.problems), exc.value.problems  # fmt: skip
+
+
+def test_an_improper_controller_is_named_as_written():
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(SCENARIOS / "paper_fig5.toml", {"controller.num": [1.0, 2.0, 3.0, 4.0]})
+    assert any(p.endswith("controller.num: C(s) is improper (got 4 coefficients, expected at most 3)")
+               for p in exc.value.problems), exc.value.problems  # fmt: skip
