@@ -428,8 +428,10 @@ def _terminate(signum: int, _frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(name, "1")  # before numpy loads: one run gains nothing from BLAS threads (15% slower)
+    from .execution import SINGLE_THREADED  # light: the standard library only
+
+    for name, value in SINGLE_THREADED.items():
+        os.environ.setdefault(name, value)  # before numpy loads: one run gains nothing from BLAS threads
     main_thread = threading.current_thread() is threading.main_thread()
     previous = {sig: signal.signal(sig, _terminate) for sig in TERMINATING_SIGNALS} if main_thread else {}
     try:

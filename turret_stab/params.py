@@ -101,8 +101,14 @@ def _describe(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _is_number(value: Any) -> bool:
+def is_number(value: Any) -> bool:
+    """An int or a float, not a bool (TOML's numbers)."""
     return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def is_finite_number(value: Any) -> bool:
+    """A number that is neither infinite nor NaN."""
+    return is_number(value) and math.isfinite(value)
 
 
 def _convert(tp: Any, value: Any) -> tuple[bool, Any]:
@@ -112,13 +118,13 @@ def _convert(tp: Any, value: Any) -> tuple[bool, Any]:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
         return _convert(args[0], value)
     if tp is float:
-        return (True, float(value)) if _is_number(value) else (False, None)
+        return (True, float(value)) if is_number(value) else (False, None)
     if tp is int:
         return (True, value) if isinstance(value, int) and not isinstance(value, bool) else (False, None)
     if tp is str or tp is bool:
         return (True, value) if isinstance(value, tp) else (False, None)
     if origin is tuple:
-        if isinstance(value, list) and all(_is_number(v) for v in value):
+        if isinstance(value, list) and all(is_number(v) for v in value):
             return True, tuple(float(v) for v in value)
         return False, None
     raise TypeError(f"unsupported parameter type {tp!r}")

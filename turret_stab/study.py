@@ -49,6 +49,7 @@ from matplotlib.figure import Figure
 from .errors import ScenarioError, short_repr
 from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor
 from .model import TurretModel
+from .params import is_finite_number
 from .runner import run
 from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
 from .shipped import other_kind, resolve
@@ -251,8 +252,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             vdoc = apply_overrides(_document(base), variant.overrides)
             for u in uncertain:
                 at = lookup(vdoc, u.key)
-                number = isinstance(at, (int, float)) and not isinstance(at, bool) and math.isfinite(at)
-                if u.relative and not number:
+                if u.relative and not is_finite_number(at):
                     problems.append(
                         f"{path}: uncertain.{u.key}.relative: the variant {variant.name!r} sets no number there to "
                         f"scale (got {short_repr(at)}): set it in the base scenario"
@@ -359,10 +359,12 @@ def run_study(
     with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)
+    drawn = {s.key: {"parameters": {u.key: s.overrides[u.key] for u in study.uncertain}} if study.uncertain else {}
+             for s in specs}  # fmt: skip
     rows = []
     for v, (seeds, exact) in zip(study.variants, plan, strict=True):
         got = [(seed, outcomes[run_key(v, seed)]) for seed in seeds]
-        runs = [{"seed": seed, "metrics": o.metrics, **_drawn(study, v, seed)} for seed, o in got if o.ok]
+        runs = [{"seed": seed, "metrics": o.metrics, **drawn[run_key(v, seed)]} for seed, o in got if o.ok]
         failures = [{"seed": seed, "status": o.status, "message": o.message} for seed, o in got if not o.ok]
         rows.append(
             {
@@ -383,14 +385,6 @@ def run_study(
                 {k: x.as_dict() for k, x in paired_ratios(ref, row).items()} if ref is not None else None
             )
     return rows
-
-
-def _drawn(study: Study, variant: Variant, seed: int) -> dict[str, Any]:
-    """``{"parameters": {key: value}}`` of a Monte Carlo replicate, or nothing."""
-    if not study.uncertain:
-        return {}
-    overrides = study.replicate_overrides(variant, seed)
-    return {"parameters": {u.key: overrides[u.key] for u in study.uncertain}}
 
 
 def failed_runs(rows: Any) -> list[str]:
@@ -512,8 +506,13 @@ def write_results(study: Study, rows: Any, out: Path) -> None:
         if len(study.sweep) == 2:
             _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
-    _partial(out / "results.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    _partial(out / "results.json").replace(out / "results.json")
+    write_text(out / "results.json", json.dumps(doc, indent=2) + "\n")
+
+
+def write_text(path: Path, text: str) -> None:
+    """``text`` written beside ``path`` and renamed into place (UTF-8): a reader never sees half a file."""
+    _partial(path).write_text(text, encoding="utf-8")
+    _partial(path).replace(path)
 
 
 def _save(fig: Figure, path: Path) -> None:

@@ -21,7 +21,6 @@ interval, one line per value of the second key, and for two keys also as a heat 
 from __future__ import annotations
 
 import itertools
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +29,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
 from .errors import short_repr
+from .params import is_finite_number, is_number
 
 MAX_SWEEP_VALUES = 1000
 SPACINGS = ("values", "linspace", "geomspace", "logspace")
@@ -95,7 +95,7 @@ def _values(spacing: str, spec: Any) -> tuple[tuple[Any, ...], str]:
     ok = (
         isinstance(spec, list)
         and len(spec) == 3
-        and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in spec[:2])
+        and all(is_finite_number(x) for x in spec[:2])
         and isinstance(spec[2], int)
         and not isinstance(spec[2], bool)
     )
@@ -126,7 +126,7 @@ def sweep_variants(axes: list[SweepAxis]) -> list[tuple[str, dict[str, str], dic
 
 
 def _numeric(values: tuple[Any, ...]) -> bool:
-    return all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+    return all(is_number(v) for v in values)
 
 
 def draw_sweep(

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError, short_repr
+from .params import is_finite_number, is_number
 
 SPACE_TYPES = ("float", "int", "choice")
 TUNE_KEYS = ("space", "trials", "batch", "sampler_seed", "start", "validation_seeds")
@@ -59,7 +60,7 @@ class Dimension:
     def contains(self, value: Any) -> bool:
         if self.type == "choice":
             return value in self.choices
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        number = is_number(value)
         return number and (self.type == "float" or isinstance(value, int)) and self.low <= value <= self.high
 
     def distribution(self) -> Any:
@@ -82,8 +83,9 @@ class TuneSettings:
     validation_seeds: int = 0
 
 
-def _number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+def _usable_bound(value: Any, kind: str) -> bool:
+    """A finite number, and an integer for an ``int`` dimension."""
+    return is_finite_number(value) and (kind != "int" or isinstance(value, int))
 
 
 def _count(doc: dict, key: str, default: int, low: int, high: int, where: str, problems: list[str]) -> int:
@@ -120,9 +122,7 @@ def parse_tune(doc: dict[str, Any], where: str) -> tuple[TuneSettings | None, li
             space.append(Dimension(key, kind, choices=tuple(choices)))
             continue
         low, high, log = spec.get("low"), spec.get("high"), spec.get("log", False)
-        bad = [
-            n for n, v in (("low", low), ("high", high)) if not _number(v) or (kind == "int" and not isinstance(v, int))
-        ]
+        bad = [n for n, v in (("low", low), ("high", high)) if not _usable_bound(v, kind)]
         problems += [f"{at}.{n}: missing or not a finite {'integer' if kind == 'int' else 'number'}" for n in bad]
         if not isinstance(log, bool):
             problems.append(f"{at}.log: wrong type (got {short_repr(log)}, expected true or false)")
@@ -295,7 +295,7 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> None:
     """results.json, trials.csv, best.toml, history.png and (two or more keys) importance.png in ``out``."""
     import json
 
-    from .study import _save, _write_csv, chart_unit
+    from .study import _save, _write_csv, chart_unit, write_text
 
     keys = [d.key for d in study.tune.space]
     rows = [{"number": t["number"], "state": t["state"], **{k: t["params"].get(k) for k in keys}, "value": t["value"],
@@ -303,14 +303,12 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> None:
             for t in doc["trials"]]  # fmt: skip
     _write_csv(out / "trials.csv", rows)
     if doc["best"] is not None:
-        (out / ".best.toml.partial").write_text(best_scenario_text(study, doc["best"]), encoding="utf-8")
-        (out / ".best.toml.partial").replace(out / "best.toml")
+        write_text(out / "best.toml", best_scenario_text(study, doc["best"]))
     unit, scale = chart_unit(study.metric)
     _save(draw_history(doc, unit, scale), out / "history.png")
     if doc["importance"]:
         _save(draw_importance(doc["importance"], study.metric), out / "importance.png")
-    (out / ".results.json.partial").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-    (out / ".results.json.partial").replace(out / "results.json")
+    write_text(out / "results.json", json.dumps(doc, indent=2) + "\n")
 
 
 def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .errors import short_repr
+from .params import is_finite_number, is_number
 
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "lognormal": ("median", "sigma")}
 """Each distribution's two parameters, in the order :class:`Uncertain` keeps them."""
@@ -93,9 +94,9 @@ def parse_uncertain(table: Any, where: str) -> tuple[list[Uncertain], list[str]]
         values = []
         for name in names:
             v = spec.get(name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            if not is_finite_number(v):
                 problems.append(f"{at}.{name}: missing or not a finite number (got {short_repr(v)})")
-            values.append(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else math.nan)
+            values.append(float(v) if is_number(v) else math.nan)
         a, b = values
         if dist == "uniform" and math.isfinite(a) and math.isfinite(b) and not a < b:
             problems.append(f"{at}.high: not above low (got low {a:g}, high {b:g})")
