@@ -205,12 +205,16 @@ def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
 def test_study_variant_equals_the_core_runner_exactly():
     study = load_study(STUDY)
     from turret_stab import load_scenario
-    from turret_stab.study import run_variant
+    from turret_stab.execution import perform
+    from turret_stab.study import plan_runs
 
+    _, specs = plan_runs(study, duration=1.0)
     for name in ("obs2-paper-20dB", "obs1-paper-noise_free"):
         variant = next(v for v in study.variants if v.name == name)
-        direct = run(load_scenario(study.base, {**variant.overrides, "duration": 1.0, "metrics_start": 0.2}))
-        assert run_variant(study.base, variant.overrides, duration=1.0) == direct.metrics
+        spec = next(s for s in specs if s.key.startswith(f"{name}/"))  # the study's own run, seed included
+        direct = run(load_scenario(study.base, {**variant.overrides, "seed": spec.overrides["seed"], "duration": 1.0,
+                                                "metrics_start": 0.2}))  # fmt: skip
+        assert perform(spec).metrics == direct.metrics
 
 
 def test_a_bad_variant_is_reported_before_anything_runs(tmp_path, capsys):

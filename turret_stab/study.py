@@ -50,7 +50,6 @@ from .errors import ScenarioError, short_repr
 from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor
 from .model import TurretModel
 from .params import is_finite_number
-from .runner import run
 from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
 from .shipped import other_kind, resolve
 from .stats import Summary, summarize
@@ -295,14 +294,6 @@ def variant_seeds(study: Study, variant: Variant) -> tuple[list[int], bool]:
     if is_deterministic(scenario) and not study.uncertain:
         return [scenario.seed], True
     return [scenario.seed + i for i in range(study.seeds)], False
-
-
-def run_variant(
-    base: Path, overrides: dict[str, Any], duration: float | None = None, seed: int | None = None
-) -> dict[str, Any]:
-    """Metrics of one run of a variant, in this process."""
-    overrides = overrides if seed is None else {**overrides, "seed": seed}
-    return run(load_scenario(base, overrides, duration=duration)).metrics
 
 
 def run_key(variant: Variant, seed: int) -> str:
