@@ -4,7 +4,8 @@
     python benchmarks/bench_loop.py --quick    # a few thousand steps (CI smoke run)
     python benchmarks/bench_loop.py --scaling  # also cost per step and peak memory at 1, 10, 100 s
 
-Cases, run interleaved in one process (each repeat runs a, b, c, d in turn):
+Cases, run interleaved in one process (each repeat runs every case in turn); (b), (c) and (f) on
+each backend (``python``, and ``compiled`` when numba is installed):
 
   (a) bare ``mj_step`` of the same model, no callbacks (the ceiling)
   (b) the paper's Fig. 5 loop: friction callback, controller, both observers, noise, trace, metrics
@@ -13,7 +14,10 @@ Cases, run interleaved in one process (each repeat runs a, b, c, d in turn):
   (e) bare ``mj_step`` of the two-axis vehicle on its suspension (``two_axis_terrain``'s model)
   (f) the two-axis terrain loop (``two_axis_terrain``): both axes, road forces, LOS columns, metrics
 
-(b)-(d) are timed as a user pays for them: a whole ``turret_stab.run`` (model compile included).
+(b)-(d) and (f) are timed as a user pays for them: a whole ``turret_stab.run`` (model compile
+included; the compiled callbacks are built once per process, in the warm-up). Without ``--quick``
+the compiled backend's start-up is measured too, in fresh processes: cold (empty numba cache) and
+warm.
 Results also go to ``runs/benchmarks/bench_loop.json`` (untracked; ``--out PATH`` elsewhere). It
 asserts nothing about speed.
 """
@@ -78,39 +82,68 @@ def timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def measure(duration: float, repeats: int) -> dict:
+def measure(duration: float, repeats: int, backends: tuple[str, ...]) -> dict:
     s = scenario_for(duration)
     steps = round(duration / s.sim.timestep)
-    times: dict[str, list[float]] = {
-        "a_bare": [], "b_loop": [], "c_loop_recording": [], "d_plain_python": [], "e_bare_two_axis": [],
-        "f_two_axis_loop": [],
-    }  # fmt: skip
     two_axis = load_scenario(TWO_AXIS, duration=duration)
+    with_backend = {b: load_scenario(SCENARIO, {"sim.backend": b}, duration=duration) for b in backends}
+    two_axis_with = {b: load_scenario(TWO_AXIS, {"sim.backend": b}, duration=duration) for b in backends}
     with tempfile.TemporaryDirectory() as tmp:
         rrd = Path(tmp) / "bench.rrd"
-        run(scenario_for(min(duration, 0.1)))  # warm-up: imports, first compile
-        for _ in range(repeats):
-            times["a_bare"].append(bare_steps(duration, s.sim.timestep))
-            times["b_loop"].append(timed(lambda: run(s)))
-            times["c_loop_recording"].append(timed(lambda: run(s, recording=rrd)))
-            times["d_plain_python"].append(timed(lambda: reference.integrate(s)))
-            times["e_bare_two_axis"].append(bare_two_axis(duration))
-            times["f_two_axis_loop"].append(timed(lambda: run(two_axis)))
+        cases = {"a_bare": lambda: bare_steps(duration, s.sim.timestep)}
+        for b in backends:
+            cases[f"b_loop_{b}"] = lambda b=b: timed(lambda: run(with_backend[b]))
+            cases[f"c_loop_recording_{b}"] = lambda b=b: timed(lambda: run(with_backend[b], recording=rrd))
+        cases["d_plain_python"] = lambda: timed(lambda: reference.integrate(s))
+        cases["e_bare_two_axis"] = lambda: bare_two_axis(duration)
+        for b in backends:
+            cases[f"f_two_axis_loop_{b}"] = lambda b=b: timed(lambda: run(two_axis_with[b]))
+        for b in backends:  # warm-up: imports, the compiled callbacks, first model compile
+            run(load_scenario(SCENARIO, {"sim.backend": b}, duration=min(duration, 0.1)))
+            run(load_scenario(TWO_AXIS, {"sim.backend": b}, duration=min(duration, 0.1)))
+        times: dict[str, list[float]] = {k: [] for k in cases}
+        for _ in range(repeats):  # interleaved: each repeat runs every case in turn
+            for key, case in cases.items():
+                times[key].append(case())
+    del two_axis
     median = {k: statistics.median(v) for k, v in times.items()}
     rate = {k: steps / v for k, v in median.items()}
+    ratio = {k: rate[k] / rate["a_bare"] for k in median if k.startswith(("b_", "c_", "d_"))}
+    ratio.update({k: rate[k] / rate["e_bare_two_axis"] for k in median if k.startswith("f_")})  # its own model
     return {
         "duration_s": duration,
         "steps": steps,
         "repeats": repeats,
         "median_wall_s": median,
         "steps_per_s": rate,
-        "ratio_to_bare": {
-            **{k: rate[k] / rate["a_bare"] for k in ("b_loop", "c_loop_recording", "d_plain_python")},
-            "f_two_axis_loop": rate["f_two_axis_loop"] / rate["e_bare_two_axis"],  # against its own model
-        },
-        "real_time_factor": {k: duration / median[k] for k in ("b_loop", "c_loop_recording", "f_two_axis_loop")},
-        "recording_overhead": median["c_loop_recording"] / median["b_loop"] - 1.0,
+        "ratio_to_bare": ratio,
+        "real_time_factor": {k: duration / median[k] for k in median if k.startswith(("b_", "c_", "f_"))},
+        "recording_overhead": {b: median[f"c_loop_recording_{b}"] / median[f"b_loop_{b}"] - 1.0 for b in backends},
     }
+
+
+COMPILE_PROBE = (
+    "import time; t = time.perf_counter(); import turret_stab.compiled as c; c.callbacks(); "
+    "print(time.perf_counter() - t)"
+)
+
+
+def compile_cost() -> dict:
+    """Wall time of importing the compiled backend and building its callbacks in a fresh process:
+    with an empty numba cache (cold: the kernels compile) and then with the cache it left (warm)."""
+    import os
+
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        probe = [sys.executable, "-c", COMPILE_PROBE]
+        cold = float(subprocess.run(probe, env=env, capture_output=True, text=True, check=True).stdout)
+        warm = [float(subprocess.run(probe, env=env, capture_output=True, text=True, check=True).stdout)
+                for _ in range(3)]  # fmt: skip
+    bare = [sys.executable, "-c", "import time; t = time.perf_counter(); import turret_stab.loop; "
+            "print(time.perf_counter() - t)"]  # fmt: skip
+    python = statistics.median(float(subprocess.run(bare, capture_output=True, text=True, check=True).stdout)
+                               for _ in range(3))  # fmt: skip
+    return {"cold_s": cold, "warm_s": statistics.median(warm), "python_backend_import_s": python}
 
 
 def one(duration: float) -> dict:
@@ -136,19 +169,25 @@ def one(duration: float) -> dict:
     }
 
 
+LABELS = {"a_bare": "(a) bare mj_step", "b_loop": "(b) Fig. 5 loop", "c_loop_recording": "(c) loop + recording",
+          "d_plain_python": "(d) plain Python", "e_bare_two_axis": "(e) bare, two-axis model",
+          "f_two_axis_loop": "(f) two-axis terrain loop"}  # fmt: skip
+
+
 def print_table(result: dict) -> None:
-    names = {"a_bare": "(a) bare mj_step", "b_loop": "(b) Fig. 5 loop", "c_loop_recording": "(c) loop + recording",
-             "d_plain_python": "(d) plain Python", "e_bare_two_axis": "(e) bare, two-axis model",
-             "f_two_axis_loop": "(f) two-axis terrain loop"}  # fmt: skip
     print(f"{result['steps']:,} steps ({result['duration_s']:g} s simulated), median of {result['repeats']}")
-    print(f"  {'case':<28}{'steps/s':>12}{'ratio to bare':>14}{'real-time x':>13}   (f) against (e)")
-    for key, label in names.items():
+    print(f"  {'case':<40}{'steps/s':>12}{'ratio to bare':>14}{'real-time x':>13}   (f) against (e)")
+    for key, steps_per_s in result["steps_per_s"].items():
+        split = key.startswith(("b_", "c_", "f_"))
+        stem, _, backend = key.rpartition("_") if split else (key, "", "")
+        label = LABELS[stem] + (f", {backend}" if backend else "")
         ratio = result["ratio_to_bare"].get(key)
         rtf = result["real_time_factor"].get(key)
         ratio_text = f"{ratio:.3f}" if ratio is not None else "1"
         rtf_text = f"{rtf:.1f}" if rtf is not None else ""
-        print(f"  {label:<28}{result['steps_per_s'][key]:>12,.0f}{ratio_text:>14}{rtf_text:>13}")
-    print(f"  recording overhead: {100 * result['recording_overhead']:.1f}% of the loop's wall time")
+        print(f"  {label:<40}{steps_per_s:>12,.0f}{ratio_text:>14}{rtf_text:>13}")
+    for backend, overhead in result["recording_overhead"].items():
+        print(f"  recording overhead, {backend}: {100 * overhead:.1f}% of the loop's wall time")
 
 
 def main() -> int:
@@ -166,11 +205,19 @@ def main() -> int:
         print(json.dumps(one(args.one)))
         return 0
     duration, repeats = (0.5, 3) if args.quick else (args.duration, max(5, args.repeats))
+    from turret_stab.loop import numba_installed
+
+    backends = ("python", "compiled") if numba_installed() else ("python",)
     result = {
         "machine": {"python": platform.python_version(), "mujoco": mujoco.__version__, "cpu": platform.processor()},
-        "loop": measure(duration, repeats),
+        "loop": measure(duration, repeats, backends),
     }
     print_table(result["loop"])
+    if "compiled" in backends and not args.quick:
+        result["compile"] = cost = compile_cost()
+        print(f"compiled backend, import and callbacks in a fresh process: cold (empty numba cache) "
+              f"{cost['cold_s']:.2f} s, warm {cost['warm_s']:.2f} s (the Python backend's import: "
+              f"{cost['python_backend_import_s']:.2f} s)")  # fmt: skip
     if args.scaling:
         rows = []
         for d in (1.0, 10.0, 100.0):

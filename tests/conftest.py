@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -10,6 +12,9 @@ import pytest
 from turret_stab import load_scenario, run
 from turret_stab.runner import RunResult
 from turret_stab.scenario import Scenario
+
+if "MUTANT_UNDER_TEST" in os.environ:  # under mutmut: numba cannot compile mutmut's trampolines
+    sys.modules["numba"] = None  # type: ignore[assignment]  # "auto" runs Python; compiled-only tests skip
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"

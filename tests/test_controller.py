@@ -86,8 +86,9 @@ def test_extra_forward_calls_do_not_advance_controller_or_observers():
 
 
 def test_rk4_calls_control_four_times_per_step_but_samples_once():
-    """Under RK4 the control callback runs 4x per step; the loop still samples once per period."""
-    s = scenario("paper_fig5", duration=0.2, metrics_start=0.0)
+    """Under RK4 the control callback runs 4x per step; the loop still samples once per period.
+    (The Python callbacks, wrapped to count; test_backends.py checks the compiled ones equal them.)"""
+    s = scenario("paper_fig5", duration=0.2, metrics_start=0.0, sim__backend="python")
     loop = ClosedLoop(s)
     loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     calls = []
@@ -109,7 +110,8 @@ def test_rk4_calls_control_four_times_per_step_but_samples_once():
 
 
 def test_control_period_is_a_zero_order_hold_of_several_steps():
-    s = scenario("paper_fig5_noisefree", duration=1.0, metrics_start=0.0, sim__control_period=5e-4)
+    s = scenario("paper_fig5_noisefree", duration=1.0, metrics_start=0.0, sim__control_period=5e-4,
+                 sim__backend="python")  # fmt: skip
     loop = ClosedLoop(s)
     motor = loop.turret.motor_actuator
     held = []

@@ -114,3 +114,78 @@ def test_a_user_rate_estimator_for_unit_inertia_is_checked_as_written(unit_inert
     separated = np.roots(_closed_loop_polynomial(axis, s.sim.period, inertia))
     np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(mismatched), atol=1e-7)
     assert np.max(np.abs(np.sort_complex(mismatched) - np.sort_complex(separated))) > 1e-3
+
+
+def test_a_user_friction_model_runs_on_python_under_auto_with_a_note_and_is_refused_by_compiled(coulomb_only):
+    """The compiled backend has compiled forms of the built-in components only: a user's model keeps
+    working on ``auto`` (the Python backend, with a one-line reason) and ``compiled`` says why not."""
+    pytest.importorskip("numba")
+    user = {"friction": {"kind": "coulomb_only", "coulomb": 0.03}}
+    result = run(scenario("paper_fig3", duration=0.05, metrics_start=0.0, **user))
+    assert result.metrics["backend"] == "python"
+    assert result.backend_note == "Python backend: the azimuth axis's friction model CoulombOnly has no compiled form"
+    with pytest.raises(ScenarioError) as exc:
+        run(scenario("paper_fig3", duration=0.05, metrics_start=0.0, sim__backend="compiled", **user))
+    assert exc.value.problems == [
+        'sim.backend: "compiled" is not possible: the azimuth axis\'s friction model CoulombOnly has no compiled '
+        'form (use "auto" or "python")'
+    ]
+    built_in = run(scenario("paper_fig3", duration=0.05, metrics_start=0.0))
+    assert built_in.metrics["backend"] == "compiled" and built_in.backend_note is None
+
+
+def test_the_cli_prints_the_note_when_auto_falls_back_to_python(coulomb_only, tmp_path, capsys):
+    pytest.importorskip("numba")
+    from turret_stab.cli import main
+
+    path = tmp_path / "user.toml"
+    text = (Path(__file__).resolve().parents[1] / "scenarios" / "paper_fig3.toml").read_text(encoding="utf-8")
+    text = re.sub(r"\[friction\][^\[]*", '[friction]\nkind = "coulomb_only"\ncoulomb = 0.03\n\n', text)
+    path.write_text(
+        text.replace("duration = 10.0", "duration = 0.05").replace("metrics_start = 2.0", "metrics_start = 0.0")
+    )
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--no-recording", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert (
+        "turret-stab: note: Python backend: the azimuth axis's friction model CoulombOnly has no compiled form\n" in err
+    )
+
+
+class PlainObserver:
+    """A user's observer written from the protocol alone: f_hat follows u_prev, no rate estimate."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.f_hat, self.v_hat = name, 0.0, float("nan")
+
+    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
+        self.f_hat = 0.5 * u_prev
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PlainObserverSpec:
+    provides_rate: ClassVar[bool] = False
+    estimates: ClassVar[str] = "disturbance"
+    name: str = param(doc="unique observer name")
+
+    def build(self, period: float, inertia: float = 1.0) -> PlainObserver:
+        return PlainObserver(self.name)
+
+
+def test_a_user_observer_from_the_protocol_alone_is_logged_and_selects_python():
+    OBSERVERS.register("plain_half_u")(PlainObserverSpec)
+    try:
+        result = run(scenario("paper_fig3", duration=0.02, metrics_start=0.0,
+                              observer=[{"name": "mine", "kind": "plain_half_u"}]))  # fmt: skip
+    finally:
+        OBSERVERS.pop("plain_half_u", None)
+    u = result.trace.control
+    np.testing.assert_array_equal(result.trace.estimate["mine"], 0.5 * np.concatenate([[0.0], u[:-1]]))
+    assert result.metrics["backend"] == "python" or not _has_numba()
+    if _has_numba():
+        assert result.backend_note == "Python backend: observer 'mine' (PlainObserver) has no compiled form"
+
+
+def _has_numba() -> bool:
+    from turret_stab.loop import numba_installed
+
+    return numba_installed()

@@ -110,7 +110,7 @@ def test_sigterm_part_way_leaves_no_output_folder(tmp_path):
 
 
 def _interrupt(tmp_path: Path, sig: int, code: int) -> None:
-    path = short_toml(tmp_path, duration="duration = 120.0")
+    path = short_toml(tmp_path, duration="duration = 600.0")  # minutes on either backend
     out = tmp_path / "out"
     proc = subprocess.Popen(
         [sys.executable, "-m", "turret_stab", "run", str(path), "--out", str(out)],

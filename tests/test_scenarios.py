@@ -13,7 +13,7 @@ from turret_stab.cli import main
 
 METRIC_KEYS = {
     "scenario", "window", "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms",
-    "hull_tracking_error", "isolation_db", "gyro_noise_rms", "gyro_noise_angle_rms", "observers",
+    "hull_tracking_error", "isolation_db", "gyro_noise_rms", "gyro_noise_angle_rms", "observers", "backend",
 }  # fmt: skip
 
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()

@@ -149,6 +149,8 @@ def _scenario_from_args(args: argparse.Namespace) -> Scenario:
     overrides = parse_set(args.set or [])
     if args.seed is not None:
         overrides["seed"] = args.seed
+    if args.backend is not None:
+        overrides["sim.backend"] = args.backend
     return load_scenario(args.scenario, overrides or None, duration=args.duration)
 
 
@@ -189,6 +191,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             record_every=args.record_every,
         )
     wall = time.perf_counter() - start
+    if result.backend_note:
+        print(f"turret-stab: note: {result.backend_note}", file=sys.stderr)
     print(format_metrics(result.metrics, scenario))
     if args.duration is not None:
         print(f"  --duration {args.duration:g} s: metrics_start was scaled with it, to {scenario.metrics_start:g} s")
@@ -228,7 +232,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     out = Path(args.out)
     report = _stderr_reporter()
     with atomic_dir(out, force=args.force, protect=_shipped()) as tmp:
-        summary = reproduce(tmp, duration=args.duration, recording=not args.no_recording, report=report)
+        summary = reproduce(
+            tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend
+        )
     print(format_summary(summary))
     print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
     return 0
@@ -261,7 +267,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
         try:
             rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
                              journal=folder / STUDY_JOURNAL, resume=args.resume,
-                             allow_unstable=args.allow_unstable)  # fmt: skip
+                             allow_unstable=args.allow_unstable, backend=args.backend)  # fmt: skip
         except (KeyboardInterrupt, SystemExit) as exc:
             print(f"turret-stab: stopped with {progress.done} of {progress.total} runs saved in "
                   f"{folder / STUDY_JOURNAL}; --resume finishes the study", file=sys.stderr)  # fmt: skip
@@ -324,6 +330,15 @@ def _output_options(p: argparse.ArgumentParser, duration: bool = True, unstable:
         )
 
 
+def _backend_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--backend",
+        choices=("auto", "python", "compiled"),
+        help='replaces [sim] backend of every run: "compiled" runs the callbacks compiled by numba (the [fast] '
+        'extra), "python" in Python, "auto" (the default) compiled when it can; results are identical',
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -363,6 +378,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="record every N-th control sample (default 1: all; 10 min at 1e-4 s make 1.7 GB)",
     )
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
+    _backend_option(p_run)
     p_run.set_defaults(func=cmd_run)
 
     p_rep = sub.add_parser(
@@ -373,6 +389,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _output_options(p_rep)
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
+    _backend_option(p_rep)
     p_rep.set_defaults(func=cmd_reproduce)
 
     p_cmp = sub.add_parser(
@@ -392,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--duration", type=_positive_float, metavar="S", help=DURATION_HELP)
     p_cmp.add_argument("--allow-unstable", action="store_true", help="run the variants the stability pre-check "
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
+    _backend_option(p_cmp)
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
@@ -423,7 +441,11 @@ def _seed(text: str) -> int:
     return value
 
 
+_signalled: list[int] = []
+
+
 def _terminate(signum: int, _frame: object) -> None:
+    _signalled.append(signum)
     raise SystemExit(128 + signum)
 
 
@@ -447,6 +469,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("turret-stab: interrupted; no results written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except Exception:
+        if _signalled:  # the signal's SystemExit surfaced wrapped (in an import it becomes a RuntimeError)
+            raise SystemExit(128 + _signalled[-1]) from None
+        raise
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
+from .kernels import tdf2_update
 from .params import Problems, param
 
 PAPER_NUM = (1.509e5, 1.509e5 * 103.6)
@@ -71,7 +73,8 @@ def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tup
 class DiscreteController:
     """Difference equation of a discrete transfer function, transposed direct form II.
 
-    With ``b``, ``a`` in powers of z^-1 (``a[0] = 1``) and order n, each sample computes::
+    With ``b``, ``a`` in powers of z^-1 (``a[0] = 1``) and order n, each sample computes
+    (:func:`turret_stab.kernels.tdf2_update`, the one implementation both backends run)::
 
         y    = b[0] e + z[0]
         y_a  = min(max(y, low), high)                       (the output actually applied)
@@ -81,15 +84,19 @@ class DiscreteController:
     with the error e = 0 - feedback in rad/s and return the feedback torque in N m, held until the next
     sample. Updating the state with the applied output is the anti-windup of a saturated loop: an
     integrator's state then follows what the motor really gives instead of winding up. Without
-    limits (``low = -inf``, ``high = inf``) ``y_a = y`` exactly. For orders up to 2 (the paper's
-    Eq. 23) the updates are specialized closures on plain floats: the same arithmetic in the same
-    order as the general loop, so results are identical.
+    limits (``low = -inf``, ``high = inf``) ``y_a = y`` exactly.
+
+    ``coefficients`` (``b`` then ``a``) and ``z`` are the kernel's parameter and state lists.
     """
 
     def __init__(self, b: np.ndarray, a: np.ndarray) -> None:
         self.b = [float(x) for x in b]
         self.a = [float(x) for x in a]
-        self.update_limited, self._state = _difference_equation(self.b, self.a)
+        self.order = n = len(self.a) - 1
+        self.coefficients = self.b + self.a
+        self.z = [0.0] * n
+        self.update_limited = partial(tdf2_update, self.coefficients, 0, n + 1, self.z, 0, n)
+        """``update_limited(e, low, high)``: one sample, the output clamped to [low, high] N m."""
 
     def update(self, e: float) -> float:
         return self.update_limited(e, -math.inf, math.inf)
@@ -102,46 +109,5 @@ class DiscreteController:
 
     @property
     def state(self) -> list[float]:
-        """The internal states z (for inspection)."""
-        return self._state()
-
-
-def _difference_equation(b: list[float], a: list[float]):
-    """(update_limited, state) closures for the transposed direct form II of ``b``, ``a``."""
-    n = len(a) - 1
-    if n == 2:
-        b0, b1, b2, a1, a2 = b[0], b[1], b[2], a[1], a[2]
-        z0 = z1 = 0.0
-
-        def update2(e: float, low: float, high: float) -> float:
-            nonlocal z0, z1
-            y = b0 * e + z0
-            y = low if y < low else (high if y > high else y)
-            z0 = z1 + b1 * e - a1 * y
-            z1 = 0.0 + b2 * e - a2 * y
-            return y
-
-        return update2, lambda: [z0, z1]
-    if n == 1:
-        b0, b1, a1 = b[0], b[1], a[1]
-        z = 0.0
-
-        def update1(e: float, low: float, high: float) -> float:
-            nonlocal z
-            y = b0 * e + z
-            y = low if y < low else (high if y > high else y)
-            z = 0.0 + b1 * e - a1 * y
-            return y
-
-        return update1, lambda: [z]
-    state = [0.0] * n
-
-    def update(e: float, low: float, high: float) -> float:
-        y = b[0] * e + (state[0] if n else 0.0)
-        y = low if y < low else (high if y > high else y)
-        for i in range(n):
-            nxt = state[i + 1] if i + 1 < n else 0.0
-            state[i] = nxt + b[i + 1] * e - a[i + 1] * y
-        return y
-
-    return update, lambda: list(state)
+        """The internal states z (a copy, for inspection)."""
+        return list(self.z)

@@ -56,6 +56,8 @@ class RunSpec:
     overrides: dict[str, Any]
     duration: float | None = None
     allow_unstable: bool = False
+    backend: str | None = None
+    """``sim.backend`` for the run (``--backend``); None keeps the scenario's."""
 
 
 @dataclass(frozen=True)
@@ -81,7 +83,8 @@ def perform(spec: RunSpec) -> Outcome:
     from .stability import closed_loop_poles
 
     try:
-        scenario = load_scenario(spec.base, spec.overrides, duration=spec.duration)
+        overrides = spec.overrides if spec.backend is None else {**spec.overrides, "sim.backend": spec.backend}
+        scenario = load_scenario(spec.base, overrides, duration=spec.duration)
         if not spec.allow_unstable:
             check = closed_loop_poles(scenario)
             if not check.stable:

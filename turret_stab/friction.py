@@ -20,9 +20,12 @@ How the loop applies a model is set by its ``application`` class attribute:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import exp, expm1, sqrt
+from functools import partial
+from math import exp, sqrt
 from typing import ClassVar, Protocol
 
+from .kernels import lugre_friction, paper_friction
+from .kernels import sign as sign  # s(x), re-exported
 from .params import Registry, param
 
 
@@ -42,11 +45,6 @@ class FrictionModel(Protocol):
 FRICTION_MODELS = Registry("friction")
 register = FRICTION_MODELS.register
 """Class decorator: make a friction model selectable as ``[friction] kind = <kind>``."""
-
-
-def sign(x: float) -> float:
-    """Signum s(x) of the paper: +1, -1, or 0 at exactly 0."""
-    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
 
 
 @register("paper")
@@ -70,15 +68,7 @@ class PaperFriction:
         return self.coulomb
 
     def torque(self, relative_rate: float) -> float:
-        if relative_rate > 0.0:
-            return (
-                self.coulomb + self.viscous * relative_rate + self.stribeck * exp(-self.stribeck_decay * relative_rate)
-            )
-        if relative_rate < 0.0:
-            return -(
-                self.coulomb - self.viscous * relative_rate + self.stribeck * exp(self.stribeck_decay * relative_rate)
-            )
-        return 0.0
+        return paper_friction(self.coulomb, self.viscous, self.stribeck, self.stribeck_decay, relative_rate)
 
 
 @register("lugre")
@@ -133,31 +123,13 @@ class LuGreFriction:
         c = (self.sigma1 + self.sigma2) / inertia
         return 4.0 / (sqrt(c * c + 4.0 * k) + c)
 
+    def kernel_params(self) -> list[float]:
+        """``p`` of :func:`turret_stab.kernels.lugre_friction`."""
+        return [self.sigma0, self.sigma1, self.sigma2, self.coulomb, self.stribeck, self.stribeck_velocity]
+
     def build(self, timestep: float):
-        """A ``torque(v_r, time)`` closure holding the bristle state z."""
-        sigma0, sigma1, sigma2 = self.sigma0, self.sigma1, self.sigma2
-        fc, fs, vs = self.coulomb, self.stribeck, self.stribeck_velocity
-        z = 0.0
-        started = False
-        last_time = 0.0
-
-        def torque(v: float, time: float) -> float:
-            nonlocal z, started, last_time
-            speed = abs(v)
-            g = fc + fs * exp(-speed / vs)
-            if not started:  # steady sliding at the initial rate: dz/dt = 0
-                z = (g if v > 0.0 else (-g if v < 0.0 else 0.0)) / sigma0
-                started = True
-                last_time = time
-            elif time != last_time:  # advance z over [last_time, time] with the current v
-                if speed > 0.0:
-                    z_ss = g / sigma0 if v > 0.0 else -g / sigma0
-                    z = z_ss + (z - z_ss) * (1.0 + expm1(-sigma0 * speed / g * (time - last_time)))
-                last_time = time
-            z_dot = v - sigma0 * speed * z / g
-            return sigma0 * z + sigma1 * z_dot + sigma2 * v
-
-        return torque
+        """A ``torque(v_r, time)`` function holding the bristle state ``[z, started, last_time]``."""
+        return partial(lugre_friction, self.kernel_params(), [0.0, 0.0, 0.0])
 
 
 @register("mujoco_frictionloss")

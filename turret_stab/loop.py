@@ -29,16 +29,18 @@ observer estimate leaves the documented limits, or a MuJoCo instability, raises
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import math
 from collections.abc import Callable, Sequence
-from math import tanh
+from contextlib import nullcontext
 
 import mujoco
 import numpy as np
 
 from .controller import DiscreteController
-from .errors import SimulationError
+from .errors import ScenarioError, SimulationError
+from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .scenario import AxisSpec, Scenario, load_model
 from .sensors import CHANNELS, NoiseSource
@@ -122,6 +124,24 @@ def build_observer(spec, period: float, inertia: float):
     return spec.build(period)
 
 
+def estimate_state(observer) -> tuple[Callable[[float, float, float], None], list[float]]:
+    """``(update, x)`` for the loop: ``update(u_prev, v_meas, sign)`` leaves ``f_hat`` in ``x[0]`` and
+    ``v_hat`` in ``x[1]``. A built-in observer's own state list; a user observer's attributes copied."""
+    from .observers import KernelObserver
+
+    if isinstance(observer, KernelObserver):
+        return observer.update, observer.x
+    x = [observer.f_hat, observer.v_hat]
+    update_observer = observer.update
+
+    def update(u_prev: float, v_meas: float, sign: float) -> None:
+        update_observer(u_prev, v_meas, sign)
+        x[0] = observer.f_hat
+        x[1] = observer.v_hat
+
+    return update, x
+
+
 class AxisLoop:
     """One stabilized axis of the loop: its components, ids and per-step functions.
 
@@ -173,18 +193,23 @@ class AxisLoop:
         v_col, vd_col, vr_col, angle_col, uf_col, uc_col, fr_col = (
             memoryview(getattr(block, name)) for name in SAMPLED_COLUMNS
         )
+        estimates = [estimate_state(obs) for obs in observers]  # [f_hat, v_hat, ...] per observer
         obs_rows = tuple(
             (
-                obs.update,
-                obs,
+                update,
+                x,
                 memoryview(block.estimate[obs.name]),
                 memoryview(block.rate_estimate[obs.name]) if rate_ok else None,
             )
-            for obs, rate_ok in zip(observers, (type(o).provides_rate for o in spec.observers), strict=True)
+            for obs, (update, x), rate_ok in zip(
+                observers, estimates, (type(o).provides_rate for o in spec.observers), strict=True
+            )
         )
+        comp_x = estimates[observers.index(comp)][1] if comp is not None else None
+        fb_x = estimates[observers.index(fb)][1] if fb is not None else None
         update_controller = controller.update_limited if controller is not None else None
         comp_signed = comp is not None and type(spec.observer(comp.name)).estimates == "coulomb"
-        sign_mode = ("measured", "smooth", "command").index(spec.compensation.sign)
+        sign_mode = {"measured": SIGN_MEASURED, "smooth": SIGN_SMOOTH, "command": SIGN_COMMAND}[spec.compensation.sign]
         sign_width = spec.compensation.sign_width
         qpos = memoryview(d.qpos)
         angle_qpos = am.qpos if tm.layout.name == "one_axis" else -1  # else: v is integrated per block
@@ -215,21 +240,15 @@ class AxisLoop:
             v_r = sensors[rate]
             v_m = v + n_v[j]
             v_rm = v_r + n_vr[j]
-            if sign_mode == 0:
-                s = 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
-            elif sign_mode == 1:
-                s = tanh(v_rm / sign_width)
-            else:
-                v_dm = base_sign * sensors[base] + n_vd[j]
-                s = -1.0 if v_dm > 0.0 else (1.0 if v_dm < 0.0 else 0.0)
-            for update, obs, est_col, rate_col in obs_rows:
+            s = compensation_sign(sign_mode, v_rm, sign_width, base_sign * sensors[base] + n_vd[j])
+            for update, x, est_col, rate_col in obs_rows:
                 update(u_prev, v_m, s)
-                est_col[j] = obs.f_hat
+                est_col[j] = x[0]
                 if rate_col is not None:
-                    rate_col[j] = obs.v_hat
+                    rate_col[j] = x[1]
             if update_controller is not None:
-                u_c = (comp.f_hat * s if comp_signed else comp.f_hat) if comp is not None else 0.0
-                u_f = update_controller(-(fb.v_hat if fb is not None else v_m), low - u_c, high - u_c)
+                u_c = compensation_torque(comp_x[0], s, comp_signed) if comp_x is not None else 0.0
+                u_f = update_controller(-(fb_x[1] if fb_x is not None else v_m), low - u_c, high - u_c)
                 u = u_f + u_c
                 ctrl[motor] = u
             else:
@@ -249,10 +268,42 @@ class AxisLoop:
             if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
                 raise _divergence(k * period, f"{label}control/u", u, TORQUE_LIMIT, "N m")
 
+        # What the compiled backend reads (turret_stab.compiled): the same components and settings.
+        self.friction_application, self.friction_torque = application, friction_torque
+        self.compensated, self.fed_back, self.compensation_signed = comp, fb, comp_signed
+        self.sign_mode, self.sign_width, self.torque_limits = sign_mode, sign_width, (low, high)
+        self.angle_qpos = angle_qpos
         self.passive = {"memoryless": passive, "stateful": passive_stateful, "mujoco": passive_mujoco}.get(application)
         self.sample = sample
         self.integrate_angle = angle_qpos < 0
         self.angle_offset = 0.0  # the integral of v up to the block's first sample (two-axis)
+
+
+def numba_installed() -> bool:
+    """Whether numba can be imported (the ``[fast]`` extra), without importing it."""
+    try:
+        return importlib.util.find_spec("numba") is not None
+    except (ImportError, ValueError):  # sys.modules["numba"] = None: switched off
+        return False
+
+
+def resolve_backend(requested: str, loop: ClosedLoop) -> tuple[str, str | None]:
+    """``(backend, note)`` for ``[sim] backend = requested``: "python" or "compiled", and why "auto" chose
+    Python when it could not compile (None otherwise). "compiled" that cannot be is a :class:`ScenarioError`."""
+    if requested == "python":
+        return "python", None
+    if not numba_installed():
+        if requested == "compiled":
+            raise ScenarioError(['sim.backend: "compiled" needs numba (pip install "turret-stab[fast]")'])
+        return "python", None
+    from .compiled import unsupported
+
+    reason = unsupported(loop)
+    if reason is None:
+        return "compiled", None
+    if requested == "compiled":
+        raise ScenarioError([f'sim.backend: "compiled" is not possible: {reason} (use "auto" or "python")'])
+    return "python", f"Python backend: {reason}"
 
 
 class ClosedLoop:
@@ -301,7 +352,7 @@ class ClosedLoop:
 
         qvel, qpos, ctrl = memoryview(d.qvel), memoryview(d.qpos), memoryview(d.ctrl)
         hull_act, hull_dof, hull_qpos = tm.hull_actuator, tm.hull_dof, tm.hull_qpos
-        hull_gain = tm.hull_inertia() / sim.timestep  # N m per rad/s of rate error: deadbeat in one step
+        self.hull_gain = hull_gain = tm.hull_inertia() / sim.timestep  # N m per rad/s of rate error: deadbeat
         commands = memoryview(self.command_block)
         hull_angle_col = memoryview(block.hull_angle)
         timestep = sim.timestep
@@ -361,6 +412,13 @@ class ClosedLoop:
 
         self.passive = passive
         self.control = control
+        self.backend, self.backend_note = resolve_backend(sim.backend, self)
+        self.native = None
+        """The compiled callbacks (:class:`turret_stab.compiled.CompiledCallbacks`) on the compiled backend."""
+        if self.backend == "compiled":
+            from .compiled import CompiledCallbacks
+
+            self.native = CompiledCallbacks(self)
 
     @property
     def noise_block(self) -> dict[str, np.ndarray]:
@@ -376,13 +434,17 @@ class ClosedLoop:
         sim = self.scenario.sim
         chunk = self.block_samples * sim.steps_per_control
         warnings: list[str] = []
-        with installed_callbacks(self.passive, self.control, warnings):
+        native = self.native
+        passive, control = (native.passive, native.control) if native is not None else (self.passive, self.control)
+        with installed_callbacks(passive, control, warnings), native.active() if native else nullcontext():
             done = 0
             while done < self.n_steps:
                 self.prepare_block(done)
                 nstep = min(chunk, self.n_steps - done)
                 try:
                     mujoco.mj_step(m, d, nstep=nstep)
+                    if native is not None:
+                        native.check()
                     check_warnings(d, warnings)
                 except SimulationError as exc:
                     if warnings and "(MuJoCo: " not in str(exc):

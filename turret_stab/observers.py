@@ -25,11 +25,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 from typing import ClassVar, Protocol
 
 import numpy as np
 
 from .controller import DiscreteController, tustin
+from .kernels import OBSERVER_UPDATES
 from .params import Registry, param
 
 OBSERVERS = Registry("observer")
@@ -65,30 +67,36 @@ class ReducedOrderSpec:
         return ReducedOrderObserver(self.name, self.gain, self.initial, period, inertia)
 
 
-class ReducedOrderObserver:
+class KernelObserver:
+    """A built-in observer at run time: its update from :mod:`turret_stab.kernels` on a parameter list
+    ``p`` and a state list ``x`` (``x[0]`` is ``f_hat``, ``x[1]`` is ``v_hat``), which the compiled
+    backend copies into its arrays. ``kernel`` indexes :data:`turret_stab.kernels.OBSERVER_UPDATES`."""
+
+    __slots__ = ("inertia", "name", "p", "period", "update", "x")
+    kernel: ClassVar[int]
+
+    def __init__(self, name: str, p: list[float], x: list[float], period: float, inertia: float) -> None:
+        self.name, self.p, self.x, self.period, self.inertia = name, p, x, period, inertia
+        self.update = partial(OBSERVER_UPDATES[self.kernel], p, x)
+        """``update(u_prev, v_meas, sign)``: one control sample (see the module docstring)."""
+
+    @property
+    def f_hat(self) -> float:
+        return self.x[0]
+
+    @property
+    def v_hat(self) -> float:
+        return self.x[1]
+
+
+class ReducedOrderObserver(KernelObserver):
     """Forward-Euler Eq. (6) with dv/dt = (v_m[k] - v_m[k-1]) / T and s(v_r[k-1])."""
 
-    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "gain", "inertia", "name", "period", "v_hat")
+    __slots__ = ()
+    kernel = 0
 
     def __init__(self, name: str, gain: float, initial: float, period: float, inertia: float) -> None:
-        self.name = name
-        self.gain = gain
-        self.period = period
-        self.inertia = inertia
-        self.f_hat = initial
-        self.v_hat = math.nan
-        self._v_prev = 0.0
-        self._sign_prev = 0.0
-        self._started = False
-
-    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        if self._started:
-            accel = self.inertia * ((v_meas - self._v_prev) / self.period)
-            k = self.gain
-            self.f_hat += self.period * (-k * self.f_hat + k * self._sign_prev * (u_prev - accel))
-        self._started = True
-        self._v_prev = v_meas
-        self._sign_prev = sign
+        super().__init__(name, [gain, period, inertia], [initial, math.nan, 0.0, 0.0, 0.0], period, inertia)
 
 
 @register("state")
@@ -122,31 +130,14 @@ class StateSpec:
         return np.array([[1 - t * self.k1]]), np.array([[t / inertia]]), np.array([[t * self.k1]]), np.array([1.0])
 
 
-class StateObserver:
+class StateObserver(KernelObserver):
     """Forward-Euler Eqs. (10)-(11) with u[k-1], v_m[k-1], s(v_r[k-1])."""
 
-    __slots__ = ("_sign_prev", "_started", "_v_prev", "f_hat", "inertia", "k1", "k2", "name", "period", "v_hat")
+    __slots__ = ()
+    kernel = 1
 
     def __init__(self, name: str, k1: float, k2: float, initial: float, period: float, inertia: float) -> None:
-        self.name = name
-        self.k1 = k1
-        self.k2 = k2
-        self.period = period
-        self.inertia = inertia
-        self.f_hat = initial
-        self.v_hat = 0.0
-        self._v_prev = 0.0
-        self._sign_prev = 0.0
-
-    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        s = self._sign_prev
-        rate_error = self._v_prev - self.v_hat
-        v_hat_dot = (u_prev - self.f_hat * s) / self.inertia + self.k1 * rate_error
-        f_hat_dot = -(self.k2 * self.inertia) * s * rate_error
-        self.v_hat += self.period * v_hat_dot
-        self.f_hat += self.period * f_hat_dot
-        self._v_prev = v_meas
-        self._sign_prev = sign
+        super().__init__(name, [k1, k2, period, inertia], [initial, 0.0, 0.0, 0.0], period, inertia)
 
 
 @register("friedland_park")
@@ -170,31 +161,14 @@ class FriedlandParkSpec:
         return FriedlandParkObserver(self.name, self.gain, self.mu, self.initial, period, inertia)
 
 
-class FriedlandParkObserver:
+class FriedlandParkObserver(KernelObserver):
     """Forward-Euler Friedland-Park observer on the measured absolute rate."""
 
-    __slots__ = ("_started", "_v_prev", "_z", "f_hat", "gain", "inertia", "mu", "name", "period", "v_hat")
+    __slots__ = ()
+    kernel = 2
 
     def __init__(self, name: str, gain: float, mu: float, initial: float, period: float, inertia: float) -> None:
-        self.name, self.gain, self.mu, self.period, self.inertia = name, gain, mu, period, inertia
-        self.f_hat = initial
-        self.v_hat = math.nan
-        self._z = 0.0
-        self._v_prev = 0.0
-        self._started = False
-
-    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        k, mu = self.gain, self.mu
-        if self._started:
-            v = self._v_prev
-            s = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
-            slope = k * mu * abs(v) ** (mu - 1.0) if v != 0.0 or mu >= 1.0 else 0.0
-            self._z += self.period * slope * ((u_prev - self.f_hat * s) / self.inertia) * s
-        else:
-            self._z = self.f_hat + k * abs(v_meas) ** mu
-            self._started = True
-        self.f_hat = self._z - k * abs(v_meas) ** mu
-        self._v_prev = v_meas
+        super().__init__(name, [gain, mu, period, inertia], [initial, math.nan, 0.0, 0.0, 0.0], period, inertia)
 
 
 def _binomial_lowpass(bandwidth: float, order: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -232,26 +206,18 @@ class DisturbanceObserverSpec:
         return DisturbanceObserver(self.name, self.bandwidth, self.order, period, inertia)
 
 
-class DisturbanceObserver:
+class DisturbanceObserver(KernelObserver):
     """Tustin Q on u[k-1] - J (v_m[k] - v_m[k-1]) / T; 0 at the first sample."""
 
-    __slots__ = ("_q", "_started", "_v_prev", "f_hat", "inertia", "name", "period", "v_hat")
+    __slots__ = ()
+    kernel = 3
 
     def __init__(self, name: str, bandwidth: float, order: int, period: float, inertia: float) -> None:
-        self.name = name
-        self.period = period
-        self.inertia = inertia
-        self.f_hat = 0.0
-        self.v_hat = math.nan
-        self._q = DiscreteController(*tustin(*_binomial_lowpass(bandwidth, order), period)).update
-        self._v_prev = 0.0
-        self._started = False
-
-    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        residual = u_prev - self.inertia * ((v_meas - self._v_prev) / self.period) if self._started else 0.0
-        self._started = True
-        self._v_prev = v_meas
-        self.f_hat = self._q(residual)
+        b, a = tustin(*_binomial_lowpass(bandwidth, order), period)
+        q = DiscreteController(b, a)
+        n = q.order
+        super().__init__(name, [period, inertia, float(n), *q.coefficients], [0.0, math.nan, 0.0, 0.0] + [0.0] * n,
+                         period, inertia)  # fmt: skip
 
 
 @register("eso")
@@ -285,23 +251,12 @@ class ExtendedStateObserverSpec:
         return a, np.array([[t / inertia], [0.0]]), np.array([[t * b1], [t * b2]]), np.array([1.0, 0.0])
 
 
-class ExtendedStateObserver:
+class ExtendedStateObserver(KernelObserver):
     """Forward-Euler linear ESO with u[k-1], v_m[k-1]."""
 
-    __slots__ = ("_v_prev", "_z2", "beta1", "beta2", "f_hat", "inertia", "name", "period", "v_hat")
+    __slots__ = ()
+    kernel = 4
 
     def __init__(self, name: str, bandwidth: float, period: float, inertia: float) -> None:
-        self.name, self.period, self.inertia = name, period, inertia
-        self.beta1, self.beta2 = 2.0 * bandwidth, bandwidth * bandwidth
-        self.v_hat = 0.0
-        self._z2 = 0.0
-        self.f_hat = 0.0
-        self._v_prev = 0.0
-
-    def update(self, u_prev: float, v_meas: float, sign: float) -> None:
-        error = self._v_prev - self.v_hat
-        z1_dot = self._z2 + u_prev / self.inertia + self.beta1 * error
-        self._z2 += self.period * self.beta2 * error
-        self.v_hat += self.period * z1_dot
-        self.f_hat = -self.inertia * self._z2
-        self._v_prev = v_meas
+        super().__init__(name, [2.0 * bandwidth, bandwidth * bandwidth, period, inertia], [0.0, 0.0, 0.0, 0.0],
+                         period, inertia)  # fmt: skip

@@ -24,7 +24,7 @@ Entities (SI units):
 ``scenario``, ``metrics``  the scenario TOML and the metrics JSON (``TextDocument``, static)
 ========================== ======================================================================
 
-Recording properties ``scenario`` hold the scenario name and seed.
+Recording properties ``scenario`` hold the scenario name and seed, ``backend`` the loop's backend.
 """
 
 from __future__ import annotations
@@ -316,7 +316,14 @@ class Recorder:
     is complete.
     """
 
-    def __init__(self, path: str | Path, scenario: Scenario, turret: TurretModel | None = None, every: int = 1) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        scenario: Scenario,
+        turret: TurretModel | None = None,
+        every: int = 1,
+        backend: str | None = None,
+    ) -> None:
         if every < 1:
             raise ValueError(f"record every must be >= 1 (got {every})")
         self.path = Path(path)
@@ -336,6 +343,8 @@ class Recorder:
         rec.send_blueprint(blueprint(scenario))
         rec.send_recording_name(scenario.name)
         rec.send_property("scenario", rr.AnyValues(name=scenario.name, seed=scenario.seed))
+        if backend is not None:
+            rec.send_property("backend", rr.AnyValues(name=backend))
         for entity, (names, colors) in self._styles.items():
             rec.log(entity, rr.SeriesLines(names=names, colors=colors, widths=[1.5] * len(names)), static=True)
         _log_geometry(rec, self.turret)

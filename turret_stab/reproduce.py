@@ -23,9 +23,11 @@ PAPER_SCENARIOS = {
 """Runs of ``reproduce``; the noise-free runs show the spikes the noise hides and C4's noise-free gain."""
 
 
-def paper_scenario(stem: str, duration: float | None = None):
-    """A shipped paper scenario; ``duration`` (s) shortens it, scaling ``metrics_start`` alike."""
-    return load_scenario(shipped_dir("scenarios") / f"{stem}.toml", duration=duration)
+def paper_scenario(stem: str, duration: float | None = None, backend: str | None = None):
+    """A shipped paper scenario; ``duration`` (s) shortens it, scaling ``metrics_start`` alike; ``backend``
+    replaces its ``sim.backend``."""
+    overrides = {"sim.backend": backend} if backend is not None else None
+    return load_scenario(shipped_dir("scenarios") / f"{stem}.toml", overrides, duration=duration)
 
 
 def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
@@ -64,6 +66,7 @@ def reproduce(
     duration: float | None = None,
     recording: bool = True,
     report: Callable[[str], None] | None = None,
+    backend: str | None = None,
 ) -> dict[str, Any]:
     """Run the paper scenarios into ``out``: figures, summary.json, and one run folder each.
 
@@ -72,7 +75,7 @@ def reproduce(
     """
     results = {}
     for i, (key, stem) in enumerate(PAPER_SCENARIOS.items(), start=1):
-        scenario = paper_scenario(stem, duration)
+        scenario = paper_scenario(stem, duration, backend)
         if report is not None:
             report(f"[{i}/{len(PAPER_SCENARIOS)}] running {scenario.name} ({scenario.duration:g} s simulated)")
         (out / stem).mkdir()

@@ -24,6 +24,8 @@ class RunResult:
     scenario: Scenario
     trace: Trace
     metrics: dict[str, Any]
+    backend_note: str | None = None
+    """Why ``backend = "auto"`` ran on Python although numba is installed (a user component), or None."""
 
 
 def _check_arguments(progress: Any, recording: Any, max_trace_samples: Any, record_every: Any) -> None:
@@ -72,11 +74,11 @@ def run(
     if recording is not None:
         from .recording import Recorder
 
-        recorder = Recorder(recording, scenario, loop.turret, every=record_every)
+        recorder = Recorder(recording, scenario, loop.turret, every=record_every, backend=loop.backend)
         sinks.append(recorder.append)
     try:
         loop.run(progress, sinks)
-        result = RunResult(scenario, keeper.result(), metrics.result())
+        result = RunResult(scenario, keeper.result(), {**metrics.result(), "backend": loop.backend}, loop.backend_note)
     except BaseException as exc:
         if isinstance(exc, SimulationError):
             exc.trace = keeper.result()

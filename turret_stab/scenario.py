@@ -64,6 +64,12 @@ class SimSpec:
         None, unit="s", doc="controller/observer sample period, an integer multiple of timestep", gt=0.0
     )
     model: str = param("turret_azimuth", doc="MJCF file name under mjcf/ without .xml, or a path")
+    backend: str = param(
+        "auto",
+        doc='"python", "compiled" (numba, the [fast] extra) or "auto": compiled when numba is installed and '
+        "every component has a compiled form, else Python",
+        choices=("auto", "python", "compiled"),
+    )
 
     @property
     def steps_per_control(self) -> int:

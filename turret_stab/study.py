@@ -302,12 +302,19 @@ def run_key(variant: Variant, seed: int) -> str:
 
 
 def plan_runs(
-    study: Study, duration: float | None = None, allow_unstable: bool = False
+    study: Study, duration: float | None = None, allow_unstable: bool = False, backend: str | None = None
 ) -> tuple[list[tuple[list[int], bool]], list[RunSpec]]:
     """(per variant: its seeds and whether it is deterministic, every run of the study as a RunSpec)."""
     plan = [variant_seeds(study, v) for v in study.variants]
     specs = [
-        RunSpec(run_key(v, seed), str(study.base), study.replicate_overrides(v, seed), duration, allow_unstable)
+        RunSpec(
+            run_key(v, seed),
+            str(study.base),
+            study.replicate_overrides(v, seed),
+            duration,
+            allow_unstable,
+            backend=backend,
+        )
         for v, (seeds, _) in zip(study.variants, plan, strict=True)
         for seed in seeds
     ]
@@ -323,6 +330,7 @@ def run_study(
     journal: Path | None = None,
     resume: bool = False,
     allow_unstable: bool = False,
+    backend: str | None = None,
 ) -> list[dict[str, Any]]:
     """Run every variant over its seeds; one row per variant, in the study's order.
 
@@ -337,16 +345,16 @@ def run_study(
     if executor is None:
         with_own = local_executor(jobs)
         try:
-            return run_study(study, jobs, duration, progress, with_own, journal, resume, allow_unstable)
+            return run_study(study, jobs, duration, progress, with_own, journal, resume, allow_unstable, backend)
         finally:
             with_own.close()
     about = {"study": study.name, "base": str(study.base)}
     if study.kind == "tune":  # the trials are not known before they run: the journal is keyed by the settings
         about.update(settings=repr(study.tune), seeds=study.seeds, metric=study.metric, duration=duration,
-                     allow_unstable=allow_unstable)  # fmt: skip
+                     allow_unstable=allow_unstable, **({"backend": backend} if backend else {}))  # fmt: skip
         with JournaledRuns(executor, journal, fingerprint([], about), resume, progress) as runs:
-            return run_tune(study, runs, duration, allow_unstable)
-    plan, specs = plan_runs(study, duration, allow_unstable)
+            return run_tune(study, runs, duration, allow_unstable, backend)
+    plan, specs = plan_runs(study, duration, allow_unstable, backend)
     with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)

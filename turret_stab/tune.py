@@ -191,7 +191,9 @@ def _trial_record(number: int, params: dict[str, Any], outcomes: list[Any], seed
             "summary": summary, "failures": failures}  # fmt: skip
 
 
-def run_tune(study: Any, runs: Any, duration: float | None, allow_unstable: bool) -> dict[str, Any]:
+def run_tune(
+    study: Any, runs: Any, duration: float | None, allow_unstable: bool, backend: str | None = None
+) -> dict[str, Any]:
     """Tune ``study`` (kind = "tune"): every trial's runs through ``runs`` (a JournaledRuns), told to TPE in
     trial order; then the validation of the best against the start. Returns the results document."""
     import optuna
@@ -209,7 +211,7 @@ def run_tune(study: Any, runs: Any, duration: float | None, allow_unstable: bool
     runs.begin(settings.trials * len(seeds) + 2 * settings.validation_seeds, len(runs.outcomes))
 
     def spec(key: str, params: dict[str, Any], seed: int) -> RunSpec:
-        return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable)
+        return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable, backend)
 
     trials: list[dict[str, Any]] = []
     for first in range(0, settings.trials, settings.batch):

@@ -34,6 +34,12 @@ GRAVITY = 9.81
 
 DEFAULT_STATIONS = (2.25, 1.35, 0.45, -0.45, -1.35, -2.25)
 
+RECORDED_COLUMNS = (
+    "hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate", "hull_bounce_acceleration", "bore_x", "bore_y",
+    "bore_z", "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint",
+)  # fmt: skip
+"""The vehicle columns :meth:`VehicleLoop.record` writes per sample, in its order."""
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class VehicleSpec:
@@ -160,6 +166,7 @@ class VehicleLoop:
             self.preload = static_preload(tm, self.vehicle_spec)
             self._road = RoadInput(scenario, self.vehicle_spec)
             width = len(stations)
+            self.road_first, self.road_width = first, width
             self.road_block = np.zeros(n * width)
             road = memoryview(self.road_block)
             last = first + width
@@ -170,7 +177,7 @@ class VehicleLoop:
         else:
             self.vehicle_block = np.zeros(n * 3)
             commands = memoryview(self.vehicle_block)
-            gains = [tm.drive_inertia(dof) / h for dof in dofs]
+            self.drive_gains = gains = [tm.drive_inertia(dof) / h for dof in dofs]
             (d0, d1, d2), (a0, a1, a2), (g0, g1, g2) = dofs, tm.vehicle_drives, gains
 
             def drive(i: int) -> None:
@@ -182,25 +189,29 @@ class VehicleLoop:
         self.drive = drive
         gun = scenario.gun
         el = tm.axis("elevation")
+        self.equilibrator_moment = None  # N m at zero elevation, if the equilibrator acts
         if gun is not None and gun.unbalance and gun.equilibrator:
-            moment = m.body_mass[tm.extra["gun_body"]] * gun.unbalance * GRAVITY
-            el_dof, el_qpos = el.dof, el.qpos
+            self.equilibrator_moment = moment = m.body_mass[tm.extra["gun_body"]] * gun.unbalance * GRAVITY
+            self.equilibrator_joint = el_dof, el_qpos = el.dof, el.qpos
 
             def equilibrator() -> None:
                 qfrc[el_dof] = qfrc[el_dof] + moment * math.cos(qpos[el_qpos])
 
             self.passives.append(equilibrator)
         v = block.vehicle
-        cols = [memoryview(v[name]) for name in ("hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate",
-                                                 "hull_bounce_acceleration", "bore_x", "bore_y", "bore_z",
-                                                 "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll",
-                                                 "azimuth_joint", "elevation_joint")]  # fmt: skip
+        cols = [memoryview(v[name]) for name in RECORDED_COLUMNS]
         bounce_c, pitch_c, roll_c, acc_c, bx_c, by_c, bz_c, tz_c, qb_c, qp_c, qr_c, qa_c, qe_c = cols
-        gun_row = 9 * tm.extra["gun_body"]
-        accel_z = tm.extra["trunnion_accel"] + 2
+        self.gun_row = gun_row = 9 * tm.extra["gun_body"]  # the gun body's xmat row in d.xmat
+        self.accel_z = accel_z = tm.extra["trunnion_accel"] + 2
         d_bounce, d_pitch, d_roll = dofs
         p_bounce, p_pitch, p_roll = tm.vehicle_qpos
         p_az, p_el = tm.axis("azimuth").qpos, el.qpos
+        self.recorded = (
+            ("qvel", d_bounce), ("qvel", d_pitch), ("qvel", d_roll), ("qacc", d_bounce), ("xmat", gun_row),
+            ("xmat", gun_row + 3), ("xmat", gun_row + 6), ("sensordata", accel_z), ("qpos", p_bounce),
+            ("qpos", p_pitch), ("qpos", p_roll), ("qpos", p_az), ("qpos", p_el),
+        )  # fmt: skip
+        """(MjData array, index) that :meth:`record` copies into each of :data:`RECORDED_COLUMNS`."""
 
         def record(j: int) -> None:
             bounce_c[j] = qvel[d_bounce]

@@ -1,0 +1,176 @@
+"""The per-step equations, written once for both backends.
+
+Every function here is plain Python on floats and on preallocated indexable state (a ``list`` on the
+Python backend, a ``float64`` array row on the compiled backend), with no allocation, no attribute
+access and no exceptions, so that numba's ``njit`` compiles the same source
+(:mod:`turret_stab.compiled`) that the Python components call (:mod:`turret_stab.friction`,
+:mod:`turret_stab.controller`, :mod:`turret_stab.observers`). The arithmetic is IEEE double in the
+same order on both, so the two backends agree to the last bit.
+
+State and parameter layouts (``x`` is mutated in place; ``p`` is read only):
+
+* observers: ``x[0]`` is ``f_hat`` (N m) and ``x[1]`` is ``v_hat`` (rad/s, NaN if none); the rest
+  is the observer's own memory. ``p`` ends with the control period T (s) and the axis inertia J
+  (kg m^2) where the observer needs them.
+* the transposed direct form II (:func:`tdf2_update`): coefficients ``b`` and ``a`` (``a[0] = 1``)
+  at offsets into ``p``, state ``z`` (n = order values) at an offset into ``x``.
+"""
+
+from __future__ import annotations
+
+from math import exp, expm1, inf, tanh
+
+SIGN_MEASURED, SIGN_SMOOTH, SIGN_COMMAND = 0, 1, 2
+"""Sign sources of the compensation and the observers (``[compensation] sign``)."""
+
+
+def sign(x: float) -> float:
+    """Signum s(x) of the paper: +1, -1, or 0 at exactly 0."""
+    return 1.0 if x > 0.0 else (-1.0 if x < 0.0 else 0.0)
+
+
+def paper_friction(coulomb: float, viscous: float, stribeck: float, decay: float, v: float) -> float:
+    """Eq. (2)/(22) in N m: ``(coulomb + viscous |v| + stribeck exp(-decay |v|)) s(v)`` at relative rate v (rad/s)."""
+    if v > 0.0:
+        return coulomb + viscous * v + stribeck * exp(-decay * v)
+    if v < 0.0:
+        return -(coulomb - viscous * v + stribeck * exp(decay * v))
+    return 0.0
+
+
+def lugre_friction(p, x, v: float, time: float) -> float:
+    """LuGre friction in N m at relative rate v (rad/s) and callback time ``time`` (s).
+
+    ``p = [sigma0, sigma1, sigma2, coulomb, stribeck, stribeck_velocity]``;
+    ``x = [z, started, last_time]``. See :class:`turret_stab.friction.LuGreFriction`.
+    """
+    sigma0, sigma1, sigma2, fc, fs, vs = p[0], p[1], p[2], p[3], p[4], p[5]
+    speed = abs(v)
+    g = fc + fs * exp(-speed / vs)
+    if x[1] == 0.0:  # steady sliding at the initial rate: dz/dt = 0
+        x[0] = (g if v > 0.0 else (-g if v < 0.0 else 0.0)) / sigma0
+        x[1] = 1.0
+        x[2] = time
+    elif time != x[2]:  # advance z over [last_time, time] with the current v
+        if speed > 0.0:
+            z_ss = g / sigma0 if v > 0.0 else -g / sigma0
+            x[0] = z_ss + (x[0] - z_ss) * (1.0 + expm1(-sigma0 * speed / g * (time - x[2])))
+        x[2] = time
+    z = x[0]
+    z_dot = v - sigma0 * speed * z / g
+    return sigma0 * z + sigma1 * z_dot + sigma2 * v
+
+
+def tdf2_update(c, b0: int, a0: int, x, z0: int, n: int, e: float, low: float, high: float) -> float:
+    """One sample of the transposed direct form II of order ``n``, the output clamped to [low, high].
+
+    Coefficients ``b = c[b0 : b0 + n + 1]`` and ``a = c[a0 : a0 + n + 1]`` (``a[0] = 1``), state
+    ``z = x[z0 : z0 + n]`` (offsets, not slices: a list's slice is a copy)::
+
+        y = b[0] e + z[0],  y_a = clamp(y),  z[i] = z[i+1] + b[i+1] e - a[i+1] y_a  (z[n] = 0)
+
+    Returns ``y_a``. See :class:`turret_stab.controller.DiscreteController`.
+    """
+    y = c[b0] * e + (x[z0] if n > 0 else 0.0)
+    y = low if y < low else (high if y > high else y)
+    for i in range(n - 1):
+        x[z0 + i] = x[z0 + i + 1] + c[b0 + i + 1] * e - c[a0 + i + 1] * y
+    if n > 0:
+        x[z0 + n - 1] = 0.0 + c[b0 + n] * e - c[a0 + n] * y
+    return y
+
+
+def compensation_sign(mode: int, v_rm: float, width: float, v_dm: float) -> float:
+    """s(v_r) for the compensation and observers: the measured relative rate's sign, ``tanh(v_rm / width)``,
+    or the sign of the commanded relative rate ``-v_dm`` (``mode``: one of ``SIGN_*``)."""
+    if mode == SIGN_MEASURED:
+        return 1.0 if v_rm > 0.0 else (-1.0 if v_rm < 0.0 else 0.0)
+    if mode == SIGN_SMOOTH:
+        return tanh(v_rm / width)
+    return -1.0 if v_dm > 0.0 else (1.0 if v_dm < 0.0 else 0.0)
+
+
+def compensation_torque(f_hat: float, s: float, signed: bool) -> float:
+    """Eq. (19)'s compensation in N m: ``f_hat s(v_r)`` for a Coulomb level, ``f_hat`` for a disturbance estimate."""
+    return f_hat * s if signed else f_hat
+
+
+def reduced_order_update(p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Theorem 1, Eq. (6), forward Euler. ``p = [k, T, J]``; ``x = [f_hat, v_hat, v_prev, sign_prev, started]``."""
+    if x[4] != 0.0:
+        accel = p[2] * ((v_meas - x[2]) / p[1])
+        k = p[0]
+        x[0] += p[1] * (-k * x[0] + k * x[3] * (u_prev - accel))
+    x[4] = 1.0
+    x[2] = v_meas
+    x[3] = s
+
+
+def state_update(p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Theorem 2, Eqs. (10)-(11), forward Euler. ``p = [k1, k2, T, J]``; ``x = [f_hat, v_hat, v_prev, sign_prev]``."""
+    s_prev = x[3]
+    rate_error = x[2] - x[1]
+    v_hat_dot = (u_prev - x[0] * s_prev) / p[3] + p[0] * rate_error
+    f_hat_dot = -(p[1] * p[3]) * s_prev * rate_error
+    x[1] += p[2] * v_hat_dot
+    x[0] += p[2] * f_hat_dot
+    x[2] = v_meas
+    x[3] = s
+
+
+def friedland_park_update(p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Friedland-Park on the absolute rate, forward Euler.
+
+    ``p = [k, mu, T, J]``; ``x = [f_hat, v_hat, z, v_prev, started]``.
+    """
+    k, mu = p[0], p[1]
+    if x[4] != 0.0:
+        v = x[3]
+        sv = 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
+        slope = k * mu * abs(v) ** (mu - 1.0) if v != 0.0 or mu >= 1.0 else 0.0
+        x[2] += p[2] * slope * ((u_prev - x[0] * sv) / p[3]) * sv
+    else:
+        x[2] = x[0] + k * abs(v_meas) ** mu
+        x[4] = 1.0
+    x[0] = x[2] - k * abs(v_meas) ** mu
+    x[3] = v_meas
+
+
+def dob_update(p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Disturbance observer: Tustin Q on ``u[k-1] - J (v_m[k] - v_m[k-1]) / T``.
+
+    ``p = [T, J, n, b_0..b_n, a_0..a_n]``; ``x = [f_hat, v_hat, v_prev, started, z_0..z_{n-1}]``.
+    """
+    n = int(p[2])
+    residual = u_prev - p[1] * ((v_meas - x[2]) / p[0]) if x[3] != 0.0 else 0.0
+    x[3] = 1.0
+    x[2] = v_meas
+    x[0] = tdf2_update(p, 3, 4 + n, x, 4, n, residual, -inf, inf)
+
+
+def eso_update(p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Linear ESO, forward Euler. ``p = [beta1, beta2, T, J]``; ``x = [f_hat, v_hat, z2, v_prev]``."""
+    error = x[3] - x[1]
+    z1_dot = x[2] + u_prev / p[3] + p[0] * error
+    x[2] += p[2] * p[1] * error
+    x[1] += p[2] * z1_dot
+    x[0] = -p[3] * x[2]
+    x[3] = v_meas
+
+
+OBSERVER_UPDATES = (reduced_order_update, state_update, friedland_park_update, dob_update, eso_update)
+"""The built-in observers' updates, indexed by their ``kernel`` code."""
+
+
+def observer_update(kind: int, p, x, u_prev: float, v_meas: float, s: float) -> None:
+    """Dispatch to the update of built-in observer ``kind`` (an index into :data:`OBSERVER_UPDATES`)."""
+    if kind == 0:
+        reduced_order_update(p, x, u_prev, v_meas, s)
+    elif kind == 1:
+        state_update(p, x, u_prev, v_meas, s)
+    elif kind == 2:
+        friedland_park_update(p, x, u_prev, v_meas, s)
+    elif kind == 3:
+        dob_update(p, x, u_prev, v_meas, s)
+    else:
+        eso_update(p, x, u_prev, v_meas, s)
