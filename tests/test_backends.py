@@ -265,3 +265,37 @@ def test_fuzzed_one_axis_scenarios_give_the_same_trace_on_both_backends(obs, fri
     if trace_a is not None:
         for (name, a), (_, b) in zip(trace_a.columns(), trace_b.columns(), strict=True):
             assert a.tobytes() == b.tobytes(), name
+
+
+def _without_backend(doc):
+    """A JSON document with every ``"backend"`` key dropped, and the backends it named."""
+    seen = set()
+
+    def strip(x):
+        if isinstance(x, dict):
+            if "backend" in x:
+                seen.add(x["backend"])
+            return {k: strip(v) for k, v in x.items() if k != "backend"}
+        if isinstance(x, list):
+            return [strip(v) for v in x]
+        return x
+
+    return strip(doc), seen
+
+
+def test_the_cli_backend_option_changes_the_backend_and_nothing_else(tmp_path):
+    from turret_stab.cli import main
+
+    metrics, results = {}, {}
+    for backend in ("python", "compiled"):
+        out = tmp_path / f"run_{backend}"
+        args = ["run", "paper_fig5", "--out", str(out), "--duration", "0.3", "--no-recording", "--no-figures"]
+        assert main([*args, "--backend", backend]) == 0
+        metrics[backend] = _without_backend(json.loads((out / "metrics.json").read_text()))
+        study = tmp_path / f"study_{backend}"
+        args = ["compare", "paper_seeds", "--out", str(study), "--duration", "0.2", "--seeds", "2", "--jobs", "1"]
+        assert main([*args, "--backend", backend]) == 0
+        results[backend] = _without_backend(json.loads((study / "results.json").read_text()))
+    assert metrics["python"] == (metrics["compiled"][0], {"python"}) and metrics["compiled"][1] == {"compiled"}
+    assert results["python"][0] == results["compiled"][0]
+    assert results["python"][1] == {"python"} and results["compiled"][1] == {"compiled"}

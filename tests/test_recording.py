@@ -64,7 +64,19 @@ def test_3d_bodies_text_documents_and_properties_are_stored(recorded):
         assert counts[geom]["static"] >= 1
     assert counts["scenario"]["static"] == 1 and counts["metrics"]["static"] == 1
     assert counts["__properties/scenario"]["static"] == 1
+    assert _property(path, "/__properties/backend", "name") == [[result.metrics["backend"]]]
     assert counts["rate/v"]["static"] == 1  # the series style, logged once
+
+
+def _property(path, entity: str, column: str) -> list:
+    """The values of a recording property's column, read with rerun's reader."""
+    reader = RrdReader(str(path))
+    values = []
+    for store in reader.recordings():
+        for chunk in reader.stream(store=store).to_chunks():
+            if str(chunk.entity_path) == entity:
+                values += chunk.to_record_batch().column(column).to_pylist()
+    return values
 
 
 def test_blueprint_is_stored_in_the_file_with_the_paper_tabs(recorded):
