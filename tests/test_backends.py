@@ -299,3 +299,17 @@ def test_the_cli_backend_option_changes_the_backend_and_nothing_else(tmp_path):
     assert metrics["python"] == (metrics["compiled"][0], {"python"}) and metrics["compiled"][1] == {"compiled"}
     assert results["python"][0] == results["compiled"][0]
     assert results["python"][1] == {"python"} and results["compiled"][1] == {"compiled"}
+
+
+@pytest.mark.processes
+def test_a_study_on_two_compiled_workers_gives_the_results_of_the_python_backend_here(tmp_path):
+    """Each spawned worker builds the compiled callbacks once (its first run) and runs the rest with them."""
+    from turret_stab.cli import main
+
+    results = {}
+    for backend, jobs in (("python", "1"), ("compiled", "2")):
+        out = tmp_path / backend
+        args = ["compare", "paper_seeds", "--out", str(out), "--duration", "0.2", "--seeds", "4", "--jobs", jobs]
+        assert main([*args, "--backend", backend]) == 0
+        results[backend] = _without_backend(json.loads((out / "results.json").read_text()))
+    assert results["python"][0] == results["compiled"][0] and results["compiled"][1] == {"compiled"}

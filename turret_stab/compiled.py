@@ -27,13 +27,17 @@ same :class:`~turret_stab.errors.SimulationError` as the Python backend after th
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import os
 import types as pytypes
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import partial
 from math import cos
+from pathlib import Path
 
 import mujoco
+import numba
 import numpy as np
 from numba import carray, cfunc, njit, types
 from numba.core import cgutils
@@ -62,6 +66,25 @@ KERNEL_ORDER = (
 JIT_OPTIONS = {"cache": True, "error_model": "numpy", "nogil": True}
 """numba options of every compiled function: cached on disk; a division by zero gives inf or NaN (as
 the loop's divergence checks expect) instead of an exception, which a ``cfunc`` could not raise."""
+
+
+def cache_dir() -> Path:
+    """The folder of numba's on-disk cache for this module, named by a digest of this module's and the
+    kernels' source and of numba's version.
+
+    numba's own cache checks only the source file of the function it caches, but the callbacks here
+    inline the kernels of another file: a cache keyed by both cannot serve callbacks built on older
+    kernels. Under ``$NUMBA_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/turret_stab`` (``~/.cache``).
+    """
+    digest = hashlib.sha256(numba.__version__.encode())
+    for source in (kernels.__file__, __file__):
+        digest.update(Path(source).read_bytes())
+    base = os.environ.get("NUMBA_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return Path(base) / "turret_stab" / f"compiled-{digest.hexdigest()[:16]}"
+
+
+_users_cache_dir = numba.config.CACHE_DIR
+numba.config.CACHE_DIR = str(cache_dir())  # for the functions defined below; restored at the end
 
 
 def _compile_kernels() -> dict:
@@ -589,3 +612,6 @@ class CompiledCallbacks:
             )
         if self.state[X_STATUS] != STATUS_OK:
             _raise_status(self.state, self.loop)
+
+
+numba.config.CACHE_DIR = _users_cache_dir  # the locators of this module's functions are made

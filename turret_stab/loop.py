@@ -280,11 +280,16 @@ class AxisLoop:
 
 
 def numba_installed() -> bool:
-    """Whether numba can be imported (the ``[fast]`` extra), without importing it."""
-    try:
-        return importlib.util.find_spec("numba") is not None
-    except (ImportError, ValueError):  # sys.modules["numba"] = None: switched off
-        return False
+    """Whether numba can be imported (the ``[fast]`` extra), without importing it (looked up once)."""
+    if not _numba_found:
+        try:
+            _numba_found.append(importlib.util.find_spec("numba") is not None)
+        except (ImportError, ValueError):  # sys.modules["numba"] = None: switched off
+            _numba_found.append(False)
+    return _numba_found[0]
+
+
+_numba_found: list[bool] = []
 
 
 def resolve_backend(requested: str, loop: ClosedLoop) -> tuple[str, str | None]:
