@@ -313,3 +313,26 @@ def test_a_study_on_two_compiled_workers_gives_the_results_of_the_python_backend
         assert main([*args, "--backend", backend]) == 0
         results[backend] = _without_backend(json.loads((out / "results.json").read_text()))
     assert results["python"][0] == results["compiled"][0] and results["compiled"][1] == {"compiled"}
+
+
+def test_without_numba_auto_runs_python_silently_and_compiled_says_what_to_install(monkeypatch):
+    import turret_stab.loop as loop_module
+
+    monkeypatch.setattr(loop_module, "_numba_found", [False])
+    result = run(scenario("paper_fig5", duration=0.02, metrics_start=0.0))
+    assert result.metrics["backend"] == "python" and result.backend_note is None
+    with pytest.raises(ScenarioError) as exc:
+        run(scenario("paper_fig5", duration=0.02, metrics_start=0.0, sim__backend="compiled"))
+    assert exc.value.problems == ['sim.backend: "compiled" needs numba (pip install "turret-stab[fast]")']
+
+
+@pytest.mark.parametrize("command", [["run", "paper_fig5"], ["reproduce"], ["compare", "paper_seeds"]])
+def test_every_running_command_takes_backend_and_refuses_an_unknown_one(command, capsys):
+    from turret_stab.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args([*command, "--out", "x", "--backend", "python"]).backend == "python"
+    assert parser.parse_args([*command, "--out", "x"]).backend is None  # the scenario's own
+    with pytest.raises(SystemExit):
+        parser.parse_args([*command, "--out", "x", "--backend", "fast"])
+    assert "argument --backend: invalid choice: 'fast'" in capsys.readouterr().err

@@ -195,7 +195,8 @@ def test_two_threads_cannot_run_at_once_and_the_callbacks_are_restored(monkeypat
     from turret_stab import ConcurrentRunError, model
 
     monkeypatch.setattr(model, "MUJOCO_LOCK_TIMEOUT", 0.05)
-    s = scenario("paper_fig3", duration=2.0, metrics_start=0.0)
+    # long enough (0.3 s compiled) that the second run asks for the callbacks while the first holds them
+    s = scenario("paper_fig3", duration=10.0, metrics_start=0.0)
     alone = run(s).metrics
     for _ in range(3):
         results, errors = [], []
