@@ -7,11 +7,12 @@ import copy
 import os
 import tomllib
 
+import pytest
 from conftest import SCENARIOS
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from turret_stab import ScenarioError
+from turret_stab import ScenarioError, SimulationError, run
 from turret_stab.scenario import parse_scenario, scenario_from_text
 
 # Dictionary keys drawn from a short list collide often; Hypothesis counts the redraws as filtering.
@@ -106,6 +107,38 @@ def test_mutated_shipped_scenarios_accept_or_raise_scenario_error(name, data, va
     doc = SHIPPED[name]
     path = data.draw(st.sampled_from(list(_paths(doc))))
     _accepts_or_rejects(_mutate(doc, path, value, delete))
+
+
+@settings(max_examples=40)
+@given(st.sampled_from(sorted(SHIPPED)), st.data(), values, st.booleans())
+def test_mutated_shipped_scenarios_that_load_run_alike_on_both_backends(name, data, value, delete):
+    """The accepted mutants of the property above, run for at most 20 control periods on each backend:
+    the same trace to the last bit, or the same error."""
+    pytest.importorskip("numba")
+    doc = _mutate(SHIPPED[name], data.draw(st.sampled_from(list(_paths(SHIPPED[name])))), value, delete)
+    try:
+        s = parse_scenario(doc, "fuzz.toml")
+    except ScenarioError:
+        return
+    event("accepted")
+    short = min(s.duration, 20 * s.sim.period)
+    outcomes = []
+    for backend in ("python", "compiled"):
+        trial = copy.deepcopy(doc)
+        trial.update(duration=short, metrics_start=0.0)
+        trial.setdefault("sim", {})["backend"] = backend
+        try:
+            r = run(parse_scenario(trial, "fuzz.toml"))
+            outcomes.append(("ok", r.trace, {k: v for k, v in r.metrics.items() if k != "backend"}))
+        except SimulationError as exc:
+            outcomes.append(("diverged", exc.trace, str(exc)))
+        except ScenarioError as exc:  # a mutant valid at its own duration, not at 20 periods
+            outcomes.append(("invalid", None, exc.problems))
+    (kind_a, trace_a, what_a), (kind_b, trace_b, what_b) = outcomes
+    assert kind_a == kind_b and repr(what_a) == repr(what_b)
+    if trace_a is not None:
+        for (column, a), (_, b) in zip(trace_a.columns(), trace_b.columns(), strict=True):
+            assert a.tobytes() == b.tobytes(), column
 
 
 @given(st.text(max_size=200))
