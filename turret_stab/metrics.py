@@ -77,12 +77,13 @@ class _AxisMetrics:
         # (signed torque estimates) against the applied friction torque.
         self.against_friction = {s.name for s in axis.observers if type(s).estimates == "disturbance"}
 
-    def add(self, a, command: np.ndarray, window: np.ndarray) -> None:
+    def add(self, a, command: np.ndarray, window: slice) -> None:
+        """Add a block's axis columns ``a``; ``window``: its rows in the metrics window (a slice: views)."""
         noise = a.rate_measured - a.rate
         # W[k] = T sum_{j<k} n[j]: the angle that integrating v_m instead of v adds by sample k
         noise_angle = self.noise_angle + self.period * (np.cumsum(noise) - noise)
         self.noise_angle += self.period * float(np.sum(noise))
-        if not window.any():
+        if window.start >= len(noise):
             return
         v = a.rate[window]
         hull = a.hull_rate[window]
@@ -146,13 +147,15 @@ class MetricsAccumulator:
         self.vehicle = {key: _Moments() for key in keys}
 
     def add(self, block: Trace, start: int = 0) -> None:
-        window = block.time >= self.scenario.metrics_start - 1e-12
+        # the samples at t >= metrics_start: times ascend, so they are the rows from the first such one
+        first = int(np.searchsorted(block.time, self.scenario.metrics_start - 1e-12))
+        window = slice(first, len(block.time))
         for name, acc in self.axes.items():
             acc.add(block.axes[name], block.hull_rate_command, window)
-        if self.multi and window.any():
+        if self.multi and first < len(block.time):
             self._add_vehicle(block, window)
 
-    def _add_vehicle(self, block: Trace, window: np.ndarray) -> None:
+    def _add_vehicle(self, block: Trace, window: slice) -> None:
         v = block.vehicle
         bore = np.column_stack([v["bore_x"][window], v["bore_y"][window], v["bore_z"][window]])
         if self.reference is None:

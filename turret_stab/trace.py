@@ -62,13 +62,18 @@ class AxisTrace:
     """Per observer: rate estimate v_hat, rad/s (NaN where the observer has none)."""
 
     @classmethod
-    def empty(cls, n: int, observers: list[str]) -> AxisTrace:
-        arrays = [np.full(n, np.nan) for f in fields(cls) if f.type in ("np.ndarray", np.ndarray)]
+    def empty(cls, n: int, observers: list[str], nan: bool = True) -> AxisTrace:
+        """``n`` rows of NaN (or, with ``nan=False``, unset values for rows about to be written)."""
+        arrays = [_column(n, nan) for f in fields(cls) if f.type in ("np.ndarray", np.ndarray)]
         return cls(
             *arrays,
-            estimate={name: np.full(n, np.nan) for name in observers},
-            rate_estimate={name: np.full(n, np.nan) for name in observers},
+            estimate={name: _column(n, nan) for name in observers},
+            rate_estimate={name: _column(n, nan) for name in observers},
         )
+
+
+def _column(n: int, nan: bool) -> np.ndarray:
+    return np.full(n, np.nan) if nan else np.empty(n)
 
 
 @dataclass
@@ -88,15 +93,18 @@ class Trace:
     """Rows are every ``sample_step``-th control sample (1: every sample)."""
 
     @classmethod
-    def empty(cls, n: int, observers: list[str] | dict[str, list[str]], vehicle: bool = False) -> Trace:
-        """A trace of ``n`` rows filled with NaN; ``observers`` per axis (a list: the one axis "azimuth")."""
+    def empty(
+        cls, n: int, observers: list[str] | dict[str, list[str]], vehicle: bool = False, nan: bool = True
+    ) -> Trace:
+        """A trace of ``n`` rows filled with NaN; ``observers`` per axis (a list: the one axis "azimuth").
+        With ``nan=False`` the values are unset (for rows that are written before they are read)."""
         per_axis = observers if isinstance(observers, dict) else {"azimuth": list(observers)}
         return cls(
-            time=np.full(n, np.nan),
-            hull_rate_command=np.full(n, np.nan),
-            hull_angle=np.full(n, np.nan),
-            axes={name: AxisTrace.empty(n, names) for name, names in per_axis.items()},
-            vehicle={name: np.full(n, np.nan) for name in VEHICLE_COLUMNS} if vehicle else {},
+            time=_column(n, nan),
+            hull_rate_command=_column(n, nan),
+            hull_angle=_column(n, nan),
+            axes={name: AxisTrace.empty(n, names, nan) for name, names in per_axis.items()},
+            vehicle={name: _column(n, nan) for name in VEHICLE_COLUMNS} if vehicle else {},
         )
 
     def columns(self) -> Iterator[tuple[str, np.ndarray]]:
@@ -170,7 +178,8 @@ class TraceKeeper:
         vehicle: bool = False,
     ) -> None:
         self.step = max(1, math.ceil(n_samples / max_samples))
-        self.trace = Trace.empty(math.ceil(n_samples / self.step), observers, vehicle)
+        # unset, not NaN: result() gives only the rows written (filling 30 MB with NaN cost 7 ms per 10 s run)
+        self.trace = Trace.empty(math.ceil(n_samples / self.step), observers, vehicle, nan=False)
         self.trace.sample_step = self.step
         self.kept = 0
 
