@@ -69,6 +69,7 @@ def test_a_skewed_sample_gets_the_bca_bootstrap_interval_and_it_covers_better_th
     direct = scipy_stats.bootstrap((sample,), np.mean, n_resamples=9999, method="BCa", rng=np.random.default_rng(0))
     assert (s.ci95_low, s.ci95_high) == pytest.approx(tuple(direct.confidence_interval), rel=1e-12)
     assert s.std == pytest.approx(np.std(sample, ddof=1), rel=1e-12)
+    assert s.n == 32 and s.mean == pytest.approx(float(np.mean(sample)), rel=1e-14)
     boot = t = 0
     for _ in range(200):
         x = rng.lognormal(0.0, 1.0, 32)
@@ -79,6 +80,10 @@ def test_a_skewed_sample_gets_the_bca_bootstrap_interval_and_it_covers_better_th
     normal = rng.normal(3.0, 1.0, 32)
     assert scipy_stats.shapiro(normal).pvalue >= 0.05 and summarize(normal).interval == "t"
     assert summarize([1.0] * 10, interval="bootstrap").interval == "t"  # no spread: nothing to resample
+    asked = summarize(normal, interval="bootstrap")  # asked for: BCa even where t would do
+    direct = scipy_stats.bootstrap((normal,), np.mean, n_resamples=9999, method="BCa", rng=np.random.default_rng(0))
+    assert asked.interval == "bootstrap" and asked.n == 32
+    assert (asked.ci95_low, asked.ci95_high) == pytest.approx(tuple(direct.confidence_interval), rel=1e-12)
 
 
 def test_gyro_noise_angle_rms_is_the_rms_of_the_integrated_noise():

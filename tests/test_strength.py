@@ -239,12 +239,14 @@ def test_each_noise_channel_is_its_own_seeded_stream(noise):
 # --- the kept trace of a long run ----------------------------------------------------------
 
 
-def test_a_decimated_trace_through_run_is_every_nth_sample_of_the_full_one():
+@pytest.mark.parametrize(("max_samples", "step"), [(3000, 5), (4500, 3)])
+def test_a_decimated_trace_through_run_is_every_nth_sample_of_the_full_one(max_samples, step):
+    """Step 3 does not divide the 10,000-sample block: the second block's first kept sample is its third
+    (a mutant that dropped the offset lived while only step 5, which divides it, was tested)."""
     s = scenario("paper_fig5", duration=1.3, metrics_start=0.2)
     full = run(s)
-    cut = run(s, max_trace_samples=3000)
-    step = math.ceil(13000 / 3000)
-    assert cut.trace.sample_step == step == 5
+    cut = run(s, max_trace_samples=max_samples)
+    assert cut.trace.sample_step == step == math.ceil(13000 / max_samples)
     for (name, kept), (_, every) in zip(cut.trace.columns(), full.trace.columns(), strict=True):
         np.testing.assert_array_equal(kept, every[::step], err_msg=name)
     assert cut.metrics == full.metrics  # the metrics still come from every sample
@@ -754,3 +756,98 @@ def test_an_improper_controller_is_named_as_written():
         load_scenario(SCENARIOS / "paper_fig5.toml", {"controller.num": [1.0, 2.0, 3.0, 4.0]})
     assert any(p.endswith("controller.num: C(s) is improper (got 4 coefficients, expected at most 3)")
                for p in exc.value.problems), exc.value.problems  # fmt: skip
+
+
+def test_trace_columns_are_named_as_documented_and_each_names_its_own_array():
+    """The names ``Trace.columns`` documents, written out; each name's array is the attribute it names."""
+    from turret_stab.trace import Trace
+
+    tr = Trace.empty(2, {"azimuth": ["o"]}, vehicle=True)
+    axis = [
+        f"axes/azimuth/{c}"
+        for c in (
+            "rate",
+            "rate_measured",
+            "hull_rate",
+            "hull_rate_measured",
+            "relative_rate",
+            "relative_rate_measured",
+            "angle",
+            "control",
+            "control_feedback",
+            "control_compensation",
+            "friction",
+            "estimate/o",
+            "rate_estimate/o",
+        )
+    ]
+    vehicle = [
+        f"vehicle/{c}"
+        for c in (
+            "hull_pitch_rate",
+            "hull_roll_rate",
+            "hull_bounce_velocity",
+            "hull_bounce_acceleration",
+            "bore_x",
+            "bore_y",
+            "bore_z",
+            "trunnion_accel_z",
+            "hull_bounce",
+            "hull_pitch",
+            "hull_roll",
+            "azimuth_joint",
+            "elevation_joint",
+        )
+    ]
+    columns = list(tr.columns())
+    assert [name for name, _ in columns] == ["time", "hull_rate_command", "hull_angle", *axis, *vehicle]
+    by_name = dict(columns)
+    assert by_name["hull_rate_command"] is tr.hull_rate_command and by_name["hull_angle"] is tr.hull_angle
+    assert by_name["axes/azimuth/estimate/o"] is tr.estimate["o"]
+    assert by_name["axes/azimuth/rate_estimate/o"] is tr.rate_estimate["o"]
+    assert by_name["vehicle/bore_z"] is tr.vehicle["bore_z"] and by_name["time"] is tr.time
+
+
+def test_harmonic_hull_commands_equal_the_sum_of_sines_written_out_with_phases():
+    """Every profile built on the sum of sines, with nonzero phases (the shipped two-axis ones have none)."""
+    from turret_stab.disturbance import HULL_PROFILES
+
+    t = np.array([0.0, 0.013, 0.37, 1.9])
+    a, f, p = (0.02, 0.01), (1.0, 3.3), (0.5, -1.2)
+
+    def by_hand(times):
+        terms = list(zip(a, f, p, strict=True))
+        return np.array([sum(ai * math.sin(2 * math.pi * fi * x + pi) for ai, fi, pi in terms) for x in times])
+
+    paper = HULL_PROFILES["harmonics"](amplitude=a, frequency=f, phase=p)
+    np.testing.assert_allclose(paper.rates(t), by_hand(t), rtol=1e-13, atol=1e-17)
+    assert [paper.rate(float(x)) for x in t] == pytest.approx(list(by_hand(t)), rel=1e-13, abs=1e-17)
+    vehicle = HULL_PROFILES["prescribed"](yaw_amplitude=a, yaw_frequency=f, yaw_phase=p, pitch_amplitude=a,
+                                           pitch_frequency=f, pitch_phase=p, roll_amplitude=(0.05,),
+                                           roll_frequency=(1.4,), roll_phase=(0.3,))  # fmt: skip
+    np.testing.assert_allclose(vehicle.rates(t), by_hand(t), rtol=1e-13, atol=1e-17)
+    rates = vehicle.vehicle_rates(t)
+    assert rates.shape == (4, 3) and np.all(rates[:, 0] == 0.0)  # no bounce harmonics
+    np.testing.assert_allclose(rates[:, 1], by_hand(t), rtol=1e-13, atol=1e-17)
+    np.testing.assert_allclose(rates[:, 2], 0.05 * np.sin(2 * math.pi * 1.4 * t + 0.3), rtol=1e-13, atol=1e-17)
+
+
+def test_isolation_of_a_hull_at_rest_is_none_not_an_error():
+    """A hull exactly at rest (a synthetic trace: in MuJoCo the turret's reaction always moves it a
+    little) under a moving turret: rms(v_d) / rms(v) = 0, whose dB value is reported as None."""
+    s = scenario("paper_fig5", metrics_start=0.0)
+    tr = synthetic_trace(50, s.sim.period, ["obs1", "obs2"], np.random.default_rng(5))
+    tr.hull_rate[:] = 0.0
+    acc = MetricsAccumulator(s)
+    acc.add(tr, 0)
+    m = acc.result()
+    assert m["rate_rms"] > 0 and m["isolation_db"] is None
+
+
+def test_the_pre_check_of_an_axis_defaults_to_the_papers_unit_inertia():
+    from turret_stab.stability import axis_poles
+
+    s = scenario("paper_fig5", controller__per_unit_inertia=False)  # C(s) as written: the poles move with J
+    default, unit, heavy = (axis_poles(s.axes[0], s.sim.period, *j).poles for j in ((), (1.0,), (2.0,)))
+    np.testing.assert_array_equal(np.sort_complex(default), np.sort_complex(unit))
+    assert not np.allclose(np.sort_complex(default), np.sort_complex(heavy))

@@ -78,13 +78,11 @@ class Harmonics:
 
     def rates(self, times: np.ndarray) -> np.ndarray:
         """Vectorized :meth:`rate` over an array of times in s."""
-        out = np.zeros_like(times, dtype=float)
-        for a, f, p in zip(self.amplitude, self.frequency, self.phase, strict=True):
-            out += a * np.sin(2.0 * np.pi * f * times + p)
-        return out
+        return _harmonic_sum(self.amplitude, self.frequency, self.phase, times)
 
 
 def _harmonic_sum(amplitude, frequency, phase, times: np.ndarray) -> np.ndarray:
+    """``sum_i amplitude_i sin(2 pi frequency_i t + phase_i)`` at ``times`` (s); no phases: zeros."""
     out = np.zeros_like(times, dtype=float)
     for a, f, p in zip(amplitude, frequency, phase or (0.0,) * len(amplitude), strict=True):
         out += a * np.sin(2.0 * np.pi * f * times + p)
