@@ -851,3 +851,41 @@ def test_the_pre_check_of_an_axis_defaults_to_the_papers_unit_inertia():
     default, unit, heavy = (axis_poles(s.axes[0], s.sim.period, *j).poles for j in ((), (1.0,), (2.0,)))
     np.testing.assert_array_equal(np.sort_complex(default), np.sort_complex(unit))
     assert not np.allclose(np.sort_complex(default), np.sort_complex(heavy))
+
+
+def test_a_scenario_changed_in_python_is_checked_field_by_field_again():
+    """``dataclasses.replace`` re-validates: a top-level field is named without a prefix, an observer's
+    range is checked past its unit-less ``name``, a sensor's past a None (optional) one before it."""
+
+    from turret_stab.observers import ReducedOrderSpec
+    from turret_stab.sensors import SensorSpec
+
+    s = scenario("paper_fig5")
+    with pytest.raises(ScenarioError) as exc:
+        dataclasses.replace(s, duration=-1.0)
+    assert any(p.split(": ", 1)[1].startswith("duration: out of range") for p in exc.value.problems), exc.value
+    axis = s.axes[0]
+    bad_gain = dataclasses.replace(axis, observers=(ReducedOrderSpec(name="obs1", gain=-2.0), axis.observers[1]))
+    with pytest.raises(ScenarioError, match=r"observer\[0\]\.gain: out of range \(got -2\.0"):
+        dataclasses.replace(s, axes=(bad_gain,))
+    bad_noise = dataclasses.replace(axis, sensors=SensorSpec(turret_gyro_noise=None, hull_gyro_noise=-1.0))
+    with pytest.raises(ScenarioError, match=r"sensors\.hull_gyro_noise: out of range \(got -1\.0"):
+        dataclasses.replace(s, axes=(bad_noise,))
+
+
+def test_only_a_two_axis_trace_has_vehicle_columns_and_a_decimated_keeper_holds_just_its_rows():
+    from turret_stab.trace import Trace, TraceKeeper
+
+    assert run(scenario("paper_fig5", duration=0.01, metrics_start=0.0)).trace.vehicle == {}
+    assert Trace.empty(3, ["o"]).vehicle == {} and len(Trace.empty(3, ["o"], vehicle=True).vehicle) == 13
+    keeper = TraceKeeper(10_000, ["o"], max_samples=3000)
+    assert keeper.step == 4 and len(keeper.trace) == 2500
+
+
+def test_a_hull_rate_peak_of_exactly_the_limit_is_accepted_and_beyond_it_refused():
+    from turret_stab.disturbance import MAX_HULL_RATE
+
+    ok = scenario("paper_fig5", hull__amplitude=[MAX_HULL_RATE / 2, MAX_HULL_RATE / 4, MAX_HULL_RATE / 4])
+    assert sum(ok.hull.amplitude) == MAX_HULL_RATE
+    with pytest.raises(ScenarioError, match=r"hull\.amplitude: hull rate too high"):
+        scenario("paper_fig5", hull__amplitude=[MAX_HULL_RATE / 2, MAX_HULL_RATE / 4, MAX_HULL_RATE / 3])
