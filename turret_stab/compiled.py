@@ -27,6 +27,7 @@ same :class:`~turret_stab.errors.SimulationError` as the Python backend after th
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import types as pytypes
@@ -165,8 +166,8 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
     v_r = sensors[iv[a + A_RATE]]
     v_m = v + _doubles(iv[a + A_NOISE_V], n)[j]
     v_rm = v_r + _doubles(iv[a + A_NOISE_VR], n)[j]
-    v_dm = fv[af + AF_BASE_SIGN] * sensors[iv[a + A_BASE]] + _doubles(iv[a + A_NOISE_VD], n)[j]
-    s = compensation_sign(iv[a + A_SIGN_MODE], v_rm, fv[af + AF_SIGN_WIDTH], v_dm)
+    v_d = fv[af + AF_BASE_SIGN] * sensors[iv[a + A_BASE]]
+    s = compensation_sign(iv[a + A_SIGN_MODE], v_rm, fv[af + AF_SIGN_WIDTH], v_d + _doubles(iv[a + A_NOISE_VD], n)[j])
     u_prev = sv[ax + AX_U_PREV]
     o = iv[a + A_OBS]
     for _ in range(iv[a + A_N_OBS]):
@@ -189,7 +190,7 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
         u_f = u_c = u = 0.0
     sv[ax + AX_U_PREV] = u
     _doubles(iv[a + A_COL_V], n)[j] = v
-    _doubles(iv[a + A_COL_VD], n)[j] = fv[af + AF_BASE_SIGN] * sensors[iv[a + A_BASE]]
+    _doubles(iv[a + A_COL_VD], n)[j] = v_d
     _doubles(iv[a + A_COL_VR], n)[j] = v_r
     if iv[a + A_ANGLE_QPOS] >= 0:
         _doubles(iv[a + A_COL_ANGLE], n)[j] = qpos[iv[a + A_ANGLE_QPOS]]
@@ -364,36 +365,26 @@ def time_offset(d: mujoco.MjData) -> int:
     return _TIME_OFFSET[0]
 
 
-_CFUNCS: list = []
+def _wrapper(entry):
+    """A ``void(const mjModel*, mjData*)`` cfunc that calls the cached ``entry`` with the installed run's
+    arrays from :data:`TABLE`, after checking that MuJoCo called it with that run's ``MjData``."""
+    table, call = TABLE.ctypes.data, entry.ctypes
+
+    @cfunc(types.void(types.intp, types.intp), nogil=True)
+    def callback(model, data):
+        t = carray(_as_pointer(table), T_SIZE, np.int64)
+        if t[T_DATA] == 0 or data != t[T_DATA]:
+            t[T_FOREIGN] += 1
+            return
+        call(data, t[T_INTS], t[T_NINTS], t[T_FLOATS], t[T_NFLOATS], t[T_STATE], t[T_NSTATE])
+
+    return callback
 
 
+@functools.cache
 def callbacks() -> tuple:
     """The process's (passive, control) ``cfunc`` s around :data:`TABLE` (compiled at the first call)."""
-    if _CFUNCS:
-        return _CFUNCS[0]
-    table = TABLE.ctypes.data
-    signature = types.void(types.intp, types.intp)  # (const mjModel*, mjData*)
-
-    passive_call, control_call = passive_entry.ctypes, control_entry.ctypes
-
-    @cfunc(signature, nogil=True)
-    def passive(model, data):
-        t = carray(_as_pointer(table), T_SIZE, np.int64)
-        if t[T_DATA] == 0 or data != t[T_DATA]:
-            t[T_FOREIGN] += 1
-            return
-        passive_call(data, t[T_INTS], t[T_NINTS], t[T_FLOATS], t[T_NFLOATS], t[T_STATE], t[T_NSTATE])
-
-    @cfunc(signature, nogil=True)
-    def control(model, data):
-        t = carray(_as_pointer(table), T_SIZE, np.int64)
-        if t[T_DATA] == 0 or data != t[T_DATA]:
-            t[T_FOREIGN] += 1
-            return
-        control_call(data, t[T_INTS], t[T_NINTS], t[T_FLOATS], t[T_NFLOATS], t[T_STATE], t[T_NSTATE])
-
-    _CFUNCS.append((passive, control))
-    return _CFUNCS[0]
+    return _wrapper(passive_entry), _wrapper(control_entry)
 
 
 def unsupported(loop) -> str | None:
@@ -479,7 +470,7 @@ class CompiledCallbacks:
         arrays.floats[F_HULL_GAIN] = loop.hull_gain
         arrays.state[X_LAST_SAMPLE] = -1.0
         ints += [0] * len(loop.axes)  # the axes' record offsets
-        self._observers: list[tuple[list, int]] = []  # (Python state list, offset in state) to copy back
+        self._copied_back: list[tuple[list, int]] = []  # (a component's Python state list, its offset in state)
         self._axis_state: list[tuple] = []  # (AxisLoop, offset of its state)
         for number, axis in enumerate(loop.axes):
             ints[I_HEADER + number] = self._add_axis(arrays, axis, nv, nq, nu, nsensor, n)
@@ -515,13 +506,13 @@ class CompiledCallbacks:
                 raise RuntimeError("compiled backend: the LuGre friction's state was not found")
             p, x = torque.args
             r[A_FRICTION_P], r[A_FRICTION_X] = arrays.add_floats(p), arrays.add_state(x)
-            self._observers.append((x, r[A_FRICTION_X]))
+            self._copied_back.append((x, r[A_FRICTION_X]))
         controller = axis.controller
         if controller is not None:
             r[A_CONTROLLER], r[A_ORDER] = 1, controller.order
             r[A_COEFFS] = arrays.add_floats(controller.coefficients)
             r[A_Z] = arrays.add_state(controller.z)
-            self._observers.append((controller.z, r[A_Z]))
+            self._copied_back.append((controller.z, r[A_Z]))
         low, high = axis.torque_limits
         r[A_FLOATS] = arrays.add_floats([am.gyro_sign, am.base_sign, axis.sign_width, low, high])
         r[A_COMP_SIGNED] = int(bool(axis.compensation_signed))
@@ -538,10 +529,10 @@ class CompiledCallbacks:
         for obs, rate_ok in zip(axis.observers, (type(o).provides_rate for o in spec.observers), strict=True):
             p0, x0 = arrays.add_floats(obs.p), arrays.add_state(obs.x)
             offsets[id(obs)] = x0
-            self._observers.append((obs.x, x0))
+            self._copied_back.append((obs.x, x0))
             est = arrays.address(block.estimate[obs.name], n)
             rate = arrays.address(block.rate_estimate[obs.name], n) if rate_ok else 0
-            arrays.ints += [OBSERVER_KINDS[type(obs)], p0, len(obs.p), x0, len(obs.x), est, rate, 0][:O_SIZE]
+            arrays.ints += [OBSERVER_KINDS[type(obs)], p0, len(obs.p), x0, len(obs.x), est, rate]  # O_SIZE entries
         arrays.ints[record + A_COMP_X] = offsets[id(axis.compensated)] if axis.compensated is not None else -1
         arrays.ints[record + A_FEEDBACK_X] = offsets[id(axis.fed_back)] if axis.fed_back is not None else -1
         self._axis_state.append((axis, r[A_STATE]))
@@ -596,7 +587,7 @@ class CompiledCallbacks:
 
     def sync(self) -> None:
         """Copy the kernels' state back into the Python components (observers, controllers, LuGre)."""
-        for values, start in self._observers:
+        for values, start in self._copied_back:
             values[:] = self.state[start : start + len(values)].tolist()
         for axis, start in self._axis_state:
             axis.friction_now = float(self.state[start + AX_FRICTION_NOW])

@@ -240,7 +240,8 @@ class AxisLoop:
             v_r = sensors[rate]
             v_m = v + n_v[j]
             v_rm = v_r + n_vr[j]
-            s = compensation_sign(sign_mode, v_rm, sign_width, base_sign * sensors[base] + n_vd[j])
+            v_d = base_sign * sensors[base]
+            s = compensation_sign(sign_mode, v_rm, sign_width, v_d + n_vd[j])
             for update, x, est_col, rate_col in obs_rows:
                 update(u_prev, v_m, s)
                 est_col[j] = x[0]
@@ -256,7 +257,7 @@ class AxisLoop:
             u_prev = u
             # Columns derived from these (time, measured rates, angle, u) are filled per block.
             v_col[j] = v
-            vd_col[j] = base_sign * sensors[base]
+            vd_col[j] = v_d
             vr_col[j] = v_r
             if angle_qpos >= 0:
                 angle_col[j] = qpos[angle_qpos]  # relative; the hull angle is added per block
