@@ -142,3 +142,16 @@ def test_messages_say_what_was_got_and_expected():
     with pytest.raises(ScenarioError) as exc:
         scenario_from_text(edit("k1 = 90.0", "k1 = -5.0"), "x.toml")
     assert exc.value.problems == ["x.toml: observer[1].k1: out of range (got -5.0, expected > 0.0 1/s)"]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [({"vehicle.station_x": []}, "vehicle.station_x"), ({"gun.unbalance": 5.0}, "gun.unbalance"),
+     ({"gun.nope": 1}, "gun.nope")],
+)  # fmt: skip
+def test_a_refused_gun_or_vehicle_table_is_the_only_problem_of_a_two_axis_scenario(overrides, field):
+    from turret_stab import load_scenario
+
+    with pytest.raises(ScenarioError) as exc:  # not also "[azimuth] not in a one-axis model" and the like
+        load_scenario(SCENARIOS / "two_axis_terrain.toml", overrides)
+    assert [line.split(": ")[1] for line in exc.value.problems] == [field]

@@ -487,14 +487,17 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
     vehicle = build(VehicleSpec, doc["vehicle"], at("vehicle"), problems) if "vehicle" in doc else None
     if sim is not None:
         sim = _resolve_model_path(sim, source)
-    model = None
+    model = layout = None
     tables_ok = (gun is not None or "gun" not in doc) and (vehicle is not None or "vehicle" not in doc)
-    if sim is not None and tables_ok:
+    if sim is not None:
         try:
-            model = _load_model(sim, hull, vehicle, gun)
+            if tables_ok:
+                model = layout = _load_model(sim, hull, vehicle, gun)
+            else:  # a refused [gun] or [vehicle]: the defaults in its place, for the axes' names only
+                layout = _load_model(sim, hull, vehicle or VehicleSpec(), gun or GunSpec())
         except ModelError as exc:
             problems.add(at("sim.model"), str(exc))
-    names = [a.name for a in model.layout.axes] if model is not None else ["azimuth"]
+    names = [a.name for a in layout.layout.axes] if layout is not None else ["azimuth"]
     axes: list[AxisSpec | None] = []
     declared: dict[str, list[str]] = {}
     if names == ["azimuth"]:  # the one-axis schema: the axis's tables at the top level
