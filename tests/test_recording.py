@@ -136,3 +136,32 @@ def test_record_every_n_keeps_every_nth_sample_across_blocks(tmp_path):
     np.testing.assert_allclose(data["rate/v"]["time"], result.trace.time[::7], atol=1e-9, rtol=0)
     counts = recording.row_counts(path)
     assert counts["world/hull"]["timed"] == math.ceil(len(result.trace) / round(1 / (60 * 1e-4)))
+
+
+def test_a_last_block_of_one_sample_is_recorded(tmp_path):
+    path = tmp_path / "one.rrd"
+    result = run(scenario("paper_fig5", duration=1.0001, metrics_start=0.5), recording=path)
+    assert len(result.trace) % 10_000 == 1  # blocks of 10,000 samples: the last one holds one
+    data = recording.load(path)
+    np.testing.assert_array_equal(data["rate/v"]["values"], result.trace.rate)
+
+
+def test_drawn_geometry_has_the_sizes_and_places_of_the_mjcf_geoms(recorded):
+    import mujoco
+
+    model = mujoco.MjModel.from_xml_path(str(SCENARIOS.parent / "mjcf" / "turret_azimuth.xml"))
+    drawn = {}
+    for chunk in RrdReader(str(recorded[1])).stream().to_chunks():
+        if chunk.is_static and str(chunk.entity_path).startswith("/world/"):
+            batch = chunk.to_record_batch()
+            drawn[str(chunk.entity_path).rsplit("/", 1)[1]] = {n.split(":")[-1]: batch.column(n).to_pylist()[0][0]
+                                                               for n in batch.schema.names if ":" in n}  # fmt: skip
+    for name in ("hull_body", "track_left", "turret_body", "mantlet", "turret_ring", "barrel"):
+        geom = model.geom(name)
+        if geom.type[0] == mujoco.mjtGeom.mjGEOM_BOX:
+            np.testing.assert_allclose(drawn[name]["half_sizes"], geom.size, rtol=1e-6, err_msg=name)
+        else:  # a cylinder: MuJoCo's size is (radius, half-length)
+            assert drawn[name]["radii"] == pytest.approx(geom.size[0], rel=1e-6), name
+            assert drawn[name]["lengths"] == pytest.approx(2 * geom.size[1], rel=1e-6), name
+        np.testing.assert_allclose(drawn[name]["centers"], geom.pos, rtol=1e-6, atol=1e-7, err_msg=name)
+    assert drawn["barrel"]["lengths"] == pytest.approx(4.0)  # fromto="1.4 0 0.35 5.4 0 0.35"

@@ -96,3 +96,40 @@ def test_shipped_two_axis_scenarios_load_per_axis(path):
         assert axis.controller.torque_limit == table["controller"]["torque_limit"]
         assert [o.name for o in axis.observers] == [o["name"] for o in table.get("observer", [])]
         assert axis.compensation.observer == table["compensation"]["observer"]
+
+
+def _value_classes() -> list[type]:
+    """Every dataclass of the package with a ``param`` field: the scenario's tables and components."""
+    import dataclasses
+    import importlib
+    import pkgutil
+
+    import turret_stab
+
+    found = []
+    for info in pkgutil.iter_modules(turret_stab.__path__):
+        if info.name in ("compiled", "__main__"):  # compiled needs numba
+            continue
+        module = importlib.import_module(f"turret_stab.{info.name}")
+        for cls in vars(module).values():
+            ours = isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == module.__name__
+            if ours and any("unit" in f.metadata for f in dataclasses.fields(cls)):
+                found.append(cls)
+    return found
+
+
+def test_scenario_tables_and_components_are_frozen_keyword_only_values():
+    import dataclasses
+
+    classes = _value_classes()
+    names = {cls.__name__ for cls in classes}  # 4 hull profiles, 3 friction models, 5 observers, 7 tables
+    assert {"Terrain", "LuGreFriction", "ExtendedStateObserverSpec", "SimSpec", "GunSpec"} <= names
+    assert len(classes) >= 19
+    for cls in classes:
+        assert cls.__dataclass_params__.frozen, cls  # shared by runs and studies: never changed in place
+        assert "__slots__" in cls.__dict__, cls  # a misspelt attribute is an error, not a new field
+        assert all(f.kw_only for f in dataclasses.fields(cls)), cls  # built from TOML keys, never by position
+    s = scenario("paper_fig5")
+    for value in (s, s.axes[0], s.sim, s.friction, s.controller, s.observers[0], s.hull):
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(value, dataclasses.fields(value)[0].name, "changed")

@@ -15,15 +15,16 @@ from conftest import SCENARIOS, scenario
 from scipy import signal
 
 from turret_stab import ScenarioError, load_scenario, run
-from turret_stab.controller import DiscreteController, tustin
+from turret_stab.controller import ControllerSpec, DiscreteController, tustin
 from turret_stab.disturbance import HULL_PROFILES, Harmonics
 from turret_stab.friction import FRICTION_MODELS, LuGreFriction, sign
 from turret_stab.metrics import MetricsAccumulator
 from turret_stab.observers import OBSERVERS, FriedlandParkSpec
-from turret_stab.scenario import CompensationSpec, SimSpec, load_model
+from turret_stab.scenario import CompensationSpec, SimSpec, _Top, load_model
 from turret_stab.sensors import CHANNELS, SensorSpec
 from turret_stab.stability import axis_poles, closed_loop_poles
 from turret_stab.trace import Trace
+from turret_stab.vehicle import GunSpec, VehicleSpec
 
 # --- metrics against a hand calculation on synthetic traces ----------------------------------
 
@@ -501,8 +502,9 @@ def _violations(cls: type) -> list[tuple[str, object, str]]:
 
 
 def _cases():
-    cases = []
-    sections = {"sim": SimSpec, "sensors": SensorSpec, "compensation": CompensationSpec}
+    cases = [(name, {name: value}, words, "top") for name, value, words in _violations(_Top)]
+    sections = {"sim": SimSpec, "sensors": SensorSpec, "compensation": CompensationSpec, "controller": ControllerSpec,
+                "gun": GunSpec, "vehicle": VehicleSpec}  # fmt: skip
     for section, cls in sections.items():
         cases += [(f"{section}.{name}", {f"{section}.{name}": value}, words, section) for name, value, words in
                   _violations(cls)]  # fmt: skip
@@ -537,7 +539,7 @@ def test_the_generated_cases_cover_every_component():
     covered = {case[3] for case in CASES}
     ranged = {kind for registry in (FRICTION_MODELS, HULL_PROFILES, OBSERVERS) for kind, cls in registry.items()
               if _violations(cls)}  # fmt: skip
-    assert {"sim", "sensors", "compensation", *ranged} <= covered
+    assert {"top", "sim", "sensors", "compensation", "controller", "vehicle", *ranged} <= covered  # the gun: check()
     assert set(FRICTION_MODELS) | set(OBSERVERS) <= ranged  # every friction model and observer has range rules
 
 
@@ -545,8 +547,9 @@ def test_the_generated_cases_cover_every_component():
     ("field", "overrides", "words", "component"), CASES, ids=[f"{c[3]}-{c[0]}-{c[2][:12]}" for c in CASES]
 )
 def test_every_range_rule_of_every_component_refuses_a_violating_value(field, overrides, words, component):
+    base = "two_axis_terrain" if component in ("gun", "vehicle") else "paper_fig5"
     with pytest.raises(ScenarioError) as exc:
-        load_scenario(SCENARIOS / "paper_fig5.toml", overrides)
+        load_scenario(SCENARIOS / f"{base}.toml", overrides)
     assert any(f": {field}: " in line and words in line for line in exc.value.problems), exc.value.problems
 
 
