@@ -174,6 +174,7 @@ def main() -> int:
     parser.add_argument("--sample", type=int, help="a random sample of this many mutants")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--resume", help="a previous run's output: its mutants are skipped")
     parser.add_argument("--confirm", action="store_true", help="re-run survivors against the whole suite")
     args = parser.parse_args()
     modules = args.modules or sorted(
@@ -186,6 +187,10 @@ def main() -> int:
     mapping = coverage_map(copies[0], {**env, "PYTHONPATH": str(copies[0])})
     every = mutants(modules, mapping["lines"])
     chosen = random.Random(args.seed).sample(every, args.sample) if args.sample else every
+    if args.resume:  # skip the mutants a previous run of the same sample wrote
+        done = {(r["module"], r["index"]) for r in map(json.loads, Path(args.resume).read_text().splitlines())
+                if "module" in r}  # fmt: skip
+        chosen = [m for m in chosen if (m["module"], m["index"]) not in done]
     print(f"{len(chosen)} of {len(every)} mutants", file=sys.stderr, flush=True)
     free = list(copies)
     lock = threading.Lock()
@@ -224,8 +229,9 @@ def main() -> int:
             results.append(result)
             print(json.dumps({**result, "s": round(time.time() - start)}), flush=True)
     survived = [r for r in results if r["status"] == "survived"]
+    errors = [r for r in results if r["status"].startswith("error")]
     print(json.dumps({"mutants": len(results), "population": len(every), "survived": len(survived),
-                      "seed": args.seed, "s": round(time.time() - start)}))  # fmt: skip
+                      "errors": len(errors), "seed": args.seed, "s": round(time.time() - start)}))  # fmt: skip
     shutil.rmtree(base, ignore_errors=True)
     return 0
 
@@ -237,9 +243,11 @@ def _run(work: Path, env: dict[str, str], tests: list[str], durations: dict[str,
                               capture_output=True, text=True, timeout=timeout)  # fmt: skip
     except subprocess.TimeoutExpired:
         return "timeout", len(tests)
-    if done.returncode in (3, 4, 5):  # internal or usage error, no tests collected: the tool's fault
-        raise RuntimeError(f"pytest exited {done.returncode}: {done.stdout[-2000:]}{done.stderr[-2000:]}")
-    return ("killed" if done.returncode in (1, 2) else "survived"), len(tests)
+    if done.returncode == 0:
+        return "survived", len(tests)
+    if done.returncode in (1, 2) or "ERROR collecting" in done.stdout:  # failed, or broke a test module
+        return "killed", len(tests)
+    return f"error: pytest exited {done.returncode}: {done.stdout[-300:]}", len(tests)  # the tool's fault
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -100,7 +101,6 @@ def test_shipped_two_axis_scenarios_load_per_axis(path):
 
 def _value_classes() -> list[type]:
     """Every dataclass of the package with a ``param`` field: the scenario's tables and components."""
-    import dataclasses
     import importlib
     import pkgutil
 
@@ -119,8 +119,6 @@ def _value_classes() -> list[type]:
 
 
 def test_scenario_tables_and_components_are_frozen_keyword_only_values():
-    import dataclasses
-
     classes = _value_classes()
     names = {cls.__name__ for cls in classes}  # 4 hull profiles, 3 friction models, 5 observers, 7 tables
     assert {"Terrain", "LuGreFriction", "ExtendedStateObserverSpec", "SimSpec", "GunSpec"} <= names
@@ -133,3 +131,23 @@ def test_scenario_tables_and_components_are_frozen_keyword_only_values():
     for value in (s, s.axes[0], s.sim, s.friction, s.controller, s.observers[0], s.hull):
         with pytest.raises(dataclasses.FrozenInstanceError):
             setattr(value, dataclasses.fields(value)[0].name, "changed")
+
+
+def test_the_readme_states_each_friction_models_defaults_as_the_code_has_them():
+    """The "More friction kinds" table (``| `kind` | `key` value unit, ... |``), read back; the paper's
+    row is Eq. (22)'s values, an independent statement of the defaults."""
+    import re
+
+    from turret_stab.friction import FRICTION_MODELS
+
+    text = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
+    rows = dict(re.findall(r"^\| `(\w+)` \| (`.*?) \| ", text, re.M))
+    assert set(FRICTION_MODELS) <= set(rows)
+    for kind, cls in FRICTION_MODELS.items():
+        stated = re.findall(r"`(\w+)` ([0-9.e]+)(/[0-9.]+)?", rows[kind])
+        model = cls()
+        assert {key for key, _, _ in stated} == {f.name for f in dataclasses.fields(cls)}, kind
+        for key, value, per in stated:
+            expected = float(value) / (float(per[1:]) if per else 1.0)
+            assert getattr(model, key) == pytest.approx(expected, rel=1e-12), f"{kind}.{key}"
+    assert (FRICTION_MODELS["paper"]().coulomb, FRICTION_MODELS["paper"]().stribeck_decay) == (0.05, 138.0)

@@ -495,10 +495,27 @@ def test_a_two_axis_recording_has_each_axis_the_line_of_sight_and_the_vehicle(tm
     path = tmp_path / "two.rrd"
     result = run(load_scenario(SCENARIOS / "two_axis_terrain.toml", duration=0.6), recording=path)
     data = recording.load(path)
+    tr = result.trace
     for axis in ("azimuth", "elevation"):
-        np.testing.assert_array_equal(data[f"{axis}/rate/v"]["values"], result.trace.axes[axis].rate)
-        np.testing.assert_array_equal(data[f"{axis}/control/u"]["values"], result.trace.axes[axis].control)
-    assert data["los/error"]["values"].shape == (len(result.trace), 2)
+        a = tr.axes[axis]
+        expected = {
+            "rate/v": a.rate, "rate/v_meas": a.rate_measured, "rate/v_d": a.hull_rate, "rate/v_r": a.relative_rate,
+            "friction/true": a.friction, "control/u": a.control, "control/u_feedback": a.control_feedback,
+            "control/u_compensation": a.control_compensation, "angle/pointing": a.angle,
+            "friction/estimate/obs2": a.estimate["obs2"], "rate/v_hat/obs2": a.rate_estimate["obs2"],
+        }  # fmt: skip
+        for entity, values in expected.items():
+            np.testing.assert_array_equal(data[f"{axis}/{entity}"]["values"], values, err_msg=f"{axis}/{entity}")
+        assert np.all(data[f"{axis}/friction/coulomb"]["values"] == result.scenario.axis(axis).friction.coulomb)
+    v = tr.vehicle
+    hull = np.column_stack([tr.axes["azimuth"].hull_rate, v["hull_pitch_rate"], v["hull_roll_rate"]])
+    np.testing.assert_array_equal(data["hull/rates"]["values"], hull)
+    np.testing.assert_array_equal(data["hull/bounce_velocity"]["values"], v["hull_bounce_velocity"])
+    np.testing.assert_array_equal(data["hull/trunnion_accel_z"]["values"], v["trunnion_accel_z"])
+    # The line-of-sight error by hand: the bore's azimuth and elevation (the reference is +x, level).
+    traverse = np.arctan2(v["bore_y"], v["bore_x"])
+    elevation = np.arcsin(v["bore_z"] / np.sqrt(v["bore_x"] ** 2 + v["bore_y"] ** 2 + v["bore_z"] ** 2))
+    np.testing.assert_allclose(data["los/error"]["values"], np.column_stack([traverse, elevation]), atol=1e-12)
     counts = recording.row_counts(path)
     for body in ("world/hull", "world/turret", "world/gun", "world/road"):
         assert counts[body]["timed"] > 0, body
