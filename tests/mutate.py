@@ -38,8 +38,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 CACHE = ROOT / ".mutation"
 EXCLUDED_MODULES = {"figures.py", "__main__.py"}
-EXCLUDED_FUNCTIONS = {"format_metrics", "format_vehicle_metrics", "_progress_printer", "_stderr_reporter",
-                      "format_summary", "format_table", "format_tune", "format"}  # fmt: skip
+EXCLUDED_FUNCTIONS = ("format", "draw_", "_progress_printer", "_stderr_reporter")  # text and figures: name prefixes
 COMPILED, COMPILED_TESTS = "turret_stab/compiled.py", ["tests/test_backends.py", "tests/test_kernels.py"]
 HYPOTHESIS_FILES = ["tests/test_backends.py", "tests/test_fuzz_scenarios.py"]  # coverage credits hypothesis
 PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-m", "not processes"]
@@ -99,7 +98,7 @@ def mutate(tree: ast.Module, index: int) -> ast.Module:
 def _excluded_lines(tree: ast.Module) -> set[int]:
     lines: set[int] = set()
     for node in ast.walk(tree):
-        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name in EXCLUDED_FUNCTIONS:
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.name.startswith(EXCLUDED_FUNCTIONS):
             lines.update(range(node.lineno, (node.end_lineno or node.lineno) + 1))
     return lines
 
@@ -245,9 +244,9 @@ def _run(work: Path, env: dict[str, str], tests: list[str], durations: dict[str,
         return "timeout", len(tests)
     if done.returncode == 0:
         return "survived", len(tests)
-    if done.returncode in (1, 2) or "ERROR collecting" in done.stdout:  # failed, or broke a test module
+    if done.returncode in (1, 2, 4):  # a test failed, or the mutant broke collecting the tests (4: not found)
         return "killed", len(tests)
-    return f"error: pytest exited {done.returncode}: {done.stdout[-300:]}", len(tests)  # the tool's fault
+    return f"error: pytest exited {done.returncode}: {done.stdout[-300:]}", len(tests)
 
 
 if __name__ == "__main__":

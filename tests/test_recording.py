@@ -165,3 +165,19 @@ def test_drawn_geometry_has_the_sizes_and_places_of_the_mjcf_geoms(recorded):
             assert drawn[name]["lengths"] == pytest.approx(2 * geom.size[1], rel=1e-6), name
         np.testing.assert_allclose(drawn[name]["centers"], geom.pos, rtol=1e-6, atol=1e-7, err_msg=name)
     assert drawn["barrel"]["lengths"] == pytest.approx(4.0)  # fromto="1.4 0 0.35 5.4 0 0.35"
+
+
+def test_the_pose_quaternion_product_is_mujocos():
+    """``_quat_mul`` (x, y, z, w) against ``mju_mulQuat`` (w, x, y, z) on random unit quaternions: the
+    drawn bodies' orientation is body frame times joint rotation, and a user's MJCF may rotate a body."""
+    import mujoco
+
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(size=(2, 20, 4))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b /= np.linalg.norm(b, axis=1, keepdims=True)
+    product = recording._quat_mul(a, b)
+    for qa, qb, got in zip(a, b, product, strict=True):
+        expected = np.zeros(4)
+        mujoco.mju_mulQuat(expected, np.roll(qa, 1), np.roll(qb, 1))  # to (w, x, y, z)
+        np.testing.assert_allclose(np.roll(got, 1), expected, rtol=0, atol=1e-15)

@@ -161,3 +161,17 @@ def test_pointing_is_the_random_walk_of_integrated_gyro_noise(paper_seeds):
     assert np.std(walk, ddof=1) > 0.2 * np.mean(walk)  # a wide random variable: one seed proves nothing
     angle_ratio = per_seed(fb, "angle_rms") / per_seed(fig5, "angle_rms")
     assert 0.75 < np.mean(angle_ratio) < 1.33
+
+
+def test_normality_is_tested_from_8_to_5000_values_and_assumed_outside():
+    """Shapiro-Wilk is defined for 3-5000 values; the product asks it only for 8 to 5000 (fewer cannot
+    tell). At and just past both ends: an exponential sample of 5000 and 5001 values, and 8 and 7 values
+    with one far outlier."""
+    from turret_stab.stats import near_normal
+
+    skewed = list(np.random.default_rng(5).exponential(1.0, 5001))
+    assert scipy_stats.shapiro(skewed[:5000]).pvalue < 1e-6
+    assert not near_normal(skewed[:5000]) and near_normal(skewed)
+    outlier = [0.0, 0.1, 0.2, 0.0, 0.1, 0.2, 0.1, 10.0]  # one far outlier
+    assert scipy_stats.shapiro(outlier).pvalue < 1e-3
+    assert not near_normal(outlier) and near_normal(outlier[1:])

@@ -265,6 +265,7 @@ BAD = [
     ("[gun]\nelevation0 = 2.0\n", "gun.elevation0: out of range"),
     ("[vehicle]\nspring = 0.0\n", "vehicle.spring: out of range"),
     ("[vehicle]\nstation_x = [1.0]\n", "vehicle.station_x: needs stations at two different x"),
+    ("[vehicle]\nstation_x = [1.0, 1.0]\n", "vehicle.station_x: needs stations at two different x"),
     ("[azimuth]\nfrictoin = {}\n", "azimuth.frictoin: unknown key"),
     ('[friction]\nkind = "paper"\n', "friction: belongs to an axis in a two-axis model"),
     ("[azimuth.controller]\ntorque_limit = -5.0\n", "azimuth.controller.torque_limit: out of range"),
@@ -276,6 +277,11 @@ def test_two_axis_keys_are_validated_with_one_line_each(extra, words):
     with pytest.raises(ScenarioError) as exc:
         two_axis('kind = "terrain"', extra=extra)
     assert any(words in line for line in exc.value.problems), exc.value.problems
+
+
+def test_two_stations_at_different_x_are_the_smallest_suspension():
+    s = two_axis('kind = "terrain"', extra="[vehicle]\nstation_x = [1.5, -1.5]\n")
+    assert [name for name, _, _ in s.vehicle.stations()] == ["station_l1", "station_l2", "station_r1", "station_r2"]
 
 
 HULL_BAD = [
