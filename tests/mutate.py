@@ -173,6 +173,7 @@ def main() -> int:
     parser.add_argument("--sample", type=int, help="a random sample of this many mutants")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--recheck", help="a previous run's output: run only its survivors")
     parser.add_argument("--resume", help="a previous run's output: its mutants are skipped")
     parser.add_argument("--confirm", action="store_true", help="re-run survivors against the whole suite")
     args = parser.parse_args()
@@ -186,6 +187,11 @@ def main() -> int:
     mapping = coverage_map(copies[0], {**env, "PYTHONPATH": str(copies[0])})
     every = mutants(modules, mapping["lines"])
     chosen = random.Random(args.seed).sample(every, args.sample) if args.sample else every
+    if args.recheck:  # only the survivors of a previous run, on the same sources, against today's tests
+        old = [json.loads(line) for line in Path(args.recheck).read_text().splitlines()]
+        chosen = [
+            {k: r[k] for k in ("module", "index", "line", "mutation")} for r in old if r.get("status") == "survived"
+        ]
     if args.resume:  # skip the mutants a previous run of the same sample wrote
         done = {(r["module"], r["index"]) for r in map(json.loads, Path(args.resume).read_text().splitlines())
                 if "module" in r}  # fmt: skip
