@@ -238,6 +238,20 @@ def test_the_unbalance_torque_is_m_e_a_z_from_the_trunnion_accelerometer():
     np.testing.assert_allclose(inertia * accel[inside], torque[inside], atol=0.02 * np.max(np.abs(torque)))
 
 
+def test_the_recorded_bore_is_the_guns_unit_x_axis():
+    """Yaw-only hull (no pitch or roll): the bore's vertical component is sin(elevation joint)."""
+    s = two_axis('kind = "prescribed"\nyaw_amplitude = [0.2]\nyaw_frequency = [0.5]', duration=0.3,
+                 extra="[gun]\nelevation0 = 0.3\n")  # fmt: skip
+    v = run(s).trace.vehicle
+    np.testing.assert_allclose(v["bore_x"] ** 2 + v["bore_y"] ** 2 + v["bore_z"] ** 2, 1.0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(v["bore_z"], np.sin(v["elevation_joint"]), rtol=0, atol=1e-12)
+    assert v["bore_z"][0] == pytest.approx(math.sin(0.3), abs=1e-12)
+
+
+def test_the_equilibrator_is_on_unless_switched_off():
+    assert two_axis('kind = "prescribed"', extra="[gun]\nunbalance = 0.1\n").gun.equilibrator  # README: true by default
+
+
 def test_without_the_equilibrator_the_static_moment_m_e_g_remains():
     s = two_axis('kind = "prescribed"', duration=0.2, extra="[gun]\nunbalance = 0.1\nequilibrator = false\n")
     el = run(s).trace.axes["elevation"]
