@@ -16,21 +16,24 @@ def window_rms(x: np.ndarray, s: Scenario) -> float:
 
 
 @pytest.mark.parametrize(
-    ("name", "feedback"),
+    ("name", "feedback", "compensated"),
     [
-        ("paper_fig3_noisefree", "measured"),
-        ("paper_fig5_noisefree", "measured"),
-        ("paper_fig5_noisefree", "observer:obs2"),
-        ("paper_fig3", "measured"),
-        ("paper_fig5", "observer:obs2"),
+        ("paper_fig3_noisefree", "measured", ""),
+        ("paper_fig5_noisefree", "measured", "obs2"),
+        ("paper_fig5_noisefree", "observer:obs2", "obs2"),
+        ("paper_fig5_noisefree", "measured", "obs1"),
+        ("paper_fig3", "measured", ""),
+        ("paper_fig5", "observer:obs2", "obs2"),
     ],
 )
-def test_mujoco_loop_agrees_with_plain_integration(name, feedback):
+def test_mujoco_loop_agrees_with_plain_integration(name, feedback, compensated):
     """Required: noise-free within 2%. Seen: 2e-5 relative; 0.5% is asserted so wiring slips show.
 
-    With noise both see the same noise sequence, so they agree as closely.
+    With noise both see the same noise sequence, so they agree as closely. Each observer reaches the
+    rate through the compensation (observer 1, then observer 2).
     """
-    s = scenario(name, duration=4.0, metrics_start=1.0, controller__feedback=feedback)
+    s = scenario(name, duration=4.0, metrics_start=1.0, controller__feedback=feedback,
+                 compensation__observer=compensated)  # fmt: skip
     mujoco_rms = run(s).metrics["rate_rms"]
     reference_rms = window_rms(reference.integrate(s), s)
     assert mujoco_rms == pytest.approx(reference_rms, rel=0.005)

@@ -856,6 +856,17 @@ def test_the_pre_check_of_an_axis_defaults_to_the_papers_unit_inertia():
     assert not np.allclose(np.sort_complex(default), np.sort_complex(heavy))
 
 
+def test_a_scenario_made_in_python_has_the_defaults_of_a_file_that_omits_the_same_keys():
+    from turret_stab.scenario import Scenario, scenario_from_text
+
+    text = 'name = "x"\nduration = 1.0\n[hull]\namplitude = [0.01]\nfrequency = [1.0]\n'
+    parsed = scenario_from_text(text, "x.toml")
+    made = Scenario(name="x", duration=1.0, hull=parsed.hull)
+    for field in ("description", "seed", "metrics_start", "sim", "gun", "vehicle"):
+        assert getattr(made, field) == getattr(parsed, field), field
+    assert (made.seed, made.metrics_start) == (0, 0.0)  # the README's schema: seed 0, the window from t = 0
+
+
 def test_a_scenario_changed_in_python_is_checked_field_by_field_again():
     """``dataclasses.replace`` re-validates: a top-level field is named without a prefix, an observer's
     range is checked past its unit-less ``name``, a sensor's past a None (optional) one before it."""

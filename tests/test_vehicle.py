@@ -70,6 +70,15 @@ def test_the_generated_road_has_the_class_psd_over_the_band(road_class):
     assert np.std(heights) == pytest.approx(road.band_rms(road_class, band), rel=0.05)
 
 
+def test_the_road_grid_is_a_power_of_two_that_covers_the_length():
+    """The grid ``spacing * arange(N)`` reaches ``length`` with the fewest power-of-two samples: at a
+    length of exactly 1023 and 1024 spacings, 1024 and 2048 samples."""
+    rng = np.random.default_rng(0)
+    for spacings, expected in ((1023, 1024), (1024, 2048), (5, 16)):
+        heights = road.profile("E", spacings * 0.25, 0.25, (0.011, 1.9), 2.0, rng)
+        assert len(heights) == expected, spacings
+
+
 def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():
     s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0\nramp = 0.0', duration=3.0)
     r = RoadInput(s, VehicleSpec())
