@@ -302,6 +302,27 @@ def test_two_axis_keys_are_validated_with_one_line_each(extra, words):
     assert any(words in line for line in exc.value.problems), exc.value.problems
 
 
+def test_the_solver_sees_a_linear_spring_and_damper_per_station():
+    """What MuJoCo compiled: each station's tendon has the spring and damper and no higher-order terms."""
+    s = two_axis('kind = "terrain"', extra="[vehicle]\nspring = 2.5e5\ndamper = 3.0e4\n")
+    model = ClosedLoop(s).model
+    stations = [i for i in range(model.ntendon) if model.tendon(i).name.startswith("station_")]
+    assert len(stations) == 12
+    for i in stations:
+        assert (model.tendon_stiffness[i], model.tendon_damping[i]) == (2.5e5, 3.0e4), i
+        assert not np.any(model.tendon_stiffnesspoly[i]) and not np.any(model.tendon_dampingpoly[i]), i
+
+
+@pytest.mark.parametrize(("elevation0", "ok"), [(-0.5, True), (0.7, True), (-0.5001, False), (0.7001, False)])
+def test_the_initial_elevation_range_includes_its_ends(elevation0, ok):
+    extra = f"[gun]\nelevation0 = {elevation0}\n"
+    if ok:
+        assert two_axis('kind = "prescribed"', extra=extra).gun.elevation0 == elevation0
+    else:
+        with pytest.raises(ScenarioError, match=r"gun\.elevation0: out of range"):
+            two_axis('kind = "prescribed"', extra=extra)
+
+
 def test_two_stations_at_different_x_are_the_smallest_suspension():
     s = two_axis('kind = "terrain"', extra="[vehicle]\nstation_x = [1.5, -1.5]\n")
     assert [name for name, _, _ in s.vehicle.stations()] == ["station_l1", "station_l2", "station_r1", "station_r2"]
