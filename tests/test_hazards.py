@@ -124,6 +124,19 @@ def test_hostile_input_is_exit_2_with_a_bounded_message_and_nothing_written(
     assert time.perf_counter() - start < 30  # refused, not run
 
 
+def test_a_scenario_file_of_exactly_the_size_limit_is_read(tmp_path):
+    from turret_stab.scenario import MAX_FILE_BYTES
+
+    padded = BASE + "#" * (MAX_FILE_BYTES - len(BASE.encode()) - 1) + "\n"
+    path = tmp_path / "full.toml"
+    path.write_text(padded)
+    assert path.stat().st_size == MAX_FILE_BYTES
+    assert load_scenario(path).duration == load_scenario(SCENARIOS / "paper_fig5.toml").duration
+    path.write_text(padded + "\n")
+    with pytest.raises(ScenarioError, match="too large"):
+        load_scenario(path)
+
+
 def test_a_run_longer_than_the_maximum_is_refused_naming_the_limit():
     with pytest.raises(ScenarioError, match=r"duration: too many steps \(got duration / timestep = 1e\+09"):
         load_scenario(SCENARIOS / "paper_fig5.toml", {"duration": 1.0000001e5})
