@@ -151,3 +151,24 @@ def test_the_readme_states_each_friction_models_defaults_as_the_code_has_them():
             expected = float(value) / (float(per[1:]) if per else 1.0)
             assert getattr(model, key) == pytest.approx(expected, rel=1e-12), f"{kind}.{key}"
     assert (FRICTION_MODELS["paper"]().coulomb, FRICTION_MODELS["paper"]().stribeck_decay) == (0.05, 138.0)
+
+
+def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
+    """Lines ``key = ...  # ... (default X)`` of the README's schema block, under their ``[section]``."""
+    import re
+    import tomllib
+
+    from turret_stab.scenario import CompensationSpec, SimSpec, _Top
+
+    text = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
+    block = text.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    classes, section, stated = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec}, "", []
+    for line in block.splitlines():
+        if heading := re.match(r"\[+(\w+)\]+", line):
+            section = heading.group(1)
+        elif found := re.match(r"(\w+) = .*\(default ([^=)][^)]*)\)", line):
+            stated.append((section, found.group(1), tomllib.loads(f"x = {found.group(2)}")["x"]))
+    assert {(s, k) for s, k, _ in stated} >= {("", "seed"), ("sim", "timestep"), ("compensation", "sign_width")}
+    for section, key, value in stated:
+        field = next(f for f in dataclasses.fields(classes[section]) if f.name == key)
+        assert field.default == value, f"{section}.{key}"

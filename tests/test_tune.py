@@ -4,6 +4,7 @@ the best trial is a runnable scenario, and every executor gives the same trials.
 from __future__ import annotations
 
 import json
+import tomllib
 
 import numpy as np
 import pytest
@@ -158,3 +159,31 @@ def test_every_space_problem_is_one_line_naming_its_field(tmp_path, space, probl
     with pytest.raises(ScenarioError) as info:
         load_study(tmp_path / "tune.toml")
     assert any(problem in p for p in info.value.problems), info.value.problems
+
+
+def test_best_toml_makes_the_bases_relative_model_and_hull_paths_absolute(tmp_path):
+    """best.toml is written elsewhere than its base: a model named by a bare file name (``model.xml``)
+    or a relative path, and the recorded hull's CSV, must still be found from there."""
+    import shutil
+    from types import SimpleNamespace
+
+    from turret_stab.tune import best_scenario_text
+
+    (tmp_path / "sub").mkdir()
+    for model in ("model.xml", "sub/model.xml"):
+        shutil.copy(SCENARIOS.parent / "mjcf" / "turret_azimuth.xml", tmp_path / model)
+    shutil.copy(SCENARIOS / "data" / "hull_recorded.csv", tmp_path / "hull.csv")
+    for model in ("model.xml", "sub/model.xml"):
+        base = tmp_path / "base.toml"
+        base.write_text(
+            f'name = "b"\nduration = 1.0\n[sim]\nmodel = "{model}"\n[hull]\nkind = "recorded"\n'
+            'path = "hull.csv"\n[[observer]]\nname = "obs1"\nkind = "reduced_order"\ngain = 20.0\n'
+        )
+        study = SimpleNamespace(base=base, seeds=2, name="t", metric="rate_rms")
+        best = {"params": {"observer.obs1.initial": 0.05}, "number": 3, "value": 1e-4}
+        doc = tomllib.loads(best_scenario_text(study, best))
+        assert doc["sim"]["model"] == str((tmp_path / model).resolve()), model
+        assert doc["hull"]["path"] == str((tmp_path / "hull.csv").resolve())
+        assert doc["observer"][0]["initial"] == 0.05 and doc["name"].endswith("-tuned")
+    shipped = SimpleNamespace(base=FIG5, seeds=1, name="t", metric="rate_rms")
+    assert tomllib.loads(best_scenario_text(shipped, best))["sim"].get("model", "turret_azimuth") == "turret_azimuth"
