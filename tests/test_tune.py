@@ -163,7 +163,8 @@ def test_every_space_problem_is_one_line_naming_its_field(tmp_path, space, probl
 
 def test_best_toml_makes_the_bases_relative_model_and_hull_paths_absolute(tmp_path):
     """best.toml is written elsewhere than its base: a model named by a bare file name (``model.xml``)
-    or a relative path, and the recorded hull's CSV, must still be found from there."""
+    or a relative path, and the recorded hull's CSV, must still be found from there; a model named
+    without a path (``turret_azimuth``, under mjcf/) stays as it is."""
     import shutil
     from types import SimpleNamespace
 
