@@ -158,3 +158,11 @@ def test_the_printed_table_gives_every_observer_its_error_and_coulomb_observers_
     assert "o2 estimate mean" in table and "o2 error vs Coulomb level (rms)" in table
     error = result.metrics["observers"]["dob"]["estimate_error_rms"]
     assert f"{error:.4g}" in table
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "inf", "nan", "ten"])
+def test_duration_must_be_a_positive_finite_number_of_seconds(value, tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(SCENARIOS / "paper_fig5.toml"), "--duration", value, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2 and "--duration" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
