@@ -136,3 +136,20 @@ def test_kind_and_replicates_are_checked(tmp_path):
             load_study(write(tmp_path, body, seeds=seeds, kind=kind))
         assert any(problem in p for p in info.value.problems), info.value.problems
     assert parse_uncertain({}, "u") == ([], [])
+
+
+def test_each_row_is_compared_with_the_reference_level_of_the_first_factor_at_its_own_other_levels(tmp_path):
+    """A 2 x 2 grid, noise-free: the ratio of a row is the reference row's rate_rms (the same level of
+    the second factor) over its own, by hand: how many times better than the reference."""
+    path = tmp_path / "grid.toml"
+    path.write_text(f'name = "g"\nbase = "{FIG5}"\nseeds = 1\nreference = "low"\n'
+                    '[factors.friction]\nlow = { "friction.coulomb" = 0.02 }\nhigh = { "friction.coulomb" = 0.08 }\n'
+                    '[factors.noise]\noff = { "sensors.turret_gyro_noise" = 0.0 }\n'
+                    'feedback = { "sensors.turret_gyro_noise" = 0.0, "compensation.observer" = "" }\n')  # fmt: skip
+    rows = {tuple(r["levels"].values()): r for r in run_study(load_study(path), duration=0.3)}
+    assert set(rows) == {("low", "off"), ("high", "off"), ("low", "feedback"), ("high", "feedback")}
+    for (friction, noise), row in rows.items():
+        mine = row["runs"][0]["metrics"]["rate_rms"]
+        reference = rows[("low", noise)]["runs"][0]["metrics"]["rate_rms"]
+        assert row["vs_reference"]["rate_rms"]["mean"] == pytest.approx(reference / mine, rel=1e-12), (friction, noise)
+    assert rows[("high", "feedback")]["vs_reference"]["rate_rms"]["mean"] < 0.7  # more friction: worse

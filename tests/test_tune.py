@@ -188,3 +188,21 @@ def test_best_toml_makes_the_bases_relative_model_and_hull_paths_absolute(tmp_pa
         assert doc["observer"][0]["initial"] == 0.05 and doc["name"].endswith("-tuned")
     shipped = SimpleNamespace(base=FIG5, seeds=1, name="t", metric="rate_rms")
     assert tomllib.loads(best_scenario_text(shipped, best))["sim"].get("model", "turret_azimuth") == "turret_azimuth"
+
+
+def test_importances_need_two_searched_keys_and_four_complete_trials():
+    """PED-ANOVA's importances (normalized) from the fourth complete trial on; None below that or for one
+    key."""
+    import optuna
+
+    from turret_stab.tune import _importance
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    for i in range(4):
+        trial = sampler.ask({"a": optuna.distributions.FloatDistribution(0, 1),
+                             "b": optuna.distributions.FloatDistribution(0, 1)})  # fmt: skip
+        sampler.tell(trial, trial.params["a"] + 0.01 * trial.params["b"] + 0.001 * i)
+    importance = _importance(sampler, 2, 4)
+    assert set(importance) == {"a", "b"} and sum(importance.values()) == pytest.approx(1.0)  # normalized
+    assert _importance(sampler, 2, 3) is None and _importance(sampler, 1, 4) is None
