@@ -149,7 +149,7 @@ def test_blocks_stay_small_whatever_the_timestep():
     from turret_stab.loop import MAX_BLOCK_STEPS, ClosedLoop
 
     loop = ClosedLoop(load_scenario(SCENARIOS / "paper_fig3.toml", {"sim.timestep": 1e-6}, duration=0.5))
-    assert loop.steps_per_block <= MAX_BLOCK_STEPS and loop.block_samples == MAX_BLOCK_STEPS
+    assert loop.steps_per_block <= MAX_BLOCK_STEPS and loop.block_samples == MAX_BLOCK_STEPS == 100_000  # documented
     assert len(loop.block.rate) * 8 < 1 << 20
 
 

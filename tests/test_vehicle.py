@@ -79,6 +79,22 @@ def test_the_road_grid_is_a_power_of_two_that_covers_the_length():
         assert len(heights) == expected, spacings
 
 
+def test_the_road_rate_is_the_derivative_of_the_road_height_each_station_sees():
+    """Mid-segment of the road grid, where the interpolated height is linear: du/dt against the
+    forward difference of u over a millionth of a segment (behind the ramp, the grid starts at x < 0)."""
+    s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0', duration=3.0)
+    r = RoadInput(s, VehicleSpec())
+    assert r.grid[0] < 0.0
+    for j, (_, x, _) in enumerate(r.stations[:2]):
+        middle = r.grid[300:900] + 0.5 * r.SPACING
+        t = (middle - x) / r.speed
+        dt = 1e-6 * r.SPACING / r.speed
+        u, du = r.at(t)
+        later, _ = r.at(t + dt)
+        np.testing.assert_allclose(du[:, j], (later[:, j] - u[:, j]) / dt, rtol=1e-5, atol=1e-9)
+        assert np.std(du[:, j]) > 0.01  # a rough road: rates of cm/s
+
+
 def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():
     s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0\nramp = 0.0', duration=3.0)
     r = RoadInput(s, VehicleSpec())
