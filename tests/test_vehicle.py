@@ -263,6 +263,17 @@ def test_the_unbalance_torque_is_m_e_a_z_from_the_trunnion_accelerometer():
     np.testing.assert_allclose(inertia * accel[inside], torque[inside], atol=0.02 * np.max(np.abs(torque)))
 
 
+def test_each_axis_angle_is_the_sum_of_its_earlier_rates_across_blocks():
+    """Two-axis axes integrate their pointing angle per block: angle[k] = T sum_{j<k} v[j], by hand over
+    two blocks (1 s each)."""
+    tr = run(two_axis('kind = "terrain"', duration=1.3)).trace
+    for name in ("azimuth", "elevation"):
+        a = tr.axes[name]
+        expected = 1e-4 * np.concatenate([[0.0], np.cumsum(a.rate)[:-1]])
+        np.testing.assert_allclose(a.angle, expected, rtol=1e-9, atol=1e-15, err_msg=name)
+        assert np.max(np.abs(a.angle)) > 1e-7, name  # the axis moved
+
+
 def test_the_recorded_bore_is_the_guns_unit_x_axis():
     """Yaw-only hull (no pitch or roll): the bore's vertical component is sin(elevation joint)."""
     s = two_axis('kind = "prescribed"\nyaw_amplitude = [0.2]\nyaw_frequency = [0.5]', duration=0.3,
