@@ -153,13 +153,13 @@ def test_the_journal_resumes_only_its_own_study_and_drops_a_line_cut_by_a_kill(t
 def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monkeypatch):
     import io
 
-    clock = iter([-5.0, 0.0, 10.0, 20.0])
+    clock = iter([-5.0, 1000.0, 1010.0, 1020.0])  # monotonic() has an arbitrary origin
     monkeypatch.setattr(time, "monotonic", lambda: next(clock))
     stream = io.StringIO()
     line = ProgressLine(stream, every=0.0)
-    line.begin(total=12, already=2)  # t = 0
-    line.update(Outcome("a", "ok"))  # t = 10: 1 run in 10 s, 9 to go
-    line.update(Outcome("b", "refused", message="UNSTABLE"))  # t = 20
+    line.begin(total=12, already=2)  # t = 1000
+    line.update(Outcome("a", "ok"))  # t = 1010: 1 run in 10 s, 9 to go
+    line.update(Outcome("b", "refused", message="UNSTABLE"))  # t = 1020
     assert stream.getvalue().splitlines() == [
         "turret-stab: [3/12], elapsed 0m10s, ETA 1m30s",
         "turret-stab: run b refused: UNSTABLE",
