@@ -141,7 +141,8 @@ def test_a_scenario_file_of_exactly_the_size_limit_is_read(tmp_path):
 
 
 def test_a_run_longer_than_the_maximum_is_refused_naming_the_limit():
-    with pytest.raises(ScenarioError, match=r"duration: too many steps \(got duration / timestep = 1e\+09"):
+    with pytest.raises(ScenarioError, match=r"duration: too many steps \(got duration / timestep = 1e\+09, "
+                       r"expected at most 1e\+09: 1e\+05 s at this timestep\)"):  # 1e9 steps of 1e-4 s  # fmt: skip
         load_scenario(SCENARIOS / "paper_fig5.toml", {"duration": 1.0000001e5})
 
 

@@ -39,6 +39,7 @@ def test_frictionless_uncontrolled_turret_stays_still_while_hull_swings():
     assert np.max(np.abs(hull)) > 0.29  # the hull really swings
     assert np.max(np.abs(result.trace.rate)) < 1e-9
     assert np.max(np.abs(result.trace.relative_rate + hull)) < 1e-9
+    assert not np.any(result.trace.friction) and not np.any(result.trace.control)  # nothing applied, from sample 0
 
 
 @pytest.mark.parametrize("relative_rate", [-0.3, -0.01, -1e-4, 0.0, 2e-5, 0.004, 0.05, 1.0])

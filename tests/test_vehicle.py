@@ -263,6 +263,13 @@ def test_the_unbalance_torque_is_m_e_a_z_from_the_trunnion_accelerometer():
     np.testing.assert_allclose(inertia * accel[inside], torque[inside], atol=0.02 * np.max(np.abs(torque)))
 
 
+def test_an_axis_without_tables_is_an_ideal_passive_bearing_from_the_first_sample():
+    tr = run(two_axis('kind = "prescribed"', duration=0.05)).trace
+    for name in ("azimuth", "elevation"):
+        a = tr.axes[name]
+        assert not np.any(a.friction) and not np.any(a.control), name
+
+
 def test_each_axis_angle_is_the_sum_of_its_earlier_rates_across_blocks():
     """Two-axis axes integrate their pointing angle per block: angle[k] = T sum_{j<k} v[j], by hand over
     two blocks (1 s each)."""
