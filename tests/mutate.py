@@ -250,7 +250,7 @@ def _run(work: Path, env: dict[str, str], tests: list[str], durations: dict[str,
         return "timeout", len(tests)
     if done.returncode == 0:
         return "survived", len(tests)
-    if done.returncode in (1, 2, 4):  # a test failed, or the mutant broke collecting the tests (4: not found)
+    if done.returncode in (1, 2, 4) or done.returncode < 0:  # failed, broke collection (4), or crashed
         return "killed", len(tests)
     return f"error: pytest exited {done.returncode}: {done.stdout[-300:]}", len(tests)
 
