@@ -89,6 +89,8 @@ def test_a_dotted_key_reaches_a_named_list_entry_and_says_which_names_exist():
         ('[[sweep]]\nkey = "observer.obs2.k1"\nvalues = [1.0, 1.0]\n', "sweep[0].values: values repeat"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\ngeomspace = [0.0, 10.0, 3]\n',
          "sweep[0].geomspace: geometric values need start > 0 and stop > 0 (got 0, 10)"),
+        ('[[sweep]]\nkey = "observer.obs2.k1"\ngeomspace = [10.0, 0.0, 3]\n',
+         "sweep[0].geomspace: geometric values need start > 0 and stop > 0 (got 10, 0)"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nlinspace = [1.0, 10.0, 1]\n',
          "sweep[0].linspace: count out of range (got 1, expected 2 to 1000)"),
         ('[[sweep]]\nkey = "observer.obs2.k1"\nlinspace = [1.0, 10.0, 2.5]\n',
