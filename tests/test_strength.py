@@ -17,7 +17,7 @@ from scipy import signal
 from turret_stab import ScenarioError, load_scenario, run
 from turret_stab.controller import ControllerSpec, DiscreteController, tustin
 from turret_stab.disturbance import HULL_PROFILES, Harmonics
-from turret_stab.friction import FRICTION_MODELS, LuGreFriction, sign
+from turret_stab.friction import FRICTION_MODELS, LuGreFriction, PaperFriction, sign
 from turret_stab.metrics import MetricsAccumulator
 from turret_stab.observers import OBSERVERS, FriedlandParkSpec
 from turret_stab.scenario import CompensationSpec, SimSpec, _Top, load_model
@@ -862,9 +862,10 @@ def test_a_scenario_made_in_python_has_the_defaults_of_a_file_that_omits_the_sam
     text = 'name = "x"\nduration = 1.0\n[hull]\namplitude = [0.01]\nfrequency = [1.0]\n'
     parsed = scenario_from_text(text, "x.toml")
     made = Scenario(name="x", duration=1.0, hull=parsed.hull)
-    for field in ("description", "seed", "metrics_start", "sim", "gun", "vehicle"):
+    for field in ("description", "seed", "metrics_start", "sim", "axes", "gun", "vehicle"):
         assert getattr(made, field) == getattr(parsed, field), field
     assert (made.seed, made.metrics_start) == (0, 0.0)  # the README's schema: seed 0, the window from t = 0
+    assert made.friction == PaperFriction()  # Eq. (22), not an ideal bearing
 
 
 def test_a_scenario_changed_in_python_is_checked_field_by_field_again():

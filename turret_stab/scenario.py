@@ -27,7 +27,7 @@ import numpy as np
 from .controller import ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
 from .errors import ModelError, ScenarioError, short_repr
-from .friction import FRICTION_MODELS
+from .friction import FRICTION_MODELS, PaperFriction
 from .model import TurretModel
 from .observers import OBSERVERS
 from .params import Problems, build, check, param
@@ -102,13 +102,14 @@ class AxisSpec:
     """One stabilized axis: the bearing's friction, the sensors' noise, the controller, the observers
     and the compensation (exactly the paper's loop, one per axis).
 
-    ``controller = None`` is a passive axis: no motor torque (and, with ``friction = None``, an ideal
-    bearing). ``prefix`` is where the axis's tables are in the file ("" for the one-axis schema's top
-    level, "azimuth." for a two-axis scenario's [azimuth] table), for messages.
+    ``friction`` defaults to Eq. (22), as in a file without ``[friction]``; ``friction = None`` is an
+    ideal bearing. ``controller = None`` is a passive axis: no motor torque. ``prefix`` is where the
+    axis's tables are in the file ("" for the one-axis schema's top level, "azimuth." for a two-axis
+    scenario's [azimuth] table), for messages.
     """
 
     name: str = "azimuth"
-    friction: Any = None
+    friction: Any = field(default_factory=PaperFriction)  # Eq. (22), as a file without [friction]
     sensors: SensorSpec = field(default_factory=SensorSpec)
     controller: ControllerSpec | None = field(default_factory=ControllerSpec)
     observers: tuple = ()
