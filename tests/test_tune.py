@@ -206,3 +206,11 @@ def test_importances_need_two_searched_keys_and_four_complete_trials():
     importance = _importance(sampler, 2, 4)
     assert set(importance) == {"a", "b"} and sum(importance.values()) == pytest.approx(1.0)  # normalized
     assert _importance(sampler, 2, 3) is None and _importance(sampler, 1, 4) is None
+
+
+def test_the_sampler_seed_is_0_unless_given(tmp_path):
+    """The README: ``sampler_seed`` (default 0)."""
+    body = TUNE.format(batch=2, base=FIG5, trials=4, extra="", key="observer.obs1.initial", low=0.0, high=0.1,
+                       log="", start=0.0).replace("sampler_seed = 3\n", "")  # fmt: skip
+    (tmp_path / "tune.toml").write_text(body)
+    assert load_study(tmp_path / "tune.toml").tune.sampler_seed == 0

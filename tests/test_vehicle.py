@@ -291,6 +291,10 @@ def test_the_recorded_bore_is_the_guns_unit_x_axis():
     assert v["bore_z"][0] == pytest.approx(math.sin(0.3), abs=1e-12)
 
 
+def test_the_road_speed_is_10_m_per_s_unless_given():
+    assert two_axis('kind = "terrain"').hull.speed == 10.0  # README: speed m/s (default 10)
+
+
 def test_the_equilibrator_is_on_unless_switched_off():
     assert two_axis('kind = "prescribed"', extra="[gun]\nunbalance = 0.1\n").gun.equilibrator  # README: true by default
 
