@@ -18,6 +18,7 @@ METRIC_KEYS = {
 }  # fmt: skip
 
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()
+README = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("paper_*.toml")), ids=lambda p: p.stem)
@@ -140,8 +141,7 @@ def test_the_readme_states_each_friction_models_defaults_as_the_code_has_them():
 
     from turret_stab.friction import FRICTION_MODELS
 
-    text = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
-    rows = dict(re.findall(r"^\| `(\w+)` \| (`.*?) \| ", text, re.M))
+    rows = dict(re.findall(r"^\| `(\w+)` \| (`.*?) \| ", README, re.M))
     assert set(FRICTION_MODELS) <= set(rows)
     for kind, cls in FRICTION_MODELS.items():
         stated = re.findall(r"`(\w+)` ([0-9.e]+)(/[0-9.]+)?", rows[kind])
@@ -160,8 +160,7 @@ def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
 
     from turret_stab.scenario import CompensationSpec, SimSpec, _Top
 
-    text = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
-    block = text.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    block = README.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
     classes, section, stated = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec}, "", []
     for line in block.splitlines():
         if heading := re.match(r"\[+(\w+)\]+", line):
