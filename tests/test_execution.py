@@ -4,6 +4,7 @@ the same results from every executor."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -165,6 +166,17 @@ def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monke
         "turret-stab: run b refused: UNSTABLE",
         "turret-stab: [4/12], 1 failed, elapsed 0m20s, ETA 1m20s",
     ]
+
+
+@pytest.mark.parametrize(
+    ("seconds", "text"),
+    [(0.4, "0m00s"), (59.6, "1m00s"), (3599.0, "59m59s"), (3600.0, "1h00m"), (3725.0, "1h02m"), (90061.0, "25h01m"),
+     (math.inf, "?"), (math.nan, "?")],
+)  # fmt: skip
+def test_the_progress_clock_reads_minutes_and_seconds_below_an_hour_then_hours_and_minutes(seconds, text):
+    from turret_stab.execution import _clock
+
+    assert _clock(seconds) == text
 
 
 STUDY = """name = "exec"

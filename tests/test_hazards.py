@@ -222,3 +222,17 @@ def test_hangup_and_quit_leave_no_output(tmp_path, sig):
     from test_reliability import _interrupt
 
     _interrupt(tmp_path, sig, 128 + sig)
+
+
+def test_a_control_period_longer_than_a_block_is_one_sample_per_block_with_progress_after_each():
+    """``round(BLOCK_S / period)`` is 0 for a 2.5 s period: a block is then one sample (2.5 s)."""
+    from turret_stab.loop import BLOCK_S, ClosedLoop
+
+    s = load_scenario(SCENARIOS / "paper_fig3_noisefree.toml", {"sim.control_period": 2.5}, duration=5.0)
+    loop = ClosedLoop(s)
+    assert round(BLOCK_S / s.sim.period) == 0
+    assert (loop.block_samples, loop.n_samples, loop.steps_per_block) == (1, 2, 25_000)
+    calls = []
+    trace = run(s, progress=lambda done_s, total_s: calls.append((done_s, total_s))).trace
+    assert calls == [(2.5, 5.0), (5.0, 5.0)]
+    assert list(trace.time) == [0.0, 2.5]

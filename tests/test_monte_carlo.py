@@ -153,3 +153,25 @@ def test_each_row_is_compared_with_the_reference_level_of_the_first_factor_at_it
         reference = rows[("low", noise)]["runs"][0]["metrics"]["rate_rms"]
         assert row["vs_reference"]["rate_rms"]["mean"] == pytest.approx(reference / mine, rel=1e-12), (friction, noise)
     assert rows[("high", "feedback")]["vs_reference"]["rate_rms"]["mean"] < 0.7  # more friction: worse
+
+
+@pytest.mark.parametrize(
+    ("name", "kinds"),
+    [
+        ("paper_monte_carlo_friction", {"Uncertain"}),
+        ("obs2_gain_vs_noise", {"SweepAxis"}),
+        ("obs2_tune_20dB", {"TuneSettings", "Dimension"}),
+    ],
+)
+def test_a_loaded_study_is_a_value_that_runs_cannot_change(name, kinds):
+    """A study is shared by every run it plans (and pickled to workers): it, its variants, its
+    uncertain keys, sweep axes and search settings refuse assignment."""
+    import dataclasses
+
+    study = load_study(SCENARIOS / "studies" / f"{name}.toml")
+    tune = [study.tune, *study.tune.space] if study.tune else []
+    values = [study, *study.variants, *study.uncertain, *study.sweep, *tune]
+    assert {type(v).__name__ for v in values} >= {"Study", "Variant"} | kinds
+    for value in values:
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(value, dataclasses.fields(value)[0].name, "changed")

@@ -195,3 +195,12 @@ def test_frictionloss_sticks_below_its_level_and_slides_above(torque, sticks):
         assert abs(rate) < 1e-6
     else:  # v(t) = (torque - 0.05) / 0.01 (1 - exp(-0.01 t)), the turret inertia being 1
         assert rate == pytest.approx((torque - 0.05) / 0.01 * (1 - math.exp(-0.01 * t)), rel=2e-3)
+
+
+def test_the_friction_column_includes_the_damping_torque_with_the_sign_of_the_relative_rate():
+    """With ``frictionloss = 0`` the only bearing torque is MuJoCo's damper, ``-damping * v_r`` on the
+    turret, computed from the same qvel the sample reads: the column is ``damping * v_r`` exactly."""
+    damped = {"kind": "mujoco_frictionloss", "frictionloss": 0.0, "damping": 0.3}
+    tr = run(scenario("paper_fig5_noisefree", duration=0.5, metrics_start=0.0, friction=damped)).trace
+    assert np.max(np.abs(tr.relative_rate)) > 0.02  # the hull drags the bearing (measured 0.028 rad/s)
+    np.testing.assert_allclose(tr.friction, 0.3 * tr.relative_rate, rtol=1e-9, atol=1e-12)

@@ -170,3 +170,31 @@ def test_a_diverged_run_writes_nothing_anywhere(workdir, capsys):
     code = main(["run", "inputs/unstable.toml", "--out", "a/b/out", "--allow-unstable", *FAST])
     assert code == 3, capsys.readouterr().err
     assert listing(workdir) == before
+
+
+def test_run_to_dir_and_reproduce_from_python_write_what_the_cli_writes_by_default(tmp_path, monkeypatch):
+    """The run folder of ``turret-stab run`` without options: metrics, recording and summary figure;
+    ``reproduce()`` (its docstring: "metrics.json, recording.rrd and summary.png") passes the same."""
+    from turret_stab import load_scenario
+    from turret_stab import reproduce as reproduce_module
+
+    result, written = outputs.run_to_dir(load_scenario(short_scenario(tmp_path)), tmp_path)
+    assert written == ["metrics.json", "recording.rrd", "summary.png"]
+    assert listing(tmp_path) == ["metrics.json", "recording.rrd", "short.toml", "summary.png"]
+    assert (tmp_path / "recording.rrd").stat().st_size > 1000
+    assert json.loads((tmp_path / "metrics.json").read_text())["rate_rms"] == result.metrics["rate_rms"]
+
+    calls = []
+
+    class StopError(Exception):
+        pass
+
+    def first_run_only(scenario, out, **kwargs):
+        calls.append(kwargs)
+        raise StopError
+
+    monkeypatch.setattr(reproduce_module, "run_to_dir", first_run_only)
+    (tmp_path / "paper").mkdir()
+    with pytest.raises(StopError):
+        reproduce_module.reproduce(tmp_path / "paper", duration=0.1)
+    assert calls == [{"recording": True}]

@@ -171,3 +171,18 @@ def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
     for section, key, value in stated:
         field = next(f for f in dataclasses.fields(classes[section]) if f.name == key)
         assert field.default == value, f"{section}.{key}"
+
+
+def test_documents_nested_to_the_readmes_32_levels_load_and_one_level_more_is_refused():
+    """Depth: how many tables and arrays enclose the deepest value (``x = [[1]]``: the root, 2 arrays)."""
+    from turret_stab.errors import ScenarioError
+    from turret_stab.scenario import nesting_depth, parse_toml
+
+    assert "32 levels of nesting" in README
+    assert [nesting_depth(v) for v in (1.0, [], [1], {"a": [1, {"b": 2}]}, [[[]], 1])] == [0, 0, 1, 3, 2]
+    arrays = lambda n: "x = " + "[" * n + "1" + "]" * n + "\n"  # noqa: E731  (n arrays in the root table)
+    tables = lambda n: "x = " + "{a = " * n + "1" + "}" * n + "\n"  # noqa: E731
+    for nested in (arrays, tables):
+        assert nesting_depth(parse_toml(nested(31), "ok.toml")) == 32
+        with pytest.raises(ScenarioError, match="nested too deeply"):
+            parse_toml(nested(32), "deep.toml")
