@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -24,6 +25,25 @@ def scenario(name: str, **overrides: Any) -> Scenario:
     """Shipped scenario ``name`` (file stem) with overrides given as ``section__key=value``."""
     dotted = {k.replace("__", "."): v for k, v in overrides.items()}
     return load_scenario(SCENARIOS / f"{name}.toml", dotted)
+
+
+def parameter_classes() -> list[type]:
+    """Every dataclass of the package with a ``param`` field: the scenario's tables and components."""
+    import importlib
+    import pkgutil
+
+    import turret_stab
+
+    found = []
+    for info in pkgutil.iter_modules(turret_stab.__path__):
+        if info.name in ("compiled", "__main__"):  # compiled needs numba
+            continue
+        module = importlib.import_module(f"turret_stab.{info.name}")
+        for cls in vars(module).values():
+            ours = isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == module.__name__
+            if ours and any("unit" in f.metadata for f in dataclasses.fields(cls)):
+                found.append(cls)
+    return found
 
 
 _cache: dict[str, RunResult] = {}

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import SCENARIOS, scenario
+from conftest import SCENARIOS, parameter_classes, scenario
 
 from turret_stab import load_scenario, run
 from turret_stab.cli import main
@@ -100,27 +100,8 @@ def test_shipped_two_axis_scenarios_load_per_axis(path):
         assert axis.compensation.observer == table["compensation"]["observer"]
 
 
-def _value_classes() -> list[type]:
-    """Every dataclass of the package with a ``param`` field: the scenario's tables and components."""
-    import importlib
-    import pkgutil
-
-    import turret_stab
-
-    found = []
-    for info in pkgutil.iter_modules(turret_stab.__path__):
-        if info.name in ("compiled", "__main__"):  # compiled needs numba
-            continue
-        module = importlib.import_module(f"turret_stab.{info.name}")
-        for cls in vars(module).values():
-            ours = isinstance(cls, type) and dataclasses.is_dataclass(cls) and cls.__module__ == module.__name__
-            if ours and any("unit" in f.metadata for f in dataclasses.fields(cls)):
-                found.append(cls)
-    return found
-
-
 def test_scenario_tables_and_components_are_frozen_keyword_only_values():
-    classes = _value_classes()
+    classes = parameter_classes()
     names = {cls.__name__ for cls in classes}  # 4 hull profiles, 3 friction models, 5 observers, 7 tables
     assert {"Terrain", "LuGreFriction", "ExtendedStateObserverSpec", "SimSpec", "GunSpec"} <= names
     assert len(classes) >= 19

@@ -11,7 +11,7 @@ import typing
 
 import numpy as np
 import pytest
-from conftest import SCENARIOS, scenario
+from conftest import SCENARIOS, parameter_classes, scenario
 from scipy import signal
 
 from turret_stab import ScenarioError, load_scenario, run
@@ -904,3 +904,47 @@ def test_a_hull_rate_peak_of_exactly_the_limit_is_accepted_and_beyond_it_refused
     assert sum(ok.hull.amplitude) == MAX_HULL_RATE
     with pytest.raises(ScenarioError, match=r"hull\.amplitude: hull rate too high"):
         scenario("paper_fig5", hull__amplitude=[MAX_HULL_RATE / 2, MAX_HULL_RATE / 4, MAX_HULL_RATE / 3])
+
+
+# The range of every parameter, stated here a second time from the physics (the generated cases
+# above check that the code enforces its own tables; this checks the tables). ">= 0": a magnitude
+# that may vanish (friction levels, damping, noise std, frequencies); "> 0": a scale that divides or
+# sets a time constant (gains, bandwidths, timesteps, stiffness, speeds).
+RANGES = {
+    "ControllerSpec": {"torque_limit": "> 0.0"},
+    "Harmonics": {"frequency": ">= 0.0"},
+    "Prescribed": {f"{axis}_frequency": ">= 0.0" for axis in ("yaw", "pitch", "roll", "bounce")},
+    "Terrain": {"speed": "> 0.0", "waviness": "> 0.0", "road_seed": ">= 0", "ramp": ">= 0.0",
+                "yaw_frequency": ">= 0.0"},
+    "PaperFriction": dict.fromkeys(("coulomb", "viscous", "stribeck", "stribeck_decay"), ">= 0.0"),
+    "LuGreFriction": {"sigma0": "> 0.0", "sigma1": ">= 0.0", "sigma2": ">= 0.0", "coulomb": "> 0.0",
+                      "stribeck": ">= 0.0", "stribeck_velocity": "> 0.0"},  # z_ss = g(v)/sigma0 needs g > 0
+    "MujocoFrictionloss": {"frictionloss": ">= 0.0", "damping": ">= 0.0",
+                           "timeconst_steps": ">= 2.0"},  # MuJoCo clamps the time constant to 2 steps
+    "ReducedOrderSpec": {"gain": "> 0.0"},  # Theorem 1: k > 0
+    "StateSpec": {"k1": "> 0.0", "k2": "> 0.0"},  # Theorem 2: s^2 + k1 s + k2 Hurwitz
+    "FriedlandParkSpec": {"gain": "> 0.0", "mu": "> 0.0"},
+    "DisturbanceObserverSpec": {"bandwidth": "> 0.0", "order": ">= 1"},
+    "ExtendedStateObserverSpec": {"bandwidth": "> 0.0"},
+    "_Top": {"duration": "> 0.0", "seed": ">= 0", "metrics_start": ">= 0.0"},
+    "SimSpec": {"timestep": "> 0.0", "control_period": "> 0.0"},
+    "CompensationSpec": {"sign_width": "> 0.0"},
+    "SensorSpec": dict.fromkeys(("turret_gyro_noise", "hull_gyro_noise", "relative_rate_noise"), ">= 0.0"),
+    "VehicleSpec": {"track_half_width": "> 0.0", "spring": "> 0.0", "damper": ">= 0.0"},
+    "GunSpec": {},
+    "Recorded": {},
+}  # fmt: skip
+
+
+def test_every_parameter_has_the_range_its_physics_asks_for():
+    found = {
+        cls.__name__: {
+            f.name: f"{op} {f.metadata[key]}"
+            for f in dataclasses.fields(cls)
+            if "unit" in f.metadata
+            for key, op in (("gt", ">"), ("ge", ">="))
+            if f.metadata[key] is not None
+        }
+        for cls in parameter_classes()
+    }
+    assert found == RANGES
