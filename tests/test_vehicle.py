@@ -95,6 +95,22 @@ def test_the_road_rate_is_the_derivative_of_the_road_height_each_station_sees():
         assert np.std(du[:, j]) > 0.01  # a rough road: rates of cm/s
 
 
+def test_the_road_grid_reaches_a_metre_past_the_front_station_at_the_end_of_every_run():
+    """Durations from 23 to 24.5 s at 8 m/s, across the grid's step from 4096 to 8192 samples: the last
+    grid point is at least 1 m beyond the front station's final position (else np.interp would hold
+    the road flat there)."""
+    import types
+
+    terrain = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0').hull
+    front = max(VehicleSpec().station_x)
+    sizes = set()
+    for duration in np.arange(23.0, 24.5, 0.005):  # 4096 samples up to 23.66 s (a 10 m ramp behind)
+        r = RoadInput(types.SimpleNamespace(hull=terrain, seed=1, duration=duration), VehicleSpec())
+        sizes.add(len(r.grid))
+        assert r.grid[-1] >= 8.0 * duration + front + 1.0 - 1e-9, duration
+    assert sizes == {4096, 8192}
+
+
 def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():
     s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0\nramp = 0.0', duration=3.0)
     r = RoadInput(s, VehicleSpec())
