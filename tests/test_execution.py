@@ -168,6 +168,18 @@ def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monke
     ]
 
 
+
+def test_resuming_an_empty_journal_starts_it_with_its_header(tmp_path):
+    """A kill between creating ``results.jsonl`` and writing its header leaves an empty file."""
+    path = tmp_path / "results.jsonl"
+    path.write_text("")
+    journal = Journal(path, "abc")
+    assert journal.load() == {}
+    with journal.open(resume=True) as f:
+        journal.append(f, Outcome("one", "ok", metrics={}))
+    assert json.loads(path.read_text().splitlines()[0]) == {"fingerprint": "abc"}
+    assert journal.load() == {"one": Outcome("one", "ok", metrics={})}
+
 @pytest.mark.parametrize(
     ("seconds", "text"),
     [(0.4, "0m00s"), (59.6, "1m00s"), (3599.0, "59m59s"), (3600.0, "1h00m"), (3725.0, "1h02m"), (90061.0, "25h01m"),
