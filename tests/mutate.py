@@ -14,6 +14,7 @@ One JSON line per mutant, then a summary line::
 
     python tests/mutate.py --sample 300 --seed 1 --jobs 2 --confirm > mutants.jsonl
     python tests/mutate.py turret_stab/kernels.py > kernels.jsonl      # every mutant of one module
+    python tests/mutate.py --show turret_stab/loop.py:2010             # one mutant, as a run names it
 """
 
 from __future__ import annotations
@@ -163,8 +164,27 @@ def mutants(modules: list[str], lines: dict) -> list[dict]:
                 continue
             if module != COMPILED and str(line) not in lines.get(module, {}):  # never executed: skipped, as mutmut does
                 continue
-            found.append({"module": module, "index": index, "line": line, "mutation": mutation(node)})
+            found.append({"module": module, "index": index, "line": line, "col": node.col_offset,
+                          "mutation": mutation(node)})  # fmt: skip
     return found
+
+
+def show(spec: str) -> str:
+    """``MODULE:INDEX`` (as a run prints them) as its source line, a caret under the node, and the change."""
+    module, index = spec.rsplit(":", 1)
+    source = (ROOT / module).read_text()
+    tree = ast.parse(source)
+    node = list(ast.walk(tree))[int(index)]
+    if mutation(node) is None:
+        raise SystemExit(f"{spec}: no mutation at that index")
+    changed = mutate(tree, int(index))
+    if isinstance(node, ast.UnaryOp):
+        after = ast.unparse(node.operand)
+    else:
+        after = ast.unparse(list(ast.walk(changed))[int(index)])
+    line = source.splitlines()[node.lineno - 1]
+    caret = " " * node.col_offset + "^"
+    return f"{module}:{node.lineno}: {mutation(node)}: {ast.unparse(node)}  ->  {after}\n{line}\n{caret}"
 
 
 def main() -> int:
@@ -176,7 +196,11 @@ def main() -> int:
     parser.add_argument("--recheck", help="a previous run's output: run only its survivors")
     parser.add_argument("--resume", help="a previous run's output: its mutants are skipped")
     parser.add_argument("--confirm", action="store_true", help="re-run survivors against the whole suite")
+    parser.add_argument("--show", nargs="+", metavar="MODULE:INDEX", help="print these mutants and stop")
     args = parser.parse_args()
+    if args.show:
+        print("\n".join(show(spec) for spec in args.show))
+        return 0
     modules = args.modules or sorted(
         f"turret_stab/{p.name}" for p in (ROOT / "turret_stab").glob("*.py") if p.name not in EXCLUDED_MODULES
     )
