@@ -168,7 +168,6 @@ def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monke
     ]
 
 
-
 def test_resuming_an_empty_journal_starts_it_with_its_header(tmp_path):
     """A kill between creating ``results.jsonl`` and writing its header leaves an empty file."""
     path = tmp_path / "results.jsonl"
@@ -179,6 +178,21 @@ def test_resuming_an_empty_journal_starts_it_with_its_header(tmp_path):
         journal.append(f, Outcome("one", "ok", metrics={}))
     assert json.loads(path.read_text().splitlines()[0]) == {"fingerprint": "abc"}
     assert journal.load() == {"one": Outcome("one", "ok", metrics={})}
+
+
+def test_progress_off_a_terminal_is_a_line_every_ten_seconds_and_one_at_the_end(monkeypatch):
+    import io
+
+    clock = iter([0.0, 0.0, 5.0, 15.0, 20.0, 24.9, 26.0])  # made, begun, then a run finished at each time
+    monkeypatch.setattr(time, "monotonic", lambda: next(clock))
+    stream = io.StringIO()
+    line = ProgressLine(stream)  # every 10 s by default
+    line.begin(total=5)
+    for key in "abcde":
+        line.update(Outcome(key, "ok"))
+    done = [text.split(",")[0] for text in stream.getvalue().splitlines()]
+    assert done == ["turret-stab: [1/5]", "turret-stab: [2/5]", "turret-stab: [5/5]"]  # at 5 s, 15 s (10 s on), end
+
 
 @pytest.mark.parametrize(
     ("seconds", "text"),

@@ -39,6 +39,16 @@ def test_mujoco_loop_agrees_with_plain_integration(name, feedback, compensated):
     assert mujoco_rms == pytest.approx(reference_rms, rel=0.005)
 
 
+def test_a_hull_starting_at_rest_agrees_with_plain_integration_from_a_zero_sign():
+    """Zero phases: v_r = 0 exactly at t = 0, so both observers start from s(v_r) = 0."""
+    for observer in ("obs1", "obs2"):
+        s = scenario("paper_fig5_noisefree", duration=1.0, metrics_start=0.2, hull__phase=[0.0, 0.0, 0.0],
+                     compensation__observer=observer)  # fmt: skip
+        result = run(s)
+        assert result.trace.relative_rate[0] == 0.0
+        assert result.metrics["rate_rms"] == pytest.approx(window_rms(reference.integrate(s), s), rel=0.005)
+
+
 @pytest.mark.parametrize("name", ["paper_fig3_noisefree", "paper_fig5_noisefree"])
 def test_halving_the_timestep_changes_rate_rms_by_less_than_5_percent(name):
     coarse = run(scenario(name, duration=4.0, metrics_start=1.0)).metrics["rate_rms"]
