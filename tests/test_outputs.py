@@ -162,6 +162,25 @@ def test_new_folders_follow_the_umask_and_a_replaced_folder_keeps_its_mode(workd
         os.umask(old)
 
 
+
+def test_a_replaced_folder_that_cannot_be_deleted_leaves_the_new_results_in_place(workdir, monkeypatch):
+    """``--force`` over a folder holding a file that cannot be unlinked: the run still succeeds; the old
+    folder is left beside it as ``.out.replaced-PID`` (its removal comes after the new one is in place)."""
+    scenario = short_scenario(workdir / "inputs")
+    (workdir / "out").mkdir()
+    (workdir / "out" / "undeletable").write_text("x")
+    unlink = os.unlink
+
+    def refuse(path, *args, **kwargs):
+        if os.fsdecode(path) == "undeletable":  # shutil.rmtree unlinks by name, relative to its folder
+            raise PermissionError(errno.EPERM, os.strerror(errno.EPERM), path)
+        return unlink(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "unlink", refuse)
+    assert main(["run", str(scenario), "--out", "out", "--force", *FAST]) == 0
+    assert listing(workdir / "out") == ["metrics.json"]
+    assert [p.name for p in workdir.glob(".out.replaced-*")] == [f".out.replaced-{os.getpid()}"]
+
 def test_a_diverged_run_writes_nothing_anywhere(workdir, capsys):
     """Exit 3 leaves no output folder, no created parents and no MUJOCO_LOG.TXT in the working dir."""
     text = short_scenario(workdir / "inputs").read_text().replace("num = [1.509e5, 15633240.0]", "num = [1.509e8]")
