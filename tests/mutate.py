@@ -8,7 +8,8 @@ run of the suite (``-m "not processes"``), kept in ``.mutation/`` until the sour
 A line that only runs at import is run against the whole suite. Everything runs on the Python
 backend but the mutants of ``compiled.py``, which run against the backend tests with numba.
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
-credited by coverage). Figures and the text formatting of the CLI and the tables are left out.
+credited by coverage), then against the tests that start processes (they see the mutant: the copy is
+first on their ``PYTHONPATH``). Figures and the text formatting of the CLI and the tables are left out.
 
 One JSON line per mutant, then a summary line::
 
@@ -42,7 +43,9 @@ EXCLUDED_MODULES = {"figures.py", "__main__.py"}
 EXCLUDED_FUNCTIONS = ("format", "draw_", "_progress_printer", "_stderr_reporter")  # text and figures: name prefixes
 COMPILED, COMPILED_TESTS = "turret_stab/compiled.py", ["tests/test_backends.py", "tests/test_kernels.py"]
 HYPOTHESIS_FILES = ["tests/test_backends.py", "tests/test_fuzz_scenarios.py"]  # coverage credits hypothesis
-PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-m", "not processes"]
+PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider"]
+IN_PROCESS, PROCESSES = ["-m", "not processes"], ["-m", "processes"]  # the second: tests that start processes
+PROCESSES_TIMEOUT = 900.0  # s, for the tests that start processes (about 1 minute on 2 cores)
 BINARY = {ast.Add: ast.Sub, ast.Sub: ast.Add, ast.Mult: ast.Div, ast.Div: ast.Mult, ast.Pow: ast.Mult,
           ast.FloorDiv: ast.Div, ast.Mod: ast.FloorDiv}  # fmt: skip
 COMPARE = {ast.Gt: ast.GtE, ast.GtE: ast.Gt, ast.Lt: ast.LtE, ast.LtE: ast.Lt, ast.Eq: ast.NotEq, ast.NotEq: ast.Eq,
@@ -124,8 +127,8 @@ def coverage_map(work: Path, env: dict[str, str]) -> dict:
     rc = work / ".coveragerc"
     rc.write_text(f"[run]\nsource = turret_stab\ndynamic_context = test_function\ndata_file = {work}/.coverage\n")
     print("mapping lines to tests (one coverage run of the suite) ...", file=sys.stderr, flush=True)
-    subprocess.run([sys.executable, "-m", "coverage", "run", f"--rcfile={rc}", *PYTEST, "--junitxml=times.xml"],
-                   cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)  # fmt: skip
+    subprocess.run([sys.executable, "-m", "coverage", "run", f"--rcfile={rc}", *PYTEST, *IN_PROCESS,
+                    "--junitxml=times.xml"], cwd=work, env=env, check=True, stdout=subprocess.DEVNULL)  # fmt: skip
     import coverage
 
     data = coverage.CoverageData(basename=str(work / ".coverage"))
@@ -242,8 +245,12 @@ def main() -> int:
             covering = sorted({t for c in covering for t in ([c] if c.startswith("tests/test_") else HYPOTHESIS_FILES)})
             tests = sorted(covering or whole, key=lambda t: durations.get(t, 1.0))
             status, ran = _run(work, run_env, tests, durations)
-            if status == "survived" and args.confirm and covering:
-                status, ran = _run(work, run_env, whole, durations)
+            if status == "survived" and args.confirm:
+                if covering:
+                    status, ran = _run(work, run_env, whole, durations)
+                if status == "survived":  # they run the mutant too: the copy is first on PYTHONPATH
+                    status, more = _run(work, run_env, ["tests"], durations, PROCESSES, PROCESSES_TIMEOUT)
+                    ran += more
                 status = "killed by the whole suite" if status != "survived" else status
         finally:
             path.write_text(original)
@@ -265,11 +272,19 @@ def main() -> int:
     return 0
 
 
-def _run(work: Path, env: dict[str, str], tests: list[str], durations: dict[str, float]) -> tuple[str, int]:
-    timeout = 60 + 3 * sum(durations.get(t, 1.0) for t in tests)
+def _run(
+    work: Path,
+    env: dict[str, str],
+    tests: list[str],
+    durations: dict[str, float],
+    marker: list[str] = IN_PROCESS,
+    timeout: float | None = None,
+) -> tuple[str, int]:
+    timeout = timeout or 60 + 3 * sum(durations.get(t, 1.0) for t in tests)
     try:
-        done = subprocess.run([sys.executable, *PYTEST, *tests], cwd=work, env={**env, "PYTHONPATH": str(work)},
-                              capture_output=True, text=True, timeout=timeout)  # fmt: skip
+        done = subprocess.run([sys.executable, *PYTEST, *marker, *tests], cwd=work,
+                              env={**env, "PYTHONPATH": str(work)}, capture_output=True, text=True,
+                              timeout=timeout)  # fmt: skip
     except subprocess.TimeoutExpired:
         return "timeout", len(tests)
     if done.returncode == 0:

@@ -168,6 +168,31 @@ def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monke
     ]
 
 
+def _ignore_sigterm(conn) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    conn.send("ready")
+    time.sleep(60)
+
+
+@pytest.mark.processes
+def test_a_worker_that_ignores_sigterm_is_killed_once_the_2_s_stop_timeout_is_over():
+    """The README: workers stop "within 2 s". Terminate, wait, terminate again, wait, then SIGKILL."""
+    import multiprocessing
+
+    from turret_stab.execution import _stop, _Worker
+
+    context = multiprocessing.get_context("fork")
+    parent, child = context.Pipe()
+    process = context.Process(target=_ignore_sigterm, args=(child,), daemon=True)
+    process.start()
+    assert parent.recv() == "ready"
+    start = time.monotonic()
+    _stop([_Worker(process, parent, spec=RunSpec("busy", FIG5, {}))])
+    stopped = time.monotonic() - start
+    assert process.exitcode == -signal.SIGKILL
+    assert 2.0 <= stopped < 2.5  # measured 2.0 s: the two waits of 1 s, then the kill
+
+
 def test_resuming_an_empty_journal_starts_it_with_its_header(tmp_path):
     """A kill between creating ``results.jsonl`` and writing its header leaves an empty file."""
     path = tmp_path / "results.jsonl"

@@ -162,7 +162,6 @@ def test_new_folders_follow_the_umask_and_a_replaced_folder_keeps_its_mode(workd
         os.umask(old)
 
 
-
 def test_a_replaced_folder_that_cannot_be_deleted_leaves_the_new_results_in_place(workdir, monkeypatch):
     """``--force`` over a folder holding a file that cannot be unlinked: the run still succeeds; the old
     folder is left beside it as ``.out.replaced-PID`` (its removal comes after the new one is in place)."""
@@ -180,6 +179,7 @@ def test_a_replaced_folder_that_cannot_be_deleted_leaves_the_new_results_in_plac
     assert main(["run", str(scenario), "--out", "out", "--force", *FAST]) == 0
     assert listing(workdir / "out") == ["metrics.json"]
     assert [p.name for p in workdir.glob(".out.replaced-*")] == [f".out.replaced-{os.getpid()}"]
+
 
 def test_a_diverged_run_writes_nothing_anywhere(workdir, capsys):
     """Exit 3 leaves no output folder, no created parents and no MUJOCO_LOG.TXT in the working dir."""

@@ -82,7 +82,6 @@ def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
     assert not abs(last) <= limit  # ... and the last one is the sample that broke the limit
 
 
-
 def test_a_saturated_unstable_loop_trips_the_rate_limit_at_the_time_of_its_last_sample():
     """The 1000x gain with the motor saturated at 5e5 N m (below the 1e6 N m control limit): v reaches
     1e3 rad/s first (measured at t = 0.279 s), and the error names the time of the sample that broke it."""
@@ -93,6 +92,7 @@ def test_a_saturated_unstable_loop_trips_the_rate_limit_at_the_time_of_its_last_
     assert err.signal == "rate/v" and abs(err.trace.rate[-1]) > 1e3 >= np.max(np.abs(err.trace.rate[:-1]))
     assert err.time == pytest.approx((len(err.trace) - 1) * 1e-4, abs=1e-12) == pytest.approx(0.279, abs=0.01)
     assert f"diverged at t = {err.time:.6g} s: rate/v = " in str(err)
+
 
 def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
     """A stiff spring on the hull hinge under explicit RK4 (h w = 3, beyond RK4's 2.8) makes MuJoCo
