@@ -9,7 +9,9 @@ A line that only runs at import is run against the whole suite. Everything runs 
 backend but the mutants of ``compiled.py``, which run against the backend tests with numba.
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
 credited by coverage), then against the tests that start processes (they see the mutant: the copy is
-first on their ``PYTHONPATH``). Figures and the text formatting of the CLI and the tables are left out.
+first on their ``PYTHONPATH``), then against the backend tests with numba (what only the compiled
+backend reads, such as the vehicle's recorded indices). Figures and the text formatting of the CLI
+and the tables are left out.
 
 One JSON line per mutant, then a summary line::
 
@@ -250,6 +252,10 @@ def main() -> int:
                     status, ran = _run(work, run_env, whole, durations)
                 if status == "survived":  # they run the mutant too: the copy is first on PYTHONPATH
                     status, more = _run(work, run_env, ["tests"], durations, PROCESSES, PROCESSES_TIMEOUT)
+                    ran += more
+                if status == "survived" and not compiled:  # code that only the compiled backend reads
+                    numba_env = {k: v for k, v in env.items() if k != "MUTANT_UNDER_TEST"}
+                    status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
                     ran += more
                 status = "killed by the whole suite" if status != "survived" else status
         finally:
