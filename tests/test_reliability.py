@@ -20,6 +20,7 @@ from turret_stab.loop import ClosedLoop, SimulationError
 from turret_stab.stability import closed_loop_poles
 from turret_stab.trace import TraceKeeper
 
+README = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
 UNSTABLE = {"controller__num": [1.509e8, 1.509e8 * 103.6]}  # 1000x the paper's gain
 
 
@@ -91,7 +92,8 @@ def test_a_saturated_unstable_loop_trips_the_rate_limit_at_the_time_of_its_last_
     err = exc.value
     assert err.signal == "rate/v" and abs(err.trace.rate[-1]) > 1e3 >= np.max(np.abs(err.trace.rate[:-1]))
     assert err.time == pytest.approx((len(err.trace) - 1) * 1e-4, abs=1e-12) == pytest.approx(0.279, abs=0.01)
-    assert f"diverged at t = {err.time:.6g} s: rate/v = " in str(err)
+    assert f"diverged at t = {err.time:.6g} s: rate/v = " in str(err) and str(err).endswith("rad/s (limit 1000)")
+    assert "(|v| > 1e3 rad/s)" in README  # the limit, as documented
 
 
 def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
