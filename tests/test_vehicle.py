@@ -56,6 +56,10 @@ def test_iso_8608_class_means_are_16e_6_times_4_to_the_class():
     n = np.geomspace(0.05, 3.0, 200_001)
     assert road.band_rms("D", (0.05, 3.0)) == pytest.approx(math.sqrt(np.trapezoid(road.psd(n, "D"), n)), rel=1e-6)
     assert road.band_rms("E", (0.05, 3.0)) == pytest.approx(0.02838, rel=1e-3)
+    for waviness in (1.0, 1.5, 2.5, 3.0):  # ISO 8608's w = 2 is the default; 1 takes the log branch
+        integrand = 16e-6 * 4**3 * (n / 0.1) ** -waviness  # class D
+        expected = math.sqrt(np.trapezoid(integrand, n))
+        assert road.band_rms("D", (0.05, 3.0), waviness) == pytest.approx(expected, rel=1e-6), waviness
 
 
 @pytest.mark.parametrize("road_class", ["C", "E", "G"])
