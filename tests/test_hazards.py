@@ -236,3 +236,24 @@ def test_a_control_period_longer_than_a_block_is_one_sample_per_block_with_progr
     trace = run(s, progress=lambda done_s, total_s: calls.append((done_s, total_s))).trace
     assert calls == [(2.5, 5.0), (5.0, 5.0)]
     assert list(trace.time) == [0.0, 2.5]
+
+
+def test_a_run_of_exactly_one_control_period_is_one_sample_and_a_shorter_one_is_refused():
+    s = load_scenario(SCENARIOS / "paper_fig5_noisefree.toml", {"metrics_start": 0.0}, duration=1e-4)
+    assert len(run(s).trace) == 1
+    with pytest.raises(ScenarioError, match=re.escape("longer than the run (got 0.0001, expected <= duration")):
+        load_scenario(SCENARIOS / "paper_fig5_noisefree.toml", {"metrics_start": 0.0}, duration=0.5e-4)
+
+
+def test_the_run_count_adds_the_explicit_variants_to_the_factor_grid(tmp_path):
+    """3 factor levels + 2 [[variant]] tables = 5 variants; x 2001 seeds is just over the 10,000 runs."""
+    from turret_stab.study import load_study
+
+    body = (
+        "seeds = SEEDS\n[factors.x]\n"
+        + levels(3)
+        + "\n".join(f'[[variant]]\nname = "v{i}"\noverrides = {{ "seed" = {i} }}' for i in range(2))
+    )
+    with pytest.raises(ScenarioError, match=re.escape("too many runs (got up to 10005 = 5 variants x 2001 seeds")):
+        load_study(study(body.replace("SEEDS", "2001"))(tmp_path))
+    assert len(load_study(study(body.replace("SEEDS", "2000"))(tmp_path)).variants) == 5
