@@ -56,6 +56,7 @@ def test_local_executor_uses_the_cores_and_caps_jobs_above_them_with_a_warning()
     assert local_executor(None).workers == cores
     assert local_executor(cores + 3, warn=warnings.append).workers == cores
     assert warnings == [f"--jobs {cores + 3} is more than the {cores} available cores: using {cores}"]
+    assert local_executor(cores, warn=warnings.append).workers == cores and len(warnings) == 1  # as many: no warning
     assert isinstance(local_executor(1), InProcess)
     with pytest.raises(ValueError, match="workers: expected an integer >= 1"):
         LocalPool(0)

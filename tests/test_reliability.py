@@ -49,6 +49,17 @@ def test_stability_precheck_poles_match_the_characteristic_polynomial():
     assert not closed_loop_poles(scenario("paper_fig3", **UNSTABLE)).stable
 
 
+def test_without_control_the_plants_integrator_on_the_unit_circle_counts_as_stable():
+    """C(s) = 0: the closed loop is the plant T / (z - 1) alone, one pole at exactly z = 1; a gain of
+    1e-3 moves it just inside; a negative gain just outside (UNSTABLE)."""
+    s = scenario("paper_fig3_noisefree", controller__num=[0.0], controller__den=[1.0])
+    report = closed_loop_poles(s)
+    assert report.max_magnitude == pytest.approx(1.0, abs=1e-12) and report.stable
+    assert closed_loop_poles(scenario("paper_fig3_noisefree", controller__num=[1e-3], controller__den=[1.0])).stable
+    negative = closed_loop_poles(scenario("paper_fig3_noisefree", controller__num=[-1e-3], controller__den=[1.0]))
+    assert negative.max_magnitude == pytest.approx(1.0 + 1e-7, rel=1e-9) and not negative.stable
+
+
 def test_unstable_gain_is_refused_with_the_pole_magnitude(tmp_path, capsys):
     path = short_toml(tmp_path, "paper_fig3", **{"num = [1.509e5, 15633240.0]": "num = [1.509e8, 15633240000.0]"})
     assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
