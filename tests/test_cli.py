@@ -45,6 +45,7 @@ def test_shipped_scenarios_and_studies_run_by_name_from_anywhere_through_the_cli
     assert json.loads((elsewhere / "a" / "metrics.json").read_text())["scenario"] == "paper-fig5"
     assert main(["compare", "paper_seeds", "--out", "b", "--duration", "0.2", "--seeds", "2", "--jobs", "1"]) == 0
     assert len(json.loads((elsewhere / "b" / "results.json").read_text())["rows"]) == 2
+    assert ", 1 worker(s)" in capsys.readouterr().err  # --jobs 1: this process
 
 
 def test_list_names_every_shipped_scenario_and_study_with_its_description(capsys):

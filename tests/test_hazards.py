@@ -102,6 +102,8 @@ SCENARIO_CASES = [
     ("study_levels_not_tables", "compare", study("[factors.x]\na = 5\n"), "factors: expected"),
     ("study_too_many_variants", "compare", study("[factors.x]\n" + levels(40) + "[factors.y]\n" + levels(40)),
      "too many variants (got 1600"),
+    ("study_1001_variants", "compare", study("[factors.x]\n" + levels(1001)),
+     "too many variants (got 1001, expected at most 1000;"),  # the README: "1,000 study variants"
     ("study_too_many_runs", "compare", study("seeds = 100\n[factors.x]\n" + levels(200)), "too many runs"),
     ("study_nested", "compare", study("x = " + "[" * 3000 + "]" * 3000 + "\n"), "nested too deeply"),
     ("study_missing_base", "compare", lambda f: write(f, 'name = "s"\n', "study.toml"), "base: missing"),
@@ -169,6 +171,10 @@ def test_a_scenario_changed_in_python_is_validated_again():
         s.replace_axis(observers=())
     with pytest.raises(ScenarioError, match=re.escape("friction.coulomb: out of range (got -1.0")):
         s.replace_axis(friction=dataclasses.replace(s.friction, coulomb=-1.0))
+    with pytest.raises(
+        ScenarioError, match=re.escape("axes: do not match the model (got elevation, expected azimuth)")
+    ):
+        dataclasses.replace(s, axes=(dataclasses.replace(s.axes[0], name="elevation"),))
 
 
 @pytest.mark.parametrize(

@@ -44,9 +44,11 @@ def test_a_hull_starting_at_rest_agrees_with_plain_integration_from_a_zero_sign(
     for observer in ("obs1", "obs2"):
         s = scenario("paper_fig5_noisefree", duration=1.0, metrics_start=0.2, hull__phase=[0.0, 0.0, 0.0],
                      compensation__observer=observer)  # fmt: skip
-        result = run(s)
+        result, plain = run(s), reference.integrate(s)
         assert result.trace.relative_rate[0] == 0.0
-        assert result.metrics["rate_rms"] == pytest.approx(window_rms(reference.integrate(s), s), rel=0.005)
+        early = np.abs(result.trace.rate[:100] - plain[:100])  # the first 10 ms, sample by sample
+        assert np.max(early) < 1e-12  # measured 1.6e-13; no friction at v_r = 0 (6e-6 rad/s per step if there were)
+        assert result.metrics["rate_rms"] == pytest.approx(window_rms(plain, s), rel=0.005)
 
 
 @pytest.mark.parametrize("name", ["paper_fig3_noisefree", "paper_fig5_noisefree"])
