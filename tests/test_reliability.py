@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -241,3 +242,17 @@ def test_two_threads_cannot_run_at_once_and_the_callbacks_are_restored(monkeypat
         assert isinstance(errors[0], ConcurrentRunError) and "separate processes" in str(errors[0])
         assert results[0].metrics == alone
         assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
+
+
+def test_an_observer_estimate_at_the_documented_1e6_limit_is_kept_and_beyond_it_diverges():
+    """The README: an estimate "> 1e6" is a divergence. Observer 1 starts at its ``initial`` (sample 0)."""
+    assert "observer estimate (> 1e6)" in README
+    watching = {"name": "o", "kind": "reduced_order", "gain": 20.0}
+    at_limit = scenario(
+        "paper_fig3_noisefree", duration=0.01, metrics_start=0.0, observer=[{**watching, "initial": 1e6}]
+    )
+    assert run(at_limit).trace.first.estimate["o"][0] == 1e6
+    beyond = scenario("paper_fig3_noisefree", duration=0.01, metrics_start=0.0,
+                      observer=[{**watching, "initial": 1.000001e6}])  # fmt: skip
+    with pytest.raises(SimulationError, match=re.escape("diverged at t = 0 s: friction/estimate/o = 1e+06 N m")):
+        run(beyond)
