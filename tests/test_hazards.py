@@ -23,6 +23,7 @@ from turret_stab.errors import MAX_REPORTED_PROBLEMS
 
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()
 MJCF = (ROOT / "mjcf" / "turret_azimuth.xml").read_text()
+README = (ROOT / "README.md").read_text(encoding="utf-8")
 
 
 def edit(old: str, new: str, text: str = BASE) -> str:
@@ -263,3 +264,19 @@ def test_the_run_count_adds_the_explicit_variants_to_the_factor_grid(tmp_path):
     with pytest.raises(ScenarioError, match=re.escape("too many runs (got up to 10005 = 5 variants x 2001 seeds")):
         load_study(study(body.replace("SEEDS", "2001"))(tmp_path))
     assert len(load_study(study(body.replace("SEEDS", "2000"))(tmp_path)).variants) == 5
+
+
+def test_study_validation_stops_after_200_problems_and_says_how_many_variants_it_left(tmp_path):
+    """250 variants with one bad value each: the first 201 are reported, then where checking stopped (the
+    README: "until more than 200 problems are found").
+    (Before, a study's first refused variant hid the problems of every later one.)"""
+    from turret_stab.study import load_study
+
+    assert "checked until more than 200 problems are found" in " ".join(README.split())
+    bad = "".join(f'[[variant]]\nname = "v{i}"\noverrides = {{ "duration" = -1.0 }}\n' for i in range(250))
+    with pytest.raises(ScenarioError) as exc:
+        load_study(study(bad)(tmp_path))
+    *variants, last = exc.value.problems
+    assert len(variants) == 201 and all("duration: out of range" in line for line in variants)
+    assert "variant 'v200': " in variants[-1] and "variant 'v0': " in variants[0]  # every one, not the first only
+    assert last.endswith("stopped after 201 problems; 49 variants not checked")

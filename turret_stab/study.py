@@ -114,6 +114,8 @@ MAX_VARIANTS = 1000
 """Variants a study may have..."""
 MAX_RUNS = 10_000
 """... and runs (variants times seeds), unless ``allow_large`` (``--allow-large``) confirms it."""
+MAX_VARIANT_PROBLEMS = 200
+"""Variants are checked until more problems than this are found; a last line says where it stopped."""
 
 
 def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = None) -> Study:
@@ -248,6 +250,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
                 problems += [f"{path}: {what}: {line}" for line in exc.problems]
     for variant in variants:  # validate every variant (its first replicate) before running any
         try:
+            found = len(problems)
             vdoc = apply_overrides(_document(base), variant.overrides)
             for u in uncertain:
                 at = lookup(vdoc, u.key)
@@ -256,13 +259,15 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
                         f"{path}: uncertain.{u.key}.relative: the variant {variant.name!r} sets no number there to "
                         f"scale (got {short_repr(at)}): set it in the base scenario"
                     )
-            if problems:
+            if len(problems) > found:  # its replicates cannot be drawn
                 continue
             first = load_scenario(base, variant.overrides).seed
             load_scenario(base, study.replicate_overrides(variant, first))
         except ScenarioError as exc:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
-            if len(problems) > 200:
+            if len(problems) > MAX_VARIANT_PROBLEMS:
+                unchecked = len(variants) - variants.index(variant) - 1
+                problems.append(f"{path}: stopped after {len(problems)} problems; {unchecked} variants not checked")
                 break
     if metric and not problems:
         known = metric_names(load_scenario(base, variants[0].overrides))
