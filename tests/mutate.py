@@ -257,7 +257,7 @@ def main() -> int:
                     numba_env = {k: v for k, v in env.items() if k != "MUTANT_UNDER_TEST"}
                     status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
                     ran += more
-                status = "killed by the whole suite" if status != "survived" else status
+                status = status.replace("killed", "killed by the whole suite", 1) if status != "survived" else status
         finally:
             path.write_text(original)
             with lock:
@@ -296,7 +296,8 @@ def _run(
     if done.returncode == 0:
         return "survived", len(tests)
     if done.returncode in (1, 2, 4) or done.returncode < 0:  # failed, broke collection (4), or crashed
-        return "killed", len(tests)
+        first = next((line for line in done.stdout.splitlines() if line.startswith(("FAILED ", "ERROR "))), "")
+        return f"killed{': ' + first if first else ''}", len(tests)
     return f"error: pytest exited {done.returncode}: {done.stdout[-300:]}", len(tests)
 
 
