@@ -8,10 +8,10 @@ run of the suite (``-m "not processes"``), kept in ``.mutation/`` until the sour
 A line that only runs at import is run against the whole suite. Everything runs on the Python
 backend but the mutants of ``compiled.py``, which run against the backend tests with numba.
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
-credited by coverage), then against the tests that start processes (they see the mutant: the copy is
-first on their ``PYTHONPATH``), then against the backend tests with numba (what only the compiled
-backend reads, such as the vehicle's recorded indices). Figures and the text formatting of the CLI
-and the tables are left out.
+credited by coverage), then with numba against the tests that start processes (they see the mutant:
+the copy is first on their ``PYTHONPATH``) and the backend tests (what only the compiled backend
+reads, such as the vehicle's recorded indices); those two must pass on the unmutated code first.
+Figures and the text formatting of the CLI and the tables are left out.
 
 One JSON line per mutant, then a summary line::
 
@@ -234,6 +234,22 @@ def main() -> int:
     whole = sorted(durations, key=durations.get)
     whole = [t for t in whole if t not in HYPOTHESIS_FILES]
 
+    numba_env = {k: v for k, v in env.items() if k != "MUTANT_UNDER_TEST"}
+
+    def beyond_the_python_suite(work: Path) -> tuple[str, int]:
+        """The tests that start processes (they import the copy: it is first on their PYTHONPATH), then the
+        backend tests (code that only the compiled backend reads); both with numba, as CI runs them."""
+        status, ran = _run(work, numba_env, ["tests"], durations, PROCESSES, PROCESSES_TIMEOUT)
+        if status == "survived":
+            status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
+            ran += more
+        return status, ran
+
+    if args.confirm:  # they must pass on the unmutated code, or every survivor would count as killed
+        status, _ = beyond_the_python_suite(copies[0])
+        if status != "survived":
+            raise SystemExit(f"the process and backend tests fail without a mutant ({status}): fix them first")
+
     def check(mutant: dict) -> dict:
         with lock:
             work = free.pop()
@@ -250,12 +266,8 @@ def main() -> int:
             if status == "survived" and args.confirm:
                 if covering:
                     status, ran = _run(work, run_env, whole, durations)
-                if status == "survived":  # they run the mutant too: the copy is first on PYTHONPATH
-                    status, more = _run(work, run_env, ["tests"], durations, PROCESSES, PROCESSES_TIMEOUT)
-                    ran += more
-                if status == "survived" and not compiled:  # code that only the compiled backend reads
-                    numba_env = {k: v for k, v in env.items() if k != "MUTANT_UNDER_TEST"}
-                    status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
+                if status == "survived":
+                    status, more = beyond_the_python_suite(work)
                     ran += more
                 status = status.replace("killed", "killed by the whole suite", 1) if status != "survived" else status
         finally:
