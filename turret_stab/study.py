@@ -248,7 +248,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
                 load_scenario(base, overrides)
             except ScenarioError as exc:
                 problems += [f"{path}: {what}: {line}" for line in exc.problems]
-    for variant in variants:  # validate every variant (its first replicate) before running any
+    for checked, variant in enumerate(variants, start=1):  # every variant (its first replicate) before any runs
         try:
             found = len(problems)
             vdoc = apply_overrides(_document(base), variant.overrides)
@@ -266,7 +266,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         except ScenarioError as exc:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
             if len(problems) > MAX_VARIANT_PROBLEMS:
-                unchecked = len(variants) - variants.index(variant) - 1
+                unchecked = len(variants) - checked
                 problems.append(f"{path}: stopped after {len(problems)} problems; {unchecked} variants not checked")
                 break
     if metric and not problems:
