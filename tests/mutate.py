@@ -10,7 +10,8 @@ backend but the mutants of ``compiled.py``, which run against the backend tests 
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
 credited by coverage), then with numba against the tests that start processes (they see the mutant:
 the copy is first on their ``PYTHONPATH``) and the backend tests (what only the compiled backend
-reads, such as the vehicle's recorded indices); those two must pass on the unmutated code first.
+reads, such as the vehicle's recorded indices); those two must pass on the unmutated code first,
+and a process test that fails must fail again alone (their timing is sensitive to load).
 Figures and the text formatting of the CLI and the tables are left out.
 
 One JSON line per mutant, then a summary line::
@@ -30,6 +31,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -203,6 +205,8 @@ def main() -> int:
     parser.add_argument("--confirm", action="store_true", help="re-run survivors against the whole suite")
     parser.add_argument("--show", nargs="+", metavar="MODULE:INDEX", help="print these mutants and stop")
     args = parser.parse_args()
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:  # started in the background (`&`): the process
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # tests' Ctrl-C needs the default back
     if args.show:
         print("\n".join(show(spec) for spec in args.show))
         return 0
@@ -240,6 +244,10 @@ def main() -> int:
         """The tests that start processes (they import the copy: it is first on their PYTHONPATH), then the
         backend tests (code that only the compiled backend reads); both with numba, as CI runs them."""
         status, ran = _run(work, numba_env, ["tests"], durations, PROCESSES, PROCESSES_TIMEOUT)
+        if status.startswith("killed: FAILED "):  # timing-sensitive under load: it must fail again alone
+            failed = status.removeprefix("killed: FAILED ").split(" - ")[0]
+            if _run(work, numba_env, [failed], durations, PROCESSES, PROCESSES_TIMEOUT)[0] == "survived":
+                status = "survived"
         if status == "survived":
             status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
             ran += more
