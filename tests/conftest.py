@@ -19,6 +19,8 @@ if "MUTANT_UNDER_TEST" in os.environ:  # under mutmut: numba cannot compile mutm
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+"""The README's text: tests check the statements it makes."""
 
 
 def scenario(name: str, **overrides: Any) -> Scenario:

@@ -266,7 +266,7 @@ def main() -> int:
         try:
             path.write_text(ast.unparse(mutate(ast.parse(original), mutant["index"])))
             compiled = mutant["module"] == COMPILED
-            run_env = {k: v for k, v in env.items() if k != "MUTANT_UNDER_TEST"} if compiled else env
+            run_env = numba_env if compiled else env
             covering = COMPILED_TESTS if compiled else mapping["lines"][mutant["module"]][str(mutant["line"])]
             covering = sorted({t for c in covering for t in ([c] if c.startswith("tests/test_") else HYPOTHESIS_FILES)})
             tests = sorted(covering or whole, key=lambda t: durations.get(t, 1.0))

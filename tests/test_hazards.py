@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, SCENARIOS
+from conftest import README, ROOT, SCENARIOS
 
 from turret_stab import ConcurrentRunError, ScenarioError, load_scenario, run
 from turret_stab.cli import main
@@ -23,7 +23,6 @@ from turret_stab.errors import MAX_REPORTED_PROBLEMS
 
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()
 MJCF = (ROOT / "mjcf" / "turret_azimuth.xml").read_text()
-README = (ROOT / "README.md").read_text(encoding="utf-8")
 
 
 def edit(old: str, new: str, text: str = BASE) -> str:

@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from conftest import SCENARIOS, scenario
+from conftest import README, SCENARIOS, scenario
 
 from turret_stab import run
 from turret_stab.cli import main
@@ -21,7 +21,6 @@ from turret_stab.loop import ClosedLoop, SimulationError
 from turret_stab.stability import closed_loop_poles
 from turret_stab.trace import TraceKeeper
 
-README = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
 UNSTABLE = {"controller__num": [1.509e8, 1.509e8 * 103.6]}  # 1000x the paper's gain
 
 

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import SCENARIOS, parameter_classes, scenario
+from conftest import README, SCENARIOS, parameter_classes, scenario
 
 from turret_stab import load_scenario, run
 from turret_stab.cli import main
@@ -18,7 +18,6 @@ METRIC_KEYS = {
 }  # fmt: skip
 
 BASE = (SCENARIOS / "paper_fig5.toml").read_text()
-README = (SCENARIOS.parent / "README.md").read_text(encoding="utf-8")
 
 
 @pytest.mark.parametrize("path", sorted(SCENARIOS.glob("paper_*.toml")), ids=lambda p: p.stem)
