@@ -129,6 +129,59 @@ def test_a_worker_killed_from_outside_costs_one_retry_and_changes_no_result():
     assert multiprocessing.active_children() == []  # every worker stopped
 
 
+def _stopping_worker(conn) -> None:
+    """A worker that stops itself (SIGSTOP, as a swapped-out machine or a debugger would) on the run "frozen"."""
+
+    class Conn:
+        def recv(self):
+            item = conn.recv()
+            if item is not None and item.key == "frozen":
+                os.kill(os.getpid(), signal.SIGSTOP)
+            return item
+
+        def send(self, x):
+            conn.send(x)
+
+    _worker_main(Conn())
+
+
+class StoppingPool(LocalPool):
+    worker_main = staticmethod(_stopping_worker)
+
+
+@pytest.mark.processes
+def test_a_stopped_worker_is_a_timeout_after_the_runs_limit_and_is_replaced_while_the_others_finish():
+    import dataclasses
+    import multiprocessing
+
+    limit = 3.0  # s; each short run takes well under 1 s
+    specs = [dataclasses.replace(spec(k, seed=i), time_limit=limit) for i, k in enumerate(["a", "frozen", "b", "c"])]
+    start = time.monotonic()
+    got = _collect(StoppingPool(2), specs)
+    assert time.monotonic() - start >= limit
+    assert got["frozen"].status == "timeout" and got["frozen"].attempts == 1
+    assert "time limit of 3 s" in got["frozen"].message and "--run-timeout" in got["frozen"].message
+    reference = _collect(InProcess(), [s for s in specs if s.key != "frozen"])
+    for key in "abc":
+        assert got[key].ok and got[key].metrics == reference[key].metrics
+    assert multiprocessing.active_children() == []  # the stopped worker was killed, not left behind
+
+
+def test_a_runs_time_limit_grows_with_its_steps_and_is_not_part_of_the_journals_fingerprint():
+    import dataclasses
+
+    from turret_stab.execution import fingerprint, time_limit
+    from turret_stab.study import run_time_limit
+
+    assert time_limit(0) == 120.0 and time_limit(100_000) == pytest.approx(220.0)  # 120 s + 1 ms per step
+    assert run_time_limit(Path(FIG5), {}, None, None) == pytest.approx(120.0 + 1e-3 * 100_000)  # 10 s at 1e-4 s
+    assert run_time_limit(Path(FIG5), {"sim.timestep": 5e-5}, 1.0, None) == pytest.approx(120.0 + 1e-3 * 20_000)
+    assert run_time_limit(Path(FIG5), {}, None, 7.5) == 7.5  # --run-timeout
+    one = spec("a")
+    assert fingerprint([one], {}) == fingerprint([dataclasses.replace(one, time_limit=5.0)], {})
+    assert fingerprint([one], {}) != fingerprint([dataclasses.replace(one, duration=1.0)], {})
+
+
 def test_the_journal_resumes_only_its_own_study_and_drops_a_line_cut_by_a_kill(tmp_path):
     path = tmp_path / "results.jsonl"
     journal = Journal(path, "abc")

@@ -267,7 +267,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         try:
             rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
                              journal=folder / STUDY_JOURNAL, resume=args.resume,
-                             allow_unstable=args.allow_unstable, backend=args.backend)  # fmt: skip
+                             allow_unstable=args.allow_unstable, backend=args.backend,
+                             run_timeout=args.run_timeout)  # fmt: skip
         except (KeyboardInterrupt, SystemExit) as exc:
             print(f"turret-stab: stopped with {progress.done} of {progress.total} runs saved in "
                   f"{folder / STUDY_JOURNAL}; --resume finishes the study", file=sys.stderr)  # fmt: skip
@@ -415,6 +416,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers, e.g. tcp://host:8786 (pip install 'turret-stab[cluster]'; workers need "
                        "--nthreads 1)")  # fmt: skip
+    p_cmp.add_argument("--run-timeout", type=_positive_float, metavar="S", help="wall-clock seconds a run may take "
+                       "on a worker before it is recorded as timeout and its worker replaced (default: 120 s plus 1 ms "
+                       "per MuJoCo step of the run; not enforced with --jobs 1)")  # fmt: skip
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
     )

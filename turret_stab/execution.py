@@ -34,14 +34,25 @@ from typing import Any, Protocol, TextIO
 
 from .errors import ScenarioError, short_repr
 
-STATUSES = ("ok", "refused", "diverged", "error", "killed")
+STATUSES = ("ok", "refused", "diverged", "error", "killed", "timeout")
 """What became of a run: ran; refused by the stability pre-check; diverged (SimulationError); raised
-anything else; its worker died twice."""
+anything else; its worker died twice; it ran past its time limit (its worker was killed and replaced)."""
 SINGLE_THREADED = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
 """The environment of a local worker: one BLAS thread. A run's matrices are tiny, and BLAS threads
 that spin on every core made two workers on two cores no faster than one (measured: 0.79x)."""
 STOP_TIMEOUT = 2.0
 """s: how long stopping the workers may take (terminate, then kill)."""
+TIME_LIMIT_BASE = 120.0
+"""s: the part of a run's time limit that does not grow with its size (start-up, compilation, outputs)."""
+TIME_LIMIT_PER_STEP = 1e-3
+"""s per MuJoCo step of a run's time limit: 1,000 steps/s, 30 times slower than the slowest backend
+measured (the two-axis model on Python, about 30,000 steps/s on one core)."""
+
+
+def time_limit(steps: int) -> float:
+    """The wall-clock time (s) a run of ``steps`` MuJoCo steps may take on a worker before it is recorded
+    ``timeout``: :data:`TIME_LIMIT_BASE` + :data:`TIME_LIMIT_PER_STEP` x steps (``--run-timeout`` replaces it)."""
+    return TIME_LIMIT_BASE + TIME_LIMIT_PER_STEP * steps
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,9 @@ class RunSpec:
     allow_unstable: bool = False
     backend: str | None = None
     """``sim.backend`` for the run (``--backend``); None keeps the scenario's."""
+    time_limit: float | None = None
+    """Wall-clock s the run may take on a worker (:func:`time_limit`); None: no limit. Not part of what the
+    run is: a journal resumes with another limit."""
 
 
 @dataclass(frozen=True)
@@ -140,6 +154,12 @@ class _Worker:
     process: Any
     conn: Any
     spec: RunSpec | None = None
+    started: float = 0.0
+    """time.monotonic() when ``spec`` was sent."""
+
+    def overdue(self, now: float) -> bool:
+        limit = None if self.spec is None else self.spec.time_limit
+        return limit is not None and now - self.started > limit
 
 
 def _death(process: Any) -> str:
@@ -196,10 +216,22 @@ class LocalPool:
                     if w.spec is None and queue:
                         w.spec = queue.popleft()
                         attempts[w.spec.key] = attempts.get(w.spec.key, 0) + 1
+                        w.started = time.monotonic()
                         w.conn.send(w.spec)
                 busy = [w for w in pool if w.spec is not None]
                 ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0))
+                now = time.monotonic()
                 for i, w in enumerate(pool):
+                    if w.spec is not None and not w.conn.poll() and w.overdue(now):  # stopped, swapped out or stuck
+                        spec, w.spec = w.spec, None
+                        w.process.kill()
+                        w.process.join(STOP_TIMEOUT)
+                        w.conn.close()
+                        pool[i] = self._start()
+                        done(Outcome(spec.key, "timeout", message=f"ran past its time limit of {spec.time_limit:.0f} "
+                                     "s wall time; its worker was killed (--run-timeout sets the limit)",
+                                     attempts=attempts[spec.key]))  # fmt: skip
+                        continue
                     if w.spec is None or not (w.conn in ready or w.process.sentinel in ready):
                         continue
                     spec, w.spec = w.spec, None
@@ -283,7 +315,7 @@ def local_executor(jobs: int | None, warn: Callable[[str], None] | None = None) 
 
 def fingerprint(specs: Sequence[RunSpec], about: dict[str, Any]) -> str:
     """sha256 of what the runs are (every spec, and ``about``): a journal is resumed only by the same study."""
-    doc = {"about": about, "specs": [asdict(s) for s in specs]}
+    doc = {"about": about, "specs": [{k: v for k, v in asdict(s).items() if k != "time_limit"} for s in specs]}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 

@@ -47,7 +47,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .errors import ScenarioError, short_repr
-from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor
+from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor, time_limit
 from .model import TurretModel
 from .params import is_finite_number
 from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
@@ -306,11 +306,27 @@ def run_key(variant: Variant, seed: int) -> str:
     return f"{variant.name}/seed={seed}"
 
 
+def run_time_limit(base: Path, overrides: dict[str, Any], duration: float | None, run_timeout: float | None) -> float:
+    """The wall-clock limit (s) of a run of ``base`` with ``overrides``: ``run_timeout`` (``--run-timeout``) or
+    :func:`~turret_stab.execution.time_limit` of its MuJoCo steps."""
+    if run_timeout is not None:
+        return run_timeout
+    scenario = load_scenario(base, overrides)
+    steps = math.ceil((duration or scenario.duration) / scenario.sim.timestep)
+    return time_limit(steps)
+
+
 def plan_runs(
-    study: Study, duration: float | None = None, allow_unstable: bool = False, backend: str | None = None
+    study: Study,
+    duration: float | None = None,
+    allow_unstable: bool = False,
+    backend: str | None = None,
+    run_timeout: float | None = None,
 ) -> tuple[list[tuple[list[int], bool]], list[RunSpec]]:
-    """(per variant: its seeds and whether it is deterministic, every run of the study as a RunSpec)."""
+    """(per variant: its seeds and whether it is deterministic, every run of the study as a RunSpec with its
+    time limit, :func:`run_time_limit`)."""
     plan = [variant_seeds(study, v) for v in study.variants]
+    limits = [run_time_limit(study.base, v.overrides, duration, run_timeout) for v in study.variants]
     specs = [
         RunSpec(
             run_key(v, seed),
@@ -319,8 +335,9 @@ def plan_runs(
             duration,
             allow_unstable,
             backend=backend,
+            time_limit=limit,
         )
-        for v, (seeds, _) in zip(study.variants, plan, strict=True)
+        for v, (seeds, _), limit in zip(study.variants, plan, limits, strict=True)
         for seed in seeds
     ]
     return plan, specs
@@ -336,6 +353,7 @@ def run_study(
     resume: bool = False,
     allow_unstable: bool = False,
     backend: str | None = None,
+    run_timeout: float | None = None,
 ) -> list[dict[str, Any]]:
     """Run every variant over its seeds; one row per variant, in the study's order.
 
@@ -345,12 +363,14 @@ def run_study(
     variant's successful ``runs`` (seed and metrics each), its ``failures`` (seed, status, message),
     ``summary`` (:func:`summaries` over the successful runs) and, when the study has a reference,
     ``vs_reference`` (paired ratios, :func:`paired_ratios`). Rows are made from the JSON the journal
-    holds, so a resumed study gives the same rows as an uninterrupted one.
+    holds, so a resumed study gives the same rows as an uninterrupted one. A run on a worker that takes
+    longer than its time limit (``run_timeout`` s, or :func:`run_time_limit`) is recorded ``timeout``.
     """
     if executor is None:
         with_own = local_executor(jobs)
         try:
-            return run_study(study, jobs, duration, progress, with_own, journal, resume, allow_unstable, backend)
+            return run_study(study, jobs, duration, progress, with_own, journal, resume, allow_unstable, backend,
+                             run_timeout)  # fmt: skip
         finally:
             with_own.close()
     about = {"study": study.name, "base": str(study.base)}
@@ -358,8 +378,8 @@ def run_study(
         about.update(settings=repr(study.tune), seeds=study.seeds, metric=study.metric, duration=duration,
                      allow_unstable=allow_unstable, **({"backend": backend} if backend else {}))  # fmt: skip
         with JournaledRuns(executor, journal, fingerprint([], about), resume, progress) as runs:
-            return run_tune(study, runs, duration, allow_unstable, backend)
-    plan, specs = plan_runs(study, duration, allow_unstable, backend)
+            return run_tune(study, runs, duration, allow_unstable, backend, run_timeout)
+    plan, specs = plan_runs(study, duration, allow_unstable, backend, run_timeout)
     with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)

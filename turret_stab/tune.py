@@ -192,16 +192,21 @@ def _trial_record(number: int, params: dict[str, Any], outcomes: list[Any], seed
 
 
 def run_tune(
-    study: Any, runs: Any, duration: float | None, allow_unstable: bool, backend: str | None = None
+    study: Any,
+    runs: Any,
+    duration: float | None,
+    allow_unstable: bool,
+    backend: str | None = None,
+    run_timeout: float | None = None,
 ) -> dict[str, Any]:
     """Tune ``study`` (kind = "tune"): every trial's runs through ``runs`` (a JournaledRuns), told to TPE in
     trial order; then the validation of the best against the start. Returns the results document."""
     import optuna
 
-    from .execution import RunSpec
+    from .execution import RunSpec, time_limit
     from .scenario import load_scenario
     from .stats import summarize
-    from .study import scalar_metrics
+    from .study import run_time_limit, scalar_metrics
 
     settings: TuneSettings = study.tune
     sampler = sampler_study(settings)
@@ -210,8 +215,17 @@ def run_tune(
     seeds = [base_seed + i for i in range(study.seeds)]
     runs.begin(settings.trials * len(seeds) + 2 * settings.validation_seeds, len(runs.outcomes))
 
+    limits: dict[str, float] = {}
+
     def spec(key: str, params: dict[str, Any], seed: int) -> RunSpec:
-        return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable, backend)
+        text = repr(sorted(params.items()))
+        if text not in limits:
+            try:
+                limits[text] = run_time_limit(study.base, params, duration, run_timeout)
+            except ScenarioError:  # the run itself reports it
+                limits[text] = run_timeout if run_timeout is not None else time_limit(0)
+        return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable, backend,
+                       limits[text])  # fmt: skip
 
     trials: list[dict[str, Any]] = []
     for first in range(0, settings.trials, settings.batch):
