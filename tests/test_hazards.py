@@ -279,3 +279,5 @@ def test_study_validation_stops_after_200_problems_and_says_how_many_variants_it
     assert len(variants) == 201 and all("duration: out of range" in line for line in variants)
     assert "variant 'v200': " in variants[-1] and "variant 'v0': " in variants[0]  # every one, not the first only
     assert last.endswith("stopped after 201 problems; 49 variants not checked")
+    shown = str(exc.value).splitlines()  # the message: 25 problems, the count of the rest, then where it stopped
+    assert len(shown) == 27 and shown[25] == "... and 176 more problems" and shown[-1] == last

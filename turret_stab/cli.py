@@ -40,21 +40,28 @@ def _shipped() -> list[Path]:
     return [shipped_dir("mjcf"), shipped_dir("scenarios")]
 
 
-def _progress_printer(label: str):
-    """A progress callback drawing one updating line on stderr, or None when not a terminal."""
-    if not sys.stderr.isatty():
-        return None
-    start = time.perf_counter()
+PROGRESS_EVERY = 10.0
+"""s of wall time between progress lines off a terminal (a log file, a CI job)."""
+
+
+def _progress_printer(label: str, stream=None):
+    """A progress callback: one updating line on a terminal, else a line every :data:`PROGRESS_EVERY` s of
+    wall time (and none for a run shorter than that)."""
+    stream = stream if stream is not None else sys.stderr
+    live = bool(getattr(stream, "isatty", lambda: False)())
+    start = last = time.monotonic()
 
     def show(sim_time: float, duration: float) -> None:
+        nonlocal last
         frac = sim_time / duration
-        elapsed = time.perf_counter() - start
-        sys.stderr.write(
-            f"\r{label}: {sim_time:7.2f} / {duration:.2f} s simulated ({frac:4.0%}), {elapsed:5.1f} s wall"
-        )
-        if frac >= 1.0:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        now = time.monotonic()
+        text = f"{label}: {sim_time:7.2f} / {duration:.2f} s simulated ({frac:4.0%}), {now - start:5.1f} s wall"
+        if live:
+            stream.write(f"\r{text}" + ("\n" if frac >= 1.0 else ""))
+        elif now - last >= PROGRESS_EVERY and frac < 1.0:
+            last = now
+            stream.write(f"turret-stab: {text}\n")
+        stream.flush()
 
     return show
 
@@ -134,10 +141,16 @@ def parse_set(items: list[str]) -> dict:
             raise ScenarioError(
                 [f"--set {safe_text(item)!r}: expected key=value, e.g. --set sensors.turret_gyro_noise=0"]
             )
+        if any(not c.isprintable() for c in item):  # a newline would start a second TOML line, dropped unseen
+            raise ScenarioError(
+                [f"--set '{safe_text(item)}': a line break or control character (expected one TOML value on one line)"]
+            )
         try:
-            value = tomllib.loads(f"v = {text.strip()}")["v"]
+            doc = tomllib.loads(f"v = {text.strip()}")
         except tomllib.TOMLDecodeError:
-            value = text.strip()  # a bare word: friction.kind=lugre
+            value: object = text.strip()  # a bare word: friction.kind=lugre
+        else:
+            value = doc["v"]
         overrides[key] = value
     return overrides
 
@@ -265,10 +278,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
     progress = ProgressLine()
     with study_dir(out, force=args.force, resume=args.resume, protect=[*protect, study.base]) as folder:
         try:
-            rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
-                             journal=folder / STUDY_JOURNAL, resume=args.resume,
-                             allow_unstable=args.allow_unstable, backend=args.backend,
-                             run_timeout=args.run_timeout)  # fmt: skip
+            with progress.ticking():
+                rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
+                                 journal=folder / STUDY_JOURNAL, resume=args.resume,
+                                 allow_unstable=args.allow_unstable, backend=args.backend,
+                                 run_timeout=args.run_timeout)  # fmt: skip
         except (KeyboardInterrupt, SystemExit) as exc:
             print(f"turret-stab: stopped with {progress.done} of {progress.total} runs saved in "
                   f"{folder / STUDY_JOURNAL}; --resume finishes the study", file=sys.stderr)  # fmt: skip
@@ -277,11 +291,9 @@ def cmd_compare(args: argparse.Namespace) -> int:
             raise
         finally:
             executor.close()
-        write_results(study, rows, folder)
+        written = write_results(study, rows, folder)
     print(format_table(study, rows))
-    wrote = ("results.json, trials.csv, best.toml and the history and importance charts" if study.kind == "tune"
-             else "results.csv, results.json, runs.csv and the charts")  # fmt: skip
-    print(f"wall time {time.perf_counter() - start:.1f} s; wrote {wrote} in {out}")
+    print(f"wall time {time.perf_counter() - start:.1f} s; wrote {', '.join([STUDY_JOURNAL, *written])} in {out}")
     failed = failed_runs(rows)
     if failed:
         for line in failed:

@@ -29,14 +29,18 @@ def safe_text(text: str) -> str:
 class ScenarioError(ValueError):
     """A scenario or study is invalid; ``problems`` holds one line per problem (all of them).
 
-    The message shows the first :data:`MAX_REPORTED_PROBLEMS` and how many more there are.
+    The message shows the first :data:`MAX_REPORTED_PROBLEMS` and how many more there are, then
+    ``footer`` (also the last of ``problems``) if given.
     """
 
-    def __init__(self, problems: list[str]) -> None:
+    def __init__(self, problems: list[str], footer: str | None = None) -> None:
         self.problems = [safe_text(p) for p in problems]
         shown = self.problems[:MAX_REPORTED_PROBLEMS]
         if len(self.problems) > len(shown):
             shown.append(f"... and {len(self.problems) - len(shown)} more problems")
+        if footer is not None:  # shown whatever the cut (where validation stopped)
+            self.problems.append(safe_text(footer))
+            shown.append(self.problems[-1])
         super().__init__("\n".join(shown))
 
 

@@ -24,9 +24,11 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from multiprocessing.connection import wait
 from pathlib import Path
@@ -439,7 +441,30 @@ class ProgressLine:
         self.stream = stream if stream is not None else sys.stderr
         self.every = every
         self.live = bool(getattr(self.stream, "isatty", lambda: False)())
+        self._lock = threading.Lock()
         self.begin(0, 0)
+
+    @contextmanager
+    def ticking(self) -> Iterator[None]:
+        """While the block runs, a thread repeats the line when nothing was printed for ``every`` s (off a
+        terminal) or 1 s (on one), so a long run shows that the study is alive and how long it has run."""
+        stop = threading.Event()
+        interval = 1.0 if self.live else self.every
+
+        def tick() -> None:
+            while not stop.wait(interval / 4):
+                now = time.monotonic()
+                if now - self._last >= interval and self.total:
+                    self._last = now
+                    self._print(self.text(now), newline=not self.live)
+
+        thread = threading.Thread(target=tick, name="progress", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
 
     def begin(self, total: int, already: int = 0) -> None:
         """``total`` runs, ``already`` of them finished before (resumed: done, but not in the rate)."""
@@ -466,8 +491,9 @@ class ProgressLine:
 
     def _print(self, line: str, newline: bool) -> None:
         prefix = "\r\x1b[2K" if self.live else ""
-        self.stream.write(f"{prefix}turret-stab: {line}" + ("\n" if newline else ""))
-        self.stream.flush()
+        with self._lock:
+            self.stream.write(f"{prefix}turret-stab: {line}" + ("\n" if newline else ""))
+            self.stream.flush()
 
 
 def check_workers(versions: dict[str, str], threads: dict[str, int], expected: str) -> list[str]:

@@ -278,7 +278,7 @@ def study_dir(
 
 def write_metrics(metrics: dict, path: Path) -> Path:
     """Metrics as indented JSON with a trailing newline."""
-    path.write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return path
 
 

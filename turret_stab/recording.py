@@ -443,7 +443,8 @@ class Recorder:
         self._frames = []
 
     def finish(self, metrics: dict | None) -> Path:
-        """Log the body poses and the metrics document (if any) and close the file."""
+        """Log the body poses and the metrics document (if any), close the file and check that it is
+        complete (:func:`check_complete`); ``metrics = None`` (a failed run) skips the check."""
         try:
             self._send_frames()
             if metrics is not None:
@@ -452,7 +453,32 @@ class Recorder:
                 self.rec.log("metrics", doc, static=True)
         finally:
             self.rec.disconnect()
+        if metrics is not None:
+            check_complete(self.path)
         return self.path
+
+
+def check_complete(path: str | Path) -> None:
+    """:class:`~turret_stab.errors.OutputError` unless the file at ``path`` is a whole recording.
+
+    rerun's file sink writes on its own thread and never reports a failed write (a full disk, a file-size
+    limit): the file is then cut short and lacks the footer that rerun writes last. Opening it with
+    rerun's reader reads only that footer (about 2 ms).
+    """
+    import warnings
+
+    from .errors import OutputError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # "RRD file has no footer/manifest: it may be truncated"
+            RrdReader(str(path))
+    except Exception:
+        size = Path(path).stat().st_size if Path(path).exists() else 0
+        raise OutputError(
+            f"{Path(path).name} was not written completely (it stops after {size} bytes: a full disk or a file-size "
+            "limit?)"
+        ) from None
 
 
 def load(path: str | Path) -> dict[str, dict[str, np.ndarray]]:

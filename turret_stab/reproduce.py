@@ -89,5 +89,5 @@ def reproduce(
         results["fig3"], results["fig5"], out / "comparison.png", results["fig3_noisefree"], results["fig5_noisefree"]
     )
     summary = summarize(results)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return summary

@@ -11,7 +11,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
-import json
 import math
 import os
 import re
@@ -311,19 +310,25 @@ def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model:
     names = [o.name for o in observers]
     for name in sorted({n for n in names if names.count(n) > 1}):
         problems.add(f"{pre}observer.name", f"duplicate observer name (got {name!r} twice, expected unique names)")
-    if model is not None and axis.friction is not None and sim is not None:
+    inertia = None
+    if model is not None:
         try:
             inertia = model.axis(axis.name).inertia
         except KeyError:
             inertia = None
-        if inertia is not None:
-            _check_friction_timestep(axis.friction, sim, inertia, "sim.timestep", problems)
+    if inertia is not None and axis.friction is not None and sim is not None:
+        _check_friction_timestep(axis.friction, sim, inertia, "sim.timestep", problems)
     controller, compensation = axis.controller, axis.compensation
     proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
     if sim is not None and proper:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # scipy's LinAlgWarning for absurd periods: judged by the result
-            b, a = tustin(controller.num, controller.den, sim.period)
+            try:
+                b, a = tustin(controller.num, controller.den, sim.period)
+                gain = inertia if controller.per_unit_inertia and inertia is not None else 1.0
+                b = b * gain  # the coefficients the loop runs
+            except (ValueError, OverflowError, ZeroDivisionError, np.linalg.LinAlgError):  # scipy's own overflow
+                b = a = np.array([math.inf])
         if not (np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
             problems.add(
                 f"{pre}controller.num",
@@ -695,7 +700,24 @@ def _toml_table(table: dict[str, Any], path: list[str], lines: list[str]) -> Non
 
 
 def _toml_key(key: str) -> str:
-    return key if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key) else json.dumps(key)
+    return key if key and all(c.isascii() and (c.isalnum() or c in "_-") for c in key) else _toml_string(key)
+
+
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string: printable characters as they are (the file is UTF-8), the rest escaped by code
+    point (JSON's surrogate pairs for characters beyond U+FFFF are not valid TOML)."""
+    out = []
+    for c in text:
+        if c in _TOML_ESCAPES:
+            out.append(_TOML_ESCAPES[c])
+        elif c.isprintable():
+            out.append(c)
+        else:
+            out.append(f"\\u{ord(c):04x}" if ord(c) <= 0xFFFF else f"\\U{ord(c):08x}")
+    return '"' + "".join(out) + '"'
 
 
 def _toml_value(value: Any) -> str:
@@ -706,7 +728,7 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, float):
         return ("-inf" if value < 0 else "inf") if math.isinf(value) else "nan" if math.isnan(value) else repr(value)
     if isinstance(value, str):
-        return json.dumps(value)
+        return _toml_string(value)
     if isinstance(value, dict):
         return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(v)}" for k, v in value.items()) + " }"
     if isinstance(value, list):

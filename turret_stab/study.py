@@ -39,6 +39,8 @@ import difflib
 import itertools
 import json
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -203,6 +205,14 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             f"{path}: too many runs (got up to {count * seeds} = {count} variants x {seeds} seeds, expected at most "
             f"{MAX_RUNS}; --allow-large runs it anyway)"
         )
+    if problems == [] and settings is not None and not allow_large:
+        tune_runs = settings.trials * seeds + 2 * settings.validation_seeds
+        if tune_runs > MAX_RUNS:
+            problems.append(
+                f"{path}: too many runs (got {tune_runs} = {settings.trials} trials x {seeds} seeds + 2 x "
+                f"{settings.validation_seeds} validation seeds, expected at most {MAX_RUNS}; --allow-large runs it "
+                "anyway)"
+            )
     if problems:
         raise ScenarioError(problems)
     variants = []
@@ -267,8 +277,8 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
             if len(problems) > MAX_VARIANT_PROBLEMS:
                 unchecked = len(variants) - checked
-                problems.append(f"{path}: stopped after {len(problems)} problems; {unchecked} variants not checked")
-                break
+                stopped = f"{path}: stopped after {len(problems)} problems; {unchecked} variants not checked"
+                raise ScenarioError(problems, stopped) from None
     if metric and not problems:
         known = metric_names(load_scenario(base, variants[0].overrides))
         if metric not in known:
@@ -499,14 +509,13 @@ def flat_row(row: dict[str, Any], factors: list[str]) -> dict[str, Any]:
     return out
 
 
-def write_results(study: Study, rows: Any, out: Path) -> None:
+def write_results(study: Study, rows: Any, out: Path) -> list[str]:
     """A tuning's files (:func:`~turret_stab.tune.write_tune_results`); or results.json, results.csv,
     runs.csv (failed runs included, with their status) and a chart per headline metric (``rate_rms.png``,
     ...) in ``out``. Each file is written beside its name and renamed into place, results.json last: a
-    folder with results.json holds a finished study."""
+    folder with results.json holds a finished study. Returns the names written, in that order."""
     if study.kind == "tune":
-        write_tune_results(study, rows, out)
-        return
+        return write_tune_results(study, rows, out)
     per_run = [
         {"variant": r["variant"], "seed": run_["seed"], "status": "ok",
          **{f"parameter:{k}": x for k, x in run_.get("parameters", {}).items()}, **scalar_metrics(run_["metrics"])}
@@ -518,43 +527,56 @@ def write_results(study: Study, rows: Any, out: Path) -> None:
         for r in rows
         for x in r["failures"]
     ]
+    written = ["results.csv", "runs.csv"]
     _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
     _write_csv(out / "runs.csv", per_run)
-    for metric in headline_metrics(rows):
-        _save(draw_bar_chart(study, rows, metric), out / f"{metric.replace('.', '_')}.png")
+    charts = [(f"{m.replace('.', '_')}.png", draw_bar_chart, m) for m in headline_metrics(rows)]
+    for name, draw, metric in charts:
+        _save(draw(study, rows, metric), out / name)
+        written.append(name)
     if study.sweep:
         metric = study.metric or headline_metrics(rows)[0]
         unit, scale = chart_unit(metric)
         name = f"sweep_{metric.replace('.', '_')}"
         _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}.png")
+        written.append(f"{name}.png")
         if len(study.sweep) == 2:
             _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
+            written.append(f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
-    write_text(out / "results.json", json.dumps(doc, indent=2) + "\n")
+    write_text(out / "results.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    return [*written, "results.json"]
+
+
+@contextmanager
+def _beside(path: Path) -> Iterator[Path]:
+    """A hidden ``.NAME.partial`` beside ``path`` to write, renamed to ``path`` when the block succeeds and
+    removed if it fails or is interrupted: a reader never sees half a file, and nothing is left behind."""
+    partial = path.with_name(f".{path.name}.partial")
+    try:
+        yield partial
+        partial.replace(path)
+    finally:
+        partial.unlink(missing_ok=True)
 
 
 def write_text(path: Path, text: str) -> None:
-    """``text`` written beside ``path`` and renamed into place (UTF-8): a reader never sees half a file."""
-    _partial(path).write_text(text, encoding="utf-8")
-    _partial(path).replace(path)
+    """``text`` written beside ``path`` and renamed into place (UTF-8, see :func:`_beside`)."""
+    with _beside(path) as partial:
+        partial.write_text(text, encoding="utf-8")
 
 
 def _save(fig: Figure, path: Path) -> None:
-    fig.savefig(_partial(path), dpi=110, format="png")
-    _partial(path).replace(path)
-
-
-def _partial(path: Path) -> Path:
-    return path.with_name(f".{path.name}.partial")
+    with _beside(path) as partial:
+        fig.savefig(partial, dpi=110, format="png")
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     columns = list(dict.fromkeys(k for r in rows for k in r))
-    with _partial(path).open("w", newline="", encoding="utf-8") as f:
+    with _beside(path) as partial, partial.open("w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
-    _partial(path).replace(path)
 
 
 def _group_of(study: Study, row: dict[str, Any]) -> str:

@@ -115,11 +115,20 @@ def _values(spacing: str, spec: Any) -> tuple[tuple[Any, ...], str]:
     return tuple(float(x) for x in np.linspace(start, stop, count)), ""
 
 
+def level_texts(values: tuple[Any, ...]) -> dict[str, str]:
+    """The name of each value of an axis (keyed by its ``repr``): ``%g`` (6 digits), or, when two values
+    would share a name that way (``1.0000001`` and ``1.0000002``, ``1`` and ``"1"``), every value's repr."""
+    short = [f"{v:g}" if isinstance(v, float) else str(v) for v in values]
+    texts = short if len(set(short)) == len(short) else [repr(v) for v in values]
+    return {repr(v): t for v, t in zip(values, texts, strict=True)}
+
+
 def sweep_variants(axes: list[SweepAxis]) -> list[tuple[str, dict[str, str], dict[str, Any]]]:
     """(name, levels, overrides) of every combination of the axes' values, the first axis slowest."""
     out: list[tuple[str, dict[str, str], dict[str, Any]]] = []
+    texts = [level_texts(a.values) for a in axes]
     for combo in itertools.product(*(a.values for a in axes)) if axes else ():
-        levels = {a.key: f"{v:g}" if isinstance(v, float) else str(v) for a, v in zip(axes, combo, strict=True)}
+        levels = {a.key: names[repr(v)] for a, v, names in zip(axes, combo, texts, strict=True)}
         name = "-".join(f"{a.label}={levels[a.key]}" for a in axes)
         out.append((name, levels, {a.key: v for a, v in zip(axes, combo, strict=True)}))
     return out

@@ -307,8 +307,9 @@ def best_seeds(study: Any) -> list[int]:
     return [s0 + i for i in range(study.seeds)]
 
 
-def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> None:
-    """results.json, trials.csv, best.toml, history.png and (two or more keys) importance.png in ``out``."""
+def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
+    """trials.csv, best.toml (if a trial completed), history.png, importance.png (two or more keys and four
+    complete trials) and results.json in ``out``; returns the names written, in that order."""
     import json
 
     from .study import _save, _write_csv, chart_unit, write_text
@@ -318,13 +319,18 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> None:
              "std": t["summary"]["std"], "message": "; ".join(f["message"] for f in t["failures"][:1])}
             for t in doc["trials"]]  # fmt: skip
     _write_csv(out / "trials.csv", rows)
+    written = ["trials.csv"]
     if doc["best"] is not None:
         write_text(out / "best.toml", best_scenario_text(study, doc["best"]))
+        written.append("best.toml")
     unit, scale = chart_unit(study.metric)
     _save(draw_history(doc, unit, scale), out / "history.png")
+    written.append("history.png")
     if doc["importance"]:
         _save(draw_importance(doc["importance"], study.metric), out / "importance.png")
-    write_text(out / "results.json", json.dumps(doc, indent=2) + "\n")
+        written.append("importance.png")
+    write_text(out / "results.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    return [*written, "results.json"]
 
 
 def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:

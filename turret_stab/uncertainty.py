@@ -100,6 +100,8 @@ def parse_uncertain(table: Any, where: str) -> tuple[list[Uncertain], list[str]]
         a, b = values
         if dist == "uniform" and math.isfinite(a) and math.isfinite(b) and not a < b:
             problems.append(f"{at}.high: not above low (got low {a:g}, high {b:g})")
+        elif dist == "uniform" and math.isfinite(a) and math.isfinite(b) and not math.isfinite(b - a):
+            problems.append(f"{at}: high - low overflows (got low {a:g}, high {b:g}, expected a finite width)")
         if dist == "normal" and math.isfinite(b) and not b > 0:
             problems.append(f"{at}.std: out of range (got {b:g}, expected > 0)")
         if dist == "lognormal":
