@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import pytest
 from conftest import SCENARIOS
@@ -60,13 +59,21 @@ def test_run_takes_duration_seed_and_set_like_a_study_override(elsewhere, capsys
     args = ["run", "paper_fig5", "--out", "o", "--duration", "2", "--seed", "7", *FAST]
     assert main([*args, "--set", "sensors.turret_gyro_noise=0.0", "--set", 'friction={kind="lugre"}']) == 0
     out = capsys.readouterr().out
-    assert "metrics_start was scaled with it, to 0.4 s" in out
+    assert "--duration 2 s: metrics_start scaled with it, the run being shorter (0.4 s)" in out  # 2 s of 10, from 2 s
     metrics = json.loads((elsewhere / "o" / "metrics.json").read_text())
     expected = load_scenario(
         "paper_fig5", {"seed": 7, "sensors.turret_gyro_noise": 0.0, "friction": {"kind": "lugre"}}, duration=2.0
     )
     assert metrics == run(expected).metrics
-    assert metrics["window"] == [0.4, 2.0] and metrics["gyro_noise_rms"] == 0.0
+    assert metrics["window_s"] == [0.4, 2.0] and metrics["gyro_noise_rms"] == 0.0
+
+
+def test_a_shortened_run_that_still_reaches_metrics_start_keeps_it_and_says_so(elsewhere, capsys):
+    """The transients before metrics_start (2 s in paper_fig5) take as long in a shorter run: 3 s of the 10 s
+    run are measured from 2 s, not from 0.6 s."""
+    assert main(["run", "paper_fig5", "--out", "o", "--duration", "3", *FAST]) == 0
+    assert "--duration 3 s: metrics_start kept (2 s)" in capsys.readouterr().out
+    assert json.loads((elsewhere / "o" / "metrics.json").read_text())["window_s"] == [2.0, 3.0]
 
 
 @pytest.mark.parametrize(
@@ -120,15 +127,13 @@ def test_a_toml_syntax_error_names_line_and_column(tmp_path, capsys):
 def test_version_and_a_fast_help():
     proc = subprocess.run([sys.executable, "-m", "turret_stab", "--version"], capture_output=True, text=True)
     assert proc.stdout.strip() == f"turret-stab {turret_stab.__version__}"
-    start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "turret_stab", "run", "--help"], capture_output=True, text=True)
-    elapsed = time.perf_counter() - start
     text = " ".join(proc.stdout.split())
-    assert proc.returncode == 0 and "metrics_start moves in proportion" in text
+    assert proc.returncode == 0 and "the metrics window keeps its start" in text
     assert "--allow-unstable" in text and "--set KEY=VALUE" in text
     modules = [sys.executable, "-c", "import sys, turret_stab.cli; print(sorted(sys.modules))"]
-    assert "mujoco" not in subprocess.run(modules, capture_output=True, text=True).stdout  # nothing heavy
-    assert elapsed < 5.0  # measured 0.1 s; a loaded CI machine gets room
+    loaded = subprocess.run(modules, capture_output=True, text=True).stdout
+    assert not any(heavy in loaded for heavy in ("mujoco", "numpy", "matplotlib"))  # --help is fast: nothing heavy
 
 
 @pytest.mark.processes

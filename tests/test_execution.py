@@ -41,7 +41,7 @@ def spec(key: str, **overrides) -> RunSpec:
 
 def test_perform_records_each_kind_of_failure_with_its_message():
     ok = perform(spec("ok"))
-    assert ok.status == "ok" and ok.metrics["window"] == pytest.approx([0.01, SHORT])
+    assert ok.status == "ok" and ok.metrics["window_s"] == pytest.approx([0.01, SHORT])
     refused = perform(spec("unstable", **UNSTABLE))
     assert refused.status == "refused" and "UNSTABLE" in refused.message and refused.metrics is None
     bad = perform(spec("bad", **{"controller.gain": -1.0}))

@@ -51,7 +51,7 @@ def test_reproduce_summary_ratio_is_the_ratio_of_the_runs(reproduced, capsys):
     assert set(summary["observers_fig4"]) == {"obs1", "obs2"}
     fig4 = json.loads((reproduced / "paper_fig4" / "metrics.json").read_text())
     assert summary["observers_fig4"]["obs2"]["estimate_std"] == fig4["observers"]["obs2"]["estimate_std"]
-    assert fig3["window"] == [0.3, 1.5]  # metrics_start scaled with the duration
+    assert fig3["window_s"] == [0.3, 1.5]  # metrics_start scaled with the duration
 
 
 def test_reproduce_rejects_a_bad_duration(tmp_path, capsys):

@@ -13,7 +13,7 @@ from turret_stab import load_scenario, run
 from turret_stab.cli import main
 
 METRIC_KEYS = {
-    "scenario", "window", "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms",
+    "scenario", "window_s", "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms",
     "hull_tracking_error", "isolation_db", "gyro_noise_rms", "gyro_noise_angle_rms", "observers", "backend",
 }  # fmt: skip
 
@@ -72,7 +72,7 @@ def test_cli_run_writes_metrics_json_and_prints_a_table(tmp_path, capsys):
     assert set(metrics) == METRIC_KEYS
     assert set(metrics["observers"]) == {"obs1", "obs2"}
     assert set(metrics["observers"]["obs2"]) == {"estimate_mean", "estimate_std", "estimate_error_rms"}
-    assert metrics["window"] == [2.0, 3.0]
+    assert metrics["window_s"] == [2.0, 3.0]
     out = capsys.readouterr().out
     assert "rate_rms" in out and "rad/s" in out
 

@@ -118,7 +118,9 @@ def test_a_noise_free_variant_runs_once_and_its_statistics_are_exact(tmp_path):
 @pytest.fixture(scope="module")
 def paper_seeds():
     """The shipped 16-seed study cut to 8 seeds of 3 s (metrics from 0.6 s)."""
-    study = dataclasses.replace(load_study(PAPER_SEEDS), seeds=8)
+    study = load_study(PAPER_SEEDS)
+    variants = [dataclasses.replace(v, overrides={**v.overrides, "metrics_start": 0.6}) for v in study.variants]
+    study = dataclasses.replace(study, seeds=8, variants=variants)
     rows = {r["variant"]: r for r in run_study(study, duration=3.0)}
     return rows["feedback_alone"], rows["fig5"]
 

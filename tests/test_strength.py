@@ -86,8 +86,8 @@ def test_every_metric_equals_its_hand_calculation_across_blocks_and_a_window_sta
     assert o2["estimate_std"] == pytest.approx(std(full.estimate["o2"][w]), rel=1e-9)
     assert o2["estimate_error_rms"] == pytest.approx(rms(full.estimate["o2"][w] - 0.05), rel=1e-9)  # Coulomb
     assert d["estimate_error_rms"] == pytest.approx(rms(full.estimate["d"][w] - full.friction[w]), rel=1e-9)
-    assert m["window"] == [0.00137, s.duration] and m["scenario"] == s.name
-    assert set(m) == {*expected, "window", "scenario", "observers"}
+    assert m["window_s"] == [0.00137, s.duration] and m["scenario"] == s.name
+    assert set(m) == {*expected, "window_s", "scenario", "observers"}
 
 
 def test_two_axis_metrics_by_hand_on_a_synthetic_trace():
@@ -126,16 +126,36 @@ def test_two_axis_metrics_by_hand_on_a_synthetic_trace():
     angle = [math.acos(min(1.0, float(b @ ref))) for b in bore]
     traverse = [(a - az[first] + math.pi) % (2 * math.pi) - math.pi for a in az[w]]
     elevation = [e - el[first] for e in el[w]]
+    across = [t * math.cos(e) for t, e in zip(traverse, el[w], strict=True)]  # azimuth change x cos(elevation)
+    times = list(full.time[w])
+
+    def std(x):
+        mean = sum(x) / len(x)
+        return math.sqrt(sum((v - mean) ** 2 for v in x) / len(x))
+
+    def line(x):  # least squares by the normal equations: (slope, rms residual)
+        nt, st, sx = len(x), sum(times), sum(x)
+        stt, stx = sum(t * t for t in times), sum(t * v for t, v in zip(times, x, strict=True))
+        slope = (nt * stx - st * sx) / (nt * stt - st * st)
+        offset = (sx - slope * st) / nt
+        return slope, rms([v - offset - slope * t for t, v in zip(times, x, strict=True)])
+
+    (t_slope, t_jitter), (e_slope, e_jitter) = line(across), line(elevation)
     assert m["los"] == pytest.approx({
         "rms_mrad": 1e3 * rms(angle), "peak_mrad": 1e3 * max(angle),
         "traverse_rms_mrad": 1e3 * rms(traverse), "elevation_rms_mrad": 1e3 * rms(elevation),
+        "traverse_std_mrad": 1e3 * std(across), "elevation_std_mrad": 1e3 * std(elevation),
+        "std_mrad": 1e3 * math.hypot(std(across), std(elevation)),
+        "traverse_jitter_mrad": 1e3 * t_jitter, "elevation_jitter_mrad": 1e3 * e_jitter,
+        "traverse_drift_mrad_s": 1e3 * t_slope, "elevation_drift_mrad_s": 1e3 * e_slope,
     }, rel=1e-7)  # fmt: skip
-    v, yaw = full.vehicle, full.axes["azimuth"].hull_rate[w]
+    v, body_yaw, steering = full.vehicle, full.axes["azimuth"].hull_rate[w], full.vehicle["hull_yaw_rate"][w]
     assert m["hull"] == pytest.approx({
-        "yaw_rate_rms": rms(yaw), "pitch_rate_rms": rms(v["hull_pitch_rate"][w]),
+        "steering_rate_rms": rms(steering), "yaw_gyro_rate_rms": rms(body_yaw),
+        "pitch_rate_rms": rms(v["hull_pitch_rate"][w]),
         "roll_rate_rms": rms(v["hull_roll_rate"][w]), "bounce_velocity_rms": rms(v["hull_bounce_velocity"][w]),
         "bounce_acceleration_rms": rms(v["hull_bounce_acceleration"][w]),
-        "yaw_tracking_error": rms(yaw - full.hull_rate_command[w]),
+        "yaw_tracking_error": rms(steering - full.hull_rate_command[w]),
     }, rel=1e-9)  # fmt: skip
     for name, axis in full.axes.items():
         got = m["axes"][name]
@@ -143,7 +163,7 @@ def test_two_axis_metrics_by_hand_on_a_synthetic_trace():
         assert got["rate_rms"] == pytest.approx(rms(axis.rate[w]), rel=1e-9)
         assert got["control_rms"] == pytest.approx(rms(axis.control[w]), rel=1e-9)
         assert got["isolation_db"] == pytest.approx(20 * math.log10(rms(axis.hull_rate[w]) / rms(axis.rate[w])))
-    assert set(m) == {"scenario", "window", "axes", "los", "hull"}
+    assert set(m) == {"scenario", "window_s", "axes", "los", "hull"}
 
 
 def test_a_turret_that_never_moved_has_null_isolation():
@@ -800,6 +820,7 @@ def test_trace_columns_are_named_as_documented_and_each_names_its_own_array():
             "hull_roll",
             "azimuth_joint",
             "elevation_joint",
+            "hull_yaw_rate",
         )
     ]
     columns = list(tr.columns())
@@ -892,7 +913,7 @@ def test_only_a_two_axis_trace_has_vehicle_columns_and_a_decimated_keeper_holds_
     from turret_stab.trace import Trace, TraceKeeper
 
     assert run(scenario("paper_fig5", duration=0.01, metrics_start=0.0)).trace.vehicle == {}
-    assert Trace.empty(3, ["o"]).vehicle == {} and len(Trace.empty(3, ["o"], vehicle=True).vehicle) == 13
+    assert Trace.empty(3, ["o"]).vehicle == {} and len(Trace.empty(3, ["o"], vehicle=True).vehicle) == 14
     keeper = TraceKeeper(10_000, ["o"], max_samples=3000)
     assert keeper.step == 4 and len(keeper.trace) == 2500
 

@@ -212,7 +212,7 @@ def test_a_frictionless_passive_turret_and_gun_keep_their_attitude_up_to_the_mas
     stays still about its trunnion."""
     unit = "0.1" if motion == "bounce" else "0.06"
     hull = f'kind = "prescribed"\n{motion}_amplitude = [{unit}]\n{motion}_frequency = [1.3]'
-    result = run(two_axis(hull))
+    result = run(two_axis(hull).replace_axis("azimuth", reference="turret"))  # the turret's own rate
     tr = result.trace
     tm = load_model(result.scenario)
     m = tm.mass_matrix()
@@ -555,24 +555,44 @@ def test_line_of_sight_angles_by_hand():
     assert angle[1] == traverse[1] == elevation[1] == 0.0
 
 
-def test_coning_of_the_hull_drifts_the_line_of_sight_in_traverse_by_half_omega_a_squared():
-    """Pitch and roll of amplitude A in quadrature at w (coning): a turret held at zero rate about its own
-    (tilted) axis turns in world azimuth at the mean rate A^2 w / 2 (psi' ~ theta' phi for small angles),
-    although its axis rate error is tiny: on rough ground the traverse error is geometry, not friction."""
+def coning(reference: str, elevation0: float = 0.0):
+    """Pitch and roll of amplitude A = 0.06 / w rad in quadrature at w = 2 pi rad/s, both axes stabilized on
+    ideal bearings, noise-free: (the run, its bore's world azimuth slope over [2, 6] s in rad/s, A^2 w / 2)."""
     w, rate = 2 * np.pi, 0.06
     hull = (f'kind = "prescribed"\npitch_amplitude = [{rate}]\npitch_frequency = [1.0]\nroll_amplitude = [{rate}]\n'
             'roll_frequency = [1.0]\nroll_phase = [1.5707963267948966]')  # fmt: skip
     axis = '[{0}.controller]\n[{0}.friction]\nkind = "paper"\ncoulomb = 0.0\nviscous = 0.0\nstribeck = 0.0\n'
-    s = two_axis(hull, duration=6.0, start=2.0, extra=axis.format("azimuth") + axis.format("elevation"))
-    result = run(s)
+    extra = f'[azimuth]\nreference = "{reference}"\n' + axis.format("azimuth") + axis.format("elevation")
+    extra += f"[gun]\nelevation0 = {elevation0}\n"
+    result = run(two_axis(hull, duration=6.0, start=2.0, extra=extra))
     tr = result.trace
     v = tr.vehicle
     azimuth = np.unwrap(np.arctan2(v["bore_y"], v["bore_x"]))
     window = tr.time >= 2.0
     slope = np.polyfit(tr.time[window], azimuth[window], 1)[0]
     amplitude = rate / w
-    assert slope == pytest.approx(amplitude**2 * w / 2, rel=0.1)
+    return result, slope, amplitude**2 * w / 2
+
+
+def test_coning_of_the_hull_drifts_a_turret_referenced_line_of_sight_by_half_omega_a_squared():
+    """Coning: a turret held at zero rate about its own (tilted) axis turns in world azimuth at the mean rate
+    A^2 w / 2 (psi' ~ theta' phi for small angles), although its axis rate error is tiny: the traverse error
+    of a turret-referenced loop on rough ground is geometry, not friction."""
+    result, slope, closed_form = coning("turret")
+    assert slope == pytest.approx(closed_form, rel=0.1)
     assert result.metrics["axes"]["azimuth"]["rate_rms"] < 0.05 * slope  # the axis itself is held
+    assert result.metrics["los"]["traverse_drift_mrad_s"] == pytest.approx(slope * 1e3, rel=0.02)
+
+
+@pytest.mark.parametrize("elevation0", [0.0, 0.1])
+def test_a_gun_referenced_azimuth_loop_holds_the_bore_through_the_same_coning(elevation0):
+    """The gun's two bore-normal rates held at zero fix the bore (its rate is w_g x x_g = (0, w_gz, -w_gy) in
+    the gun frame): no world-referenced rate is needed, and the coning drift is gone (< 1% of A^2 w / 2)."""
+    result, slope, closed_form = coning("gun", elevation0)
+    assert abs(slope) < 0.01 * closed_form
+    assert abs(result.metrics["los"]["traverse_drift_mrad_s"]) < 0.01 * closed_form * 1e3
+    turret = coning("turret", elevation0)[1]
+    assert turret > 0.5 * closed_form  # the same hull motion drifts the turret reference (A^2 w / 2 at el = 0)
 
 
 def test_a_torque_limit_clamps_the_motor_and_the_controller_does_not_wind_up():

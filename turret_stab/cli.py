@@ -72,11 +72,15 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
     def num(x: float | None, fmt: str = ".4g") -> str:
         return "n/a" if x is None else format(x, fmt)
 
-    start, end = metrics["window"]
+    start, end = metrics["window_s"]
     los, hull = metrics["los"], metrics["hull"]
     lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s",
-             f"  line of sight: rms {num(los['rms_mrad'])} mrad, peak {num(los['peak_mrad'])} mrad (traverse "
-             f"{num(los['traverse_rms_mrad'])}, elevation {num(los['elevation_rms_mrad'])} mrad rms)"]  # fmt: skip
+             f"  line of sight: {num(los['std_mrad'])} mrad 1-sigma (traverse {num(los['traverse_std_mrad'])}, "
+             f"elevation {num(los['elevation_std_mrad'])}); jitter traverse {num(los['traverse_jitter_mrad'])}, "
+             f"elevation {num(los['elevation_jitter_mrad'])} mrad; drift traverse {num(los['traverse_drift_mrad_s'])}"
+             f", elevation {num(los['elevation_drift_mrad_s'])} mrad/s",
+             f"  from the bore at the window's start: rms {num(los['rms_mrad'])} mrad, peak "
+             f"{num(los['peak_mrad'])} mrad"]  # fmt: skip
     for name, a in metrics["axes"].items():
         lines.append(f"  {name}: rate_rms {num(a['rate_rms'])} rad/s, isolation {num(a['isolation_db'], '.1f')} dB, "
                      f"control_rms {num(a['control_rms'])} N m")  # fmt: skip
@@ -85,8 +89,8 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
                 f"    {obs}: estimate mean {num(o['estimate_mean'])}, error rms {num(o['estimate_error_rms'])} N m"
             )
     bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
-    lines.append(f"  hull: pitch {num(hull['pitch_rate_rms'])}, roll {num(hull['roll_rate_rms'])} rad/s rms; bounce "
-                 f"{bounce} m/s, {accel} m/s^2 rms")  # fmt: skip
+    lines.append(f"  hull: steering {num(hull['steering_rate_rms'])}, pitch {num(hull['pitch_rate_rms'])}, roll "
+                 f"{num(hull['roll_rate_rms'])} rad/s rms; bounce {bounce} m/s, {accel} m/s^2 rms")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -122,7 +126,7 @@ def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
         rows.append((f"{name} estimate mean", num(obs["estimate_mean"]), "N m"))
         rows.append((f"{name} estimate std", num(obs["estimate_std"]), "N m"))
         rows.append((f"{name} error vs Coulomb level (rms)", num(obs["estimate_error_rms"]), "N m"))
-    start, end = metrics["window"]
+    start, end = metrics["window_s"]
     lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s"]
     width = max(len(r[0]) for r in rows)
     lines += [f"  {name:<{width}}  {value:>11}  {unit}" for name, value, unit in rows]
@@ -208,7 +212,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"turret-stab: note: {result.backend_note}", file=sys.stderr)
     print(format_metrics(result.metrics, scenario))
     if args.duration is not None:
-        print(f"  --duration {args.duration:g} s: metrics_start was scaled with it, to {scenario.metrics_start:g} s")
+        full = _scenario_from_args(argparse.Namespace(**{**vars(args), "duration": None}))
+        kept = "kept" if scenario.metrics_start == full.metrics_start else "scaled with it, the run being shorter"
+        print(f"  --duration {args.duration:g} s: metrics_start {kept} ({scenario.metrics_start:g} s)")
     print(f"  wall time {wall:.2f} s; wrote {', '.join(written)} in {out}")
     if RECORDING_FILE in written:
         print(f"  view: rerun {out / RECORDING_FILE}")
@@ -324,8 +330,9 @@ def _positive_float(text: str) -> float:
 
 
 DURATION_HELP = (
-    "shorten every run to S simulated seconds; metrics_start moves in proportion (a 10 s run measured from "
-    "2 s, shortened to 5 s, is measured from 1 s)"
+    "run every run for S simulated seconds; the metrics window keeps its start (a 10 s run measured from 2 s, "
+    "shortened to 5 s, is measured from 2 s), unless the run ends before it: then it starts at the same "
+    "fraction (shortened to 1 s: from 0.2 s); metrics.json states the window (window_s)"
 )
 
 

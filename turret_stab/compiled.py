@@ -47,7 +47,16 @@ from numba.extending import intrinsic
 from . import kernels
 from .errors import SimulationError
 from .friction import LuGreFriction, MujocoFrictionloss, PaperFriction
-from .loop import RATE_LIMIT, SAMPLED_COLUMNS, STEP_ROUNDING, TORQUE_LIMIT, _divergence, _reset_error
+from .loop import (
+    RATE_LIMIT,
+    SAMPLED_COLUMNS,
+    SECANT_LIMIT,
+    SECANT_MIN_COS,
+    STEP_ROUNDING,
+    TORQUE_LIMIT,
+    _divergence,
+    _reset_error,
+)
 from .observers import (
     DisturbanceObserver,
     ExtendedStateObserver,
@@ -122,14 +131,14 @@ OBSERVER_KINDS = {ReducedOrderObserver: 0, StateObserver: 1, FriedlandParkObserv
 # Per axis (at iv[I_HEADER + a]): ids, friction, controller, observers, compensation, columns.
 (A_DOF, A_MOTOR, A_GYRO, A_BASE, A_RATE, A_ANGLE_QPOS, A_FRICTION, A_FRICTION_P, A_FRICTION_X, A_CONTROLLER,
  A_ORDER, A_COEFFS, A_Z, A_FEEDBACK_X, A_COMP_X, A_COMP_SIGNED, A_SIGN_MODE, A_N_OBS, A_COL_V, A_COL_VD, A_COL_VR,
- A_COL_ANGLE, A_COL_UF, A_COL_UC, A_COL_FR, A_NOISE_V, A_NOISE_VD, A_NOISE_VR, A_FLOATS, A_STATE,
- A_OBS) = range(31)  # fmt: skip
+ A_COL_ANGLE, A_COL_UF, A_COL_UC, A_COL_FR, A_NOISE_V, A_NOISE_VD, A_NOISE_VR, A_FLOATS, A_STATE, A_SECANT_QPOS,
+ A_OBS) = range(32)  # fmt: skip
 O_KIND, O_P, O_NP, O_X, O_NX, O_EST, O_RATE, O_SIZE = range(8)  # per observer, from iv[axis + A_OBS]
 AF_GYRO_SIGN, AF_BASE_SIGN, AF_SIGN_WIDTH, AF_LOW, AF_HIGH = range(5)  # axis floats at iv[axis + A_FLOATS]
 AX_U_PREV, AX_FRICTION_NOW = range(2)  # axis state at iv[axis + A_STATE]
 F_INV_TIMESTEP, F_HULL_GAIN, F_MOMENT, F_HEADER = range(4)
 X_LAST_SAMPLE, X_STATUS, X_STATUS_AXIS, X_STATUS_K, X_STATUS_VALUE, X_HEADER = range(6)
-STATUS_OK, STATUS_RATE, STATUS_TORQUE, STATUS_RESET, STATUS_FOREIGN = range(5)
+STATUS_OK, STATUS_RATE, STATUS_TORQUE, STATUS_RESET, STATUS_FOREIGN, STATUS_SECANT = range(6)
 VEHICLE_NONE, VEHICLE_TERRAIN, VEHICLE_PRESCRIBED = range(3)
 V_BLOCK, V_FIRST, V_WIDTH, V_DOFS, V_DRIVES, V_GAINS, V_N_RECORDED, V_RECORDED = 0, 1, 2, 3, 6, 9, 10, 11
 """The vehicle record at iv[I_VEHICLE_AT]: its command block, road actuators or drives, recorded columns."""
@@ -162,6 +171,14 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
     """One control sample of axis record ``a`` (ClosedLoop's ``AxisLoop.sample``); False if it diverged."""
     n = iv[I_BLOCK_SAMPLES]
     af, ax = iv[a + A_FLOATS], iv[a + A_STATE]
+    if iv[a + A_SECANT_QPOS] >= 0:  # the gun reference: u_motor = u / cos(el)
+        c = cos(qpos[iv[a + A_SECANT_QPOS]])
+        if not c >= SECANT_MIN_COS:
+            sv[X_STATUS] = STATUS_SECANT
+            sv[X_STATUS_VALUE] = qpos[iv[a + A_SECANT_QPOS]]
+            return False
+    else:
+        c = 1.0
     v = fv[af + AF_GYRO_SIGN] * sensors[iv[a + A_GYRO]]
     v_r = sensors[iv[a + A_RATE]]
     v_m = v + _doubles(iv[a + A_NOISE_V], n)[j]
@@ -183,19 +200,20 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
         order, c0 = iv[a + A_ORDER], iv[a + A_COEFFS]
         e = -(sv[fb_x + 1] if fb_x >= 0 else v_m)
         low, high = fv[af + AF_LOW], fv[af + AF_HIGH]
-        u_f = tdf2_update(fv, c0, c0 + order + 1, sv, iv[a + A_Z], order, e, low - u_c, high - u_c)
-        u = u_f + u_c
+        u_f = tdf2_update(fv, c0, c0 + order + 1, sv, iv[a + A_Z], order, e, low * c - u_c, high * c - u_c)
+        u_prev = u_f + u_c
+        u = u_prev / c
         ctrl[iv[a + A_MOTOR]] = u
     else:
-        u_f = u_c = u = 0.0
-    sv[ax + AX_U_PREV] = u
+        u_f = u_c = u = u_prev = 0.0
+    sv[ax + AX_U_PREV] = u_prev
     _doubles(iv[a + A_COL_V], n)[j] = v
     _doubles(iv[a + A_COL_VD], n)[j] = v_d
     _doubles(iv[a + A_COL_VR], n)[j] = v_r
     if iv[a + A_ANGLE_QPOS] >= 0:
         _doubles(iv[a + A_COL_ANGLE], n)[j] = qpos[iv[a + A_ANGLE_QPOS]]
-    _doubles(iv[a + A_COL_UF], n)[j] = u_f
-    _doubles(iv[a + A_COL_UC], n)[j] = u_c
+    _doubles(iv[a + A_COL_UF], n)[j] = u_f / c
+    _doubles(iv[a + A_COL_UC], n)[j] = u_c / c
     _doubles(iv[a + A_COL_FR], n)[j] = sv[ax + AX_FRICTION_NOW]
     if not (-RATE_LIMIT <= v <= RATE_LIMIT):
         sv[X_STATUS] = STATUS_RATE
@@ -326,6 +344,8 @@ def _raise_status(state: np.ndarray, loop) -> None:
     time, value = state[X_STATUS_K] * period, float(state[X_STATUS_VALUE])
     if status == STATUS_RATE:
         raise _divergence(time, f"{label}rate/v", value, RATE_LIMIT, "rad/s")
+    if status == STATUS_SECANT:
+        raise _divergence(time, "elevation/angle", value, SECANT_LIMIT, "rad")
     raise _divergence(time, f"{label}control/u", value, TORQUE_LIMIT, "N m")
 
 
@@ -491,7 +511,8 @@ class CompiledCallbacks:
         r = [0] * (A_OBS + 1)
         r[A_DOF] = arrays.index(am.dof, nv, f"{spec.name} DOF")
         r[A_MOTOR] = arrays.index(am.motor, nu, f"{spec.name} motor")
-        r[A_GYRO] = arrays.index(am.gyro, nsensor, f"{spec.name} gyro")
+        r[A_GYRO] = arrays.index(axis.gyro, nsensor, f"{spec.name} gyro")
+        r[A_SECANT_QPOS] = arrays.index(axis.secant_qpos, nq, "elevation qpos") if axis.secant_qpos >= 0 else -1
         r[A_BASE] = arrays.index(am.base, nsensor, f"{spec.name} base gyro")
         r[A_RATE] = arrays.index(am.rate, nsensor, f"{spec.name} rate sensor")
         r[A_ANGLE_QPOS] = arrays.index(axis.angle_qpos, nq, f"{spec.name} qpos") if axis.angle_qpos >= 0 else -1
@@ -514,7 +535,7 @@ class CompiledCallbacks:
             r[A_Z] = arrays.add_state(controller.z)
             self._copied_back.append((controller.z, r[A_Z]))
         low, high = axis.torque_limits
-        r[A_FLOATS] = arrays.add_floats([am.gyro_sign, am.base_sign, axis.sign_width, low, high])
+        r[A_FLOATS] = arrays.add_floats([axis.gyro_sign, am.base_sign, axis.sign_width, low, high])
         r[A_COMP_SIGNED] = int(bool(axis.compensation_signed))
         r[A_SIGN_MODE] = axis.sign_mode
         r[A_N_OBS] = len(axis.observers)

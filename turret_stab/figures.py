@@ -195,7 +195,7 @@ def draw_summary(result: RunResult) -> Figure:
 def draw_vehicle_summary(result: RunResult) -> Figure:
     """A two-axis run: line-of-sight error, each axis's inertial rate (and its base's), each axis's torques
     and friction, and the hull's rates."""
-    from .metrics import line_of_sight
+    from .metrics import bore_angles
 
     tr, m = result.trace, result.metrics
     names = list(tr.axes)
@@ -205,27 +205,22 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
     bore = np.column_stack([v["bore_x"], v["bore_y"], v["bore_z"]])
     window = tr.time >= result.scenario.metrics_start - 1e-12
     ref = bore[np.flatnonzero(window)[0]] if window.any() else bore[0]
-    _, traverse, elevation = line_of_sight(bore, ref)
+    traverse, elevation = bore_angles(bore, ref)
+    los = m["los"]
+
+    def num(x: float | None) -> str:
+        return "n/a" if x is None else f"{x:.3g}"
+
     ax = axes[0]
-    _line(
-        ax,
-        tr.time,
-        traverse * MRAD,
-        lw=0.8,
-        color="C0",
-        label=f"traverse: rms {m['los']['traverse_rms_mrad']:.3g} mrad",
-    )
-    _line(
-        ax,
-        tr.time,
-        elevation * MRAD,
-        lw=0.8,
-        color="C3",
-        label=f"elevation: rms {m['los']['elevation_rms_mrad']:.3g} mrad",
-    )
+    _line(ax, tr.time, traverse * MRAD, lw=0.8, color="C0",
+          label=f"traverse: {num(los['traverse_std_mrad'])} mrad 1-sigma, jitter {num(los['traverse_jitter_mrad'])}, "
+          f"drift {num(los['traverse_drift_mrad_s'])} mrad/s")  # fmt: skip
+    _line(ax, tr.time, elevation * MRAD, lw=0.8, color="C3",
+          label=f"elevation: {num(los['elevation_std_mrad'])} mrad 1-sigma, jitter "
+          f"{num(los['elevation_jitter_mrad'])}, drift {num(los['elevation_drift_mrad_s'])} mrad/s")  # fmt: skip
     ax.set_ylabel("LOS error (mrad)")
-    ax.set_title(f"Line of sight against its direction at the window's start: rms {m['los']['rms_mrad']:.3g} mrad, "
-                 f"peak {m['los']['peak_mrad']:.3g} mrad", fontsize=10)  # fmt: skip
+    ax.set_title(f"Line of sight from its direction at the window's start: {num(los['std_mrad'])} mrad 1-sigma "
+                 f"(root-sum-square of both; peak {num(los['peak_mrad'])} mrad)", fontsize=10)  # fmt: skip
     for i, name in enumerate(names):
         a, am = tr.axes[name], m["axes"][name]
         ax = axes[1 + 2 * i]

@@ -70,6 +70,10 @@ TORQUE_LIMIT = 1e6
 """N m: a motor torque beyond this (or not finite) stops the run as diverged."""
 ESTIMATE_LIMIT = 1e6
 """N m or rad/s: an observer estimate beyond this (or not finite) stops the run as diverged."""
+SECANT_LIMIT = 1.0
+"""rad: the elevation up to which the gun-referenced azimuth loop applies its secant ``1 / cos(el)`` (1.85 at
+the limit); beyond it the run stops (a traverse drive cannot turn the bore near the zenith)."""
+SECANT_MIN_COS = math.cos(SECANT_LIMIT)
 
 
 def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
@@ -168,6 +172,11 @@ class AxisLoop:
         qvel, qfrc, ctrl, sensors = (memoryview(a) for a in (d.qvel, d.qfrc_passive, d.ctrl, d.sensordata))
         dof, motor = am.dof, am.motor
         gyro, gyro_sign, base, base_sign, rate = am.gyro, am.gyro_sign, am.base, am.base_sign, am.rate
+        self.reference = spec.resolved_reference(tm.layout.name)
+        secant_qpos = -1  # the elevation joint's qpos when the motor torque carries the secant
+        if self.reference == "gun":
+            gyro, gyro_sign, secant_qpos = tm.extra["gun_gyro_z"], 1.0, tm.axis("elevation").qpos
+        self.gyro, self.gyro_sign, self.secant_qpos = gyro, gyro_sign, secant_qpos
         inertia = am.inertia
         friction = spec.friction
         application = getattr(friction, "application", "memoryless") if friction is not None else "none"
@@ -236,6 +245,12 @@ class AxisLoop:
 
         def sample(k: int, j: int) -> None:
             nonlocal u_prev
+            if secant_qpos >= 0:  # the loop acts on the bore's traverse rate: u_motor = u / cos(el)
+                c = math.cos(qpos[secant_qpos])
+                if not c >= SECANT_MIN_COS:
+                    raise _divergence(k * period, "elevation/angle", qpos[secant_qpos], SECANT_LIMIT, "rad")
+            else:
+                c = 1.0
             v = gyro_sign * sensors[gyro]
             v_r = sensors[rate]
             v_m = v + n_v[j]
@@ -249,20 +264,20 @@ class AxisLoop:
                     rate_col[j] = x[1]
             if update_controller is not None:
                 u_c = compensation_torque(comp_x[0], s, comp_signed) if comp_x is not None else 0.0
-                u_f = update_controller(-(fb_x[1] if fb_x is not None else v_m), low - u_c, high - u_c)
-                u = u_f + u_c
+                u_f = update_controller(-(fb_x[1] if fb_x is not None else v_m), low * c - u_c, high * c - u_c)
+                u_prev = u_f + u_c  # the torque about the stabilized rate's axis: what the observers' plant sees
+                u = u_prev / c
                 ctrl[motor] = u
             else:
-                u_f = u_c = u = 0.0
-            u_prev = u
+                u_f = u_c = u = u_prev = 0.0
             # Columns derived from these (time, measured rates, angle, u) are filled per block.
             v_col[j] = v
             vd_col[j] = v_d
             vr_col[j] = v_r
             if angle_qpos >= 0:
                 angle_col[j] = qpos[angle_qpos]  # relative; the hull angle is added per block
-            uf_col[j] = u_f
-            uc_col[j] = u_c
+            uf_col[j] = u_f / c  # at the motor
+            uc_col[j] = u_c / c
             fr_col[j] = state.friction_now
             if not (-RATE_LIMIT <= v <= RATE_LIMIT):
                 raise _divergence(k * period, f"{label}rate/v", v, RATE_LIMIT, "rad/s")
@@ -338,7 +353,8 @@ class ClosedLoop:
         two_axis = tm.layout.name == "two_axis"
         rng = np.random.default_rng(scenario.seed)
         self.noise_sources = [
-            NoiseSource(spec.sensors.resolved(tm.sensor_noise(i)), rng) for i, spec in enumerate(scenario.axes)
+            NoiseSource(spec.sensors.resolved(tm.sensor_noise(i, spec.resolved_reference(tm.layout.name))), rng)
+            for i, spec in enumerate(scenario.axes)
         ]
         self.noise_blocks = [{channel: np.zeros(block_samples) for channel in CHANNELS} for _ in scenario.axes]
         self.block_start = 0  # index of the block's first sample (the callbacks use k % block_samples)

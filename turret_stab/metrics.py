@@ -58,6 +58,44 @@ class _Moments:
         return max(abs(self.maximum), abs(self.minimum)) if self.n else math.nan
 
 
+class _Line:
+    """The least-squares straight line through a stream of blocks of (t, x), merged exactly (the bivariate
+    form of :class:`_Moments`): its ``slope`` and the ``residual_std`` about it, and ``x``'s own moments."""
+
+    __slots__ = ("mean_t", "mean_x", "mtt", "mtx", "n", "x")
+
+    def __init__(self) -> None:
+        self.n, self.mean_t, self.mean_x, self.mtt, self.mtx = 0, 0.0, 0.0, 0.0, 0.0
+        self.x = _Moments()
+
+    def add(self, t: np.ndarray, x: np.ndarray) -> None:
+        if len(x) == 0:
+            return
+        self.x.add(x)
+        n_b = len(x)
+        mt_b, mx_b = float(np.mean(t)), float(np.mean(x))
+        mtt_b = float(np.sum(np.square(t - mt_b)))
+        mtx_b = float(np.sum((t - mt_b) * (x - mx_b)))
+        n = self.n + n_b
+        dt, dx = mt_b - self.mean_t, mx_b - self.mean_x
+        self.mtt += mtt_b + dt * dt * self.n * n_b / n
+        self.mtx += mtx_b + dt * dx * self.n * n_b / n
+        self.mean_t += dt * n_b / n
+        self.mean_x += dx * n_b / n
+        self.n = n
+
+    @property
+    def slope(self) -> float:
+        return self.mtx / self.mtt if self.mtt > 0 else math.nan
+
+    @property
+    def residual_std(self) -> float:
+        """sqrt of the mean squared residual about the line (x's variance less the line's part)."""
+        if self.mtt <= 0:
+            return math.nan
+        return math.sqrt(max(0.0, self.x.m2 - self.mtx * self.mtx / self.mtt) / self.n)
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -143,8 +181,10 @@ class MetricsAccumulator:
         self.multi = len(scenario.axes) > 1
         self.axes = {a.name: _AxisMetrics(a, scenario.sim.period, not self.multi) for a in scenario.axes}
         self.reference: np.ndarray | None = None  # the bore at the window's first sample
-        keys = ("los", "traverse", "elevation", "yaw", "pitch", "roll", "bounce", "bounce_acc", "tracking")
+        keys = ("los", "traverse", "elevation", "steering", "yaw_gyro", "pitch", "roll", "bounce", "bounce_acc",
+                "tracking")  # fmt: skip
         self.vehicle = {key: _Moments() for key in keys}
+        self.lines = {"traverse": _Line(), "elevation": _Line()}  # stabilization accuracy per axis
 
     def add(self, block: Trace, start: int = 0) -> None:
         # the samples at t >= metrics_start: times ascend, so they are the rows from the first such one
@@ -165,9 +205,14 @@ class MetricsAccumulator:
         m["los"].add(los)
         m["traverse"].add(traverse)
         m["elevation"].add(elevation)
-        hull_yaw = block.axes[self.scenario.axes[0].name].hull_rate[window]
-        m["yaw"].add(hull_yaw)
-        m["tracking"].add(hull_yaw - block.hull_rate_command[window])
+        t = block.time[window] - self.scenario.metrics_start
+        along, up = bore_angles(bore, self.reference)
+        self.lines["traverse"].add(t, along)
+        self.lines["elevation"].add(t, up)
+        steering = v["hull_yaw_rate"][window]
+        m["steering"].add(steering)
+        m["yaw_gyro"].add(block.axes[self.scenario.axes[0].name].hull_rate[window])
+        m["tracking"].add(steering - block.hull_rate_command[window])
         m["pitch"].add(v["hull_pitch_rate"][window])
         m["roll"].add(v["hull_roll_rate"][window])
         m["bounce"].add(v["hull_bounce_velocity"][window])
@@ -177,23 +222,32 @@ class MetricsAccumulator:
         """Metrics (see README, "Metrics"); keys and units are part of the product."""
         head = {
             "scenario": self.scenario.name,
-            "window": [float(self.scenario.metrics_start), float(self.scenario.duration)],
+            "window_s": [float(self.scenario.metrics_start), float(self.scenario.duration)],
         }
         if not self.multi:
             return {**head, **next(iter(self.axes.values())).result()}
         m = self.vehicle
+        along, up = self.lines["traverse"], self.lines["elevation"]
         mrad = 1e3
         return {
             **head,
             "axes": {name: acc.result() for name, acc in self.axes.items()},
             "los": {
+                "std_mrad": _finite(math.hypot(along.x.std, up.x.std) * mrad),
+                "traverse_std_mrad": _finite(along.x.std * mrad),
+                "elevation_std_mrad": _finite(up.x.std * mrad),
+                "traverse_jitter_mrad": _finite(along.residual_std * mrad),
+                "elevation_jitter_mrad": _finite(up.residual_std * mrad),
+                "traverse_drift_mrad_s": _finite(along.slope * mrad),
+                "elevation_drift_mrad_s": _finite(up.slope * mrad),
                 "rms_mrad": _finite(m["los"].rms * mrad),
                 "peak_mrad": _finite(m["los"].peak_abs * mrad),
                 "traverse_rms_mrad": _finite(m["traverse"].rms * mrad),
                 "elevation_rms_mrad": _finite(m["elevation"].rms * mrad),
             },
             "hull": {
-                "yaw_rate_rms": _finite(m["yaw"].rms),
+                "steering_rate_rms": _finite(m["steering"].rms),
+                "yaw_gyro_rate_rms": _finite(m["yaw_gyro"].rms),
                 "pitch_rate_rms": _finite(m["pitch"].rms),
                 "roll_rate_rms": _finite(m["roll"].rms),
                 "bounce_velocity_rms": _finite(m["bounce"].rms),
@@ -201,6 +255,16 @@ class MetricsAccumulator:
                 "yaw_tracking_error": _finite(m["tracking"].rms),
             },
         }
+
+
+def bore_angles(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(traverse, elevation) in rad of the unit bore vectors ``bore`` (n, 3) from ``reference``, as the field
+    measures stabilization accuracy: the change of the bore's world azimuth times the cosine of its
+    elevation (an angle across the line of sight), and the change of its elevation above the horizontal."""
+    elevation = np.arcsin(np.clip(bore[:, 2], -1.0, 1.0))
+    azimuth = np.arctan2(bore[:, 1], bore[:, 0])
+    change = (azimuth - math.atan2(reference[1], reference[0]) + math.pi) % (2 * math.pi) - math.pi
+    return change * np.cos(elevation), elevation - math.asin(max(-1.0, min(1.0, float(reference[2]))))
 
 
 def line_of_sight(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

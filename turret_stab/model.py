@@ -9,9 +9,11 @@ Two layouts, told apart by their joint names (the MJCF contract the loop relies 
   ``azimuth`` and ``elevation``; torque motors ``hull_drive``, ``bounce_drive``, ``pitch_drive``,
   ``roll_drive``, ``azimuth_motor`` and ``elevation_motor``; gyros ``hull_gyro``, ``turret_gyro`` and
   ``gun_gyro``; jointvel ``azimuth_rate`` and ``elevation_rate``; accelerometer ``trunnion_accel``.
-  Axis ``azimuth`` stabilizes the turret's inertial rate about its own z (turret gyro z; its base
-  rate is the hull gyro's z), axis ``elevation`` the gun's about the trunnion (the elevation joint
-  turns about the gun's -y, so the rate is minus the gun gyro's y; its base is the turret gyro's -y).
+  Axis ``azimuth`` stabilizes, with the ``"gun"`` reference (the default), the gun's inertial rate
+  about its own z (gun gyro z, the bore's traverse rate), or with ``"turret"`` the turret's about its
+  own z (turret gyro z); its base rate is the hull gyro's z. Axis ``elevation`` stabilizes the gun's
+  rate about the trunnion (the elevation joint turns about the gun's -y, so the rate is minus the gun
+  gyro's y; its base is the turret gyro's -y).
 
 Each stabilized joint is an :class:`AxisModel` with its inertia J: the joint-space mass matrix entry
 M[dof, dof] at the initial pose, the inertia of the body and everything it carries about the joint
@@ -250,6 +252,8 @@ class TurretModel:
         if layout is TWO_AXIS:
             tm.extra["trunnion_accel"] = int(m.sensor_adr[ids["trunnion_accel"]])
             tm.extra["gun_body"] = int(m.jnt_bodyid[ids["elevation"]])
+            tm.extra["gun_gyro"] = ids["gun_gyro"]
+            tm.extra["gun_gyro_z"] = int(m.sensor_adr[ids["gun_gyro"]]) + 2  # the bore's traverse rate
         mass = tm.mass_matrix()
         tm.axes = tuple(
             AxisModel(
@@ -301,10 +305,13 @@ class TurretModel:
     def relative_rate(self) -> int:
         return self.axes[0].rate
 
-    def sensor_noise(self, axis: int = 0) -> dict[str, float]:
-        """The MJCF ``noise`` attributes (std) of an axis's three rate sensors, by channel."""
+    def sensor_noise(self, axis: int = 0, reference: str = "turret") -> dict[str, float]:
+        """The MJCF ``noise`` attributes (std) of an axis's three rate sensors, by channel (its own gyro is the
+        gun gyro with the ``"gun"`` reference)."""
         m = self.model
         gyro, base, rate = self.axes[axis].sensor_ids
+        if reference == "gun":
+            gyro = self.extra["gun_gyro"]
         return {
             "turret_gyro": float(m.sensor_noise[gyro]),
             "hull_gyro": float(m.sensor_noise[base]),

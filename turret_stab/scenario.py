@@ -114,10 +114,20 @@ class AxisSpec:
     observers: tuple = ()
     compensation: CompensationSpec = field(default_factory=CompensationSpec)
     prefix: str = ""
+    reference: str | None = None
+    """Where the axis's rate gyro sits (the two-axis azimuth's ``[azimuth] reference``): ``"gun"``, the
+    gun-mounted gyro about the gun's own z (the bore's traverse rate) with the secant ``1 / cos(el)`` on the
+    motor torque, or ``"turret"``, the turret's gyro about the azimuth axis; None: the model's default
+    (:data:`REFERENCE_DEFAULT`)."""
 
     def __post_init__(self) -> None:
         if isinstance(self.observers, list):
             object.__setattr__(self, "observers", tuple(self.observers))
+
+    def resolved_reference(self, layout: str) -> str:
+        """``reference``, or the default of an axis of that name in a model of ``layout`` ("one_axis",
+        "two_axis")."""
+        return self.reference or REFERENCE_DEFAULT.get((layout, self.name), "turret")
 
     @property
     def passive(self) -> bool:
@@ -223,6 +233,9 @@ class Scenario:
 
 def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
     pre = axis.prefix
+    if axis.reference is not None and axis.reference not in REFERENCES:
+        problems.add(f"{pre}reference", f"unknown (got {short_repr(axis.reference)}, expected one of "
+                     f"{', '.join(repr(r) for r in REFERENCES)})")  # fmt: skip
     check(axis.sensors, f"{pre}sensors", problems)
     check(axis.compensation, f"{pre}compensation", problems)
     if axis.controller is not None:
@@ -234,6 +247,10 @@ def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
 
 
 AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation")
+REFERENCES = ("gun", "turret")
+"""Where a two-axis azimuth loop's rate gyro sits (``[azimuth] reference``)."""
+REFERENCE_DEFAULT = {("two_axis", "azimuth"): "gun"}
+"""The reference of an axis whose scenario names none, by (layout, axis); any other axis: "turret"."""
 _SECTIONS = ("sim", "hull", *AXIS_TABLES, "azimuth", "elevation", "gun", "vehicle")
 
 
@@ -294,9 +311,17 @@ def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where:
 
 def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model: TurretModel | None,
                 problems: Problems) -> None:  # fmt: skip
-    """An axis's own rules: observer names, references between its tables, its friction's step bound
-    and its controller's sampling. ``declared``: the observer names its file declares."""
+    """An axis's own rules: observer names, references between its tables, its friction's step bound,
+    its controller's sampling and where its gyro may sit. ``declared``: the observer names its file declares."""
     pre = axis.prefix
+    if model is not None and axis.reference is not None:
+        allowed = ("gun", "turret") if (model.layout.name, axis.name) == ("two_axis", "azimuth") else ()
+        if axis.reference not in allowed:
+            where = "only the two-axis azimuth loop chooses its gyro (the elevation gyro is on the gun)"
+            if model.layout.name == "one_axis":
+                where = "the one-axis turret has no gun: its gyro is the turret's"
+            if axis.reference in REFERENCES:
+                problems.add(f"{pre}reference", f"not for this axis (got {axis.reference!r}: {where})")
     observers = list(axis.observers)
     if len(observers) > MAX_OBSERVERS:
         problems.add(f"{pre}observer", f"too many observers (got {len(observers)}, expected at most {MAX_OBSERVERS})")
@@ -529,9 +554,17 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
                 problems.add(at(name), f"must be a table (got {type(raw).__name__}, expected [{name}])")
                 continue
             for key in raw:
-                if key not in AXIS_TABLES:
-                    problems.add(at(f"{name}.{key}"), f"unknown key (expected one of {', '.join(AXIS_TABLES)})")
+                if key not in (*AXIS_TABLES, "reference"):
+                    problems.add(at(f"{name}.{key}"), f"unknown key (expected one of {', '.join(AXIS_TABLES)}, "
+                                 "reference)")  # fmt: skip
+            reference = raw.get("reference")
+            if reference is not None and reference not in REFERENCES:
+                problems.add(at(f"{name}.reference"), f"unknown (got {short_repr(reference)}, expected one of "
+                             f"{', '.join(repr(r) for r in REFERENCES)})")  # fmt: skip
+                reference = None
             axis, declared[name] = _parse_axis(raw, name, f"{name}.", at, problems)
+            if axis is not None and reference is not None:
+                axis = dataclasses.replace(axis, reference=reference)
             axes.append(axis)
     local = Problems()
     valid_axes = [a for a in axes if a is not None]
@@ -660,12 +693,14 @@ def scenario_from_text(text: str, source: str = "<scenario>", overrides: dict[st
 def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, duration: float | None = None) -> Scenario:
     """Read and validate a scenario TOML file, with optional dotted-key ``overrides``.
 
-    ``duration`` (s) shortens the run, scaling ``metrics_start`` in proportion. Raises
-    :class:`ScenarioError` listing every problem.
+    ``duration`` (s) replaces the run's duration; the metrics window keeps its start (the transients
+    before ``metrics_start``, a road's ramp and the observers' convergence, take as long in a shorter run)
+    unless the run now ends before it: then it starts at the same fraction of the run
+    (:func:`window_start`). Raises :class:`ScenarioError` listing every problem.
     """
     if duration is not None:
         full = load_scenario(path, overrides)
-        start = full.metrics_start * duration / full.duration
+        start = window_start(full.metrics_start, full.duration, duration)
         return load_scenario(path, {**(overrides or {}), "duration": duration, "metrics_start": start})
     if other_kind(path, "scenario") is not None:
         raise ScenarioError(
@@ -673,6 +708,12 @@ def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, dur
         )
     path = resolve(path, "scenario")
     return scenario_from_text(read_text_file(path, "scenario"), str(path), overrides)
+
+
+def window_start(metrics_start: float, duration: float, new_duration: float) -> float:
+    """s: the start of the metrics window of a run of ``duration`` measured from ``metrics_start`` when it runs
+    ``new_duration`` instead: the same start if the run is still longer than that, else the same fraction."""
+    return metrics_start if metrics_start < new_duration else metrics_start * new_duration / duration
 
 
 def to_toml(doc: dict[str, Any]) -> str:

@@ -177,7 +177,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         settings, found = parse_tune(doc, str(path))
         problems += found
         if "metric" not in doc:
-            problems.append(f"{path}: metric: missing (a tuning minimizes it: rate_rms, los.rms_mrad, ...)")
+            problems.append(f"{path}: metric: missing (a tuning minimizes it: rate_rms, los.std_mrad, ...)")
     else:
         problems += [f'{path}: {k}: only a kind = "tune" study has it' for k in TUNE_KEYS if k in doc]
     metric = doc.get("metric", "")
@@ -299,8 +299,12 @@ def metric_names(scenario: Scenario) -> list[str]:
 
 def is_deterministic(scenario: Scenario) -> bool:
     """True if no channel has noise: the run does not depend on its seed."""
-    noise = scenario.sensors.resolved(TurretModel.load(scenario.sim.model, scenario.sim.timestep).sensor_noise())
-    return not any(noise.values())
+    tm = TurretModel.load(scenario.sim.model, scenario.sim.timestep)
+    for i, axis in enumerate(scenario.axes):
+        noise = axis.sensors.resolved(tm.sensor_noise(i, axis.resolved_reference(tm.layout.name)))
+        if any(noise.values()):
+            return False
+    return True
 
 
 def variant_seeds(study: Study, variant: Variant) -> tuple[list[int], bool]:
@@ -456,14 +460,14 @@ def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
 
 def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
     """The metrics a study's table, charts and paired ratios show: the paper's rate_rms and angle_rms, or
-    a two-axis run's line-of-sight rms and each axis's rate_rms."""
+    a two-axis run's line-of-sight accuracy (1-sigma, both axes) and each axis's rate_rms."""
     with_runs = [r for r in rows if r["runs"]]
     if not with_runs:
         return ("rate_rms", "angle_rms")
     metrics = with_runs[0]["runs"][0]["metrics"]
     if "axes" not in metrics:
         return ("rate_rms", "angle_rms")
-    return ("los.rms_mrad", *(f"{axis}.rate_rms" for axis in metrics["axes"]))
+    return ("los.std_mrad", *(f"{axis}.rate_rms" for axis in metrics["axes"]))
 
 
 def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:

@@ -37,8 +37,10 @@ DEFAULT_STATIONS = (2.25, 1.35, 0.45, -0.45, -1.35, -2.25)
 RECORDED_COLUMNS = (
     "hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate", "hull_bounce_acceleration", "bore_x", "bore_y",
     "bore_z", "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint",
+    "hull_yaw_rate",
 )  # fmt: skip
-"""The vehicle columns :meth:`VehicleLoop.record` writes per sample, in its order."""
+"""The vehicle columns :meth:`VehicleLoop.record` writes per sample, in its order (``hull_yaw_rate``: the
+steering, the rate of the ``hull_yaw`` joint, i.e. the hull's world yaw rate about the vertical)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -200,7 +202,8 @@ class VehicleLoop:
             self.passives.append(equilibrator)
         v = block.vehicle
         cols = [memoryview(v[name]) for name in RECORDED_COLUMNS]
-        bounce_c, pitch_c, roll_c, acc_c, bx_c, by_c, bz_c, tz_c, qb_c, qp_c, qr_c, qa_c, qe_c = cols
+        bounce_c, pitch_c, roll_c, acc_c, bx_c, by_c, bz_c, tz_c, qb_c, qp_c, qr_c, qa_c, qe_c, yaw_c = cols
+        d_yaw = tm.hull_dof
         self.gun_row = gun_row = 9 * tm.extra["gun_body"]  # the gun body's xmat row in d.xmat
         self.accel_z = accel_z = tm.extra["trunnion_accel"] + 2
         d_bounce, d_pitch, d_roll = dofs
@@ -209,7 +212,7 @@ class VehicleLoop:
         self.recorded = (
             ("qvel", d_bounce), ("qvel", d_pitch), ("qvel", d_roll), ("qacc", d_bounce), ("xmat", gun_row),
             ("xmat", gun_row + 3), ("xmat", gun_row + 6), ("sensordata", accel_z), ("qpos", p_bounce),
-            ("qpos", p_pitch), ("qpos", p_roll), ("qpos", p_az), ("qpos", p_el),
+            ("qpos", p_pitch), ("qpos", p_roll), ("qpos", p_az), ("qpos", p_el), ("qvel", d_yaw),
         )  # fmt: skip
         """(MjData array, index) that :meth:`record` copies into each of :data:`RECORDED_COLUMNS`."""
 
@@ -227,6 +230,7 @@ class VehicleLoop:
             qr_c[j] = qpos[p_roll]
             qa_c[j] = qpos[p_az]
             qe_c[j] = qpos[p_el]
+            yaw_c[j] = qvel[d_yaw]
 
         self.record = record
 
