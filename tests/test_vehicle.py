@@ -100,19 +100,39 @@ def test_the_road_rate_is_the_derivative_of_the_road_height_each_station_sees():
 
 
 def test_the_road_grid_reaches_a_metre_past_the_front_station_at_the_end_of_every_run():
-    """Durations from 23 to 24.5 s at 8 m/s, across the grid's step from 4096 to 8192 samples: the last
-    grid point is at least 1 m beyond the front station's final position (else np.interp would hold
-    the road flat there)."""
+    """Durations across what used to be the grid's power-of-two steps: the last grid point kept is at least
+    1 m beyond the front station's final position (else np.interp would hold the road flat there)."""
     import types
 
     terrain = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0').hull
     front = max(VehicleSpec().station_x)
-    sizes = set()
-    for duration in np.arange(23.0, 24.5, 0.005):  # 4096 samples up to 23.66 s (a 10 m ramp behind)
+    for duration in (0.01, 23.0, 23.66, 23.67, 24.5, 600.0):
         r = RoadInput(types.SimpleNamespace(hull=terrain, seed=1, duration=duration), VehicleSpec())
-        sizes.add(len(r.grid))
         assert r.grid[-1] >= 8.0 * duration + front + 1.0 - 1e-9, duration
-    assert sizes == {4096, 8192}
+
+
+def test_a_seeds_road_is_one_road_whatever_the_runs_duration():
+    """The roads of a 3 s and a 12 s run of one seed are the same sample by sample (they correlated 0.23 when
+    the grid's length followed the duration), and so is the hull's motion over the first 3 s."""
+    import types
+
+    terrain = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0').hull
+    short, long = (RoadInput(types.SimpleNamespace(hull=terrain, seed=4, duration=d), VehicleSpec()) for d in (3, 12))
+    assert len(long.grid) > len(short.grid)
+    for side in "lr":
+        np.testing.assert_array_equal(short.heights[side], long.heights[side][: len(short.heights[side])])
+    hull = 'kind = "terrain"\nroad_class = "E"\nspeed = 10.0'
+    three, twelve = (run(two_axis(hull, duration=d, seed=4)).trace for d in (3.0, 12.0))
+    n = len(three.time)
+    for name in ("hull_pitch_rate", "hull_roll_rate", "hull_bounce_velocity"):
+        np.testing.assert_allclose(three.vehicle[name], twelve.vehicle[name][:n], rtol=0, atol=1e-12)
+
+
+def test_a_run_longer_than_the_road_is_refused_naming_the_longest_run():
+    """(2^20 x 0.05 m - 20 m of stations and margin - the 10 m ramp) / 10 m/s = 5239.88 s."""
+    with pytest.raises(ScenarioError, match=r"duration: longer than the road \(got 6000 s at 10 m/s, expected at most "
+                       r"5239\.88 s: every road is 52\.4 km long\)"):  # fmt: skip
+        two_axis('kind = "terrain"\nspeed = 10.0', duration=6000.0)
 
 
 def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():

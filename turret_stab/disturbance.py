@@ -283,6 +283,18 @@ class Terrain:
         if not model.vehicle_dofs:
             problems.add(where, 'terrain needs the two-axis vehicle (sim.model = "turret_two_axis")')
 
+    def check_duration(self, duration: float, where: str, problems: Problems) -> None:
+        """Every road is 52.4 km long (:class:`turret_stab.vehicle.RoadInput`): a run must end on it."""
+        from .vehicle import RoadInput
+
+        drivable = RoadInput.LENGTH - 20.0 - self.ramp  # the stations, the ramp and a margin behind the start
+        if self.speed * duration > drivable:
+            problems.add(
+                "duration",
+                f"longer than the road (got {duration:g} s at {self.speed:g} m/s, expected at most "
+                f"{drivable / self.speed:.6g} s: every road is {RoadInput.LENGTH / 1000:.1f} km long)",
+            )
+
     def rate(self, time: float) -> float:
         return float(self.rates(np.array([time]))[0])
 

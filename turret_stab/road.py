@@ -49,10 +49,10 @@ def profile(
     if band[1] >= lines[-1]:
         raise ValueError(f"band up to {band[1]} cycles/m needs a grid finer than {spacing} m")
     inside = (lines >= band[0]) & (lines <= band[1])
-    amplitude = np.zeros_like(lines)
-    amplitude[inside] = np.sqrt(2.0 * psd(lines[inside], road_class, waviness) / grid_length)
     phases = rng.uniform(0.0, 2.0 * np.pi, len(lines))
-    spectrum = amplitude * np.exp(1j * phases) * (n_samples / 2.0)  # irfft's scaling for cosines
+    spectrum = np.zeros(len(lines), dtype=complex)
+    amplitude = np.sqrt(2.0 * psd(lines[inside], road_class, waviness) / grid_length)
+    spectrum[inside] = amplitude * np.exp(1j * phases[inside]) * (n_samples / 2.0)  # irfft's scaling for cosines
     return np.fft.irfft(spectrum, n_samples)
 
 

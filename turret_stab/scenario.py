@@ -443,6 +443,8 @@ def _cross_check(
         hull.check_sampling(sim.timestep, "hull", problems)
     if model is not None and hull is not None and hasattr(hull, "check_model"):
         hull.check_model(model, "hull", problems)
+    if top is not None and hull is not None and hasattr(hull, "check_duration"):
+        hull.check_duration(top.duration, "hull", problems)
     if top is not None and hull is not None and hasattr(hull, "covers"):
         try:
             covered = hull.covers(top.duration)

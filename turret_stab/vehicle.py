@@ -56,6 +56,8 @@ class VehicleSpec:
     damper: float = param(29_500.0, unit="N s/m", doc="suspension damping per station", ge=0.0)
 
     def check(self, where: str, problems: Problems) -> None:
+        if any(not abs(x) <= 10.0 for x in self.station_x):
+            problems.add(f"{where}.station_x", f"out of range (got {list(self.station_x)}, expected |x| <= 10 m)")
         if len(self.station_x) < 2 or max(self.station_x) - min(self.station_x) <= 0.0:
             problems.add(
                 f"{where}.station_x",
@@ -269,6 +271,10 @@ class RoadInput:
 
     SPACING = 0.05
     """m between the profile's grid points (the band's upper end must be below 1 / (2 spacing))."""
+    SAMPLES = 1 << 20
+    """Grid points of every road, whatever the run's duration (52.4 km): a seed's road is one road, the
+    first metres of a long run and of a short one the same."""
+    LENGTH = SAMPLES * SPACING
 
     def __init__(self, scenario, vehicle: VehicleSpec) -> None:
         from .road import profile
@@ -279,9 +285,10 @@ class RoadInput:
         x = np.array(vehicle.station_x)
         self.behind = float(min(0.0, x.min())) - terrain.ramp  # the grid starts behind the rearmost station
         length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0
-        left = profile(terrain.road_class, length, self.SPACING, tuple(terrain.band), terrain.waviness, rng)
-        right = left if terrain.tracks == "identical" else profile(
-            terrain.road_class, length, self.SPACING, tuple(terrain.band), terrain.waviness, rng)  # fmt: skip
+        used = min(self.SAMPLES, int(np.ceil(length / self.SPACING)) + 1)  # the rest is never driven on
+        road = (terrain.road_class, self.LENGTH - self.SPACING, self.SPACING, tuple(terrain.band), terrain.waviness)
+        left = profile(*road, rng)[:used]
+        right = left if terrain.tracks == "identical" else profile(*road, rng)[:used]
         s = self.behind + self.SPACING * np.arange(len(left))
         fade = np.clip(s / terrain.ramp, 0.0, 1.0) if terrain.ramp > 0 else (s >= 0).astype(float)
         fade = fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the road begins
