@@ -71,6 +71,13 @@ def _collect(executor, specs) -> dict[str, Outcome]:
     return got
 
 
+def _collect_open(executor, specs) -> dict[str, Outcome]:
+    """Like :func:`_collect`, leaving the executor's workers running."""
+    got: dict[str, Outcome] = {}
+    executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    return got
+
+
 def _dying_worker(conn) -> None:
     """A worker that dies (SIGKILL) whenever it is handed the run named "doomed"."""
 
@@ -154,13 +161,16 @@ def test_a_stopped_worker_is_a_timeout_after_the_runs_limit_and_is_replaced_whil
     import dataclasses
     import multiprocessing
 
-    limit = 3.0  # s; each short run takes well under 1 s
+    limit = 10.0  # s; a short run on a warm worker takes well under 1 s
     specs = [dataclasses.replace(spec(k, seed=i), time_limit=limit) for i, k in enumerate(["a", "frozen", "b", "c"])]
+    pool = StoppingPool(2)
+    warm = _collect_open(pool, [spec("warm1", seed=7), spec("warm2", seed=8)])  # both workers imported everything
+    assert all(o.ok for o in warm.values())
     start = time.monotonic()
-    got = _collect(StoppingPool(2), specs)
+    got = _collect(pool, specs)
     assert time.monotonic() - start >= limit
     assert got["frozen"].status == "timeout" and got["frozen"].attempts == 1
-    assert "time limit of 3 s" in got["frozen"].message and "--run-timeout" in got["frozen"].message
+    assert "time limit of 10 s" in got["frozen"].message and "--run-timeout" in got["frozen"].message
     reference = _collect(InProcess(), [s for s in specs if s.key != "frozen"])
     for key in "abc":
         assert got[key].ok and got[key].metrics == reference[key].metrics

@@ -685,3 +685,28 @@ def test_recorded_vehicle_rates_interpolate_each_column_and_bounce_is_optional(t
                                np.column_stack([0 * times, expected_pitch, expected_roll]), rtol=1e-15)  # fmt: skip
     np.testing.assert_allclose(Recorded(path=str(with_bounce)).vehicle_rates(times),
                                np.column_stack([0.5 - times, expected_pitch, expected_roll]), rtol=1e-15)  # fmt: skip
+
+
+def test_the_secant_keeps_the_gun_referenced_loop_gain_at_any_elevation_of_either_sign():
+    """Steering yaw at 5 Hz through a viscous ring bearing (b = 2000 N m s/rad). At elevation el the bore's
+    traverse axis is tilted by el from the azimuth axis: the bearing's torque reaches it as cos(el) b v_r,
+    and the motor's as cos(el) u. With the secant (u = J C(e) / cos(el)) the loop gain is J C whatever el,
+    so the bore's traverse rate is about cos(el) b v_hull / (J(el) C(j w)), J(el) the azimuth inertia at
+    that elevation (MuJoCo's mass matrix): relative to el = 0 the ratio cos(el) J(0) / J(el), 0.911 at
+    +-0.5 rad. Without the secant the gain would fall by cos(el) too and the ratio be J(0) / J(el) = 1.04."""
+    hull = 'kind = "prescribed"\nyaw_amplitude = [0.05]\nyaw_frequency = [5.0]'
+    viscous = '[azimuth.controller]\n[azimuth.friction]\nkind = "paper"\ncoulomb = 0.0\nviscous = 2000.0\n' \
+              'stribeck = 0.0\n[elevation.controller]\n'  # fmt: skip
+
+    def loop(elevation0: float, reference: str = "gun") -> tuple[float, float]:
+        extra = f'[azimuth]\nreference = "{reference}"\n{viscous}[gun]\nelevation0 = {elevation0}\n'
+        s = two_axis(hull, duration=1.0, start=0.4, extra=extra)
+        return run(s).metrics["axes"]["azimuth"]["rate_rms"], load_model(s).axis("azimuth").inertia
+
+    level, inertia0 = loop(0.0)
+    assert 1e-4 < level / (0.05 / math.sqrt(2)) < 0.1  # rejected, not absent
+    assert loop(0.0, "turret")[0] == pytest.approx(level, rel=1e-6)  # at el = 0 the two references coincide
+    for elevation0 in (-0.5, 0.5):
+        rate, inertia = loop(elevation0)
+        assert inertia < 0.97 * inertia0  # the elevated gun's inertia about the azimuth axis is smaller
+        assert rate / level == pytest.approx(math.cos(elevation0) * inertia0 / inertia, rel=0.01), elevation0
