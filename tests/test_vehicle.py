@@ -490,11 +490,17 @@ def _problems_of(path, duration: float = 1.0) -> list[str]:
     return []
 
 
-def test_recorded_missing_columns_are_named_and_so_are_those_found(tmp_path):
+def test_recorded_missing_columns_are_named_but_the_files_header_is_not_quoted(tmp_path):
+    """The header is the file's content: a hull path naming another file (/etc/passwd) must not show it."""
     path = tmp_path / "hull.csv"
-    path.write_text("time, yaw_rate\n0,0\n1,0\n")
+    path.write_text("# notes\ntime, yaw_rate, secret_word\n0,0,0\n1,0,0\n")
     (problem,) = _problems_of(path)
-    assert problem.endswith("(missing columns pitch_rate, roll_rate (got time, yaw_rate))")
+    expected = "time, yaw_rate, pitch_rate, roll_rate and optionally bounce_velocity"
+    assert problem.endswith(f"(missing columns pitch_rate, roll_rate in line 2, the header (expected a header naming "
+                            f"{expected}))"), problem  # fmt: skip
+    path.write_text(HEADER.replace("\n", ",secret_word\n") + "0,0,0,0,0\n1,0,0,0,0\n")
+    (problem,) = _problems_of(path)
+    assert "line 1, the header, has an unknown or repeated column" in problem and "secret" not in problem
 
 
 def test_recorded_files_are_told_apart_even_with_the_same_modification_time(tmp_path):
@@ -517,7 +523,8 @@ def test_a_recorded_file_over_50_mib_is_refused_before_it_is_read(tmp_path):
     with open(path, "wb") as f:
         f.truncate((50 << 20) + 1)  # sparse: nothing is written
     (problem,) = _problems_of(path)
-    assert problem.endswith(f"hull.path: cannot use '{path}' (larger than 50 MiB)"), problem
+    assert problem.endswith(f"hull.path: cannot use '{path}' (too large (got {(50 << 20) + 1} bytes, expected at most "
+                            "50 MiB))"), problem  # fmt: skip
     with open(path, "wb") as f:
         f.truncate(50 << 20)
     (problem,) = _problems_of(path)

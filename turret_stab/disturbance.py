@@ -162,7 +162,7 @@ class Prescribed:
 class Recorded:
     """Two-axis vehicle: hull rates recorded in a CSV file (``path``, relative to the scenario), linearly
     interpolated and followed by stiff drives. Columns (a header row names them): ``time`` (s),
-    ``yaw_rate``, ``pitch_rate``, ``roll_rate`` (rad/s) and optionally ``bounce_velocity`` (m/s). Times
+    ``yaw_rate``, ``pitch_rate``, ``roll_rate`` (rad/s) and optionally ``bounce_velocity`` (m/s), no other. Times
     must increase strictly and cover the run; every value must be finite."""
 
     path: str = param(doc="CSV file of hull rates (see the class docstring)")
@@ -180,7 +180,10 @@ class Recorded:
     def check(self, where: str, problems: Problems) -> None:
         try:
             table = self._table()
-        except (OSError, ValueError) as exc:
+        except OSError as exc:
+            problems.add(f"{where}.path", f"cannot use {self.path!r} ({exc.strerror or type(exc).__name__})")
+            return
+        except ValueError as exc:  # the reason names a line and what was expected, never the file's content
             problems.add(f"{where}.path", f"cannot use {self.path!r} ({exc})")
             return
         t = table["time"]
@@ -210,31 +213,45 @@ class Recorded:
                                                                              table["roll_rate"])])  # fmt: skip
 
 
-_RECORDED_CACHE: dict[tuple[str, float], dict[str, np.ndarray]] = {}
+_RECORDED_CACHE: dict[tuple[str, int, int, int], dict[str, np.ndarray]] = {}
+RECORDED_COLUMNS = ("time", "yaw_rate", "pitch_rate", "roll_rate", "bounce_velocity")
+"""The columns a recorded hull CSV may have; all but the last are required."""
 
 
 def _read_recorded(path) -> dict[str, np.ndarray]:
     """The CSV's columns as arrays (lines starting with # are comments; the first other line names the
-    columns), cached by path and modification time. ValueError names the first bad line."""
+    columns), cached by path, modification time, size and inode. Read as every input is
+    (:func:`~turret_stab.inputs.read_bounded`): a regular file of at most 50 MiB, a FIFO or device refused
+    unopened. ValueError names the first bad line and what was expected, never the file's content."""
     import csv
+    import io
     import os
 
-    key = (str(path), os.stat(path).st_mtime)
+    from .inputs import MAX_RECORDED_BYTES, read_bounded
+
+    info = os.stat(path)
+    key = (str(path), info.st_mtime_ns, info.st_size, info.st_ino)
     if key not in _RECORDED_CACHE:
-        if os.stat(path).st_size > 50 << 20:
-            raise ValueError("larger than 50 MiB")
-        with open(path, newline="", encoding="utf-8") as f:
-            try:
-                lines = [(i, row) for i, row in enumerate(csv.reader(f), start=1) if row and not row[0].startswith("#")]
-            except csv.Error as exc:
-                raise ValueError(f"not a CSV file: {exc}") from None
+        data = read_bounded(path, MAX_RECORDED_BYTES, "a CSV file")
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start})") from None
+        reader = csv.reader(io.StringIO(text, newline=""))
+        try:
+            lines = [(reader.line_num, row) for row in reader if row and not row[0].startswith("#")]
+        except csv.Error as exc:
+            raise ValueError(f"not a CSV file (line {reader.line_num}: {exc})") from None
         if not lines:
-            raise ValueError("no header line")
-        names = [name.strip() for name in lines[0][1]]
-        needed = ("time", "yaw_rate", "pitch_rate", "roll_rate")
-        missing = [n for n in needed if n not in names]
+            raise ValueError("no header line (expected one naming time, yaw_rate, pitch_rate, roll_rate)")
+        number, header = lines[0]
+        names = [name.strip() for name in header]
+        expected = f"expected a header naming {', '.join(RECORDED_COLUMNS[:-1])} and optionally {RECORDED_COLUMNS[-1]}"
+        missing = [n for n in RECORDED_COLUMNS[:-1] if n not in names]
         if missing:
-            raise ValueError(f"missing columns {', '.join(missing)} (got {', '.join(names)})")
+            raise ValueError(f"missing columns {', '.join(missing)} in line {number}, the header ({expected})")
+        if any(n not in RECORDED_COLUMNS for n in names) or len(set(names)) < len(names):
+            raise ValueError(f"line {number}, the header, has an unknown or repeated column ({expected})")
         values = []
         for number, row in lines[1:]:
             if len(row) != len(names):

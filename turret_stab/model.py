@@ -21,6 +21,7 @@ torques the loop computes (:meth:`TurretModel.drive_inertia`).
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -32,7 +33,8 @@ import mujoco
 import numpy as np
 
 from .errors import ConcurrentRunError, ModelError
-from .shipped import shipped_dir
+from .inputs import MAX_MJCF_BYTES, InputFileError, read_bounded
+from .shipped import mjcf_path, shipped_dir
 
 
 @dataclass(frozen=True)
@@ -144,6 +146,15 @@ def installed_callbacks(
         _mujoco_lock.release()
 
 
+def mjcf_error(text: str) -> str:
+    """MuJoCo's compile error ``text`` without what it quotes from the file (names, values, elements, XML):
+    its first line's own words and the line of the file it points at."""
+    lines = text.strip().splitlines()
+    plain = re.sub(r"\s*'[^']*(?:'|$)", "", lines[0] if lines else "").rstrip(" :") or "compile error"
+    where = re.findall(r"[Ll]ine(?: number)?[ =](\d+)", text)
+    return plain + (f", at line {where[-1]}" if where else "")
+
+
 def mjcf_dir() -> Path:
     """Folder of the shipped MJCF models."""
     return shipped_dir("mjcf")
@@ -151,9 +162,7 @@ def mjcf_dir() -> Path:
 
 def resolve_mjcf(model: str) -> Path:
     """Path of MJCF ``model``: a shipped model name (``turret_azimuth``) or a file path."""
-    if model.endswith(".xml") or "/" in model:
-        return Path(model)
-    return mjcf_dir() / f"{model}.xml"
+    return mjcf_path(model)
 
 
 @dataclass(frozen=True)
@@ -210,8 +219,12 @@ class TurretModel:
         """Compile MJCF ``model`` (after ``edit``) and set its timestep in s; ``initial`` gives initial
         joint positions by joint name (rad or m)."""
         path = resolve_mjcf(model)
-        if not path.is_file():
-            raise ModelError(f"MJCF model not found: {path}")
+        try:  # stat first, never open a FIFO or device, bounded (MuJoCo then reads the file by its path)
+            read_bounded(path, MAX_MJCF_BYTES, "an MJCF .xml file")
+        except FileNotFoundError:
+            raise ModelError(f"MJCF model not found: {path}") from None
+        except InputFileError as exc:
+            raise ModelError(f"{path}: cannot read MJCF: {exc}") from None
         try:
             with installed_callbacks(None, None, warnings=[]):
                 if edit is None:
@@ -221,8 +234,7 @@ class TurretModel:
                     edit(spec)
                     m = spec.compile()
         except ValueError as exc:
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else "compile error"
-            raise ModelError(f"{path}: malformed MJCF ({first})") from None
+            raise ModelError(f"{path}: malformed MJCF ({mjcf_error(str(exc))})") from None
         m.opt.timestep = timestep
         layout = TWO_AXIS if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "azimuth") >= 0 else ONE_AXIS
         ids = _check_contract(m, path, layout)

@@ -13,9 +13,7 @@ import dataclasses
 import difflib
 import json
 import math
-import os
 import re
-import stat
 import tomllib
 import warnings
 from dataclasses import dataclass, field
@@ -28,7 +26,8 @@ from .controller import ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
 from .errors import ModelError, ScenarioError, short_repr
 from .friction import FRICTION_MODELS, PaperFriction
-from .model import TurretModel
+from .inputs import MAX_TOML_BYTES, read_text_file, toml_error
+from .model import TurretModel, resolve_mjcf
 from .observers import OBSERVERS
 from .params import Problems, build, check, param
 from .sensors import SensorSpec
@@ -36,8 +35,8 @@ from .shipped import other_kind, resolve
 
 MAX_STEPS = 1_000_000_000
 """MuJoCo steps a run may take (duration / timestep): 1e5 s at 1e-4 s, about 1.5 h of wall time."""
-MAX_FILE_BYTES = 1 << 20
-"""Bytes a scenario or study file may have."""
+MAX_FILE_BYTES = MAX_TOML_BYTES
+"""Bytes a scenario or study file may have (1 MiB)."""
 MAX_NESTING = 32
 """Depth of nested tables and arrays a scenario or study document may have."""
 MAX_OBSERVERS = 64
@@ -260,12 +259,44 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     return spec
 
 
-def _resolve_model_path(sim: SimSpec, source: str) -> SimSpec:
-    """An MJCF path relative to the scenario file, made relative to the working directory."""
-    model = sim.model
+def _relative_model(model: str, source: str) -> str:
+    """An MJCF path relative to the scenario file ``source``, made relative to the working directory."""
     if (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute() and Path(source).parent.is_dir():
-        model = str(Path(source).parent / model)
-    return dataclasses.replace(sim, model=model)
+        return str(Path(source).parent / model)
+    return model
+
+
+def _resolve_model_path(sim: SimSpec, source: str) -> SimSpec:
+    """``sim`` with its MJCF path relative to the scenario file made relative to the working directory."""
+    return dataclasses.replace(sim, model=_relative_model(sim.model, source))
+
+
+def scenario_inputs(scenario: Scenario) -> list[tuple[str, Path]]:
+    """(role, path) of every file a run of ``scenario`` reads: its file ("scenario"), the MJCF ("MJCF") and a
+    recorded hull's CSV ("hull CSV"). An output folder must hold none of them (:mod:`turret_stab.outputs`)."""
+    files = [] if not scenario.source or scenario.source.startswith("<") else [("scenario", Path(scenario.source))]
+    files.append(("MJCF", resolve_mjcf(scenario.sim.model)))
+    if hasattr(scenario.hull, "file"):
+        files.append(("hull CSV", scenario.hull.file()))
+    return files
+
+
+def document_inputs(doc: dict, source: str) -> list[tuple[str, Path]]:
+    """(role, path) of the MJCF and hull CSV a scenario document names, resolved as :func:`parse_scenario`
+    resolves them, whether or not the document is valid (for paths a study's runs may take, e.g. a tuning's
+    choices)."""
+    from .disturbance import Recorded
+
+    files = []
+    sim = doc.get("sim", {})
+    model = sim.get("model", SimSpec().model) if isinstance(sim, dict) else None
+    if isinstance(model, str) and model:
+        files.append(("MJCF", resolve_mjcf(_relative_model(model, source))))
+    hull = doc.get("hull")
+    if isinstance(hull, dict) and hull.get("kind") == "recorded" and isinstance(hull.get("path"), str):
+        base = hull.get("base", str(Path(source).parent))
+        files.append(("hull CSV", Recorded(path=hull["path"], base=base if isinstance(base, str) else "").file()))
+    return files
 
 
 def load_model(scenario: Scenario) -> TurretModel:
@@ -571,40 +602,12 @@ def parse_toml(text: str, source: str) -> dict:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError([f"{source}: not valid TOML ({exc})"]) from None
+        raise ScenarioError([f"{source}: not valid TOML ({toml_error(str(exc))})"]) from None
     except RecursionError:
         raise ScenarioError([f"{source}: nested too deeply (expected at most {MAX_NESTING} levels)"]) from None
     if nesting_depth(doc) > MAX_NESTING:
         raise ScenarioError([f"{source}: nested too deeply (expected at most {MAX_NESTING} levels)"])
     return doc
-
-
-def read_text_file(path: str | Path, what: str) -> str:
-    """The UTF-8 text of a scenario or study file; refuses what is not a regular file of at most
-    :data:`MAX_FILE_BYTES` (a FIFO or device is never opened) with a :class:`ScenarioError`."""
-    path = Path(path)
-    try:
-        info = os.stat(path)
-    except FileNotFoundError:
-        hint = "turret-stab list shows the shipped scenarios and studies"
-        raise ScenarioError([f"{path}: cannot read {what} (no such file, nor a shipped {what}; {hint})"]) from None
-    except OSError as exc:
-        raise ScenarioError([f"{path}: cannot read {what} ({exc.strerror or exc})"]) from None
-    if not stat.S_ISREG(info.st_mode):
-        kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file"
-        raise ScenarioError([f"{path}: cannot read {what} ({kind}; expected a TOML file)"])
-    if info.st_size > MAX_FILE_BYTES:
-        raise ScenarioError([f"{path}: {what} too large (got {info.st_size} bytes, expected at most {MAX_FILE_BYTES})"])
-    try:
-        data = path.read_bytes()[: MAX_FILE_BYTES + 1]
-    except OSError as exc:
-        raise ScenarioError([f"{path}: cannot read {what} ({exc.strerror or exc})"]) from None
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(
-            [f"{path}: {what} is not UTF-8 text (byte {data[exc.start]:#04x} at offset {exc.start})"]
-        ) from None
 
 
 def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:

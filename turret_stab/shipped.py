@@ -21,6 +21,22 @@ def shipped_dir(name: str) -> Path:
     return Path(__file__).resolve().parent.parent / name
 
 
+def package_folders() -> list[Path]:
+    """The installed package's folder and the shipped ``mjcf/`` and ``scenarios/``, resolved through links:
+    inputs of every command, so no output folder may be one of them, hold one or lie inside one. In a wheel
+    the shipped folders are inside the package (``site-packages/turret_stab``); in a source checkout or an
+    editable install they are beside it (the repository's ``turret_stab/``, ``mjcf/``, ``scenarios/``)."""
+    own = Path(__file__).resolve().parent
+    return list(dict.fromkeys([own, shipped_dir("mjcf").resolve(), shipped_dir("scenarios").resolve()]))
+
+
+def mjcf_path(model: str) -> Path:
+    """Path of MJCF ``model``: a shipped model name (``turret_azimuth``) or a file path."""
+    if model.endswith(".xml") or "/" in model:
+        return Path(model)
+    return shipped_dir("mjcf") / f"{model}.xml"
+
+
 def _folder(kind: str) -> Path:
     scenarios = shipped_dir("scenarios")
     return scenarios / "studies" if kind == "study" else scenarios
