@@ -80,7 +80,7 @@ UNUSABLE = [
     ("read_only_fs", lambda w: "new/out", ("tempfile.mkdtemp", _fail_mkdtemp(errno.EROFS)), "Read-only file system"),
     ("disk_full", lambda w: "new/out", ("write_metrics", _fail_write(errno.ENOSPC)), "No space left on device"),
     ("contains_the_scenario", lambda w: "inputs", None, "an input of this command"),
-    ("shipped_folder", lambda w: str(SCENARIOS), None, "an input of this command"),
+    ("shipped_folder", lambda w: str(SCENARIOS), None, "an input of every command"),
 ]
 
 

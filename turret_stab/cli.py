@@ -33,11 +33,20 @@ EXIT_INTERRUPTED = 130
 TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
 
-def _shipped() -> list[Path]:
-    """Shipped folders an ``--out`` must not contain."""
-    from .shipped import shipped_dir
+def _study_files(name: str) -> list[Path]:
+    """The study file ``name`` stands for and, if it can be read as TOML, its base scenario: the inputs that
+    are known before anything heavy loads (the rest, every MJCF and hull CSV, once the study is loaded)."""
+    import tomllib
 
-    return [shipped_dir("mjcf"), shipped_dir("scenarios")]
+    from .inputs import read_text_file, study_base
+    from .shipped import resolve
+
+    path = resolve(name, "study")
+    try:
+        base = tomllib.loads(read_text_file(path, "study")).get("base")
+    except (ScenarioError, tomllib.TOMLDecodeError, RecursionError):
+        return [path]  # load_study says what is wrong with it
+    return [path, study_base(path, base)] if isinstance(base, str) else [path]
 
 
 def _progress_printer(label: str):
@@ -172,16 +181,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .shipped import resolve
 
     path = resolve(args.scenario, "scenario")
-    protect = [path, *_shipped()]
-    check_target(args.out, args.force, protect)
-    from .model import resolve_mjcf
+    check_target(args.out, args.force, [path])  # the package and its shipped data are always protected
     from .outputs import run_to_dir
+    from .scenario import scenario_inputs
 
     scenario = _scenario_from_args(args)
+    inputs = [path, *(p for _, p in scenario_inputs(scenario))]  # the scenario, its MJCF and hull CSV
+    check_target(args.out, args.force, inputs)
     _precheck(scenario, args.allow_unstable)
     out = Path(args.out)
     start = time.perf_counter()
-    with atomic_dir(out, force=args.force, protect=[*protect, resolve_mjcf(scenario.sim.model)]) as tmp:
+    with atomic_dir(out, force=args.force, protect=inputs) as tmp:
         result, written = run_to_dir(
             scenario,
             tmp,
@@ -226,12 +236,12 @@ def _stderr_reporter():
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    check_target(args.out, args.force, _shipped())
+    check_target(args.out, args.force)  # its inputs are the shipped scenarios and MJCF, always protected
     from .reproduce import format_summary, reproduce
 
     out = Path(args.out)
     report = _stderr_reporter()
-    with atomic_dir(out, force=args.force, protect=_shipped()) as tmp:
+    with atomic_dir(out, force=args.force) as tmp:
         summary = reproduce(
             tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend
         )
@@ -241,15 +251,14 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from .shipped import resolve
-
-    protect = [resolve(args.study, "study"), *_shipped()]
-    check_study_target(args.out, args.force, args.resume, protect)
+    check_study_target(args.out, args.force, args.resume, _study_files(args.study))
     from .execution import ProgressLine, local_executor
     from .outputs import STUDY_JOURNAL, study_dir
     from .study import failed_runs, format_table, load_study, run_study, write_results
 
     study = load_study(args.study, allow_large=args.allow_large, seeds=args.seeds)
+    protect = [path for _, path in study.inputs]  # the study, its base, every MJCF and hull CSV its runs read
+    check_study_target(args.out, args.force, args.resume, protect)
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
@@ -263,7 +272,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
             else f"{len(study.variants)} variants, {study.seeds} seed(s) each")  # fmt: skip
     report(f"study {study.name}: {what}, {executor.workers} worker(s)")
     progress = ProgressLine()
-    with study_dir(out, force=args.force, resume=args.resume, protect=[*protect, study.base]) as folder:
+    with study_dir(out, force=args.force, resume=args.resume, protect=protect) as folder:
         try:
             rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
                              journal=folder / STUDY_JOURNAL, resume=args.resume,

@@ -26,6 +26,17 @@ def safe_text(text: str) -> str:
     return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
+def name_problems(text: object, where: str, limit: int | None) -> list[str]:
+    """``[where: not a usable name ...]`` unless ``text`` (a study's, variant's or level's name, a searched key)
+    is printable text of 1 to ``limit`` characters (no limit: None): no control characters, no escape
+    sequences, as it reaches terminals and file names. A value that is not a string is for the caller."""
+    if not isinstance(text, str) or (text and text.isprintable() and (limit is None or len(text) <= limit)):
+        return []
+    size = f"1 to {limit}" if limit is not None else "1 or more"
+    return [f"{where}: not a usable name (got {short_repr(text)}, expected {size} printable characters, no control "
+            "characters or escape sequences)"]  # fmt: skip
+
+
 class ScenarioError(ValueError):
     """A scenario or study is invalid; ``problems`` holds one line per problem (all of them).
 

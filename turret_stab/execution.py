@@ -32,7 +32,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
-from .errors import ScenarioError, short_repr
+from .errors import ScenarioError, safe_text, short_repr
 
 STATUSES = ("ok", "refused", "diverged", "error", "killed", "timeout")
 """What became of a run: ran; refused by the stability pre-check; diverged (SimulationError); raised
@@ -320,52 +320,104 @@ def fingerprint(specs: Sequence[RunSpec], about: dict[str, Any]) -> str:
 
 
 class Journal:
-    """``results.jsonl``: a header line (``fingerprint``), then one line per outcome, flushed and fsynced.
+    """``results.jsonl``: a header line (``fingerprint`` and ``inputs``), then one line per outcome, flushed
+    and fsynced.
 
-    :meth:`load` gives the outcomes already there (a truncated last line, from a kill mid-write, is
-    dropped); a journal of a different study is a :class:`ScenarioError`.
+    ``fingerprint`` says what the runs are (:func:`fingerprint`), ``inputs`` what they read: label ->
+    checksum or version (a study's :func:`~turret_stab.study.input_digests`); a journal is resumed only
+    with both equal. :meth:`load` gives the outcomes already there (a truncated last line, from a kill
+    mid-write, is dropped); a journal of another study, of changed inputs, or with a line that is not a run
+    record is a one-line :class:`ScenarioError` naming the line. :meth:`open` never rewrites the journal in
+    place: a cut last line is dropped in a copy written beside it and renamed over it, so a failed write
+    leaves the journal as it was.
     """
 
-    def __init__(self, path: Path, fingerprint: str) -> None:
+    def __init__(self, path: Path, fingerprint: str, inputs: dict[str, str] | None = None) -> None:
         self.path = Path(path)
         self.fingerprint = fingerprint
+        self.inputs = inputs
+        self.lines: dict[str, int] = {}
+        """Line number of each outcome :meth:`load` found, by run key."""
+
+    def header(self) -> dict[str, Any]:
+        return {"fingerprint": self.fingerprint, **({"inputs": self.inputs} if self.inputs is not None else {})}
+
+    def _refuse(self, why: str) -> ScenarioError:
+        return ScenarioError([f"{self.path}: {why}: --force starts the study over"])
+
+    def _check_header(self, header: Any) -> None:
+        if not isinstance(header, dict) or header.get("fingerprint") != self.fingerprint:
+            raise self._refuse("the journal belongs to a different study or settings (its runs, seeds or duration "
+                               "differ)")  # fmt: skip
+        if self.inputs is None:
+            return
+        old = header.get("inputs")
+        if not isinstance(old, dict):
+            raise self._refuse("the journal records no checksums of the study's inputs (an older turret-stab wrote "
+                               "it), so it cannot tell whether they changed")  # fmt: skip
+        changed = [k if " " in k else f"{k} (now {v})" for k, v in self.inputs.items() if old.get(k) != v]
+        gone = sum(k not in self.inputs for k in old)  # named by the journal only: not shown
+        changed += [f"{gone} input(s) no longer read"] if gone else []
+        if changed:
+            more = f" and {len(changed) - 4} more" if len(changed) > 4 else ""
+            why = f"the study's inputs changed since the journal was written ({', '.join(changed[:4])}{more})"
+            raise self._refuse(why)
 
     def load(self) -> dict[str, Outcome]:
-        lines = self.path.read_text(encoding="utf-8").splitlines(keepends=True)
+        try:
+            data = self.path.read_bytes()
+        except OSError as exc:
+            raise ScenarioError([f"{self.path}: cannot read the journal ({exc.strerror or exc})"]) from None
+        lines = data.splitlines(keepends=True)
         if not lines:
             return {}
         try:
-            header = json.loads(lines[0])
-        except json.JSONDecodeError:
+            header = _json_line(lines[0])
+        except ValueError:
             header = None
-        if not isinstance(header, dict) or header.get("fingerprint") != self.fingerprint:
-            why = "the journal belongs to a different study or settings (its runs, seeds or duration differ)"
-            raise ScenarioError([f"{self.path}: {why}: --force starts the study over"])
+        self._check_header(header)
         out: dict[str, Outcome] = {}
+        self.lines = {}
         for number, line in enumerate(lines[1:], start=2):
             try:
-                record = json.loads(line)
-                outcome = Outcome(**record)
-            except (json.JSONDecodeError, TypeError) as exc:
-                if number == len(lines) and not line.endswith("\n"):
+                outcome = _outcome(_json_line(line))
+            except ValueError as exc:
+                if number == len(lines) and not line.endswith(b"\n"):
                     break  # cut short by a kill while it was written: that run is simply missing
                 raise ScenarioError([f"{self.path}: line {number} is not a run record ({exc})"]) from None
             out[outcome.key] = outcome
+            self.lines[outcome.key] = number
         return out
 
     def open(self, resume: bool) -> TextIO:
         """The journal for appending; a fresh one (with its header) unless ``resume``."""
         if resume and self.path.exists() and self.path.stat().st_size > 0:
-            text = self.path.read_text(encoding="utf-8")
-            f = self.path.open("a", encoding="utf-8")
-            if not text.endswith("\n"):  # drop the cut line so the next record starts clean
-                f.close()
-                self.path.write_text(text[: text.rfind("\n") + 1], encoding="utf-8")
-                f = self.path.open("a", encoding="utf-8")
-            return f
+            data = self.path.read_bytes()
+            if not data.endswith(b"\n"):  # drop the cut line so the next record starts clean
+                self._replace(data[: data.rfind(b"\n") + 1])
+            return self.path.open("a", encoding="utf-8")
         f = self.path.open("w", encoding="utf-8")
-        self._write(f, {"fingerprint": self.fingerprint})
+        self._write(f, self.header())
         return f
+
+    def _replace(self, data: bytes) -> None:
+        """The journal's content replaced by ``data``: written beside it, fsynced, renamed over it. A write
+        error (a full disk, a file-size limit) leaves the journal untouched and removes the copy."""
+        partial = self.path.with_name(f".{self.path.name}.partial")
+        try:
+            with partial.open("wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(partial, self.path)
+        except BaseException:
+            partial.unlink(missing_ok=True)
+            raise
+        folder = os.open(self.path.parent, os.O_RDONLY | os.O_DIRECTORY)
+        try:
+            os.fsync(folder)
+        finally:
+            os.close(folder)
 
     @staticmethod
     def _write(f: TextIO, record: dict[str, Any]) -> None:
@@ -377,10 +429,75 @@ class Journal:
         self._write(f, asdict(outcome))
 
 
+MAX_RECORD_DEPTH = 32
+"""Nesting a journal record may have (a run's metrics nest three levels)."""
+_FIELDS = ("key", "status", "metrics", "message", "attempts")
+
+
+def _refuse_constant(name: str) -> None:
+    raise ValueError(f"{name} is not a number a journal holds")
+
+
+def _json_line(line: bytes) -> Any:
+    """One journal line as JSON; ValueError saying what is wrong, never quoting the line."""
+    try:
+        text = line.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"not UTF-8 text: byte {line[exc.start]:#04x} at offset {exc.start}") from None
+    try:
+        value = json.loads(text, parse_constant=_refuse_constant)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not JSON: {exc.msg} at column {exc.colno}") from None
+    except RecursionError:
+        raise ValueError(f"nested deeper than {MAX_RECORD_DEPTH} levels") from None
+    if _depth(value) > MAX_RECORD_DEPTH:
+        raise ValueError(f"nested deeper than {MAX_RECORD_DEPTH} levels")
+    return value
+
+
+def _depth(value: Any) -> int:
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        node, depth = stack.pop()
+        deepest = max(deepest, depth)
+        if depth <= MAX_RECORD_DEPTH:
+            children = node.values() if isinstance(node, dict) else node if isinstance(node, list) else ()
+            stack.extend((child, depth + 1) for child in children)
+    return deepest
+
+
+def _outcome(record: Any) -> Outcome:
+    """The :class:`Outcome` a journal record holds; ValueError naming the field that is wrong (never its
+    value): every field present with its type, a known status, metrics exactly when ``ok``."""
+    if not isinstance(record, dict):
+        raise ValueError("expected a JSON object")
+    if set(record) != set(_FIELDS):
+        what = "lacks a field" if set(record) < set(_FIELDS) else "has a field of another name"
+        raise ValueError(f"it {what} (expected exactly {', '.join(_FIELDS)})")
+    key, status, metrics, message, attempts = (record[k] for k in _FIELDS)
+    if not isinstance(key, str) or not key:
+        raise ValueError("key: expected the run's name, a non-empty string")
+    if status not in STATUSES:
+        raise ValueError(f"status: expected one of {', '.join(STATUSES)}")
+    if status == "ok" and not isinstance(metrics, dict):
+        raise ValueError("metrics: expected an object (the run's metrics) for status ok")
+    if status != "ok" and metrics is not None:
+        raise ValueError("metrics: expected null for a run that did not succeed")
+    if not isinstance(message, str):
+        raise ValueError("message: expected a string")
+    if not isinstance(attempts, int) or isinstance(attempts, bool) or not 1 <= attempts <= 2:
+        raise ValueError("attempts: expected 1 or 2")
+    return Outcome(key, status, metrics, message, attempts)
+
+
 class JournaledRuns:
     """Runs specs on an executor, each outcome journaled as it arrives and reported to ``progress``; with
     ``resume`` the outcomes already in the journal are reused instead of run again. Use as a context
-    manager (the journal is closed on the way out, whatever happens)."""
+    manager (the journal is closed on the way out, whatever happens).
+
+    ``inputs`` goes into the journal's header (:class:`Journal`); ``check(metrics)`` says what is wrong with
+    the metrics of an ``ok`` record read back ("" if nothing), refused as that line's ScenarioError.
+    """
 
     def __init__(
         self,
@@ -389,12 +506,20 @@ class JournaledRuns:
         fingerprint: str = "",
         resume: bool = False,
         progress: ProgressLine | None = None,
+        inputs: dict[str, str] | None = None,
+        check: Callable[[dict[str, Any]], str] | None = None,
     ) -> None:
         self.executor, self.progress = executor, progress
-        self.book = Journal(journal, fingerprint) if journal is not None else None
+        self.book = Journal(journal, fingerprint, inputs) if journal is not None else None
         self.outcomes: dict[str, Outcome] = {}
         if self.book is not None and resume and self.book.path.exists():
             self.outcomes = self.book.load()
+            for key, outcome in self.outcomes.items() if check is not None else ():
+                problem = outcome.ok and check(outcome.metrics)
+                if problem:
+                    line = self.book.lines[key]
+                    raise ScenarioError([f"{self.book.path}: line {line} is not a run record ({problem}): --force "
+                                         "starts the study over"])  # fmt: skip
         self._file = self.book.open(resume) if self.book is not None else None
 
     def __enter__(self) -> JournaledRuns:
@@ -458,7 +583,7 @@ class ProgressLine:
         self.done += 1
         self.failed += not outcome.ok
         if not outcome.ok:
-            self._print(f"run {outcome.key} {outcome.status}: {outcome.message}", newline=True)
+            self._print(safe_text(f"run {outcome.key} {outcome.status}: {outcome.message}"), newline=True)
         now = time.monotonic()
         if self.live or now - self._last >= self.every or self.done == self.total:
             self._last = now

@@ -9,8 +9,12 @@ result. The rules (each refusal is an :class:`OutputError`, exit code 2):
   does not replace a folder that appeared meanwhile.
 * A non-empty target is refused unless ``force`` (then it is replaced on success, keeping its mode).
 * Refused outright: an empty name, the working directory or a folder containing it, a mount point,
-  a file, a dangling symbolic link, a name too long for the hidden temporary names, and a folder
-  that contains one of the command's inputs (``protect``: the scenario or study, shipped files).
+  a file, a dangling symbolic link, a name too long for the hidden temporary names, a folder that
+  contains one of the command's inputs (``protect``: the scenario or study, its base, every MJCF and
+  hull CSV, each where its name is and where every link on its way points), and the installed package
+  and its shipped ``mjcf/`` and ``scenarios/``, a folder holding them or any folder inside them
+  (:func:`~turret_stab.shipped.package_folders`). Checked before anything is deleted, and again under
+  the lock.
 * A symbolic link to a folder is written through: its target is replaced, the link stays.
 * New folders get the mode the umask gives (not mkdtemp's 0700); parents created for ``--out`` are
   removed again if the command fails. Any OSError while writing (disk full, read-only file system)
@@ -34,6 +38,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from .errors import OutputError
+from .inputs import locations
+from .shipped import package_folders
 
 if TYPE_CHECKING:
     from .loop import Progress
@@ -84,10 +90,20 @@ def check_target(out: str | Path, force: bool = False, protect: Iterable[str | P
             f"--out name too long (got {len(target.name.encode())} bytes, expected at most {MAX_NAME_BYTES}: "
             "the hidden temporary folder beside it needs the rest)"
         )
+    for folder in package_folders():
+        how = "is" if real == folder else "is inside" if folder in real.parents else ""
+        how = how or ("contains" if real in folder.parents else "")
+        if how:
+            raise OutputError(f"--out {given} {how} the installed turret-stab or its shipped data ({folder}), an "
+                              "input of every command (expected a folder elsewhere)")  # fmt: skip
     for path in protect:
-        inside = Path(path).resolve()
-        if inside == real or real in inside.parents:
-            raise OutputError(f"--out {given} contains {path}, an input of this command (expected another folder)")
+        places = locations(path)
+        for place in places:
+            if place == real or real in place.parents:
+                via = "" if place == places[0] else f" (at {place}, through a link)"
+                raise OutputError(
+                    f"--out {given} contains {path}{via}, an input of this command (expected another folder)"
+                )
     if target.exists() or target.is_symlink():
         if not target.is_dir():
             raise OutputError(f"--out {given} is a file, not a folder")

@@ -34,11 +34,14 @@ once and its statistics are exact.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
 import difflib
 import itertools
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,11 +49,21 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from .errors import ScenarioError, short_repr
+from .errors import ScenarioError, name_problems, short_repr
 from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor, time_limit
+from .inputs import MAX_MJCF_BYTES, MAX_RECORDED_BYTES, MAX_TOML_BYTES, digest, study_base
 from .model import TurretModel
 from .params import is_finite_number
-from .scenario import Scenario, apply_overrides, load_scenario, parse_toml, read_text_file
+from .scenario import (
+    MAX_NAME_CHARS,
+    Scenario,
+    apply_overrides,
+    document_inputs,
+    load_scenario,
+    parse_toml,
+    read_text_file,
+    scenario_inputs,
+)
 from .shipped import other_kind, resolve
 from .stats import Summary, summarize
 from .sweep import SweepAxis, draw_sweep, draw_sweep_map, parse_sweep, sweep_variants
@@ -93,6 +106,10 @@ class Study:
     """The metric a sweep draws (default: the first headline metric), or a tuning minimizes."""
     tune: TuneSettings | None = None
     """The search (``kind = "tune"``)."""
+    inputs: tuple[tuple[str, Path], ...] = ()
+    """(role, absolute path) of every file the study reads: the study file ("study"), its base ("base
+    scenario"), every MJCF ("MJCF") and recorded hull CSV ("hull CSV") a run may use. No output folder may
+    hold them; a journal keeps their sha256 (:func:`input_digests`)."""
 
     def replicate_overrides(self, variant: Variant, seed: int) -> dict[str, Any]:
         """The overrides of replicate ``seed`` of ``variant``: its own, the seed and the drawn parameters."""
@@ -100,14 +117,23 @@ class Study:
         return {**variant.overrides, "seed": seed, **{u.key: u.value(seed, doc) for u in self.uncertain}}
 
 
-_DOCUMENTS: dict[Path, dict[str, Any]] = {}
+_DOCUMENTS: dict[tuple[Path, int, int], dict[str, Any]] = {}
 
 
 def _document(path: Path) -> dict[str, Any]:
-    """The TOML document of a base scenario (read once per process)."""
-    if path not in _DOCUMENTS:
-        _DOCUMENTS[path] = parse_toml(read_text_file(path, "scenario"), str(path))
-    return _DOCUMENTS[path]
+    """The TOML document of a base scenario (read once per process and version of the file)."""
+    try:
+        info = os.stat(path)
+        key = (path, info.st_mtime_ns, info.st_size)
+    except OSError:
+        key = (path, 0, -1)  # read_text_file says what is wrong
+    if key not in _DOCUMENTS:
+        _DOCUMENTS[key] = parse_toml(read_text_file(path, "scenario"), str(path))
+    return _DOCUMENTS[key]
+
+
+def _name_problems(text: Any, where: str, limit: int | None = MAX_NAME_CHARS) -> list[str]:
+    return name_problems(text, where, limit)
 
 
 MAX_VARIANTS = 1000
@@ -140,6 +166,7 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         if not isinstance(doc.get(key), str):
             got = f"got {short_repr(doc[key])}, " if key in doc else ""
             problems.append(f"{path}: {key}: missing or not a string ({got}expected {what})")
+    problems += _name_problems(doc.get("name"), f"{path}: name")
     for key in ("description", "reference"):
         if key in doc and not isinstance(doc[key], str):
             problems.append(f"{path}: {key}: wrong type (got {short_repr(doc[key])}, expected a string)")
@@ -188,6 +215,12 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
     ):
         problems.append(f"{path}: factors: expected [factors.NAME] tables of level = {{overrides table}}")
         factors = {}
+    for factor, levels in factors.items():
+        problems += _name_problems(factor, f"{path}: factors.{short_repr(factor)}")
+        for level in levels:
+            problems += _name_problems(level, f"{path}: factors.{short_repr(factor)}.{short_repr(level)}")
+    for key in [u.key for u in uncertain] + [a.key for a in axes]:
+        problems += _name_problems(key, f"{path}: {short_repr(key)}", limit=None)
     explicit = doc.get("variant", [])
     if not isinstance(explicit, list):
         problems.append(f"{path}: variant: expected [[variant]] tables (got {short_repr(explicit)})")
@@ -224,8 +257,16 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
                 f"{path}: variant[{i}].overrides: wrong type (got {short_repr(entry['overrides'])}, expected a table)"
             )
             continue
+        found = _name_problems(entry["name"], f"{path}: variant[{i}].name")
+        if found:
+            problems += found
+            continue
         variants.append(Variant(entry["name"], {}, dict(entry.get("overrides", {}))))
-    variants += [Variant(name, levels, overrides) for name, levels, overrides in sweep_variants(axes)]
+    for name, levels, overrides in sweep_variants(axes):
+        found = _name_problems(name, f"{path}: sweep: variant {short_repr(name)}", limit=None)
+        problems += found
+        if not found:
+            variants.append(Variant(name, levels, overrides))
     if not variants and not problems:
         variants.append(Variant("base", {}, {}))  # the base scenario alone (over its seeds)
     names = [v.name for v in variants]
@@ -236,18 +277,32 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(f"{path}: reference: {reference!r} is neither a level of the first factor nor a variant")
     if problems:
         raise ScenarioError(problems)
-    base = path.parent / doc["base"]
-    base = (base if base.exists() else resolve(doc["base"], "scenario")).resolve()
+    base = study_base(path, doc["base"])
+    try:
+        _document(base)  # a base that is no scenario file is one problem, not one per variant
+    except ScenarioError as exc:
+        raise ScenarioError([f"{path}: base: {line}" for line in exc.problems]) from None
     keys = list(factors) or [a.key for a in axes]
     study = Study(doc["name"], base, variants, keys, reference, doc.get("description", ""), seeds, kind, uncertain,
                   axes, metric, settings)  # fmt: skip
+    files = {Path(os.path.abspath(path)): "study", base: "base scenario"}
+
+    def note(found: list[tuple[str, Path]]) -> None:
+        for role, file in found:
+            if role != "scenario":  # the base, noted above
+                files.setdefault(Path(os.path.abspath(file)), role)
+
     if settings is not None:  # every searched key, at its low end (first choice) and at the start
         corner = {d.key: d.choices[0] if d.type == "choice" else d.low for d in settings.space}
         for what, overrides in (("space", corner), ("start", {**corner, **settings.start})):
             try:
-                load_scenario(base, overrides)
+                note(scenario_inputs(load_scenario(base, overrides)))
             except ScenarioError as exc:
                 problems += [f"{path}: {what}: {line}" for line in exc.problems]
+        for d in settings.space:  # the files every choice names (a choice of sim.model or hull.path)
+            for choice in d.choices:
+                with contextlib.suppress(ScenarioError):  # a choice that is no table key: its trials fail
+                    note(document_inputs(apply_overrides(_document(base), {d.key: choice}), str(base)))
     for checked, variant in enumerate(variants, start=1):  # every variant (its first replicate) before any runs
         try:
             found = len(problems)
@@ -261,8 +316,9 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
                     )
             if len(problems) > found:  # its replicates cannot be drawn
                 continue
-            first = load_scenario(base, variant.overrides).seed
-            load_scenario(base, study.replicate_overrides(variant, first))
+            loaded = load_scenario(base, variant.overrides)
+            note(scenario_inputs(loaded))  # its MJCF and hull CSV
+            load_scenario(base, study.replicate_overrides(variant, loaded.seed))
         except ScenarioError as exc:
             problems += [f"{path}: variant {variant.name!r}: {line}" for line in exc.problems]
             if len(problems) > MAX_VARIANT_PROBLEMS:
@@ -277,7 +333,36 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
             problems.append(f"{path}: metric: unknown metric {metric!r}{hint}")
     if problems:
         raise ScenarioError(problems)
-    return study
+    return dataclasses.replace(study, inputs=tuple((role, file) for file, role in files.items()))
+
+
+INPUT_LIMITS = {"MJCF": MAX_MJCF_BYTES, "hull CSV": MAX_RECORDED_BYTES}
+"""Bytes an input of each role may have (the rest: :data:`~turret_stab.inputs.MAX_TOML_BYTES`)."""
+
+
+def input_digests(study: Study) -> dict[str, str]:
+    """What a study's results depend on besides its runs' specs, as a journal keeps it: ``"ROLE PATH"`` ->
+    the sha256 of every file of ``study.inputs`` (the study, its base, every MJCF and hull CSV), and the
+    versions of turret-stab, MuJoCo and numpy. Not numba's: the backends give bit-identical results, and a
+    ``--backend`` is part of the specs."""
+    import mujoco
+
+    from . import __version__
+
+    files = study.inputs or (("base scenario", study.base),)
+    out = {f"{role} {file}": digest(file, INPUT_LIMITS.get(role, MAX_TOML_BYTES)) for role, file in files}
+    return {**out, "turret-stab": __version__, "mujoco": mujoco.__version__, "numpy": np.__version__}
+
+
+def metrics_problem(metrics: dict[str, Any]) -> str:
+    """What is wrong with ``metrics`` as a run's metrics (a journal's record), or "": the scalar metrics
+    must all be there (:func:`scalar_metrics`) and each a finite number or null."""
+    try:
+        flat = scalar_metrics(metrics)
+    except (KeyError, TypeError, AttributeError, ValueError):
+        return "its metrics lack the metrics of a run"
+    bad = [k for k, v in flat.items() if v is not None and not is_finite_number(v)]
+    return f"{len(bad)} of its metrics are not finite numbers" if bad else ""
 
 
 def metric_names(scenario: Scenario) -> list[str]:
@@ -363,7 +448,9 @@ def run_study(
     variant's successful ``runs`` (seed and metrics each), its ``failures`` (seed, status, message),
     ``summary`` (:func:`summaries` over the successful runs) and, when the study has a reference,
     ``vs_reference`` (paired ratios, :func:`paired_ratios`). Rows are made from the JSON the journal
-    holds, so a resumed study gives the same rows as an uninterrupted one. A run on a worker that takes
+    holds, so a resumed study gives the same rows as an uninterrupted one; the journal is resumed only if
+    its runs and its inputs (:func:`input_digests`) are the same, and an ``ok`` record only if its metrics
+    are a run's (:func:`metrics_problem`). A run on a worker that takes
     longer than its time limit (``run_timeout`` s, or :func:`run_time_limit`) is recorded ``timeout``.
     """
     if executor is None:
@@ -374,13 +461,14 @@ def run_study(
         finally:
             with_own.close()
     about = {"study": study.name, "base": str(study.base)}
+    book = {"inputs": input_digests(study) if journal is not None else None, "check": metrics_problem}
     if study.kind == "tune":  # the trials are not known before they run: the journal is keyed by the settings
         about.update(settings=repr(study.tune), seeds=study.seeds, metric=study.metric, duration=duration,
                      allow_unstable=allow_unstable, **({"backend": backend} if backend else {}))  # fmt: skip
-        with JournaledRuns(executor, journal, fingerprint([], about), resume, progress) as runs:
+        with JournaledRuns(executor, journal, fingerprint([], about), resume, progress, **book) as runs:
             return run_tune(study, runs, duration, allow_unstable, backend, run_timeout)
     plan, specs = plan_runs(study, duration, allow_unstable, backend, run_timeout)
-    with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress) as runs:
+    with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress, **book) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)
     drawn = {s.key: {"parameters": {u.key: s.overrides[u.key] for u in study.uncertain}} if study.uncertain else {}

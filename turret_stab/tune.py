@@ -35,7 +35,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from .errors import ScenarioError, short_repr
+from .errors import ScenarioError, name_problems, short_repr
 from .params import is_finite_number, is_number
 
 SPACE_TYPES = ("float", "int", "choice")
@@ -105,6 +105,10 @@ def parse_tune(doc: dict[str, Any], where: str) -> tuple[TuneSettings | None, li
     space = []
     for key, spec in table.items():
         at = f"{where}: space.{key}"
+        found = name_problems(key, f"{where}: space.{short_repr(key)}", None)
+        if found:
+            problems += found
+            continue
         if not isinstance(spec, dict):
             problems.append(f"{at}: expected a table with type and its range (got {short_repr(spec)})")
             continue
@@ -118,6 +122,10 @@ def parse_tune(doc: dict[str, Any], where: str) -> tuple[TuneSettings | None, li
             choices = spec.get("choices")
             if not isinstance(choices, list) or len(choices) < 2 or len({repr(c) for c in choices}) < len(choices):
                 problems.append(f"{at}.choices: expected 2 or more distinct values (got {short_repr(choices)})")
+                continue
+            bad = [c for c in choices if name_problems(c, "", None)]
+            if bad:
+                problems += name_problems(bad[0], f"{at}.choices", None)
                 continue
             space.append(Dimension(key, kind, choices=tuple(choices)))
             continue
