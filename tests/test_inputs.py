@@ -618,6 +618,7 @@ TAMPERED = [
     ("not_utf8", 2, lambda j: b'{"key": "\xff\xfe"}', "not UTF-8 text: byte 0xff at offset 9"),
     ("not_json", 3, lambda j: b"{'key': 1}", "not JSON: Expecting property name enclosed in double quotes at column"),
     ("nested", 2, lambda j: b"[" * 100_000 + b"]" * 100_000, "nested deeper than 32 levels"),
+    ("repeated_run", 3, lambda j: _record(j, 2), "it repeats the run of line 2"),
 ]  # fmt: skip
 
 

@@ -385,6 +385,9 @@ class Journal:
                 if number == len(lines) and not line.endswith(b"\n"):
                     break  # cut short by a kill while it was written: that run is simply missing
                 raise ScenarioError([f"{self.path}: line {number} is not a run record ({exc})"]) from None
+            if outcome.key in out:  # a run is journaled once: which of the two would be its result?
+                raise ScenarioError([f"{self.path}: line {number} is not a run record (it repeats the run of line "
+                                     f"{self.lines[outcome.key]})"])  # fmt: skip
             out[outcome.key] = outcome
             self.lines[outcome.key] = number
         return out
