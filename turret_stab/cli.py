@@ -501,6 +501,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("turret-stab: interrupted; no results written", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader went away (turret-stab list | head): stop quietly, as SIGPIPE would
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except Exception:
         if _signalled:  # the signal's SystemExit surfaced wrapped (in an import it becomes a RuntimeError)
             raise SystemExit(128 + _signalled[-1]) from None
