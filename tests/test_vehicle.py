@@ -717,3 +717,24 @@ def test_the_secant_keeps_the_gun_referenced_loop_gain_at_any_elevation_of_eithe
         rate, inertia = loop(elevation0)
         assert inertia < 0.97 * inertia0  # the elevated gun's inertia about the azimuth axis is smaller
         assert rate / level == pytest.approx(math.cos(elevation0) * inertia0 / inertia, rel=0.01), elevation0
+
+
+@pytest.mark.parametrize("elevation0", [0.0, 0.1, 0.3])
+def test_a_passive_turret_picks_up_the_roll_rate_in_proportion_to_the_mass_coupling_at_its_elevation(elevation0):
+    """The ideal, unpowered turret keeps M_az . qdot = 0: its rate is -M[az, roll] / M[az, az] of the roll
+    rate. By hand from the MJCF: the turret's and the gun's centres of mass give -m x z = 14000 x 0.142857 x
+    1.1 - 2000 x 1.0 x 1.15 = -100 kg m^2, and the elevated gun's inertia (Izz - Ixx = 3320 kg m^2) adds
+    -3320 sin(el) cos(el), while M[az, az] = 20,686 - 3320 sin(el)^2: 0.48% at el = 0, 2.1% at 0.1 rad and
+    5.1% at 0.3 rad (the README's 0.48% holds only level)."""
+    el = elevation0
+    coupling = -(100.0 + 3320.0 * math.sin(el) * math.cos(el))
+    inertia = 20_686.0 - 3320.0 * math.sin(el) ** 2
+    hull = 'kind = "prescribed"\nroll_amplitude = [0.06]\nroll_frequency = [1.3]'
+    s = two_axis(hull, extra=f"[gun]\nelevation0 = {el}\n").replace_axis("azimuth", reference="turret")
+    tm = load_model(s)
+    m = tm.mass_matrix()
+    az, roll = tm.axis("azimuth").dof, tm.vehicle_dofs[2]
+    assert m[az, roll] == pytest.approx(coupling, rel=1e-3) and m[az, az] == pytest.approx(inertia, rel=1e-4)
+    tr = run(s).trace
+    leak = -coupling / inertia * tr.vehicle["hull_roll_rate"]
+    assert np.max(np.abs(tr.axes["azimuth"].rate - leak)) < 0.02 * np.max(np.abs(leak))
