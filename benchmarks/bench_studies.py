@@ -73,7 +73,9 @@ def executors():
     def dask():
         from turret_stab.execution import DaskCluster
 
-        cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+        cluster = distributed.LocalCluster(
+            n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+        )
         executor = DaskCluster(cluster)
 
         def cleanup():

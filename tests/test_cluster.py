@@ -27,7 +27,9 @@ def test_a_study_on_a_local_cluster_writes_the_bytes_of_a_study_run_here(tmp_pat
     monkeypatch.chdir(tmp_path)
     args = ["compare", "paper_seeds", "--seeds", "3", "--duration", "0.05"]
     assert main([*args, "--out", "here", "--jobs", "1"]) == 0
-    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as lc:
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+    ) as lc:
         assert main([*args, "--out", "there", "--cluster", lc.scheduler_address]) == 0
     for name in ("results.json", "results.csv", "runs.csv"):
         assert (tmp_path / "there" / name).read_bytes() == (tmp_path / "here" / name).read_bytes(), name
@@ -37,6 +39,8 @@ def test_a_study_on_a_local_cluster_writes_the_bytes_of_a_study_run_here(tmp_pat
 def test_a_cluster_with_threaded_workers_is_refused_before_anything_runs():
     from turret_stab.errors import ScenarioError
 
-    cluster = distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=True, dashboard_address=None)
+    cluster = distributed.LocalCluster(
+        n_workers=1, threads_per_worker=2, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0"
+    )
     with cluster, pytest.raises(ScenarioError, match="has 2 threads, expected 1"):
         DaskCluster(cluster)
