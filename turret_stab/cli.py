@@ -3,9 +3,12 @@
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a scenario whose
 linear closed loop the stability pre-check finds unstable; one line per problem on stderr); 3 the
 simulation diverged (no results written); 4 a study finished but some of its runs failed (each named
-on stderr, a study's unstable variants among them, left out of the results); 130 interrupted
-(SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT (no results written; a study keeps its finished runs
-in results.jsonl for ``--resume``). MuJoCo, numpy and matplotlib are imported only once the
+on stderr, a study's unstable variants among them, left out of the results); 5 a study on a
+``--cluster`` stopped because the cluster failed (its scheduler was lost, or no usable worker was left;
+one line on stderr; no results written, its finished runs kept in results.jsonl and none of its pending
+runs recorded, so ``--resume`` finishes it, on this or another cluster); 130 interrupted (SIGINT);
+128 + n on SIGTERM, SIGHUP or SIGQUIT (no results written; a study keeps its finished runs in
+results.jsonl for ``--resume``). MuJoCo, numpy and matplotlib are imported only once the
 arguments and ``--out`` have been checked, inside the handlers of these exits.
 """
 
@@ -20,7 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .errors import ModelError, OutputError, PrecheckError, ScenarioError, SimulationError, safe_text
+from .errors import ClusterError, ModelError, OutputError, PrecheckError, ScenarioError, SimulationError, safe_text
 from .outputs import RECORDING_FILE, atomic_dir, check_study_target, check_target
 
 if TYPE_CHECKING:
@@ -29,6 +32,7 @@ if TYPE_CHECKING:
 EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_RUNS_FAILED = 4
+EXIT_CLUSTER_LOST = 5
 EXIT_INTERRUPTED = 130
 TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 
@@ -253,10 +257,14 @@ def cmd_compare(args: argparse.Namespace) -> int:
     out = Path(args.out)
     start = time.perf_counter()
     report = _stderr_reporter()
+    tls = (args.tls_ca_file, args.tls_cert, args.tls_key)
     if args.cluster:
-        from .execution import DaskCluster
+        from .execution import DaskCluster, cluster_security
 
-        executor = DaskCluster(args.cluster)
+        security = cluster_security(*tls) if any(f is not None for f in tls) else None
+        executor = DaskCluster(args.cluster, security=security, warn=report)
+    elif any(f is not None for f in tls):
+        raise ScenarioError(["--tls-ca-file, --tls-cert and --tls-key are for --cluster tls://HOST:PORT"])
     else:
         executor = local_executor(args.jobs, warn=report)
     what = (f"{study.tune.trials} trials of {study.seeds} seed(s)" if study.tune is not None
@@ -275,6 +283,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
             if isinstance(exc, KeyboardInterrupt):
                 return EXIT_INTERRUPTED
             raise
+        except ClusterError as exc:
+            print(f"turret-stab: error: {safe_text(str(exc))}; stopped with {progress.done} of {progress.total} runs "
+                  f"saved in {folder / STUDY_JOURNAL}; --resume finishes the study, on this or another cluster",
+                  file=sys.stderr)  # fmt: skip
+            return EXIT_CLUSTER_LOST
         finally:
             executor.close()
         write_results(study, rows, folder)
@@ -348,7 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Gun-turret motion stabilization with friction compensation, simulated in MuJoCo. "
         "Scenarios and studies are TOML files, or the name of a shipped one (turret-stab list).",
         epilog="Exit codes: 0 success, 2 bad input (scenario, study, MJCF, --out, unstable linear loop), "
-        "3 the simulation diverged, 4 some runs of a study failed, 130 interrupted, 128 + n on signal n. Outputs "
+        "3 the simulation diverged, 4 some runs of a study failed, 5 a study's cluster failed (resumable), 130 "
+        "interrupted, 128 + n on signal n. Outputs "
         "appear only when complete; an interrupted study keeps its finished runs for --resume.",
     )
     parser.add_argument("--version", action="version", version=f"turret-stab {__version__}")
@@ -414,8 +428,15 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
-                       "workers, e.g. tcp://host:8786 (pip install 'turret-stab[cluster]'; workers need "
-                       "--nthreads 1)")  # fmt: skip
+                       "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
+                       "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
+                       "runs code on its workers: see the README)")  # fmt: skip
+    p_cmp.add_argument("--tls-ca-file", metavar="PEM", help="with --cluster tls://: the CA certificate that signed "
+                       "the scheduler's and workers' certificates")  # fmt: skip
+    p_cmp.add_argument("--tls-cert", metavar="PEM", help="with --cluster tls://: this client's certificate (signed by "
+                       "that CA)")  # fmt: skip
+    p_cmp.add_argument("--tls-key", metavar="PEM", help="with --cluster tls://: the private key of --tls-cert (not "
+                       "needed when that file holds it)")  # fmt: skip
     p_cmp.add_argument("--run-timeout", type=_positive_float, metavar="S", help="wall-clock seconds a run may take "
                        "on a worker before it is recorded as timeout and its worker replaced (default: 120 s plus 1 ms "
                        "per MuJoCo step of the run; not enforced with --jobs 1)")  # fmt: skip

@@ -72,3 +72,11 @@ class SimulationError(RuntimeError):
         self.time = time
         self.signal = signal
         self.trace = None
+
+
+class ClusterError(RuntimeError):
+    """A study's dask cluster can no longer run it (the scheduler was lost, or no usable worker is left).
+
+    The study stops as interrupted: its finished runs stay in the journal and ``--resume`` finishes it,
+    on the same cluster or another one.
+    """

@@ -13,17 +13,22 @@ them and hands back one :class:`Outcome` per spec, whatever happens to the runs:
   every worker is terminated, then killed, within :data:`STOP_TIMEOUT` s.
 * A :class:`Journal` (``results.jsonl``) gets every outcome as soon as it is known, one flushed and
   fsynced line each, so an interrupted study loses no finished run and can be resumed.
+* :class:`DaskCluster` runs them on a dask.distributed cluster instead, with the same promises (its
+  workers checked as they join, the time limits, a lost scheduler resumable).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import importlib
 import json
 import math
 import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
@@ -32,7 +37,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
-from .errors import ScenarioError, short_repr
+from .errors import ClusterError, ScenarioError, short_repr
 
 STATUSES = ("ok", "refused", "diverged", "error", "killed", "timeout")
 """What became of a run: ran; refused by the stability pre-check; diverged (SimulationError); raised
@@ -470,13 +475,33 @@ class ProgressLine:
         self.stream.flush()
 
 
-def check_workers(versions: dict[str, str], threads: dict[str, int], expected: str) -> list[str]:
+CLUSTER_TIMEOUT = 10.0
+"""s: how long connecting to a dask scheduler may take, and the workers' answers to the version check."""
+SCHEDULER_TIMEOUT = 60.0
+"""s: how long the scheduler may leave a question unanswered mid-study before it counts as lost (a hang guard)."""
+CLUSTER_RETRIES = 3
+"""Times a run whose cluster worker died or left is run again on another worker (dask's default
+``allowed-failures``); then it is recorded ``killed``."""
+NO_WORKER_WAIT = 60.0
+"""s a cluster study with runs left but no usable worker waits for one to join before it stops (resumable)."""
+CLUSTER_POLL = 0.5
+"""s between two looks at a cluster study's runs and workers (a finished run is seen at once)."""
+CLUSTER_SCHEMES = ("tcp", "tls")
+
+
+def check_workers(
+    versions: dict[str, str], threads: dict[str, int], expected: str, failures: dict[str, str] | None = None
+) -> list[str]:
     """Problems with a cluster's workers: none at all, a package version other than ``expected``, more than
-    one thread (MuJoCo's callbacks are process-global: one run per worker process at a time)."""
-    if not versions:
+    one thread (MuJoCo's callbacks are process-global: one run per worker process at a time), a worker that
+    failed to report its version (``failures``: worker -> why, e.g. it lacks the package)."""
+    failures = failures or {}
+    if not versions and not threads and not failures:
         return ["the cluster has no workers (start some: dask worker tcp://SCHEDULER:8786 --nthreads 1)"]
-    problems = [f"worker {w} runs turret-stab {v}, expected {expected} (install the same version everywhere)"
-                for w, v in sorted(versions.items()) if v != expected]  # fmt: skip
+    problems = [f"worker {w} cannot run turret-stab ({why}; install turret-stab {expected} on every worker)"
+                for w, why in sorted(failures.items())]  # fmt: skip
+    problems += [f"worker {w} runs turret-stab {v}, expected {expected} (install the same version everywhere)"
+                 for w, v in sorted(versions.items()) if v != expected]  # fmt: skip
     problems += [f"worker {w} has {n} threads, expected 1 (start it with --nthreads 1)"
                  for w, n in sorted(threads.items()) if n != 1]  # fmt: skip
     return problems
@@ -488,44 +513,405 @@ def _package_version() -> str:
     return __version__
 
 
-class DaskCluster:
-    """Runs on a dask.distributed cluster (``--cluster tcp://host:8786``, or a ``LocalCluster``): one task
-    per run, at most one run per worker at a time (workers must have one thread). The workers' package
-    version is checked at the start. A worker that dies loses its task to another worker (dask retries
-    it up to the scheduler's ``allowed-failures``, 3 by default), then the run is recorded as ``killed``.
-    On an interruption the pending runs are cancelled; a run already on a worker finishes there."""
+def _on_worker(spec: RunSpec, version: str) -> tuple[str, str, int | None, Outcome | None]:
+    """A run on a cluster worker that checks itself first: ``("turret-stab", its package version, its threads,
+    perform(spec))``, the outcome None when the worker must not run it (a version other than ``version``, or
+    more than one thread). The client checks the answer again: an answer it cannot trust is never merged."""
+    from distributed import get_worker
 
-    def __init__(self, address: Any) -> None:
+    from . import __version__
+
+    try:
+        threads: int | None = get_worker().state.nthreads
+    except Exception:  # not on a worker, or a distributed without .state: not one to trust
+        threads = None
+    if __version__ != version or threads != 1:
+        return ("turret-stab", __version__, threads, None)
+    return ("turret-stab", __version__, threads, perform(spec))
+
+
+def _why(exc: BaseException) -> str:
+    """An exception in one short line: its type and the first line of its message."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
+def _cut(text: str, limit: int = 200) -> str:
+    """An address or a path as given, cut to ``limit`` characters (ScenarioError escapes control characters)."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _distributed() -> Any:
+    try:
+        import distributed
+    except ImportError:
+        raise ScenarioError(
+            ["--cluster needs dask.distributed, an optional extra: pip install 'turret-stab[cluster]'"]
+        ) from None
+    return distributed
+
+
+def parse_cluster_address(address: str) -> tuple[str, str, int]:
+    """(scheme, host, port) of a ``--cluster`` address, ``tcp://HOST:PORT`` or ``tls://HOST:PORT`` (a bare
+    ``HOST:PORT`` is tcp; an IPv6 host in brackets); anything else is a :class:`ScenarioError`."""
+    shown = f"--cluster {_cut(address)}"
+    expected = "expected tcp://HOST:PORT or tls://HOST:PORT, e.g. tls://10.0.0.5:8786"
+    scheme, sep, rest = address.partition("://")
+    if not sep:
+        scheme, rest = "tcp", address
+    if scheme not in CLUSTER_SCHEMES:
+        raise ScenarioError([f"{shown}: unknown scheme {_cut(scheme)!r}: {expected}"])
+    if rest.startswith("["):
+        host, bracket, port = rest[1:].partition("]")
+        port = port[1:] if bracket and port.startswith(":") else ""
+    else:
+        host, _, port = rest.rpartition(":") if ":" in rest else (rest, "", "")
+    if not host or any(c in host for c in "/[]@") or any(not c.isprintable() or c.isspace() for c in host):
+        raise ScenarioError([f"{shown}: no host name or address: {expected}"])
+    if not (port.isascii() and port.isdigit() and 1 <= int(port) <= 65535):
+        raise ScenarioError([f"{shown}: no port number from 1 to 65535: {expected}"])
+    return scheme, host, int(port)
+
+
+def _reachable(address: str, host: str, port: int, security: Any = None) -> None:
+    """Fail at once, in one line, when nothing answers at ``host:port`` (refused, unknown host, no answer
+    within :data:`CLUSTER_TIMEOUT`) or, for tls://, when the TLS handshake fails: dask's own connect
+    retries a refused connection until its timeout. The TLS handshake is completed and the connection
+    closed cleanly (a bare close would make the scheduler log a failed handshake)."""
+    import socket
+    import ssl
+
+    connected = False
+    try:
+        with socket.create_connection((host, port), timeout=CLUSTER_TIMEOUT) as sock:
+            connected = True
+            if security is not None:
+                context = security.get_connection_args("client")["ssl_context"]
+                with context.wrap_socket(sock, server_hostname=None):
+                    pass
+    except ConnectionRefusedError:
+        why = "connection refused (no scheduler listens there: start one, or check the host and port)"
+    except socket.gaierror as exc:
+        why = f"unknown host {_cut(host)} ({exc.strerror})"
+    except TimeoutError:
+        what = "to the TLS handshake " if connected else ""
+        hint = "is it a tls:// scheduler?" if connected else "a wrong or unreachable host, or a firewall"
+        why = f"no answer {what}within {CLUSTER_TIMEOUT:.0f} s ({hint})"
+    except ssl.SSLCertVerificationError as exc:
+        why = f"the scheduler's certificate is not one of --tls-ca-file's CA ({exc.verify_message})"
+    except (ssl.SSLError, ConnectionResetError) as exc:
+        why = f"the TLS handshake failed ({_why(exc)}; is it a tls:// scheduler?)"
+    except OSError as exc:
+        why = f"cannot connect ({exc.strerror or _why(exc)})"
+    else:
+        return
+    raise ScenarioError([f"--cluster {_cut(address)}: {why}"])
+
+
+def cluster_security(ca_file: str | None, cert: str | None, key: str | None = None) -> Any:
+    """dask's ``distributed.security.Security`` for a ``tls://`` cluster: the CA that signed the scheduler's
+    and workers' certificates (``--tls-ca-file``), this client's certificate (``--tls-cert``) and its key
+    (``--tls-key``; not needed when the certificate file holds it). Every connection is encrypted and both
+    ends must show a certificate of that CA. A missing, unreadable or unusable file is a ScenarioError."""
+    import ssl
+
+    if ca_file is None or cert is None:
+        raise ScenarioError(["--cluster tls://: needs --tls-ca-file and --tls-cert (and --tls-key unless the "
+                             "certificate file holds the key)"])  # fmt: skip
+    for option, path in (("--tls-ca-file", ca_file), ("--tls-cert", cert), ("--tls-key", key)):
+        if path is None:
+            continue
+        if "\n" in path:  # dask would take it for the PEM text itself
+            raise ScenarioError([f"{option} {_cut(path)}: a file name cannot hold a line break"])
         try:
-            from distributed import Client
-        except ImportError:
-            raise ScenarioError(
-                ["--cluster needs dask.distributed, an optional extra: pip install 'turret-stab[cluster]'"]
-            ) from None
+            with open(path, "rb") as f:
+                f.read(1)
+        except OSError as exc:
+            why = exc.strerror or _why(exc)
+            raise ScenarioError([f"{option} {_cut(path)}: cannot read it ({why})"]) from None
+    security = _distributed().security.Security(
+        tls_ca_file=ca_file, tls_client_cert=cert, tls_client_key=key, require_encryption=True
+    )
+    try:
+        security.get_connection_args("client")  # loads the files into an SSL context
+    except (ssl.SSLError, OSError, ValueError) as exc:
+        raise ScenarioError([f"--tls-ca-file, --tls-cert, --tls-key: not a PEM CA certificate, certificate and its "
+                             f"key ({_why(exc)})"]) from None  # fmt: skip
+    return security
+
+
+def _connect(distributed: Any, address: Any, security: Any, shown: str) -> Any:
+    """A dask Client of the scheduler at ``address``, or a one-line ScenarioError. The Client is made in a thread
+    given 2 x :data:`CLUSTER_TIMEOUT` s: dask's own timeout does not cover a scheduler that accepts the
+    connection and never answers its handshake (a stopped one), which would hang forever."""
+    made: dict[str, Any] = {}
+
+    def connect() -> None:
         try:
-            self.client = Client(address, timeout=10, set_as_default=False)
-        except (OSError, TimeoutError) as exc:
-            raise ScenarioError([f"--cluster {address}: cannot connect to the scheduler ({exc})"]) from None
-        versions = self.client.run(_package_version)
-        problems = check_workers(versions, self.client.nthreads(), _package_version())
+            made["client"] = distributed.Client(address, timeout=CLUSTER_TIMEOUT, set_as_default=False,
+                                                security=security)  # fmt: skip
+        except BaseException as exc:  # dask raises OSError, TimeoutError, TypeError, even AssertionError here
+            made["error"] = exc
+
+    thread = threading.Thread(target=connect, name="turret-stab-connect", daemon=True)
+    thread.start()
+    thread.join(2 * CLUSTER_TIMEOUT)
+    if "client" in made:
+        return made["client"]
+    if "error" in made:
+        hint = "; is --tls-cert signed by the CA the scheduler trusts?" if security is not None else ""
+        raise ScenarioError([f"{shown}: cannot connect to the scheduler ({_why(made['error'])}){hint}"])
+    why = f"no answer to dask's handshake within {2 * CLUSTER_TIMEOUT:.0f} s: a stopped scheduler, or not dask's?"
+    raise ScenarioError([f"{shown}: cannot connect to the scheduler ({why})"])
+
+
+@dataclass
+class _Task:
+    spec: RunSpec
+    worker: str
+    """The address of the worker the run was given to (and only it may run it)."""
+    started: float
+    """time.monotonic() when it was handed to that worker (which was idle)."""
+
+    def overdue(self, now: float) -> bool:
+        limit = self.spec.time_limit
+        return limit is not None and now - self.started > limit
+
+
+class DaskCluster:
+    """Runs on a dask.distributed cluster (``--cluster tcp://host:8786`` or ``tls://``, or a ``LocalCluster``).
+
+    * Each run is given to one idle worker (a task pinned to it), so a worker holds at most one run
+      and the time a run started is known. A run past its time limit is recorded ``timeout``, its
+      task cancelled, and its worker (stopped, swapped out or stuck) gets no more runs of the study.
+    * Workers are checked at the start (none at all, a package version other than this one, more than
+      one thread, a worker that cannot import the package: a ScenarioError naming each) and again
+      whenever one takes a run: a worker that joins later with another version, more than one thread
+      or without the package gets no runs (``warn`` says so in one line) and its run goes to another;
+      no answer from such a worker is ever merged.
+    * A worker that dies or leaves loses its run to another worker, up to :data:`CLUSTER_RETRIES`
+      times; then the run is recorded ``killed``.
+    * Losing the scheduler, or having no usable worker for :data:`NO_WORKER_WAIT` s, raises
+      :class:`~turret_stab.errors.ClusterError`: nothing pending is recorded, so the journal resumes.
+      On an interruption the pending runs are cancelled; a run already on a worker finishes there.
+    """
+
+    def __init__(self, address: Any, security: Any = None, warn: Callable[[str], None] | None = None) -> None:
+        distributed = _distributed()
+        self.warn = warn if warn is not None else (lambda line: None)
+        self.address = address if isinstance(address, str) else str(getattr(address, "scheduler_address", address))
+        shown = f"--cluster {_cut(self.address)}"
+        if isinstance(address, str):
+            scheme, host, port = parse_cluster_address(address)
+            if scheme == "tls" and security is None:
+                cluster_security(None, None)  # the one-line error naming the options
+            if scheme == "tcp" and security is not None:
+                raise ScenarioError([f"{shown}: --tls-ca-file, --tls-cert and --tls-key are for a tls:// address "
+                                     "(tcp:// is not encrypted)"])  # fmt: skip
+            _reachable(address, host, port, security)
+        self.client = _connect(distributed, address, security, shown)
+        self.version = _package_version()
+        self.excluded: dict[str, str] = {}
+        """Workers that get no runs of this study: address -> why."""
+        self.checked: set[str] = set()
+        """Workers that passed the check (one thread, this package version)."""
+        self._asked: dict[str, tuple[Any, float]] = {}
+        """Workers being checked: address -> (the future of their package version, the time.monotonic() deadline)."""
+        self._woken = threading.Event()
+        """Set by every task of ours that finishes (or is cancelled)."""
+        self._idle_since: float | None = None
+        self._quiet = True  # the check at the start reports its problems together, as a ScenarioError
+        try:
+            problems = self._check_at_start()
+        except BaseException:
+            self.close()
+            raise
         if problems:
-            self.client.close()
-            raise ScenarioError([f"--cluster {address}: {p}" for p in problems])
-        self.workers = len(versions)
+            self.close()
+            raise ScenarioError([f"{shown}: {p}" for p in problems])
+        self._quiet = False
+        self.workers = len(self.checked)
+
+    def _check_at_start(self) -> list[str]:
+        live = self._live()
+        if not live:
+            return check_workers({}, {}, self.version)
+        while self._asked:
+            self._woken.clear()
+            self._settle_checks()
+            if self._asked:
+                self._woken.wait(max(0.0, min(deadline for _, deadline in self._asked.values()) - time.monotonic()))
+        return [f"worker {w} {why}" for w, why in sorted(self.excluded.items())]
+
+    def _ask(self, worker: str) -> None:
+        """Start checking a worker: its threads (the scheduler knows them), then its package version, asked with
+        tasks of the standard library only, so a worker without the package answers with its ImportError."""
+        threads = self._identities[worker].get("nthreads")
+        if threads != 1:
+            self._exclude(worker, check_workers({}, {worker: threads}, "")[0].removeprefix(f"worker {worker} "))
+            return
+        module = self.client.submit(importlib.import_module, __package__, workers=[worker],
+                                    allow_other_workers=False, pure=False)  # fmt: skip
+        version = self._submit(getattr, module, "__version__", worker=worker)
+        self._asked[worker] = (version, time.monotonic() + CLUSTER_TIMEOUT)
+
+    def _settle_checks(self) -> None:
+        """Workers whose version came back pass or are excluded; one silent for :data:`CLUSTER_TIMEOUT` s is."""
+        now = time.monotonic()
+        for worker, (future, deadline) in list(self._asked.items()):
+            if worker not in self._identities:  # it left before it answered: nothing to say about it
+                del self._asked[worker]
+                future.cancel()
+                continue
+            if not future.done() and now <= deadline:
+                continue
+            del self._asked[worker]
+            if future.status == "finished":
+                version = str(future.result())
+                problems = check_workers({worker: version}, {}, self.version)
+            elif future.status == "error":
+                problems = check_workers({}, {}, self.version, {worker: _why(future.exception())})
+            else:
+                future.cancel()
+                problems = [f"worker {worker} did not answer the version check within {CLUSTER_TIMEOUT:.0f} s"]
+            if problems:
+                self._exclude(worker, problems[0].removeprefix(f"worker {worker} "))
+            else:
+                self.checked.add(worker)
+
+    def _submit(self, function: Callable[..., Any], *args: Any, worker: str) -> Any:
+        """``function(*args)`` as a task that only ``worker`` may run; it sets ``_woken`` when it finishes."""
+        future = self.client.submit(function, *args, workers=[worker], allow_other_workers=False, pure=False)
+        future.add_done_callback(lambda _: self._woken.set())
+        return future
+
+    def _exclude(self, worker: str, why: str) -> None:
+        self.excluded[worker] = why
+        self.checked.discard(worker)
+        if not self._quiet:
+            self.warn(f"worker {worker} {why}: it gets no runs of this study")
+
+    def _lost(self, why: str) -> ClusterError:
+        return ClusterError(f"lost the dask scheduler at {self.address} ({why})")
+
+    def _live(self) -> dict[str, dict[str, Any]]:
+        """The workers the scheduler has now (address -> its identity); each seen for the first time is checked
+        (:meth:`_ask`). ClusterError when the scheduler is lost or silent for :data:`SCHEDULER_TIMEOUT` s."""
+        if self.client.status != "running":
+            status = self.client.status
+            raise self._lost("the connection to it broke" if status == "connecting" else f"the client is {status}")
+        try:
+            info = self.client.sync(self.client.scheduler.identity, n_workers=-1, callback_timeout=SCHEDULER_TIMEOUT)
+        except TimeoutError:
+            raise self._lost(f"it did not answer for {SCHEDULER_TIMEOUT:.0f} s") from None
+        except Exception as exc:  # CommClosedError, OSError, ...
+            raise self._lost(_why(exc)) from None
+        self._identities = dict(info.get("workers", {}))
+        for worker in self._identities:
+            if worker not in self.checked and worker not in self.excluded and worker not in self._asked:
+                self._ask(worker)
+        return self._identities
 
     def close(self) -> None:
-        self.client.close()
+        with contextlib.suppress(Exception):  # the scheduler is gone already
+            self.client.close(timeout=STOP_TIMEOUT)
 
     def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
-        from distributed import as_completed
-
-        futures = {self.client.submit(perform, spec, pure=False): spec for spec in specs}
+        queue = deque(specs)
+        attempts: dict[str, int] = {}
+        running: dict[Any, _Task] = {}
         try:
-            for future in as_completed(futures, loop=self.client.loop):
-                spec = futures[future]
-                try:
-                    done(future.result())
-                except Exception as exc:  # KilledWorker: every worker that took it died
-                    done(Outcome(spec.key, "killed", message=f"{type(exc).__name__}: {exc}"))
+            while queue or running:
+                self._woken.clear()
+                live = self._live()
+                now = time.monotonic()
+                for future, task in list(running.items()):
+                    if future.done():
+                        del running[future]
+                        self._settle(future, task, attempts, queue, done)
+                    elif task.worker not in live:
+                        del running[future]
+                        future.cancel()
+                        self._retry(task.spec, attempts, queue, done, f"worker {task.worker} left the cluster")
+                    elif task.overdue(now):  # its worker is stopped, swapped out or stuck
+                        del running[future]
+                        future.cancel()
+                        self.excluded[task.worker] = "ran past a time limit"
+                        self.checked.discard(task.worker)
+                        done(Outcome(task.spec.key, "timeout", message=f"ran past its time limit of "
+                                     f"{task.spec.time_limit:.0f} s wall time on worker {task.worker}, which gets no "
+                                     "more runs of this study (--run-timeout sets the limit)",
+                                     attempts=attempts[task.spec.key]))  # fmt: skip
+                self._settle_checks()
+                busy = {t.worker for t in running.values()}
+                usable = [a for a, w in live.items() if a in self.checked and w.get("status") == "running"]
+                for address in usable:
+                    if not queue:
+                        break
+                    if address not in busy:
+                        spec = queue.popleft()
+                        attempts[spec.key] = attempts.get(spec.key, 0) + 1
+                        running[self._submit(_on_worker, spec, self.version, worker=address)] = _Task(
+                            spec, address, time.monotonic()
+                        )
+                if running or self._asked:
+                    self._idle_since = None
+                elif queue:
+                    self._no_worker(len(live))
+                self._woken.wait(CLUSTER_POLL)
         finally:
-            self.client.cancel([f for f in futures if not f.done()])
+            if running and self.client.status == "running":
+                self.client.cancel(list(running))
+
+    def _no_worker(self, live: int) -> None:
+        """Runs are left and no worker can take them: wait :data:`NO_WORKER_WAIT` s for one, then stop."""
+        now = time.monotonic()
+        what = f"{live} worker(s), none usable" if live else "no workers"
+        if self._idle_since is None:
+            self._idle_since = now
+            self.warn(f"the cluster has {what}: waiting up to {NO_WORKER_WAIT:.0f} s for a usable worker to join")
+        elif now - self._idle_since > NO_WORKER_WAIT:
+            raise ClusterError(f"the cluster at {self.address} has had {what} for {NO_WORKER_WAIT:.0f} s")
+
+    def _retry(
+        self, spec: RunSpec, attempts: dict[str, int], queue: deque[RunSpec], done: Callable[[Outcome], None], why: str
+    ) -> None:
+        if attempts[spec.key] <= CLUSTER_RETRIES:
+            queue.appendleft(spec)
+        else:
+            done(Outcome(spec.key, "killed", attempts=attempts[spec.key],
+                         message=f"its worker died or left {attempts[spec.key]} times (last: {why})"))  # fmt: skip
+
+    def _settle(
+        self, future: Any, task: _Task, attempts: dict[str, int], queue: deque[RunSpec], done: Callable[[Outcome], None]
+    ) -> None:
+        """A finished task: its outcome to ``done`` if the answer is one to trust, else the run to another worker."""
+        from distributed import KilledWorker
+
+        spec, worker = task.spec, task.worker
+        if future.status == "cancelled":  # the scheduler lost, or restarted
+            if self.client.status != "running":
+                raise self._lost("its runs were cancelled")
+            self._retry(spec, attempts, queue, done, "its task was cancelled")
+            return
+        try:
+            answer = future.result()
+        except KilledWorker as exc:  # dask saw its workers die with it more than its allowed-failures
+            done(Outcome(spec.key, "killed", message=_why(exc), attempts=attempts[spec.key]))
+            return
+        except Exception as exc:  # the worker could not take the task: no package, another version's code
+            if self.client.status != "running":
+                raise self._lost(_why(exc)) from None
+            attempts[spec.key] -= 1
+            queue.appendleft(spec)
+            self._exclude(worker, f"cannot run turret-stab ({_why(exc)}; install turret-stab {self.version})")
+            return
+        version, threads, outcome = answer[1:] if isinstance(answer, tuple) and len(answer) == 4 else ("?", None, None)
+        problems = check_workers({worker: str(version)}, {worker: threads}, self.version)  # type: ignore[dict-item]
+        if not problems and isinstance(outcome, Outcome) and outcome.key == spec.key:
+            done(Outcome(**{**asdict(outcome), "attempts": attempts[spec.key]}))
+            return
+        attempts[spec.key] -= 1
+        queue.appendleft(spec)
+        self._exclude(worker, problems[0].removeprefix(f"worker {worker} ") if problems else "gave an answer that is "
+                      "not a run's outcome")  # fmt: skip
