@@ -382,7 +382,6 @@ def test_a_tls_cluster_runs_the_study_for_a_client_with_a_certificate_of_its_ca_
     security = Security(tls_ca_file=str(ca), tls_scheduler_cert=str(cert), tls_scheduler_key=str(key),
                         tls_worker_cert=str(cert), tls_worker_key=str(key), tls_client_cert=str(cert),
                         tls_client_key=str(key), require_encryption=True)  # fmt: skip
-    monkeypatch.setattr(execution, "CLUSTER_TIMEOUT", 2.0)  # a refused handshake is retried until this timeout
     silent = socket.socket()
     silent.bind((LOOPBACK, 0))
     silent.listen(8)
@@ -393,6 +392,7 @@ def test_a_tls_cluster_runs_the_study_for_a_client_with_a_certificate_of_its_ca_
         assert main([*STUDY, "--out", str(tmp_path / "out"), "--cluster", address, *tls]) == 0
         same_files(tmp_path / "out", reference)
         capsys.readouterr()
+        monkeypatch.setattr(execution, "CLUSTER_TIMEOUT", 2.0)  # a refused client is retried until this timeout
         for cluster, options, why in (
             (address, ["--tls-ca-file", str(ca), "--tls-cert", str(other_cert), "--tls-key", str(other_key)],
              "cannot connect to the scheduler"),

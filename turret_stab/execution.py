@@ -859,6 +859,12 @@ class DaskCluster:
                 elif queue:
                     self._no_worker(len(live))
                 self._woken.wait(CLUSTER_POLL)
+        except ClusterError:
+            raise
+        except Exception as exc:  # dask failing as the connection breaks under it (a submit, a result)
+            if self.client.status != "running":
+                raise self._lost(_why(exc)) from None
+            raise
         finally:
             if running and self.client.status == "running":
                 self.client.cancel(list(running))
