@@ -333,3 +333,37 @@ def test_a_study_off_a_terminal_shows_it_is_alive_while_a_run_goes_on():
     assert stream.getvalue().count("[1/3]") >= 3
     assert all(text.startswith("turret-stab: [1/3], elapsed ") for text in stream.getvalue().splitlines())
     assert not any(t.name == "progress" for t in threading.enumerate())  # the thread ends with the block
+
+
+def test_a_noise_free_terrain_variant_still_runs_every_seed_each_seed_being_its_own_road(tmp_path):
+    """Found by the findings' review: every gyro noise at 0 made a variant "deterministic" (run once, at seed
+    1), but a terrain without road_seed drives each seed over its own road; with a road_seed it is one road."""
+    from turret_stab.study import variant_seeds
+
+    quiet = {f"{axis}.sensors.{channel}_noise": 0.0 for axis in ("azimuth", "elevation")
+             for channel in ("turret_gyro", "hull_gyro", "relative_rate")}  # fmt: skip
+    base = SCENARIOS / "two_axis_terrain.toml"
+    for name, extra, expected in (("roads", {}, (3, False)), ("one-road", {"hull.road_seed": 7}, (1, True))):
+        path = tmp_path / f"{name}.toml"
+        overrides = ", ".join(f'"{k}" = {v}' for k, v in {**quiet, **extra}.items())
+        variant = f'[[variant]]\nname = "v"\noverrides = {{ {overrides} }}\n'
+        path.write_text(f'name = "s"\nbase = "{base}"\nseeds = 3\n{variant}')
+        study = load_study(path)
+        seeds, exact = variant_seeds(study, study.variants[0])
+        assert (len(seeds), exact) == expected, name
+
+
+def test_a_studys_table_and_results_state_the_window_their_runs_used(tmp_path):
+    """--duration 0.5 of the 10 s paper_fig5 (measured from 2 s) scales the window to [0.1, 0.5] s; a variant
+    that sets its own metrics_start adds its window. Both are printed and in results.json."""
+    from turret_stab.study import format_table
+
+    path = tmp_path / "study.toml"
+    path.write_text(STUDY + '\n[[variant]]\nname = "late"\noverrides = { metrics_start = 0.3 }\n')
+    study = load_study(path)
+    rows = run_study(study, duration=0.5)
+    assert format_table(study, rows).splitlines()[0] == "  metrics window 0.1-0.5 s, 0.3-0.5 s"
+    out = tmp_path / "out"
+    out.mkdir()
+    write_results(study, rows, out)
+    assert json.loads((out / "results.json").read_text())["window_s"] == [[0.1, 0.5], [0.3, 0.5]]

@@ -383,7 +383,10 @@ def metric_names(scenario: Scenario) -> list[str]:
 
 
 def is_deterministic(scenario: Scenario) -> bool:
-    """True if no channel has noise: the run does not depend on its seed."""
+    """True if the run does not depend on its seed: no channel has noise and the road, if any, has a seed of
+    its own (a terrain without ``road_seed`` drives each seed over its own road)."""
+    if getattr(scenario.hull, "kind", "") == "terrain" and scenario.hull.road_seed is None:
+        return False
     tm = TurretModel.load(scenario.sim.model, scenario.sim.timestep)
     for i, axis in enumerate(scenario.axes):
         noise = axis.sensors.resolved(tm.sensor_noise(i, axis.resolved_reference(tm.layout.name)))
@@ -635,7 +638,8 @@ def write_results(study: Study, rows: Any, out: Path) -> list[str]:
         if len(study.sweep) == 2:
             _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
             written.append(f"{name}_map.png")
-    doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "rows": rows}
+    doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "window_s": study_windows(rows),
+           "rows": rows}  # fmt: skip
     write_text(out / "results.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return [*written, "results.json"]
 
@@ -745,10 +749,13 @@ def format_table(study: Study, rows: Any) -> str:
         return format_tune(study, rows)
     ref = study.reference or "reference"
     keys = headline_metrics(rows)
+    windows = study_windows(rows)
+    window = ("metrics window " + ", ".join(f"{a:g}-{b:g} s" for a, b in windows)) if windows else "no run finished"
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
     heads = [f"{k} ({chart_unit(k)[0]})" for k in keys]
     cw = max(20, *(len(h) + 2 for h in heads))
-    lines = [f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + f"  {ref} / variant:",
+    lines = [f"  {window}",
+             f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + f"  {ref} / variant:",
              f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys)]  # fmt: skip
     for row in rows:
         values = [_summary(row["summary"][k]).format(chart_unit(k)[1]) if k in row["summary"] else "-" for k in keys]
@@ -760,6 +767,12 @@ def format_table(study: Study, rows: Any) -> str:
         line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
         lines.append((line + "".join(f"{r:<28}" for r in ratios)).rstrip())
     return "\n".join(lines)
+
+
+def study_windows(rows: list[dict[str, Any]]) -> list[list[float]]:
+    """The distinct metrics windows ``[start, end]`` (s) of a study's finished runs, sorted (one for most
+    studies; a variant that changes ``duration`` or ``metrics_start`` adds its own)."""
+    return [list(w) for w in sorted({tuple(run_["metrics"]["window_s"]) for r in rows for run_ in r["runs"]})]
 
 
 def _ratio_text(ratio: dict[str, Any] | None) -> str:
