@@ -138,16 +138,20 @@ def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
     import re
     import tomllib
 
+    from turret_stab.drive import DriveSpec
     from turret_stab.scenario import CompensationSpec, SimSpec, _Top
+    from turret_stab.sensors import SensorSpec
 
     block = README.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
-    classes, section, stated = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec}, "", []
+    classes = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec, "sensors": SensorSpec, "drive": DriveSpec}
+    section, stated = "", []
     for line in block.splitlines():
         if heading := re.match(r"\[+(\w+)\]+", line):
             section = heading.group(1)
         elif found := re.match(r"(\w+) = .*\(default ([^=)][^)]*)\)", line):
             stated.append((section, found.group(1), tomllib.loads(f"x = {found.group(2)}")["x"]))
-    assert {(s, k) for s, k, _ in stated} >= {("", "seed"), ("sim", "timestep"), ("compensation", "sign_width")}
+    assert {(s, k) for s, k, _ in stated} >= {("", "seed"), ("sim", "timestep"), ("compensation", "sign_width"),
+                                              ("sensors", "delay_samples"), ("drive", "backlash")}  # fmt: skip
     for section, key, value in stated:
         field = next(f for f in dataclasses.fields(classes[section]) if f.name == key)
         assert field.default == value, f"{section}.{key}"

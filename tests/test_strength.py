@@ -950,7 +950,10 @@ RANGES = {
     "_Top": {"duration": "> 0.0", "seed": ">= 0", "metrics_start": ">= 0.0"},
     "SimSpec": {"timestep": "> 0.0", "control_period": "> 0.0"},
     "CompensationSpec": {"sign_width": "> 0.0"},
-    "SensorSpec": dict.fromkeys(("turret_gyro_noise", "hull_gyro_noise", "relative_rate_noise"), ">= 0.0"),
+    "SensorSpec": {**dict.fromkeys(("turret_gyro_noise", "hull_gyro_noise", "relative_rate_noise", "gyro_bandwidth"),
+                                   ">= 0.0"), "delay_samples": ">= 0"},  # a bandwidth of 0: no filter
+    "DriveSpec": {"motor_inertia": "> 0.0", "stiffness": "> 0.0", "damping": ">= 0.0", "backlash": ">= 0.0",
+                  "torque_bandwidth": ">= 0.0"},  # a torque bandwidth of 0: an ideal torque source
     "VehicleSpec": {"track_half_width": "> 0.0", "spring": "> 0.0", "damper": ">= 0.0"},
     "GunSpec": {},
     "Recorded": {},

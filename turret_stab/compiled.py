@@ -132,9 +132,12 @@ OBSERVER_KINDS = {ReducedOrderObserver: 0, StateObserver: 1, FriedlandParkObserv
 (A_DOF, A_MOTOR, A_GYRO, A_BASE, A_RATE, A_ANGLE_QPOS, A_FRICTION, A_FRICTION_P, A_FRICTION_X, A_CONTROLLER,
  A_ORDER, A_COEFFS, A_Z, A_FEEDBACK_X, A_COMP_X, A_COMP_SIGNED, A_SIGN_MODE, A_N_OBS, A_COL_V, A_COL_VD, A_COL_VR,
  A_COL_ANGLE, A_COL_UF, A_COL_UC, A_COL_FR, A_NOISE_V, A_NOISE_VD, A_NOISE_VR, A_FLOATS, A_STATE, A_SECANT_QPOS,
- A_OBS) = range(32)  # fmt: skip
+ A_ROTOR_DOF, A_ROTOR_QPOS, A_LOAD_QPOS, A_SHAFT, A_GYRO_FILTERED, A_GYRO_DELAY, A_GYRO_STATE, A_GYRO_LINE,
+ A_OBS) = range(40)  # fmt: skip
 O_KIND, O_P, O_NP, O_X, O_NX, O_EST, O_RATE, O_SIZE = range(8)  # per observer, from iv[axis + A_OBS]
-AF_GYRO_SIGN, AF_BASE_SIGN, AF_SIGN_WIDTH, AF_LOW, AF_HIGH = range(5)  # axis floats at iv[axis + A_FLOATS]
+AF_GYRO_SIGN, AF_BASE_SIGN, AF_SIGN_WIDTH, AF_LOW, AF_HIGH, AF_GYRO_ALPHA = range(
+    6
+)  # axis floats at iv[axis + A_FLOATS]
 AX_U_PREV, AX_FRICTION_NOW = range(2)  # axis state at iv[axis + A_STATE]
 F_INV_TIMESTEP, F_HULL_GAIN, F_MOMENT, F_HEADER = range(4)
 X_LAST_SAMPLE, X_STATUS, X_STATUS_AXIS, X_STATUS_K, X_STATUS_VALUE, X_HEADER = range(6)
@@ -182,6 +185,16 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
     v = fv[af + AF_GYRO_SIGN] * sensors[iv[a + A_GYRO]]
     v_r = sensors[iv[a + A_RATE]]
     v_m = v + _doubles(iv[a + A_NOISE_V], n)[j]
+    if iv[a + A_GYRO_FILTERED] != 0:  # the gyro's low-pass, then its transport delay (AxisLoop.sample)
+        g = iv[a + A_GYRO_STATE]
+        sv[g] = sv[g] + fv[af + AF_GYRO_ALPHA] * (v_m - sv[g])
+        v_m = sv[g]
+    delay = iv[a + A_GYRO_DELAY]
+    if delay > 0:
+        g, line = iv[a + A_GYRO_STATE], iv[a + A_GYRO_LINE]
+        slot = int(sv[g + 1])
+        v_m, sv[line + slot] = sv[line + slot], v_m
+        sv[g + 1] = slot + 1 if slot + 1 < delay else 0
     v_rm = v_r + _doubles(iv[a + A_NOISE_VR], n)[j]
     v_d = fv[af + AF_BASE_SIGN] * sensors[iv[a + A_BASE]]
     s = compensation_sign(iv[a + A_SIGN_MODE], v_rm, fv[af + AF_SIGN_WIDTH], v_d + _doubles(iv[a + A_NOISE_VD], n)[j])
@@ -299,18 +312,31 @@ def passive_kernel(data, iv, fv, sv):
         if kind == 1:
             p = iv[a + A_FRICTION_P]
             f = paper_friction(fv[p], fv[p + 1], fv[p + 2], fv[p + 3], qvel[dof])
+            qfrc[dof] = qfrc[dof] - f
+            sv[ax + AX_FRICTION_NOW] = f
         elif kind == 2:
             time = _doubles(data + iv[I_TIME_OFFSET], 1)[0]
             p, x = iv[a + A_FRICTION_P], iv[a + A_FRICTION_X]
             f = lugre_friction(fv[p : p + 6], sv[x : x + 3], qvel[dof], time)
+            qfrc[dof] = qfrc[dof] - f
+            sv[ax + AX_FRICTION_NOW] = f
         elif kind == 3:
             constraint, damper = _doubles(iv[I_CONSTRAINT], iv[I_NV]), _doubles(iv[I_DAMPER], iv[I_NV])
             sv[ax + AX_FRICTION_NOW] = -(constraint[dof] + damper[dof])
-            continue
-        else:
-            continue
-        qfrc[dof] = qfrc[dof] - f
-        sv[ax + AX_FRICTION_NOW] = f
+        rotor = iv[a + A_ROTOR_DOF]
+        if rotor >= 0:  # the compliant drive's shaft (AxisLoop.shaft)
+            qpos = _doubles(iv[I_QPOS], iv[I_NQ])
+            p = iv[a + A_SHAFT]
+            stiffness, damping, half = fv[p], fv[p + 1], fv[p + 2]
+            twist = qpos[iv[a + A_ROTOR_QPOS]] - qpos[iv[a + A_LOAD_QPOS]]
+            if twist > half:
+                t = stiffness * (twist - half) + damping * (qvel[rotor] - qvel[dof])
+            elif twist < -half:
+                t = stiffness * (twist + half) + damping * (qvel[rotor] - qvel[dof])
+            else:
+                t = 0.0
+            qfrc[rotor] = qfrc[rotor] - t
+            qfrc[dof] = qfrc[dof] + t
     if iv[I_EQUILIBRATOR] >= 0:
         e = iv[I_EQUILIBRATOR]
         dof, qpos_el = iv[e], iv[e + 1]
@@ -535,7 +561,20 @@ class CompiledCallbacks:
             r[A_Z] = arrays.add_state(controller.z)
             self._copied_back.append((controller.z, r[A_Z]))
         low, high = axis.torque_limits
-        r[A_FLOATS] = arrays.add_floats([axis.gyro_sign, am.base_sign, axis.sign_width, low, high])
+        r[A_FLOATS] = arrays.add_floats([axis.gyro_sign, am.base_sign, axis.sign_width, low, high, axis.gyro_alpha])
+        r[A_ROTOR_DOF] = r[A_ROTOR_QPOS] = -1
+        r[A_LOAD_QPOS] = arrays.index(am.qpos, nq, f"{spec.name} qpos")
+        if axis.shaft is not None:
+            drive = spec.drive
+            r[A_ROTOR_DOF] = arrays.index(am.rotor_dof, nv, f"{spec.name} rotor DOF")
+            r[A_ROTOR_QPOS] = arrays.index(am.rotor_qpos, nq, f"{spec.name} rotor qpos")
+            r[A_SHAFT] = arrays.add_floats([drive.stiffness, drive.damping, 0.5 * drive.backlash])
+        r[A_GYRO_FILTERED] = int(spec.sensors.gyro_bandwidth > 0.0)
+        r[A_GYRO_DELAY] = axis.gyro_delay
+        r[A_GYRO_STATE] = arrays.add_state(axis.gyro_state)
+        r[A_GYRO_LINE] = arrays.add_state(axis.gyro_line)
+        self._copied_back.append((axis.gyro_state, r[A_GYRO_STATE]))
+        self._copied_back.append((axis.gyro_line, r[A_GYRO_LINE]))
         r[A_COMP_SIGNED] = int(bool(axis.compensation_signed))
         r[A_SIGN_MODE] = axis.sign_mode
         r[A_N_OBS] = len(axis.observers)

@@ -43,7 +43,7 @@ from .errors import ScenarioError, SimulationError
 from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .scenario import AxisSpec, Scenario, load_model
-from .sensors import CHANNELS, NoiseSource
+from .sensors import CHANNELS, NoiseSource, gyro_filter_gain
 from .trace import AxisTrace, Trace
 
 Progress = Callable[[float, float], None]
@@ -222,6 +222,13 @@ class AxisLoop:
         sign_width = spec.compensation.sign_width
         qpos = memoryview(d.qpos)
         angle_qpos = am.qpos if tm.layout.name == "one_axis" else -1  # else: v is integrated per block
+        sensed = spec.sensors
+        self.gyro_alpha = alpha = gyro_filter_gain(sensed.gyro_bandwidth, period)
+        self.gyro_delay = delay = sensed.delay_samples
+        filtered = sensed.gyro_bandwidth > 0.0
+        delayed = [0.0] * delay  # the last `delay` filtered readings, oldest at `slot`
+        gyro_state = [0.0, 0]  # the filter's output and the delay line's slot
+        self.gyro_state, self.gyro_line = gyro_state, delayed
         label = prefix
         self.friction_now = 0.0
         state = self
@@ -241,6 +248,26 @@ class AxisLoop:
         def passive_mujoco() -> None:
             state.friction_now = -(constraint[dof] + damper[dof])
 
+        self.shaft = None
+        """The compliant drive's shaft torque (``mjcb_passive``), or None for a rigid drive."""
+        drive = spec.drive
+        if drive is not None and am.compliant:
+            rotor, rotor_q, load_q = am.rotor_dof, am.rotor_qpos, am.qpos
+            stiffness, damping, half = drive.stiffness, drive.damping, 0.5 * drive.backlash
+
+            def shaft() -> None:  # twist q_rotor - q_load through the play: -t on the rotor, +t on the load
+                twist = qpos[rotor_q] - qpos[load_q]
+                if twist > half:
+                    t = stiffness * (twist - half) + damping * (qvel[rotor] - qvel[dof])
+                elif twist < -half:
+                    t = stiffness * (twist + half) + damping * (qvel[rotor] - qvel[dof])
+                else:
+                    t = 0.0
+                qfrc[rotor] = qfrc[rotor] - t
+                qfrc[dof] = qfrc[dof] + t
+
+            self.shaft = shaft
+
         u_prev = 0.0
 
         def sample(k: int, j: int) -> None:
@@ -254,6 +281,12 @@ class AxisLoop:
             v = gyro_sign * sensors[gyro]
             v_r = sensors[rate]
             v_m = v + n_v[j]
+            if filtered:  # the gyro's low-pass, then its transport delay: what the loop reads
+                v_m = gyro_state[0] = gyro_state[0] + alpha * (v_m - gyro_state[0])
+            if delay:
+                slot = gyro_state[1]
+                v_m, delayed[slot] = delayed[slot], v_m
+                gyro_state[1] = slot + 1 if slot + 1 < delay else 0
             v_rm = v_r + n_vr[j]
             v_d = base_sign * sensors[base]
             s = compensation_sign(sign_mode, v_rm, sign_width, v_d + n_vd[j])
@@ -381,7 +414,7 @@ class ClosedLoop:
         inv_timestep = 1.0 / timestep
         steps_per_control = sim.steps_per_control
         samples = tuple(axis.sample for axis in self.axes)
-        passives = tuple(axis.passive for axis in self.axes if axis.passive is not None)
+        passives = tuple(f for axis in self.axes for f in (axis.passive, axis.shaft) if f is not None)
         self.vehicle = drive_vehicle = record_vehicle = None
         if two_axis:
             from .vehicle import VehicleLoop
@@ -395,6 +428,8 @@ class ClosedLoop:
         v_d0 = self.command_block[0]
         qvel[hull_dof] = v_d0
         qvel[tm.axes[0].dof] = -v_d0
+        if tm.axes[0].compliant:  # the rotor turns with its load: no twist, no twist rate
+            qvel[tm.axes[0].rotor_dof] = -v_d0
         if self.vehicle is not None:
             self.vehicle.initial_state()
 

@@ -34,6 +34,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from .drive import ROTOR_SUFFIX
 from .errors import ConcurrentRunError, ModelError
 from .inputs import MAX_MJCF_BYTES, InputFileError, read_bounded
 from .shipped import mjcf_path, shipped_dir
@@ -185,8 +186,17 @@ class AxisModel:
     rate: int
     """sensordata address of the jointvel sensor (v_r)"""
     inertia: float
-    """J in kg m^2 (see the module docstring)"""
+    """J in kg m^2 (see the module docstring): with a compliant drive, the load's and the rotor's"""
     sensor_ids: tuple[int, int, int]
+    rotor_dof: int = -1
+    """dof of the drive's rotor hinge (:mod:`turret_stab.drive`), -1 for a rigid drive"""
+    rotor_qpos: int = -1
+    load_inertia: float = 0.0
+    """M[dof, dof]: the load's own inertia about the joint, kg m^2"""
+
+    @property
+    def compliant(self) -> bool:
+        return self.rotor_dof >= 0
 
 
 @dataclass
@@ -267,6 +277,9 @@ class TurretModel:
             tm.extra["gun_gyro"] = ids["gun_gyro"]
             tm.extra["gun_gyro_z"] = int(m.sensor_adr[ids["gun_gyro"]]) + 2  # the bore's traverse rate
         mass = tm.mass_matrix()
+        rotors = {
+            a.name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{a.joint}{ROTOR_SUFFIX}") for a in layout.axes
+        }
         tm.axes = tuple(
             AxisModel(
                 name=a.name,
@@ -279,8 +292,11 @@ class TurretModel:
                 base=int(m.sensor_adr[ids[a.base_gyro]]) + a.base_component,
                 base_sign=a.base_sign,
                 rate=int(m.sensor_adr[ids[a.rate_sensor]]),
-                inertia=float(mass[m.jnt_dofadr[ids[a.joint]], m.jnt_dofadr[ids[a.joint]]]),
+                inertia=_axis_inertia(m, mass, int(m.jnt_dofadr[ids[a.joint]]), rotors[a.name]),
                 sensor_ids=(ids[a.gyro], ids[a.base_gyro], ids[a.rate_sensor]),
+                rotor_dof=int(m.jnt_dofadr[rotors[a.name]]) if rotors[a.name] >= 0 else -1,
+                rotor_qpos=int(m.jnt_qposadr[rotors[a.name]]) if rotors[a.name] >= 0 else -1,
+                load_inertia=float(mass[m.jnt_dofadr[ids[a.joint]], m.jnt_dofadr[ids[a.joint]]]),
             )
             for a in layout.axes
         )
@@ -408,6 +424,15 @@ class VisualGeom:
     rgba: tuple[float, ...]
 
 
+def _axis_inertia(m: mujoco.MjModel, mass: np.ndarray, dof: int, rotor_joint: int) -> float:
+    """J of an axis: M[dof, dof], plus the rotor's M[r, r] on a compliant drive."""
+    inertia = float(mass[dof, dof])
+    if rotor_joint >= 0:
+        rotor = int(m.jnt_dofadr[rotor_joint])
+        inertia += float(mass[rotor, rotor])
+    return inertia
+
+
 def _check_contract(m: mujoco.MjModel, path: Path, layout: Layout) -> dict[str, int]:
     """Ids of every name of ``layout``, or ModelError naming what is missing or of the wrong kind."""
     obj = mujoco.mjtObj
@@ -429,9 +454,11 @@ def _check_contract(m: mujoco.MjModel, path: Path, layout: Layout) -> dict[str, 
     pairs = [*zip(layout.hull_drives, layout.hull_joints, strict=True), *((a.motor, a.joint) for a in layout.axes)]
     for act, joint in pairs:
         a = ids[act]
-        if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[a, 0] != ids[joint]:
-            problems.append(f"actuator '{act}' must drive joint '{joint}'")
-        elif not _is_unit_torque_motor(m, a):
+        rotor = mujoco.mj_name2id(m, obj.mjOBJ_JOINT, f"{joint}{ROTOR_SUFFIX}")  # a compliant drive's motor
+        target = rotor if rotor >= 0 else ids[joint]
+        if m.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or m.actuator_trnid[a, 0] != target:
+            problems.append(f"actuator '{act}' must drive joint '{joint}{ROTOR_SUFFIX if rotor >= 0 else ''}'")
+        elif not _is_unit_torque_motor(m, a, lagged=rotor >= 0):
             problems.append(f"actuator '{act}' must be a torque motor (<motor gear=\"1\">: ctrl in N m)")
     gyro, jointvel = mujoco.mjtSensor.mjSENS_GYRO, mujoco.mjtSensor.mjSENS_JOINTVEL
     for a in layout.axes:
@@ -473,12 +500,14 @@ def _geometry_problems(m: mujoco.MjModel, ids: dict[str, int], layout: Layout) -
     return list(dict.fromkeys(problems))
 
 
-def _is_unit_torque_motor(m: mujoco.MjModel, actuator: int) -> bool:
-    """True if ``actuator`` applies exactly ctrl N m: fixed gain 1, gear 1, no bias, no dynamics."""
+def _is_unit_torque_motor(m: mujoco.MjModel, actuator: int, lagged: bool = False) -> bool:
+    """True if ``actuator`` applies exactly ctrl N m: fixed gain 1, gear 1, no bias, no dynamics (``lagged``:
+    or a compliant drive's first-order torque lag, ``filterexact``)."""
+    dynamics = (mujoco.mjtDyn.mjDYN_NONE, mujoco.mjtDyn.mjDYN_FILTEREXACT) if lagged else (mujoco.mjtDyn.mjDYN_NONE,)
     return (
         m.actuator_gaintype[actuator] == mujoco.mjtGain.mjGAIN_FIXED
         and m.actuator_biastype[actuator] == mujoco.mjtBias.mjBIAS_NONE
-        and m.actuator_dyntype[actuator] == mujoco.mjtDyn.mjDYN_NONE
+        and int(m.actuator_dyntype[actuator]) in {int(x) for x in dynamics}
         and m.actuator_gainprm[actuator, 0] * m.actuator_gear[actuator, 0] == 1.0
     )
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from .controller import ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
+from .drive import DriveSpec
 from .errors import ModelError, ScenarioError, short_repr
 from .friction import FRICTION_MODELS, PaperFriction
 from .inputs import MAX_TOML_BYTES, read_text_file, toml_error
@@ -113,6 +114,8 @@ class AxisSpec:
     observers: tuple = ()
     compensation: CompensationSpec = field(default_factory=CompensationSpec)
     prefix: str = ""
+    drive: DriveSpec | None = None
+    """The compliant drive train (``[axis.drive]``, :mod:`turret_stab.drive`); None: rigid, an ideal torque source."""
     reference: str | None = None
     """Where the axis's rate gyro sits (the two-axis azimuth's ``[azimuth] reference``): ``"gun"``, the
     gun-mounted gyro about the gun's own z (the bore's traverse rate) with the secant ``1 / cos(el)`` on the
@@ -237,6 +240,8 @@ def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
                      f"{', '.join(repr(r) for r in REFERENCES)})")  # fmt: skip
     check(axis.sensors, f"{pre}sensors", problems)
     check(axis.compensation, f"{pre}compensation", problems)
+    if axis.drive is not None:
+        check(axis.drive, f"{pre}drive", problems)
     if axis.controller is not None:
         check(axis.controller, f"{pre}controller", problems)
     if axis.friction is not None:
@@ -245,7 +250,7 @@ def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
         check(spec, f"{pre}observer[{i}]", problems)
 
 
-AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation")
+AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation", "drive")
 REFERENCES = ("gun", "turret")
 """Where a two-axis azimuth loop's rate gyro sits (``[azimuth] reference``)."""
 REFERENCE_DEFAULT = {("two_axis", "azimuth"): "gun"}
@@ -316,14 +321,21 @@ def document_inputs(doc: dict, source: str) -> list[tuple[str, Path]]:
 
 
 def load_model(scenario: Scenario) -> TurretModel:
-    """The scenario's compiled model: its MJCF with the vehicle's suspension and the gun's unbalance."""
-    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun)
+    """The scenario's compiled model: its MJCF with the vehicle's suspension, the gun's unbalance and the
+    axes' compliant drives."""
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes))
 
 
-def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any) -> TurretModel:
+def _drives(axes: Any) -> dict[str, DriveSpec]:
+    """The compliant drives of ``axes`` by axis name."""
+    return {a.name: a.drive for a in axes if a is not None and a.drive is not None}
+
+
+def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None
+                ) -> TurretModel:  # fmt: skip
     from .vehicle import model_edit
 
-    edit, initial = model_edit(hull, vehicle, gun)
+    edit, initial = model_edit(hull, vehicle, gun, drives or {})
     return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial)
 
 
@@ -374,6 +386,10 @@ def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model:
             inertia = None
     if inertia is not None and axis.friction is not None and sim is not None:
         _check_friction_timestep(axis.friction, sim, inertia, "sim.timestep", problems)
+    if model is not None and axis.drive is not None and sim is not None:
+        am = model.axis(axis.name) if axis.name in [a.name for a in model.axes] else None
+        if am is not None and am.compliant:
+            axis.drive.check_timestep(sim.timestep, am.load_inertia, f"{pre}drive", problems)
     controller, compensation = axis.controller, axis.compensation
     proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
     if sim is not None and proper:
@@ -462,7 +478,7 @@ def _cross_check(
                 )
         if model is None and load:
             try:
-                model = _load_model(sim, hull, vehicle, gun)
+                model = _load_model(sim, hull, vehicle, gun, _drives(axes))
             except ModelError as exc:
                 problems.add("sim.model", str(exc))
     if model is not None and match_axes:
@@ -494,10 +510,16 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     axis (None if a table was invalid) and the observer names declared."""
     friction = _kind_table(doc.get("friction", {}), at(f"{prefix}friction"), FRICTION_MODELS, "paper", problems)
     sensors = build(SensorSpec, doc.get("sensors", {}), at(f"{prefix}sensors"), problems)
+    if sensors is not None:
+        sensors.check(at(f"{prefix}sensors"), problems)
     controller = build(ControllerSpec, doc.get("controller", {}), at(f"{prefix}controller"), problems)
     if controller is not None:
         controller.check(at(f"{prefix}controller"), problems)
     compensation = build(CompensationSpec, doc.get("compensation", {}), at(f"{prefix}compensation"), problems)
+    drive = build(DriveSpec, doc["drive"], at(f"{prefix}drive"), problems) if "drive" in doc else None
+    if drive is not None:
+        drive.check(at(f"{prefix}drive"), problems)
+    drive_ok = drive is not None or "drive" not in doc
     observers = []
     raw_observers = doc.get("observer", [])
     declared_tables = raw_observers if isinstance(raw_observers, list) else [raw_observers]
@@ -516,10 +538,10 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     declared = list(
         dict.fromkeys(t["name"] for t in declared_tables if isinstance(t, dict) and isinstance(t.get("name"), str))
     )
-    if friction is None or sensors is None or controller is None or compensation is None or not ok:
+    if friction is None or sensors is None or controller is None or compensation is None or not ok or not drive_ok:
         return None, declared
     axis = AxisSpec(name=name, friction=friction, sensors=sensors, controller=controller,
-                    observers=tuple(observers), compensation=compensation, prefix=prefix)  # fmt: skip
+                    observers=tuple(observers), compensation=compensation, prefix=prefix, drive=drive)  # fmt: skip
     return axis, declared
 
 
@@ -601,6 +623,12 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
             axes.append(axis)
     local = Problems()
     valid_axes = [a for a in axes if a is not None]
+    if model is not None and _drives(valid_axes):  # the motor bodies change the model
+        try:
+            model = _load_model(sim, hull, vehicle, gun, _drives(valid_axes))
+        except ModelError as exc:
+            problems.add(at("sim.model"), str(exc))
+            model = None
     _cross_check(top, sim, hull, valid_axes, declared, local, gun=gun, vehicle=vehicle, model=model,
                  match_axes=len(valid_axes) == len(axes), load=False)  # fmt: skip
     problems.messages += [f"{pre}: {m}" for m in local.messages]

@@ -15,17 +15,45 @@ from .params import param
 
 CHANNELS = ("turret_gyro", "hull_gyro", "relative_rate")
 """Rate channels: absolute turret rate v, hull rate v_d, relative rate v_r (source of s(v_r))."""
+MAX_DELAY_SAMPLES = 10_000
+
+
+def gyro_filter_gain(bandwidth: float, period: float) -> float:
+    """alpha of the axis gyro's low-pass ``y[k] = y[k-1] + alpha (x[k] - y[k-1])`` at the control period (s):
+    ``1 - exp(-2 pi f T)``, the first-order lag ``1 / (1 + s / (2 pi f))`` sampled with its pole mapped
+    exactly (``z = exp(-2 pi f T)``), unity gain at DC; 1 (no filter) for ``bandwidth = 0``."""
+    import math
+
+    return 1.0 - math.exp(-2.0 * math.pi * bandwidth * period) if bandwidth > 0.0 else 1.0
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SensorSpec:
-    """Noise standard deviations in rad/s; ``None`` takes the MJCF sensor's ``noise`` attribute."""
+    """The rate sensors of an axis: noise standard deviations in rad/s (``None`` takes the MJCF sensor's
+    ``noise`` attribute), and the axis gyro's dynamics: a first-order low-pass of ``gyro_bandwidth`` Hz
+    (:func:`gyro_filter_gain`) and then ``delay_samples`` whole control samples of transport delay. The
+    controller and the observers see the gyro through both; the base gyro and the joint's rate
+    sensor are unfiltered, and the trace's ``rate_measured`` is the gyro's raw reading v + n."""
 
     turret_gyro_noise: float | None = param(None, unit="rad/s", doc="std of n on v (Eq. 24)", ge=0.0)
     hull_gyro_noise: float | None = param(None, unit="rad/s", doc="std of the noise on v_d", ge=0.0)
     relative_rate_noise: float | None = param(
         None, unit="rad/s", doc="std of the noise on v_r, the source of s(v_r)", ge=0.0
     )
+    gyro_bandwidth: float = param(
+        0.0, unit="Hz", doc="the axis gyro's first-order low-pass (0: none), see gyro_filter_gain", ge=0.0
+    )
+    delay_samples: int = param(0, doc="whole control samples of transport delay on the axis gyro", ge=0)
+
+    def check(self, where: str, problems) -> None:
+        if not self.delay_samples <= MAX_DELAY_SAMPLES:
+            problems.add(f"{where}.delay_samples",
+                         f"out of range (got {self.delay_samples}, expected at most {MAX_DELAY_SAMPLES})")  # fmt: skip
+
+    @property
+    def dynamic(self) -> bool:
+        """Whether the axis gyro has a filter or a delay."""
+        return self.gyro_bandwidth > 0.0 or self.delay_samples > 0
 
     def resolved(self, mjcf_noise: dict[str, float]) -> dict[str, float]:
         """Standard deviation per channel in rad/s, falling back to the MJCF values."""

@@ -1,22 +1,34 @@
-"""Stability pre-check: poles of the discrete closed loop, friction ignored.
+"""Stability pre-check: poles of the discrete closed loop of each axis, friction ignored.
 
-Per axis, the loop is the plant of inertia J sampled at the control period T
-(``v[k+1] = v[k] + T u[k] / J``, exact for a zero-order hold; J = 1 for the paper), the Tustin
-controller (times J when it is given per unit inertia), and, when the feedback is an observer's
-``v_hat``, that observer's rate dynamics with s(v_r) = 0. Friction and compensation are left out,
-so a stable pre-check does not prove the nonlinear loop stable; an unstable one means it is not.
+Per axis the loop is a discrete linear system at the control period T:
+
+* the plant (:func:`axis_plant`): from the controller's torque u, held over each period (a zero-order
+  hold, exact), to the rate the axis's gyro measures. Rigid: ``J dv/dt = u``. With a compliant
+  drive (:mod:`turret_stab.drive`) the two-inertia train, rotor ``Jm`` and load ``Jl`` coupled by the
+  shaft's ``k`` and ``c`` (backlash taken up), the motor torque behind its first-order lag if any;
+  the gyro is on the load. An optional viscous bearing ``b`` (N m s/rad, the frequency-response
+  prediction's linear friction) acts on the load.
+* the gyro's low-pass and transport delay (:class:`~turret_stab.sensors.SensorSpec`), as the loop runs them;
+* the Tustin controller (times J when it is given per unit inertia), and, when the feedback is an
+  observer's ``v_hat``, that observer's rate dynamics with s(v_r) = 0, driven by the measured rate.
+
+J is the axis's (load plus rotor). Friction and compensation are left out, so a stable pre-check
+does not prove the nonlinear loop stable; an unstable one means it is not. The report names the
+frequency of the least stable mode, ``|arg z| / (2 pi T)``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .controller import tustin
 from .scenario import Scenario, load_model
+from .sensors import gyro_filter_gain
 
 
 @dataclass(frozen=True)
@@ -27,17 +39,84 @@ class StabilityReport:
     max_magnitude: float
     period: float
     feedback: str
+    plant: str = "1/s"
 
     @property
     def stable(self) -> bool:
         return self.max_magnitude < 1.0 + 1e-9
 
+    @property
+    def mode_frequency(self) -> float:
+        """Hz: the frequency of the pole of the largest magnitude (0 for a real pole)."""
+        if len(self.poles) == 0:
+            return 0.0
+        z = self.poles[int(np.argmax(np.abs(self.poles)))]
+        return abs(math.atan2(z.imag, z.real)) / (2 * math.pi * self.period)
+
     def message(self) -> str:
         state = "stable" if self.stable else "UNSTABLE"
+        mode = f", a mode at {self.mode_frequency:.4g} Hz" if len(self.poles) else ""
         return (
-            f"closed loop (plant 1/s, C(s) by Tustin at T = {self.period:g} s, feedback {self.feedback}, friction "
-            f"ignored) is {state}: largest pole magnitude |z| = {self.max_magnitude:.6g}"
+            f"closed loop (plant {self.plant}, C(s) by Tustin at T = {self.period:g} s, feedback {self.feedback}, "
+            f"friction ignored) is {state}: largest pole magnitude |z| = {self.max_magnitude:.6g}{mode}"
         )
+
+
+@dataclass(frozen=True)
+class DiscretePlant:
+    """``x[k+1] = A x[k] + B u[k]``, measured ``y[k] = C x[k]`` (the load's rate) at period T."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    description: str
+
+
+def continuous_plant(axis, load_inertia: float, inertia: float, viscous: float = 0.0
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:  # fmt: skip
+    """(A, B, C, description) of the axis's continuous plant from the commanded torque to the load's rate.
+
+    ``load_inertia`` is the load's own J (kg m^2), ``inertia`` the axis's (load plus rotor); states:
+    rigid ``[v]``; compliant ``[twist, rotor rate, load rate]`` and, with a torque lag, the motor torque.
+    """
+    drive = getattr(axis, "drive", None)
+    if drive is None:
+        return np.array([[-viscous / inertia]]), np.array([[1.0 / inertia]]), np.array([[1.0]]), "1/s"
+    jm, jl, k, c = drive.motor_inertia, load_inertia, drive.stiffness, drive.damping
+    a = np.array([
+        [0.0, 1.0, -1.0],
+        [-k / jm, -c / jm, c / jm],
+        [k / jl, c / jl, -(c + viscous) / jl],
+    ])  # fmt: skip
+    b = np.array([[0.0], [1.0 / jm], [0.0]])
+    what = f"two-inertia drive {math.sqrt(k * (1 / jm + 1 / jl)) / (2 * math.pi):.4g} Hz"
+    if drive.torque_bandwidth > 0.0:
+        rate = 2 * math.pi * drive.torque_bandwidth
+        a = np.block([[a, b], [np.zeros((1, 3)), np.array([[-rate]])]])
+        b = np.array([[0.0], [0.0], [0.0], [rate]])
+        what += f", torque lag {drive.torque_bandwidth:g} Hz"
+    return a, b, np.array([[0.0, 0.0, 1.0] + [0.0] * (a.shape[0] - 3)]), what
+
+
+def zoh(a: np.ndarray, b: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
+    """The zero-order-hold discretization ``(expm(A T), integral_0^T expm(A s) ds B)``."""
+    from scipy.linalg import expm
+
+    n, m = a.shape[0], b.shape[1]
+    block = np.zeros((n + m, n + m))
+    block[:n, :n], block[:n, n:] = a * period, b * period
+    e = expm(block)
+    return e[:n, :n], e[:n, n:]
+
+
+def axis_plant(axis, period: float, load_inertia: float, inertia: float, viscous: float = 0.0) -> DiscretePlant:
+    """The axis's plant (:func:`continuous_plant`) sampled at ``period`` s with a zero-order hold. The rigid
+    plant without a bearing is ``v[k+1] = v[k] + T u[k] / J`` exactly."""
+    a, b, c, what = continuous_plant(axis, load_inertia, inertia, viscous)
+    if getattr(axis, "drive", None) is None and viscous == 0.0:
+        return DiscretePlant(np.array([[1.0]]), np.array([[period / inertia]]), c, what)
+    ad, bd = zoh(a, b, period)
+    return DiscretePlant(ad, bd, c, what)
 
 
 def closed_loop_poles(scenario: Scenario) -> StabilityReport:
@@ -48,8 +127,8 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
     for axis in scenario.axes:
         if axis.controller is None:
             continue
-        inertia = model.axis(axis.name).inertia
-        report = axis_poles(axis, scenario.sim.period, inertia)
+        am = model.axis(axis.name)
+        report = axis_poles(axis, scenario.sim.period, am.inertia, am.load_inertia if am.compliant else am.inertia)
         if len(scenario.axes) > 1:
             report = dataclasses.replace(report, feedback=f"{axis.name}: {report.feedback}")
         reports.append(report)
@@ -58,14 +137,22 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
     return max(reports, key=lambda r: r.max_magnitude)
 
 
-def axis_poles(axis, period: float, inertia: float = 1.0) -> StabilityReport:
-    """Poles of one axis's loop: plant ``v[k+1] = v[k] + T u[k] / J``, its controller (times J if per
-    unit inertia) and, with v_hat feedback, that observer's rate dynamics with s(v_r) = 0."""
+def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: float | None = None,
+                       viscous: float = 0.0) -> tuple[np.ndarray, str, str]:  # fmt: skip
+    """(the closed loop's one-sample state matrix, the feedback's description, the plant's) of one axis:
+    its plant (:func:`axis_plant`), the gyro's filter and delay, its controller (times J if per unit
+    inertia) and, with v_hat feedback, that observer's rate dynamics with s(v_r) = 0."""
     controller = axis.controller
     b, a = tustin(controller.num, controller.den, period)
     if controller.per_unit_inertia:
         b = b * inertia
     n = len(a) - 1
+    plant = axis_plant(axis, period, inertia if load_inertia is None else load_inertia, inertia, viscous)
+    p = plant.a.shape[0]
+    sensors = axis.sensors
+    alpha = gyro_filter_gain(sensors.gyro_bandwidth, period)
+    filtered = sensors.gyro_bandwidth > 0.0
+    delay = sensors.delay_samples
     feedback = controller.feedback
     estimator = None
     fb_name = controller.feedback_observer
@@ -78,18 +165,38 @@ def axis_poles(axis, period: float, inertia: float = 1.0) -> StabilityReport:
             feedback += " (treated as measured: this observer kind gives no linear model)"
     a_o, b_u, b_v, c_o = estimator if estimator is not None else (np.zeros((0, 0)),) * 4
     m = a_o.shape[0]
+    f = int(filtered)
+    sizes = [p, f, delay, n, m]  # plant, the filter's last output, the delay line (oldest first), C(z), observer
+    offsets = np.cumsum([0, *sizes])
 
     def step(x: np.ndarray) -> np.ndarray:
-        v, z, xo = x[0], x[1 : 1 + n], x[1 + n :]
-        e = -(float(c_o @ xo) if m else v)
+        xp, y_prev, line, z, xo = (x[offsets[i] : offsets[i + 1]] for i in range(5))
+        reading = float(plant.c[0] @ xp)
+        y = y_prev[0] + alpha * (reading - y_prev[0]) if filtered else reading
+        measured = line[0] if delay else y
+        e = -(float(c_o @ xo) if m else measured)
         u = b[0] * e + (z[0] if n else 0.0)
         z_next = np.zeros(n)
         for i in range(n):
             z_next[i] = (z[i + 1] if i + 1 < n else 0.0) + b[i + 1] * e - a[i + 1] * u
-        xo_next = a_o @ xo + (b_u[:, 0] * u + b_v[:, 0] * v if m else 0.0)
-        return np.concatenate([[v + period * u / inertia], z_next, np.atleast_1d(xo_next)[:m]])
+        xo_next = a_o @ xo + (b_u[:, 0] * u + b_v[:, 0] * measured if m else 0.0)
+        line_next = np.concatenate([line[1:], [y]]) if delay else line
+        return np.concatenate([plant.a @ xp + plant.b[:, 0] * u, [y] if filtered else [], line_next, z_next,
+                               np.atleast_1d(xo_next)[:m]])  # fmt: skip
 
-    size = 1 + n + m
+    size = int(offsets[-1])
     matrix = np.column_stack([step(col) for col in np.eye(size)])
+    what = plant.description
+    if filtered:
+        what += f", gyro low-pass {sensors.gyro_bandwidth:g} Hz"
+    if delay:
+        what += f", {delay}-sample delay"
+    return matrix, feedback, what
+
+
+def axis_poles(axis, period: float, inertia: float = 1.0, load_inertia: float | None = None) -> StabilityReport:
+    """Poles of one axis's loop (:func:`closed_loop_matrix`); ``load_inertia`` is the load's own J on a
+    compliant drive (default: ``inertia``)."""
+    matrix, feedback, plant = closed_loop_matrix(axis, period, inertia, load_inertia)
     poles = np.linalg.eigvals(matrix)
-    return StabilityReport(poles, float(np.max(np.abs(poles))), period, feedback)
+    return StabilityReport(poles, float(np.max(np.abs(poles))), period, feedback, plant)

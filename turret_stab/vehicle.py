@@ -87,21 +87,32 @@ class GunSpec:
             problems.add(f"{where}.elevation0", f"out of range (got {self.elevation0}, expected -0.5 to 0.7 rad)")
 
 
-def model_edit(hull: Any, vehicle: VehicleSpec | None, gun: GunSpec | None) -> tuple[Callable | None, dict]:
-    """(edit of the MjSpec before compilation, initial joint positions) for a scenario's vehicle.
+def model_edit(
+    hull: Any, vehicle: VehicleSpec | None, gun: GunSpec | None, drives: dict[str, Any] | None = None
+) -> tuple[Callable | None, dict]:
+    """(edit of the MjSpec before compilation, initial joint positions) for a scenario's vehicle and the axes'
+    compliant ``drives`` (by axis name, :mod:`turret_stab.drive`).
 
     None when nothing changes the MJCF, so the paper's model compiles exactly as written.
     """
     suspended = getattr(hull, "kind", "") == "terrain"
-    if not suspended and gun is None:
+    drives = drives or {}
+    if not suspended and gun is None and not drives:
         return None, {}
     vehicle = vehicle or VehicleSpec()
 
     def edit(spec) -> None:  # a model without the vehicle's bodies is left as it is (validation says why)
+        from .drive import add_drive
+        from .model import ONE_AXIS, TWO_AXIS
+
         if gun is not None and gun.unbalance and spec.body("gun") is not None:
             spec.body("gun").ipos = [gun.unbalance, 0.0, 0.0]
         if suspended and spec.joint("hull_bounce") is not None:
             add_suspension(spec, vehicle)
+        layout = TWO_AXIS if spec.joint("azimuth") is not None else ONE_AXIS
+        for axis in layout.axes:
+            if axis.name in drives and spec.joint(axis.joint) is not None and spec.actuator(axis.motor) is not None:
+                add_drive(spec, axis.joint, axis.motor, drives[axis.name])
 
     initial = {"elevation": gun.elevation0} if gun is not None else {}
     return edit, initial
