@@ -131,3 +131,27 @@ def test_both_backends_give_the_same_run_bit_for_bit_with_a_drive_and_gyro_dynam
     for (name, x), (_, y) in zip(python.columns(), compiled.columns(), strict=True):
         np.testing.assert_array_equal(x, y, err_msg=name)
     assert {**runs[0].metrics, "backend": ""} == {**runs[1].metrics, "backend": ""}
+
+
+def test_a_geared_motors_inertia_is_dragged_by_the_base_it_sits_on():
+    """The reflected inertia Jm acts on the motor's motion relative to the base (MuJoCo's armature): a hull
+    yawing under a frictionless, unpowered turret drags the rotor, and through the shaft the turret. Below
+    the drive's resonance rotor and load move as one, so (Jm + Jl) dw_l/dt = Jm dw_hull/dt: the turret takes
+    Jm / (Jm + Jl) = 20% of the hull's rate (a rigid drive: 0, the paper's invariant). At 1 Hz, 1/7 of the
+    7.1 Hz resonance, the shaft's compliance adds (f / f_r)^2 = 2% to it."""
+    hull = {"kind": "harmonics", "amplitude": [0.05], "frequency": [1.0]}
+    s = load_scenario(FIG5, {**OPEN, **drive(damping=1.8), "hull": hull}, duration=3.0)
+    tr = run(s).trace
+    late = tr.time >= 1.0
+    ratio = np.std(tr.rate[late]) / np.std(tr.hull_rate[late])
+    expected = JM / (JM + 1.0) / (1.0 - (1.0 / 7.118) ** 2)
+    assert ratio == pytest.approx(expected, rel=0.02)
+    rigid = run(load_scenario(FIG5, {**OPEN, "hull": hull}, duration=3.0)).trace
+    assert np.max(np.abs(rigid.rate)) < 1e-9  # the rigid, frictionless, unpowered turret stays still
+
+
+def test_an_elevated_gun_on_a_compliant_drive_starts_untwisted():
+    s = load_scenario(SCENARIOS / "two_axis_terrain.toml", {"gun.elevation0": 0.3})
+    tm = load_model(s)
+    el = tm.axis("elevation")
+    assert tm.initial_qpos[el.qpos] == tm.initial_qpos[el.rotor_qpos] == 0.3

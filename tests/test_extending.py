@@ -101,7 +101,7 @@ def test_a_user_rate_estimator_for_unit_inertia_is_checked_as_written(unit_inert
     from test_strength import _closed_loop_polynomial
 
     s = scenario(
-        "two_axis_terrain",
+        "two_axis_terrain_rigid",  # the rigid plant: the hand polynomial's
         azimuth__observer=[{"name": "mine", "kind": "unit_inertia_obs2", "k1": 90.0}],
         azimuth__compensation__observer="",
         azimuth__controller__feedback="observer:mine",

@@ -388,7 +388,8 @@ def _closed_loop_polynomial(axis, period: float, inertia: float, estimator_inert
 @pytest.mark.parametrize("per_unit_inertia", [True, False])
 @pytest.mark.parametrize("feedback", ["observer:obs2", "measured"])
 def test_precheck_poles_of_each_vehicle_axis_match_the_polynomial_by_hand(per_unit_inertia, feedback):
-    s = scenario("two_axis_terrain", azimuth__controller__per_unit_inertia=per_unit_inertia,
+    """On the rigid plant (two_axis_terrain_rigid), where the polynomial is the paper's loop's."""
+    s = scenario("two_axis_terrain_rigid", azimuth__controller__per_unit_inertia=per_unit_inertia,
                  elevation__controller__per_unit_inertia=per_unit_inertia,
                  azimuth__controller__feedback=feedback, elevation__controller__feedback=feedback)  # fmt: skip
     model = load_model(s)

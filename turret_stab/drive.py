@@ -5,7 +5,10 @@ as the paper assumes). With it, the drive train is a two-inertia system:
 
 * the motor is a body of its own, ``<joint>_rotor``, on a hinge coaxial with the load's joint, carried
   by the same base body (the hull for azimuth, the turret for elevation), with ``motor_inertia``
-  about the axis (kg m^2: the rotor's inertia times the gear ratio squared, reflected to the axis);
+  (kg m^2: the rotor's inertia times the gear ratio squared, reflected to the axis) as the hinge's
+  armature: a geared motor's inertia acts on its motion relative to the base (the rotor turns N times
+  faster than the load relative to the base, and only at the base's own rate with it), so a base
+  that turns drags it, as it drags a real drive train;
 * the motor actuator acts on the rotor's hinge; with ``torque_bandwidth`` > 0 Hz its torque follows
   the command through a first-order lag ``tau du/dt = u_cmd - u``, ``tau = 1 / (2 pi f)`` (MuJoCo's
   ``filterexact`` actuator dynamics, integrated exactly per step);
@@ -82,11 +85,13 @@ def add_drive(spec, joint: str, motor: str, drive: DriveSpec) -> None:
     axis = [float(x) for x in load_joint.axis]
     norm = math.sqrt(sum(x * x for x in axis))
     axis = [x / norm for x in axis]
-    # A disc: I = Jm about its axis, Jm / 2 about its diameters, whatever the axis's direction.
-    jm = drive.motor_inertia
+    # The motor's inertia behind its reduction acts on its angle relative to the base (a rotor of J_r turning
+    # N times faster than the load has J_r N^2 on the relative rate, and only J_r on the base's): the hinge's
+    # armature, MuJoCo's reflected rotor inertia. The body itself is a token disc (1e-6 of it).
+    jm = drive.motor_inertia * 1e-6
     inertia = [jm / 2 * (1.0 + a * a) for a in axis]  # Jm / 2 (E + a a^T): Jm about a, Jm / 2 across it
     off = [jm / 2 * axis[i] * axis[j] for i, j in ((0, 1), (0, 2), (1, 2))]
-    rotor.mass = 1.0
+    rotor.mass = 1e-3
     rotor.ipos = load_joint.pos.copy()
     rotor.fullinertia = [*inertia, *off]
     rotor.explicitinertial = True
@@ -95,6 +100,7 @@ def add_drive(spec, joint: str, motor: str, drive: DriveSpec) -> None:
     hinge.type = mujoco.mjtJoint.mjJNT_HINGE
     hinge.pos = load_joint.pos.copy()
     hinge.axis = load_joint.axis.copy()
+    hinge.armature = drive.motor_inertia * (1.0 - 1e-6)  # with the disc, exactly motor_inertia about the axis
     actuator = spec.actuator(motor)
     actuator.target = hinge.name
     if drive.torque_bandwidth > 0.0:

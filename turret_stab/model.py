@@ -258,6 +258,9 @@ class TurretModel:
             if joint not in ids:
                 raise ModelError(f"{path}: has no joint '{joint}' to start at {value} (a two-axis setting)")
             initial_qpos[int(m.jnt_qposadr[ids[joint]])] = float(value)
+            rotor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"{joint}{ROTOR_SUFFIX}")
+            if rotor >= 0:  # a compliant drive starts untwisted
+                initial_qpos[int(m.jnt_qposadr[rotor])] = float(value)
         tm = cls(
             model=m,
             path=path,
