@@ -123,7 +123,7 @@ def measure(duration: float, repeats: int, backends: tuple[str, ...]) -> dict:
 
 
 COMPILE_PROBE = (
-    "import time; t = time.perf_counter(); import turret_stab.compiled as c; c.callbacks(); "
+    "import time; t = time.perf_counter(); from turret_stab import jitcache; jitcache.load(); "
     "print(time.perf_counter() - t)"
 )
 

@@ -13,12 +13,12 @@ from conftest import SCENARIOS, scenario
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from turret_stab import ScenarioError, SimulationError, load_scenario, run
+from turret_stab import ScenarioError, SimulationError, jitcache, load_scenario, run
 from turret_stab.loop import ClosedLoop
 from turret_stab.model import installed_callbacks
 
 numba = pytest.importorskip("numba")  # the [fast] extra; the README's test command installs it
-compiled = pytest.importorskip("turret_stab.compiled")
+compiled = jitcache.load()[0]  # turret_stab.compiled, its numba cache checked (imported directly, it is not)
 
 SHIPPED = sorted(SCENARIOS.glob("*.toml"))
 

@@ -16,8 +16,9 @@ address of its ``MjData`` and of three arrays of its own (``ints``: indices, siz
 of every MjData and trace array; ``floats``: parameters; ``state``: everything that changes), kept
 alive by the :class:`CompiledCallbacks` for as long as they are installed. Each callback first checks
 that it was called with that ``MjData``; every index is checked against its array's size when the
-arrays are built. The kernels are cached on disk (``cache=True``); the two small wrappers compile
-in every process (under a second), so a study's worker compiles once.
+arrays are built. The kernels are cached on disk (``cache=True``, in a folder that
+:func:`turret_stab.jitcache.load` locks and checks); the two small wrappers compile in every process
+(under a second), so a study's worker compiles once. Import it through :func:`~turret_stab.jitcache.load`.
 
 The callbacks cannot raise: a divergence, a reset by MuJoCo or a call with another ``MjData`` sets
 a status in ``state`` and the callbacks do nothing more; :meth:`CompiledCallbacks.check` raises the
@@ -28,14 +29,11 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
-import os
 import types as pytypes
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import partial
 from math import cos
-from pathlib import Path
 
 import mujoco
 import numba
@@ -44,9 +42,10 @@ from numba import carray, cfunc, njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from . import kernels
+from . import jitcache, kernels
 from .errors import SimulationError
 from .friction import LuGreFriction, MujocoFrictionloss, PaperFriction
+from .jitcache import cache_dir
 from .loop import RATE_LIMIT, SAMPLED_COLUMNS, STEP_ROUNDING, TORQUE_LIMIT, _divergence, _reset_error
 from .observers import (
     DisturbanceObserver,
@@ -64,25 +63,10 @@ KERNEL_ORDER = (
 )  # fmt: skip
 """The kernels compiled, callees before callers."""
 
-JIT_OPTIONS = {"cache": True, "error_model": "numpy", "nogil": True}
-"""numba options of every compiled function: cached on disk; a division by zero gives inf or NaN (as
-the loop's divergence checks expect) instead of an exception, which a ``cfunc`` could not raise."""
-
-
-def cache_dir() -> Path:
-    """The folder of numba's on-disk cache for this module, named by a digest of this module's and the
-    kernels' source and of numba's version.
-
-    numba's own cache checks only the source file of the function it caches, but the callbacks here
-    inline the kernels of another file: a cache keyed by both cannot serve callbacks built on older
-    kernels. Under ``$NUMBA_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/turret_stab`` (``~/.cache``).
-    """
-    digest = hashlib.sha256(numba.__version__.encode())
-    for source in (kernels.__file__, __file__):
-        digest.update(Path(source).read_bytes())
-    base = os.environ.get("NUMBA_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    return Path(base) / "turret_stab" / f"compiled-{digest.hexdigest()[:16]}"
-
+JIT_OPTIONS = {"cache": jitcache.use_cache, "error_model": "numpy", "nogil": True}
+"""numba options of every compiled function: cached on disk (in :func:`~turret_stab.jitcache.cache_dir`,
+unless :func:`~turret_stab.jitcache.load` found it unusable); a division by zero gives inf or NaN (as the
+loop's divergence checks expect) instead of an exception, which a ``cfunc`` could not raise."""
 
 _users_cache_dir = numba.config.CACHE_DIR
 numba.config.CACHE_DIR = str(cache_dir())  # for the functions defined below; restored at the end

@@ -294,19 +294,27 @@ _numba_found: list[bool] = []
 
 
 def resolve_backend(requested: str, loop: ClosedLoop) -> tuple[str, str | None]:
-    """``(backend, note)`` for ``[sim] backend = requested``: "python" or "compiled", and why "auto" chose
-    Python when it could not compile (None otherwise). "compiled" that cannot be is a :class:`ScenarioError`."""
+    """``(backend, note)`` for ``[sim] backend = requested``: "python" or "compiled", and a note: why "auto"
+    chose Python when it could not compile, or what was done about a numba cache that could not be used
+    as it was (:func:`turret_stab.jitcache.load`); None otherwise. "compiled" that cannot be is a
+    :class:`ScenarioError`."""
     if requested == "python":
         return "python", None
     if not numba_installed():
         if requested == "compiled":
             raise ScenarioError(['sim.backend: "compiled" needs numba (pip install "turret-stab[fast]")'])
         return "python", None
-    from .compiled import unsupported
+    from .jitcache import CompileError, load
 
-    reason = unsupported(loop)
+    try:
+        compiled, note = load()
+    except CompileError as exc:
+        if requested == "compiled":
+            raise ScenarioError([f'sim.backend: "compiled" is not possible: {exc} (use "auto" or "python")']) from None
+        return "python", f"Python backend: {exc}"
+    reason = compiled.unsupported(loop)
     if reason is None:
-        return "compiled", None
+        return "compiled", note
     if requested == "compiled":
         raise ScenarioError([f'sim.backend: "compiled" is not possible: {reason} (use "auto" or "python")'])
     return "python", f"Python backend: {reason}"
@@ -422,9 +430,9 @@ class ClosedLoop:
         self.native = None
         """The compiled callbacks (:class:`turret_stab.compiled.CompiledCallbacks`) on the compiled backend."""
         if self.backend == "compiled":
-            from .compiled import CompiledCallbacks
+            from .jitcache import load
 
-            self.native = CompiledCallbacks(self)
+            self.native = load()[0].CompiledCallbacks(self)
 
     @property
     def noise_block(self) -> dict[str, np.ndarray]:
