@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from . import interrupts
 from .errors import ModelError, OutputError, PrecheckError, ScenarioError, SimulationError, safe_text
 from .outputs import RECORDING_FILE, atomic_dir, check_study_target, check_target
 
@@ -30,7 +29,7 @@ EXIT_BAD_INPUT = 2
 EXIT_DIVERGED = 3
 EXIT_RUNS_FAILED = 4
 EXIT_INTERRUPTED = 130
-TERMINATING_SIGNALS = (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
+"""SIGINT; SIGTERM, SIGHUP and SIGQUIT exit with 128 + n (:mod:`turret_stab.interrupts`)."""
 
 
 def _shipped() -> list[Path]:
@@ -265,19 +264,25 @@ def cmd_compare(args: argparse.Namespace) -> int:
     progress = ProgressLine()
     with study_dir(out, force=args.force, resume=args.resume, protect=[*protect, study.base]) as folder:
         try:
-            rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
-                             journal=folder / STUDY_JOURNAL, resume=args.resume,
-                             allow_unstable=args.allow_unstable, backend=args.backend,
-                             run_timeout=args.run_timeout)  # fmt: skip
-        except (KeyboardInterrupt, SystemExit) as exc:
+            try:
+                rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
+                                 journal=folder / STUDY_JOURNAL, resume=args.resume,
+                                 allow_unstable=args.allow_unstable, backend=args.backend,
+                                 run_timeout=args.run_timeout)  # fmt: skip
+            finally:
+                with interrupts.deferred():  # the workers are stopped whatever arrives meanwhile
+                    executor.close()
+            write_results(study, rows, folder)
+        except BaseException as exc:
+            stop = interrupts.stop_code()
+            if isinstance(exc, (KeyboardInterrupt, interrupts.Terminated)):
+                stop = 128 + interrupts.signal_of(exc)
+            if stop is None or (isinstance(exc, SystemExit) and not isinstance(exc, interrupts.Terminated)):
+                raise
             print(f"turret-stab: stopped with {progress.done} of {progress.total} runs saved in "
                   f"{folder / STUDY_JOURNAL}; --resume finishes the study", file=sys.stderr)  # fmt: skip
-            if isinstance(exc, KeyboardInterrupt):
-                return EXIT_INTERRUPTED
-            raise
-        finally:
-            executor.close()
-        write_results(study, rows, folder)
+            return stop
+        interrupts.finish()  # results.json is in place: the study is done
     print(format_table(study, rows))
     wrote = ("results.json, trials.csv, best.toml and the history and importance charts" if study.kind == "tune"
              else "results.csv, results.json, runs.csv and the charts")  # fmt: skip
@@ -445,41 +450,40 @@ def _seed(text: str) -> int:
     return value
 
 
-_signalled: list[int] = []
+def _command(argv: list[str] | None) -> int:
+    """The command's exit code; the errors a user sees become one line each on stderr."""
+    try:
+        from .execution import SINGLE_THREADED  # light: the standard library only
 
-
-def _terminate(signum: int, _frame: object) -> None:
-    _signalled.append(signum)
-    raise SystemExit(128 + signum)
+        for name, value in SINGLE_THREADED.items():
+            os.environ.setdefault(name, value)  # before numpy loads: one run gains nothing from BLAS threads
+        args = build_parser().parse_args(argv)
+        return args.func(args)
+    except Exception as exc:
+        if interrupts.stop_code() is not None:  # a signal's exception surfaced wrapped (e.g. in an ImportError)
+            return interrupts.report(interrupts.stop_code() - 128)
+        if isinstance(exc, (ScenarioError, ModelError, OutputError, PrecheckError)):
+            for line in str(exc).splitlines():
+                print(f"turret-stab: error: {safe_text(line)}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if isinstance(exc, SimulationError):
+            print(f"turret-stab: simulation failed: {safe_text(str(exc))}; no results written", file=sys.stderr)
+            return EXIT_DIVERGED
+        raise
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .execution import SINGLE_THREADED  # light: the standard library only
-
-    for name, value in SINGLE_THREADED.items():
-        os.environ.setdefault(name, value)  # before numpy loads: one run gains nothing from BLAS threads
-    main_thread = threading.current_thread() is threading.main_thread()
-    previous = {sig: signal.signal(sig, _terminate) for sig in TERMINATING_SIGNALS} if main_thread else {}
-    try:
-        args = build_parser().parse_args(argv)
-        return args.func(args)
-    except (ScenarioError, ModelError, OutputError, PrecheckError) as exc:
-        for line in str(exc).splitlines():
-            print(f"turret-stab: error: {safe_text(line)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except SimulationError as exc:
-        print(f"turret-stab: simulation failed: {safe_text(str(exc))}; no results written", file=sys.stderr)
-        return EXIT_DIVERGED
-    except KeyboardInterrupt:
-        print("turret-stab: interrupted; no results written", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception:
-        if _signalled:  # the signal's SystemExit surfaced wrapped (in an import it becomes a RuntimeError)
-            raise SystemExit(128 + _signalled[-1]) from None
-        raise
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    """Run the command ``argv`` (default: the process's arguments); its exit code (see the module's)."""
+    with interrupts.handling():  # first: a signal from here on ends the command with 128 + n
+        try:
+            code = _command(argv)
+        except (KeyboardInterrupt, interrupts.Terminated) as exc:
+            code = interrupts.report(interrupts.signal_of(exc))
+        interrupts.finish()  # the exit code is decided: a signal from here on changes nothing
+        stop = interrupts.stop_code()
+        if stop is not None and code != stop:  # the signal's exception was lost (raised in a __del__, say)
+            code = interrupts.report(stop - 128)
+        return code
 
 
 if __name__ == "__main__":

@@ -9,8 +9,9 @@ them and hands back one :class:`Outcome` per spec, whatever happens to the runs:
   forks), each running one run at a time. A worker that dies (SIGKILL, out of memory, a crash in C)
   costs only the run it held: the worker is replaced and the run retried once, then recorded as
   ``killed``.
-* Ctrl-C or SIGTERM reaches the caller as usual (KeyboardInterrupt, SystemExit); on the way out
-  every worker is terminated, then killed, within :data:`STOP_TIMEOUT` s.
+* Ctrl-C, SIGTERM, SIGHUP or SIGQUIT reaches the caller as usual (KeyboardInterrupt, SystemExit; see
+  :mod:`turret_stab.interrupts`); the workers ignore the terminal's signals (SIGINT, SIGHUP, SIGQUIT),
+  and on the way out every worker is terminated, then killed, within :data:`STOP_TIMEOUT` s.
 * A :class:`Journal` (``results.jsonl``) gets every outcome as soon as it is known, one flushed and
   fsynced line each, so an interrupted study loses no finished run and can be resumed.
 """
@@ -32,6 +33,7 @@ from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Any, Protocol, TextIO
 
+from . import interrupts
 from .errors import ScenarioError, short_repr
 
 STATUSES = ("ok", "refused", "diverged", "error", "killed", "timeout")
@@ -109,6 +111,7 @@ def perform(spec: RunSpec) -> Outcome:
     except ScenarioError as exc:
         return Outcome(spec.key, "error", message="; ".join(exc.problems))
     except Exception as exc:  # a study records any failure of one run and goes on
+        interrupts.check()  # ... but not a signal's exception that surfaced wrapped (in an ImportError, say)
         return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
 
 
@@ -137,8 +140,9 @@ class InProcess:
 
 def _worker_main(conn: Any) -> None:
     """A local worker: receive a spec, send back its outcome, until told to stop or the parent goes."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    for sig in (signal.SIGINT, signal.SIGHUP, signal.SIGQUIT):  # the terminal's signals are the parent's to handle
+        signal.signal(sig, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # the parent's way of stopping a worker
     while True:
         try:
             spec = conn.recv()
@@ -218,6 +222,7 @@ class LocalPool:
                         attempts[w.spec.key] = attempts.get(w.spec.key, 0) + 1
                         w.started = time.monotonic()
                         w.conn.send(w.spec)
+                interrupts.check()  # a signal whose exception was lost on its way
                 busy = [w for w in pool if w.spec is not None]
                 ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy], timeout=1.0))
                 now = time.monotonic()

@@ -40,6 +40,7 @@ import numpy as np
 
 from .controller import DiscreteController
 from .errors import ScenarioError, SimulationError
+from .interrupts import check, deferred
 from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .scenario import AxisSpec, Scenario, load_model
@@ -442,7 +443,8 @@ class ClosedLoop:
     def run(self, progress: Progress | None = None, sinks: Sequence[Sink] = ()) -> None:
         """Step to the end of the scenario with the callbacks installed, feeding each block to ``sinks``.
 
-        On a :class:`SimulationError` the samples up to the failure are fed to the sinks first.
+        On a :class:`SimulationError` the samples up to the failure are fed to the sinks first. A signal
+        (:mod:`turret_stab.interrupts`) that arrives while MuJoCo steps a block is raised after the block.
         """
         m, d = self.model, self.data
         sim = self.scenario.sim
@@ -456,7 +458,8 @@ class ClosedLoop:
                 self.prepare_block(done)
                 nstep = min(chunk, self.n_steps - done)
                 try:
-                    mujoco.mj_step(m, d, nstep=nstep)
+                    with deferred():  # a signal waits for the end of the block: the callbacks never see it
+                        mujoco.mj_step(m, d, nstep=nstep)
                     if native is not None:
                         native.check()
                     check_warnings(d, warnings)
@@ -476,6 +479,7 @@ class ClosedLoop:
                     self._flush(sinks, rows)
                 if progress is not None:
                     progress(done * sim.timestep, self.scenario.duration)
+                check()  # a signal whose exception was lost in a sink or the progress report
 
     def prepare_block(self, first_step: int = 0) -> None:
         """Draw the noise and compute the hull commands of the block that starts at step ``first_step``."""

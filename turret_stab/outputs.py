@@ -33,6 +33,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from . import interrupts
 from .errors import OutputError
 
 if TYPE_CHECKING:
@@ -183,6 +184,7 @@ def atomic_dir(out: str | Path, force: bool = False, protect: Iterable[str | Pat
             target = check_target(out, force, protect)  # again, now that the folder is ours
             tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.partial-", dir=target.parent))
             yield tmp
+            interrupts.finish()  # the results are complete: a signal from here on no longer stops the command
             mode = target.stat().st_mode & 0o7777 if target.is_dir() else 0o777 & ~_umask()
             os.chmod(tmp, mode)
             old = None
