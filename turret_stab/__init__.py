@@ -10,7 +10,6 @@ The heavy parts (MuJoCo, numpy, scipy) are imported on first use of ``run``, ``l
 from __future__ import annotations
 
 import importlib
-from typing import Any
 
 from .errors import ConcurrentRunError, ScenarioError, SimulationError
 
@@ -35,7 +34,7 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:  # no typing import: the CLI takes the signals first
     if name in _LAZY:
         return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -181,9 +181,10 @@ def _clear_unhandled_interrupt() -> None:
 def handling(process: bool = False) -> Iterator[None]:
     """Take the four signals over for the block (in the main thread; nested blocks share the outer one).
 
-    ``process``: the block is the whole process's command (``turret-stab``): the handlers stay after it,
-    ignoring signals, so the interpreter's shutdown is not cut short and the exit code stays the one
-    chosen; otherwise they are restored.
+    ``process``: the block is the whole process's command (``turret-stab``): after it the signals are
+    ignored (SIG_IGN, which the interpreter keeps while it shuts down, where it would reset a handler to
+    the default and die of a late Ctrl-C with -2), so the exit code stays the one chosen; otherwise the
+    previous handlers are restored.
     """
     s = _state
     if s.installed or threading.get_ident() != _MAIN:
@@ -200,7 +201,7 @@ def handling(process: bool = False) -> Iterator[None]:
     finally:
         s.finished = True
         _clear_unhandled_interrupt()
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_IGN if process else handler)
         if not process:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
             s.__init__()
