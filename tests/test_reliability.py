@@ -134,7 +134,33 @@ def test_sigterm_part_way_leaves_no_output_folder(tmp_path):
     _interrupt(tmp_path, signal.SIGTERM, 128 + signal.SIGTERM)
 
 
+def default_signals() -> None:
+    """A child's preexec_fn: the four signals at their defaults, whatever this process inherited (a background
+    job of a shell without job control ignores SIGINT and SIGQUIT, ``nohup`` SIGHUP)."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
+        signal.signal(sig, signal.SIG_DFL)
+
+
+def wait_for(condition, what: str, timeout: float = 120.0) -> None:
+    """Poll ``condition()`` until it holds (a hang guard, not a speed bound)."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"{what} never happened"
+        time.sleep(0.02)
+
+
+def assert_stopped(proc: subprocess.Popen, err: str, code: int) -> None:
+    """Exit code ``code`` with one line on stderr saying so, and no traceback."""
+    assert proc.returncode == code, err
+    assert "Traceback" not in err and "Exception ignored" not in err, err
+    what = "interrupted" if code == 130 else f"stopped by {signal.Signals(code - 128).name}"
+    assert [line for line in err.splitlines() if line.startswith("turret-stab:")] == [
+        f"turret-stab: {what}; no results written"
+    ], err
+
+
 def _interrupt(tmp_path: Path, sig: int, code: int) -> None:
+    """``sig`` while the run is writing its recording, block by block (observed, not guessed from a delay)."""
     path = short_toml(tmp_path, duration="duration = 600.0")  # minutes on either backend
     out = tmp_path / "out"
     proc = subprocess.Popen(
@@ -142,15 +168,17 @@ def _interrupt(tmp_path: Path, sig: int, code: int) -> None:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=default_signals,
     )
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".out.partial-*")) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert list(tmp_path.glob(".out.partial-*")), "the run never started writing"
-    time.sleep(0.5)
+
+    def recording() -> bool:
+        assert proc.poll() is None, proc.communicate()
+        return any(p.stat().st_size > 0 for p in tmp_path.glob(".out.partial-*/recording.rrd"))
+
+    wait_for(recording, "the run's first block")
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == code, err
+    _, err = proc.communicate(timeout=120)
+    assert_stopped(proc, err, code)
     assert not out.exists()
     assert not list(tmp_path.glob(".out*")), list(tmp_path.iterdir())
 

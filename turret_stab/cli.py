@@ -5,8 +5,11 @@ linear closed loop the stability pre-check finds unstable; one line per problem 
 simulation diverged (no results written); 4 a study finished but some of its runs failed (each named
 on stderr, a study's unstable variants among them, left out of the results); 130 interrupted
 (SIGINT); 128 + n on SIGTERM, SIGHUP or SIGQUIT (no results written; a study keeps its finished runs
-in results.jsonl for ``--resume``). MuJoCo, numpy and matplotlib are imported only once the
-arguments and ``--out`` have been checked, inside the handlers of these exits.
+in results.jsonl for ``--resume``). A signal ends the command so wherever it lands, with one line on
+stderr: during numba's compilation or a block of MuJoCo steps it waits for their end; once the
+results are in place it changes nothing (:mod:`turret_stab.interrupts`). MuJoCo, numpy and
+matplotlib are imported only once the arguments and ``--out`` have been checked, inside the
+handlers of these exits.
 """
 
 from __future__ import annotations
