@@ -65,6 +65,17 @@ if hook in ("import", "pyrun"):  # while MuJoCo is imported (the CLI's heavy mod
             return None
 
     sys.meta_path.insert(0, Finder())
+elif hook == "no-signal":  # none; report every process the command starts
+    import subprocess
+
+    original_init = subprocess.Popen.__init__
+
+    def init(self, args, *a, **k):
+        print(f"harness: started {list(args)[:2]}", file=sys.stderr, flush=True)
+        original_init(self, args, *a, **k)
+
+    subprocess.Popen.__init__ = init
+    fired.append(1)
 elif hook == "compile":  # inside llvmlite's ctypes callback, while numba compiles (an empty cache)
     from llvmlite.binding.executionengine import ExecutionEngine
 
@@ -166,6 +177,14 @@ def test_a_signal_while_mujoco_is_imported_exits_128_plus_n(tmp_path, sig):
     done = harness("import", sig, RUN, tmp_path)
     assert_harness_stopped(done, sig, "import")
     assert_nothing_left(tmp_path)
+
+
+@pytest.mark.processes
+def test_a_run_starts_no_other_process_whose_output_a_signal_could_leave_behind(tmp_path):
+    """MuJoCo's import loaded glfw, which started a Python process to ask the library its version; a signal
+    meanwhile left that process's BrokenPipeError traceback on the command's stderr. Nothing is rendered."""
+    done = harness("no-signal", signal.SIGINT, [*RUN, "--backend", "python"], tmp_path)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
 
 
 @pytest.mark.processes

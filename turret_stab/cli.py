@@ -460,6 +460,9 @@ def _command(argv: list[str] | None) -> int:
 
         for name, value in SINGLE_THREADED.items():
             os.environ.setdefault(name, value)  # before numpy loads: one run gains nothing from BLAS threads
+        # Nothing is rendered: without this, importing MuJoCo loads glfw, which starts a Python process to
+        # ask the library its version (a signal meanwhile left that process's BrokenPipeError traceback).
+        os.environ.setdefault("MUJOCO_GL", "disable")
         args = build_parser().parse_args(argv)
         return args.func(args)
     except Exception as exc:
