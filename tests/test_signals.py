@@ -409,3 +409,32 @@ def test_a_deferred_signal_is_raised_when_the_section_ends_and_replaces_an_error
         os.kill(os.getpid(), signal.SIGINT)
         raise ValueError("a failure of the block")
     assert isinstance(exc.value.__context__, ValueError)
+
+
+def test_a_signal_that_lands_in_a_finalizer_is_delivered_again_after_it_not_dropped(monkeypatch):
+    """In-process, under the CLI's handlers: SIGTERM inside a ``__del__`` (Python runs finalizers wherever
+    an object dies); raised there it would be printed as "Exception ignored" and lost."""
+    import time
+
+    from turret_stab import interrupts
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    finalized = []
+    before = signal.getsignal(signal.SIGTERM)
+
+    class Dying:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(1000):
+                pass
+            finalized.append("returned")
+
+    with pytest.raises(interrupts.Terminated) as exc, interrupts.handling():
+        Dying()  # no reference kept: finalized at once
+        assert finalized == ["returned"]
+        deadline = time.monotonic() + 60  # a hang guard; it comes back within milliseconds
+        while time.monotonic() < deadline:
+            time.sleep(0.001)
+    assert exc.value.code == 128 + signal.SIGTERM and unraisable == []
+    assert signal.getsignal(signal.SIGTERM) == before  # the handlers were given back

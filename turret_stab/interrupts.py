@@ -16,9 +16,10 @@ it). A signal then
 * is recorded and otherwise ignored once the command is stopping (a second Ctrl-C does not cut the
   cleanup short) or done (:func:`finish`: its results are in place, or its exit code is decided).
 
-A signal whose exception was lost on its way (raised inside a ``__del__``, or turned into another
-exception by an extension module's initialisation) stays on record: :func:`check` raises it again
-(the loop calls it between blocks) and :func:`stop_code` gives the command's exit code.
+One that lands in a finalizer (a ``__del__`` or a weakref callback, where an exception is printed and
+dropped) is sent again 5 ms later. A signal whose exception was lost on its way all the same (turned
+into another exception by an extension module's initialisation, say) stays on record: :func:`check`
+raises it again (the loop calls it between blocks) and :func:`stop_code` gives the command's exit code.
 
 Without :func:`handling` (turret_stab used as a library), a deferred section in the main thread takes
 SIGINT over for its length if Python's default handler has it, so Ctrl-C during a compilation or a
@@ -29,11 +30,14 @@ Standard library only: the CLI installs the handlers before it imports anything 
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
+import weakref
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
+from types import FrameType
 
 SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)
 """The signals that end a command."""
@@ -85,7 +89,22 @@ def _raise(signum: int) -> None:
     raise exception(signum)
 
 
-def _handler(signum: int, _frame: object) -> None:
+def _in_finalizer(frame: FrameType | None) -> bool:
+    """Whether ``frame`` runs in a finalizer (a ``__del__``, a weakref callback), which Python calls
+    wherever an object dies and where a raised exception is printed ("Exception ignored in ...") and
+    dropped."""
+    while frame is not None:
+        if frame.f_code.co_name == "__del__" or frame.f_code.co_filename == weakref.__file__:
+            return True
+        frame = frame.f_back
+    return False
+
+
+REDELIVERY_S = 0.005
+"""s after which a signal that landed in a finalizer is sent again (the finalizer has long returned)."""
+
+
+def _handler(signum: int, frame: FrameType | None) -> None:
     s = _state
     if s.finished or s.raised:
         return  # done, or already stopping: the cleanup under way is not cut short
@@ -94,6 +113,9 @@ def _handler(signum: int, _frame: object) -> None:
     if s.depth:
         if s.pending is None:
             s.pending = signum
+        return
+    if _in_finalizer(frame):  # raised here it would be lost: deliver it again in a moment
+        threading.Timer(REDELIVERY_S, os.kill, (os.getpid(), signum)).start()
         return
     _raise(signum)
 
