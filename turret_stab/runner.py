@@ -25,7 +25,8 @@ class RunResult:
     trace: Trace
     metrics: dict[str, Any]
     backend_note: str | None = None
-    """Why ``backend = "auto"`` ran on Python although numba is installed (a user component), or None."""
+    """Why ``backend = "auto"`` ran on Python although numba is installed (a user component), or what was
+    done about a numba cache that could not be used as it was (:func:`turret_stab.jitcache.load`), or None."""
 
 
 def _check_arguments(progress: Any, recording: Any, max_trace_samples: Any, record_every: Any) -> None:
