@@ -40,6 +40,7 @@ import numpy as np
 
 from .controller import DiscreteController
 from .errors import ScenarioError, SimulationError
+from .interrupts import check, deferred
 from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .scenario import AxisSpec, Scenario, load_model
@@ -342,19 +343,27 @@ _numba_found: list[bool] = []
 
 
 def resolve_backend(requested: str, loop: ClosedLoop) -> tuple[str, str | None]:
-    """``(backend, note)`` for ``[sim] backend = requested``: "python" or "compiled", and why "auto" chose
-    Python when it could not compile (None otherwise). "compiled" that cannot be is a :class:`ScenarioError`."""
+    """``(backend, note)`` for ``[sim] backend = requested``: "python" or "compiled", and a note: why "auto"
+    chose Python when it could not compile, or what was done about a numba cache that could not be used
+    as it was (:func:`turret_stab.jitcache.load`); None otherwise. "compiled" that cannot be is a
+    :class:`ScenarioError`."""
     if requested == "python":
         return "python", None
     if not numba_installed():
         if requested == "compiled":
             raise ScenarioError(['sim.backend: "compiled" needs numba (pip install "turret-stab[fast]")'])
         return "python", None
-    from .compiled import unsupported
+    from .jitcache import CompileError, load
 
-    reason = unsupported(loop)
+    try:
+        compiled, note = load()
+    except CompileError as exc:
+        if requested == "compiled":
+            raise ScenarioError([f'sim.backend: "compiled" is not possible: {exc} (use "auto" or "python")']) from None
+        return "python", f"Python backend: {exc}"
+    reason = compiled.unsupported(loop)
     if reason is None:
-        return "compiled", None
+        return "compiled", note
     if requested == "compiled":
         raise ScenarioError([f'sim.backend: "compiled" is not possible: {reason} (use "auto" or "python")'])
     return "python", f"Python backend: {reason}"
@@ -473,9 +482,9 @@ class ClosedLoop:
         self.native = None
         """The compiled callbacks (:class:`turret_stab.compiled.CompiledCallbacks`) on the compiled backend."""
         if self.backend == "compiled":
-            from .compiled import CompiledCallbacks
+            from .jitcache import load
 
-            self.native = CompiledCallbacks(self)
+            self.native = load()[0].CompiledCallbacks(self)
 
     @property
     def noise_block(self) -> dict[str, np.ndarray]:
@@ -485,7 +494,8 @@ class ClosedLoop:
     def run(self, progress: Progress | None = None, sinks: Sequence[Sink] = ()) -> None:
         """Step to the end of the scenario with the callbacks installed, feeding each block to ``sinks``.
 
-        On a :class:`SimulationError` the samples up to the failure are fed to the sinks first.
+        On a :class:`SimulationError` the samples up to the failure are fed to the sinks first. A signal
+        (:mod:`turret_stab.interrupts`) that arrives while MuJoCo steps a block is raised after the block.
         """
         m, d = self.model, self.data
         sim = self.scenario.sim
@@ -499,7 +509,8 @@ class ClosedLoop:
                 self.prepare_block(done)
                 nstep = min(chunk, self.n_steps - done)
                 try:
-                    mujoco.mj_step(m, d, nstep=nstep)
+                    with deferred():  # a signal waits for the end of the block: the callbacks never see it
+                        mujoco.mj_step(m, d, nstep=nstep)
                     if native is not None:
                         native.check()
                     check_warnings(d, warnings)
@@ -519,6 +530,7 @@ class ClosedLoop:
                     self._flush(sinks, rows)
                 if progress is not None:
                     progress(done * sim.timestep, self.scenario.duration)
+                check()  # a signal whose exception was lost in a sink or the progress report
 
     def prepare_block(self, first_step: int = 0) -> None:
         """Draw the noise and compute the hull commands of the block that starts at step ``first_step``."""
