@@ -156,6 +156,7 @@ def test_two_axis_metrics_by_hand_on_a_synthetic_trace():
         "roll_rate_rms": rms(v["hull_roll_rate"][w]), "bounce_velocity_rms": rms(v["hull_bounce_velocity"][w]),
         "bounce_acceleration_rms": rms(v["hull_bounce_acceleration"][w]),
         "yaw_tracking_error": rms(steering - full.hull_rate_command[w]),
+        "lift_off_fraction": sum(v["stations_lifted"][w]) / (len(times) * 12),  # 12 stations of the defaults
     }, rel=1e-9)  # fmt: skip
     for name, axis in full.axes.items():
         got = m["axes"][name]
@@ -821,6 +822,7 @@ def test_trace_columns_are_named_as_documented_and_each_names_its_own_array():
             "azimuth_joint",
             "elevation_joint",
             "hull_yaw_rate",
+            "stations_lifted",
         )
     ]
     columns = list(tr.columns())
@@ -913,7 +915,7 @@ def test_only_a_two_axis_trace_has_vehicle_columns_and_a_decimated_keeper_holds_
     from turret_stab.trace import Trace, TraceKeeper
 
     assert run(scenario("paper_fig5", duration=0.01, metrics_start=0.0)).trace.vehicle == {}
-    assert Trace.empty(3, ["o"]).vehicle == {} and len(Trace.empty(3, ["o"], vehicle=True).vehicle) == 14
+    assert Trace.empty(3, ["o"]).vehicle == {} and len(Trace.empty(3, ["o"], vehicle=True).vehicle) == 15
     keeper = TraceKeeper(10_000, ["o"], max_samples=3000)
     assert keeper.step == 4 and len(keeper.trace) == 2500
 
@@ -951,7 +953,7 @@ RANGES = {
     "SimSpec": {"timestep": "> 0.0", "control_period": "> 0.0"},
     "CompensationSpec": {"sign_width": "> 0.0"},
     "SensorSpec": dict.fromkeys(("turret_gyro_noise", "hull_gyro_noise", "relative_rate_noise"), ">= 0.0"),
-    "VehicleSpec": {"track_half_width": "> 0.0", "spring": "> 0.0", "damper": ">= 0.0"},
+    "VehicleSpec": {"track_half_width": "> 0.0", "spring": "> 0.0", "damper": ">= 0.0", "contact_length": ">= 0.0"},
     "GunSpec": {},
     "Recorded": {},
 }  # fmt: skip

@@ -102,8 +102,10 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
                 f"    {obs}: estimate mean {num(o['estimate_mean'])}, error rms {num(o['estimate_error_rms'])} N m"
             )
     bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
+    lift_off = hull.get("lift_off_fraction")  # None: no suspension
     lines.append(f"  hull: steering {num(hull['steering_rate_rms'])}, pitch {num(hull['pitch_rate_rms'])}, roll "
-                 f"{num(hull['roll_rate_rms'])} rad/s rms; bounce {bounce} m/s, {accel} m/s^2 rms")  # fmt: skip
+                 f"{num(hull['roll_rate_rms'])} rad/s rms; bounce {bounce} m/s, {accel} m/s^2 rms"
+                 + ("" if lift_off is None else f"; lift-off {100 * lift_off:.3g}% of station-samples"))  # fmt: skip
     return "\n".join(lines)
 
 

@@ -65,7 +65,7 @@ from .observers import (
     StateObserver,
 )
 from .sensors import CHANNELS
-from .vehicle import RECORDED_COLUMNS
+from .vehicle import LIFTED_COLUMN, RECORDED_COLUMNS
 
 KERNEL_ORDER = (
     "sign", "paper_friction", "lugre_friction", "tdf2_update", "compensation_sign", "compensation_torque",
@@ -140,8 +140,12 @@ F_INV_TIMESTEP, F_HULL_GAIN, F_MOMENT, F_HEADER = range(4)
 X_LAST_SAMPLE, X_STATUS, X_STATUS_AXIS, X_STATUS_K, X_STATUS_VALUE, X_HEADER = range(6)
 STATUS_OK, STATUS_RATE, STATUS_TORQUE, STATUS_RESET, STATUS_FOREIGN, STATUS_SECANT = range(6)
 VEHICLE_NONE, VEHICLE_TERRAIN, VEHICLE_PRESCRIBED = range(3)
-V_BLOCK, V_FIRST, V_WIDTH, V_DOFS, V_DRIVES, V_GAINS, V_N_RECORDED, V_RECORDED = 0, 1, 2, 3, 6, 9, 10, 11
-"""The vehicle record at iv[I_VEHICLE_AT]: its command block, road actuators or drives, recorded columns."""
+V_BLOCK, V_FIRST, V_WIDTH, V_DOFS, V_DRIVES, V_GAINS = 0, 1, 2, 3, 6, 9
+(V_TEN_LENGTH, V_TEN_VELOCITY, V_NTENDON, V_TENDON, V_SUSPENSION, V_LIFT_OFF, V_LIFTED, V_COL_LIFTED, V_N_RECORDED,
+ V_RECORDED) = range(10, 20)  # fmt: skip
+"""The vehicle record at iv[I_VEHICLE_AT]: its command block, road actuators or drives, the station tendons'
+MjData arrays, first tendon, spring and damper (floats), lift-off flag, lifted count (state) and its column,
+recorded columns."""
 SOURCES = ("qvel", "qacc", "xmat", "sensordata", "qpos")
 """MjData arrays a vehicle column copies from, by code."""
 
@@ -243,8 +247,21 @@ def control_kernel(data, iv, fv, sv):
     if vehicle == VEHICLE_TERRAIN:  # the road forces of this step, one per station
         first, width = iv[at + V_FIRST], iv[at + V_WIDTH]
         road = _doubles(iv[at + V_BLOCK], (steps_per_block + 1) * width)
-        for c in range(width):
-            ctrl[first + c] = road[i * width + c]
+        length = _doubles(iv[at + V_TEN_LENGTH], iv[at + V_NTENDON])
+        velocity = _doubles(iv[at + V_TEN_VELOCITY], iv[at + V_NTENDON])
+        tendon, p = iv[at + V_TENDON], iv[at + V_SUSPENSION]
+        spring, damper, lift_off = fv[p], fv[p + 1], iv[at + V_LIFT_OFF] != 0
+        base = i * width
+        pulling = 0.0
+        for c in range(width):  # VehicleLoop.drive: a station's net force never pulls with lift-off
+            force = road[base + c]
+            hold = spring * length[tendon + c] + damper * velocity[tendon + c]
+            if force < hold:
+                pulling += 1.0
+                if lift_off:
+                    force = hold
+            ctrl[first + c] = force
+        sv[iv[at + V_LIFTED]] = pulling
     elif vehicle == VEHICLE_PRESCRIBED:  # deadbeat drives of bounce, pitch and roll, gravity fed forward
         bias = _doubles(iv[I_BIAS], iv[I_NV])
         rates = _doubles(iv[at + V_BLOCK], 3 * (steps_per_block + 1))
@@ -285,6 +302,7 @@ def control_kernel(data, iv, fv, sv):
                 value = qpos[index]
             _doubles(column, n)[j] = value
             r += 3
+        _doubles(iv[at + V_COL_LIFTED], n)[j] = sv[iv[at + V_LIFTED]]
 
 
 @njit(**JIT_OPTIONS)
@@ -571,6 +589,14 @@ class CompiledCallbacks:
             v[V_FIRST], v[V_WIDTH] = vehicle.road_first, vehicle.road_width
             if not (vehicle.road_first >= 0 and vehicle.road_first + vehicle.road_width <= m.nu):
                 raise RuntimeError("compiled backend: road actuators outside ctrl")
+            tendon = vehicle.station_tendons[0]
+            if not (tendon >= 0 and tendon + vehicle.road_width <= m.ntendon):
+                raise RuntimeError("compiled backend: station tendons outside the model's tendons")
+            v[V_TEN_LENGTH], v[V_TEN_VELOCITY] = arrays.address(d.ten_length), arrays.address(d.ten_velocity)
+            v[V_NTENDON], v[V_TENDON] = m.ntendon, tendon
+            spec = vehicle.vehicle_spec
+            v[V_SUSPENSION] = arrays.add_floats([spec.spring, spec.damper])
+            v[V_LIFT_OFF] = int(bool(spec.lift_off))
         else:
             ints[I_VEHICLE] = VEHICLE_PRESCRIBED
             v[V_BLOCK] = arrays.address(vehicle.vehicle_block, 3 * steps)
@@ -580,6 +606,9 @@ class CompiledCallbacks:
                 v[V_DRIVES + q] = arrays.index(drive, m.nu, "vehicle drive")
             v[V_GAINS] = arrays.add_floats(vehicle.drive_gains)
         block = self.loop.block.vehicle
+        v[V_LIFTED] = arrays.add_state(vehicle.lifted)
+        self._copied_back.append((vehicle.lifted, v[V_LIFTED]))
+        v[V_COL_LIFTED] = arrays.address(block[LIFTED_COLUMN], n)
         v[V_N_RECORDED] = len(vehicle.recorded)
         for (source, index), name in zip(vehicle.recorded, RECORDED_COLUMNS, strict=True):
             size = getattr(d, source).size

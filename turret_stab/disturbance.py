@@ -271,7 +271,8 @@ def _read_recorded(path) -> dict[str, np.ndarray]:
 class Terrain:
     """Two-axis vehicle on its suspension over an ISO 8608 road (:mod:`turret_stab.road`): bounce, pitch
     and roll are free and ride on the springs; every road-wheel station follows the road height under it
-    (point contact, always in contact: the wheels never leave the ground), station j seeing the road
+    (a point contact, or the road averaged over ``[vehicle] contact_length``; a wheel leaves the road
+    rather than pull the hull down, see :class:`turret_stab.vehicle.VehicleSpec`), station j seeing the road
     x_j / speed before the pitch axis does. The yaw is steered by optional harmonics (rad/s).
 
     The road starts flat and reaches its full roughness over ``ramp`` m, so that the run starts at the

@@ -182,8 +182,10 @@ class MetricsAccumulator:
         self.axes = {a.name: _AxisMetrics(a, scenario.sim.period, not self.multi) for a in scenario.axes}
         self.reference: np.ndarray | None = None  # the bore at the window's first sample
         keys = ("los", "traverse", "elevation", "steering", "yaw_gyro", "pitch", "roll", "bounce", "bounce_acc",
-                "tracking")  # fmt: skip
+                "tracking", "lifted")  # fmt: skip
         self.vehicle = {key: _Moments() for key in keys}
+        # the road-wheel stations of a terrain hull (None: the hull rides on no suspension)
+        self.stations = _stations(scenario) if getattr(scenario.hull, "kind", "") == "terrain" else None
         self.lines = {"traverse": _Line(), "elevation": _Line()}  # stabilization accuracy per axis
 
     def add(self, block: Trace, start: int = 0) -> None:
@@ -217,6 +219,7 @@ class MetricsAccumulator:
         m["roll"].add(v["hull_roll_rate"][window])
         m["bounce"].add(v["hull_bounce_velocity"][window])
         m["bounce_acc"].add(v["hull_bounce_acceleration"][window])
+        m["lifted"].add(v["stations_lifted"][window])
 
     def result(self) -> dict[str, Any]:
         """Metrics (see README, "Metrics"); keys and units are part of the product."""
@@ -229,6 +232,9 @@ class MetricsAccumulator:
         m = self.vehicle
         along, up = self.lines["traverse"], self.lines["elevation"]
         mrad = 1e3
+        # station-samples out of contact over all station-samples (None without a suspension)
+        lifted = m["lifted"]
+        lift_off = _finite(lifted.mean / self.stations if lifted.n else math.nan) if self.stations else None
         return {
             **head,
             "axes": {name: acc.result() for name, acc in self.axes.items()},
@@ -253,8 +259,16 @@ class MetricsAccumulator:
                 "bounce_velocity_rms": _finite(m["bounce"].rms),
                 "bounce_acceleration_rms": _finite(m["bounce_acc"].rms),
                 "yaw_tracking_error": _finite(m["tracking"].rms),
+                "lift_off_fraction": lift_off,
             },
         }
+
+
+def _stations(scenario: Scenario) -> int:
+    """How many road-wheel stations the scenario's suspension has (both sides)."""
+    from .vehicle import VehicleSpec
+
+    return len((scenario.vehicle or VehicleSpec()).stations())
 
 
 def bore_angles(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -23,12 +23,13 @@ MAX_TRACE_SAMPLES = 500_000
 VEHICLE_COLUMNS = (
     "hull_pitch_rate", "hull_roll_rate", "hull_bounce_velocity", "hull_bounce_acceleration", "bore_x", "bore_y",
     "bore_z", "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint",
-    "hull_yaw_rate",
+    "hull_yaw_rate", "stations_lifted",
 )  # fmt: skip
 """Shared columns of a two-axis run: hull joint rates (rad/s, m/s, m/s^2), the gun bore's unit vector in
 the world frame, the trunnion accelerometer's reading along the gun's z (m/s^2, specific force, one
-step old), the joint positions (m, rad) that pose the bodies in the recording, and the steering (the
-``hull_yaw`` joint's rate, rad/s)."""
+step old), the joint positions (m, rad) that pose the bodies in the recording, the steering (the
+``hull_yaw`` joint's rate, rad/s), and how many road-wheel stations are off the road (0 off terrain;
+with ``[vehicle] lift_off = false``, how many pull the hull down)."""
 
 
 @dataclass

@@ -6,6 +6,11 @@
   ``bounce - x_j pitch + y_j roll`` (small angles), with the spring and damper on the tendon and a
   ``general`` actuator through which the road acts (force ``k u_j + c du_j/dt`` for road height u_j,
   plus the static preload). Added to the MJCF with ``mujoco.MjSpec`` before compilation.
+  ``contact_length`` L (m, default 0: a point contact): each station sees the road averaged over L
+  centred on it, as road wheels and track bridge short bumps (gain ``sinc(n L)`` at n cycles/m; see
+  :class:`RoadInput`). ``lift_off`` (default true): a wheel cannot pull, so a station's net force
+  ``k (u_j + L0_j - L_j) + c (du_j - dL_j)`` (L_j its deflection) is never negative; where it would
+  be, the road actuator cancels the tendon's spring and damper and the wheel is off the road.
 * ``[gun]`` (:class:`GunSpec`): the gun's centre of mass ``unbalance`` m ahead of the trunnion (along
   the bore), the ``equilibrator`` that cancels its static moment ``m e g cos(el)`` as real guns do,
   and the initial elevation ``elevation0``.
@@ -34,13 +39,22 @@ GRAVITY = 9.81
 
 DEFAULT_STATIONS = (2.25, 1.35, 0.45, -0.45, -1.35, -2.25)
 
+CONTACT_MIN, CONTACT_MAX = 0.05, 2.0
+"""m: the range of a non-zero ``contact_length``. Below the road grid's 0.05 m spacing an average is a point
+contact (and its difference of the road's running integral would lose digits); a road wheel on its track
+bridges bumps up to about the road-wheel pitch (0.9 m by default, 0.7-1 m on tracked vehicles), and beyond
+twice that a station would average road its neighbours ride on."""
+
 RECORDED_COLUMNS = (
     "hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate", "hull_bounce_acceleration", "bore_x", "bore_y",
     "bore_z", "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint",
     "hull_yaw_rate",
 )  # fmt: skip
-"""The vehicle columns :meth:`VehicleLoop.record` writes per sample, in its order (``hull_yaw_rate``: the
-steering, the rate of the ``hull_yaw`` joint, i.e. the hull's world yaw rate about the vertical)."""
+"""The vehicle columns :meth:`VehicleLoop.record` copies from MjData per sample, in its order (``hull_yaw_rate``:
+the steering, the rate of the ``hull_yaw`` joint, i.e. the hull's world yaw rate about the vertical)."""
+LIFTED_COLUMN = "stations_lifted"
+"""The vehicle column :meth:`VehicleLoop.record` writes from the drive: how many stations' spring-damper
+would pull the hull toward the road at the sample's step (off the road with ``lift_off``; 0 off terrain)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -54,8 +68,17 @@ class VehicleSpec:
     track_half_width: float = param(1.45, unit="m", doc="lateral distance of the tracks from the roll axis", gt=0.0)
     spring: float = param(309_400.0, unit="N/m", doc="suspension stiffness per station", gt=0.0)
     damper: float = param(29_500.0, unit="N s/m", doc="suspension damping per station", ge=0.0)
+    contact_length: float = param(
+        0.0, unit="m", doc="length of road each station averages, centred on it (0: a point contact)", ge=0.0
+    )
+    lift_off: bool = param(True, doc="a wheel leaves the road rather than pull the hull down (false: glued)")
 
     def check(self, where: str, problems: Problems) -> None:
+        if self.contact_length and not CONTACT_MIN <= self.contact_length <= CONTACT_MAX:
+            problems.add(
+                f"{where}.contact_length",
+                f"out of range (got {self.contact_length}, expected 0 or {CONTACT_MIN} to {CONTACT_MAX} m)",
+            )
         if any(not abs(x) <= 10.0 for x in self.station_x):
             problems.add(f"{where}.station_x", f"out of range (got {list(self.station_x)}, expected |x| <= 10 m)")
         if len(self.station_x) < 2 or max(self.station_x) - min(self.station_x) <= 0.0:
@@ -141,7 +164,15 @@ class VehicleLoop:
       ``tau = I_eff (v_cmd(t + h) - v) / h + qfrc_bias`` (gravity and Coriolis fed forward; I_eff from
       :meth:`~turret_stab.model.TurretModel.drive_inertia`), explicit like the steering's.
     * terrain: every station's road actuator gets ``k (u_j + L0_j) + c du_j/dt`` at the step's start,
-      u_j the road height under it; the preloads L0_j hold the vehicle's weight at the rest pose.
+      u_j the road height under it (averaged over ``contact_length``); the preloads L0_j hold the
+      vehicle's weight at the rest pose. With ``lift_off``, a station whose net force with its tendon's
+      spring and damper ``k L_j + c dL_j`` (deflection L_j, MuJoCo's ``ten_length`` and
+      ``ten_velocity`` at the step's start) would be negative gets ``k L_j + c dL_j`` instead: no force
+      (while every station stays on the road the results are those of the glued suspension, bit for
+      bit). MuJoCo's implicitfast integrates the tendon's damper at the step's end velocity, so an
+      airborne station still carries ``c h`` times its deflection's acceleration (2.95 kg of added
+      mass at the defaults and 1e-4 s: 25 N rms, at most 103 N, on class G at 15 m/s, against a 45 kN
+      static load).
     """
 
     def __init__(self, scenario, tm, d, block, steps_per_block: int) -> None:
@@ -158,6 +189,7 @@ class VehicleLoop:
         dofs = tm.vehicle_dofs
         n = steps_per_block + 1
         self.passives = []
+        self.lifted = lifted = [0.0]  # stations out of contact (pulling, if glued) at the last step
         if self.terrain:
             stations = self.vehicle_spec.stations()
             self.road_actuators = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"road_{s[0][8:]}")
@@ -165,6 +197,10 @@ class VehicleLoop:
             first = self.road_actuators[0]
             if self.road_actuators != list(range(first, first + len(stations))):
                 raise RuntimeError("road actuators must be consecutive")
+            self.station_tendons = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_TENDON, s[0]) for s in stations]
+            tendon = self.station_tendons[0]
+            if self.station_tendons != list(range(tendon, tendon + len(stations))):
+                raise RuntimeError("station tendons must be consecutive")
             self.station_x = np.array([s[1] for s in stations])
             self.station_y = np.array([s[2] for s in stations])
             self.preload = static_preload(tm, self.vehicle_spec)
@@ -173,10 +209,22 @@ class VehicleLoop:
             self.road_first, self.road_width = first, width
             self.road_block = np.zeros(n * width)
             road = memoryview(self.road_block)
-            last = first + width
+            length, velocity = memoryview(d.ten_length), memoryview(d.ten_velocity)
+            spring, damper = self.vehicle_spec.spring, self.vehicle_spec.damper
+            lift_off = self.vehicle_spec.lift_off
 
             def drive(i: int) -> None:
-                ctrl[first:last] = road[i * width : (i + 1) * width]
+                base = i * width
+                pulling = 0.0
+                for c in range(width):
+                    force = road[base + c]
+                    hold = spring * length[tendon + c] + damper * velocity[tendon + c]  # the tendon's spring-damper
+                    if force < hold:  # k (u + L0 - L) + c (du - dL) < 0: the station would pull the hull down
+                        pulling += 1.0
+                        if lift_off:
+                            force = hold  # the wheel is off the road: no force at all
+                    ctrl[first + c] = force
+                lifted[0] = pulling
 
         else:
             self.vehicle_block = np.zeros(n * 3)
@@ -211,6 +259,7 @@ class VehicleLoop:
         d_bounce, d_pitch, d_roll = dofs
         p_bounce, p_pitch, p_roll = tm.vehicle_qpos
         p_az, p_el = tm.axis("azimuth").qpos, el.qpos
+        lifted_c = memoryview(v[LIFTED_COLUMN])
         self.recorded = (
             ("qvel", d_bounce), ("qvel", d_pitch), ("qvel", d_roll), ("qacc", d_bounce), ("xmat", gun_row),
             ("xmat", gun_row + 3), ("xmat", gun_row + 6), ("sensordata", accel_z), ("qpos", p_bounce),
@@ -233,6 +282,7 @@ class VehicleLoop:
             qa_c[j] = qpos[p_az]
             qe_c[j] = qpos[p_el]
             yaw_c[j] = qvel[d_yaw]
+            lifted_c[j] = lifted[0]
 
         self.record = record
 
@@ -267,7 +317,14 @@ def static_preload(tm, vehicle: VehicleSpec) -> np.ndarray:
 
 class RoadInput:
     """Road height u_j (m) and rate du_j/dt (m/s) under every station over time, from an ISO 8608 profile
-    per track (see :class:`turret_stab.disturbance.Terrain`)."""
+    per track (see :class:`turret_stab.disturbance.Terrain`).
+
+    The profile is the grid's heights interpolated linearly. A point contact (``contact_length`` 0) sees
+    it at the station; a contact of length L sees its exact moving average over [s - L/2, s + L/2]
+    (the difference of the profile's running integral, quadratic within a grid segment, divided by L),
+    whose rate is ``speed (h(s + L/2) - h(s - L/2)) / L``, the exact derivative. A cosine of n cycles/m
+    passes with the gain ``sinc(n L)`` (numpy's normalized sinc) and no phase shift.
+    """
 
     SPACING = 0.05
     """m between the profile's grid points (the band's upper end must be below 1 / (2 spacing))."""
@@ -283,19 +340,29 @@ class RoadInput:
         seed = terrain.road_seed if terrain.road_seed is not None else scenario.seed
         rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 8608])))
         x = np.array(vehicle.station_x)
-        self.behind = float(min(0.0, x.min())) - terrain.ramp  # the grid starts behind the rearmost station
-        length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0
+        self.contact_length = contact = float(vehicle.contact_length)
+        half = 0.5 * contact
+        self.behind = float(min(0.0, x.min())) - terrain.ramp  # the profile starts behind the rearmost station
+        length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0 + half
         used = min(self.SAMPLES, int(np.ceil(length / self.SPACING)) + 1)  # the rest is never driven on
         road = (terrain.road_class, self.LENGTH - self.SPACING, self.SPACING, tuple(terrain.band), terrain.waviness)
         left = profile(*road, rng)[:used]
         right = left if terrain.tracks == "identical" else profile(*road, rng)[:used]
-        s = self.behind + self.SPACING * np.arange(len(left))
+        # a contact's rear end reaches L/2 behind the profile's start: flat road there (the fade is 0 before it)
+        before = int(np.ceil(half / self.SPACING)) + 1 if contact > 0 else 0
+        s = self.behind + self.SPACING * np.arange(-before, len(left))
         fade = np.clip(s / terrain.ramp, 0.0, 1.0) if terrain.ramp > 0 else (s >= 0).astype(float)
         fade = fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the road begins
         self.grid = s
-        self.heights = {"l": left * fade, "r": right * fade}
+        flat = np.zeros(before)
+        self.heights = {"l": np.concatenate([flat, left]) * fade, "r": np.concatenate([flat, right]) * fade}
         # the exact derivative of the linear interpolation: each grid segment's slope
         self.slopes = {side: np.append(np.diff(h), 0.0) / self.SPACING for side, h in self.heights.items()}
+        # the interpolated profile's running integral at the grid points (m^2): trapezoids, exact for it
+        self.integrals = (
+            {side: np.concatenate([[0.0], np.cumsum(0.5 * self.SPACING * (h[:-1] + h[1:]))])
+             for side, h in self.heights.items()} if contact > 0 else {}
+        )  # fmt: skip
         self.speed = terrain.speed
         self.stations = vehicle.stations()
 
@@ -303,10 +370,24 @@ class RoadInput:
         """(u, du/dt), each (len(times), stations)."""
         u = np.empty((len(times), len(self.stations)))
         du = np.empty_like(u)
+        contact = self.contact_length
         for j, (name, x, _) in enumerate(self.stations):
             side = name[8]
             s = self.speed * times + x
+            if contact > 0:
+                ahead, behind = s + 0.5 * contact, s - 0.5 * contact
+                u[:, j] = (self._integral(side, ahead) - self._integral(side, behind)) / contact
+                grid, h = self.grid, self.heights[side]
+                du[:, j] = self.speed * (np.interp(ahead, grid, h) - np.interp(behind, grid, h)) / contact
+                continue
             u[:, j] = np.interp(s, self.grid, self.heights[side])
             segment = np.clip(((s - self.grid[0]) / self.SPACING).astype(int), 0, len(self.grid) - 1)
             du[:, j] = self.speed * self.slopes[side][segment]
         return u, du
+
+    def _integral(self, side: str, s: np.ndarray) -> np.ndarray:
+        """m^2: the interpolated profile's integral from the grid's start to ``s`` (on the grid)."""
+        segment = np.clip(((s - self.grid[0]) / self.SPACING).astype(int), 0, len(self.grid) - 2)
+        tau = s - self.grid[segment]
+        h = self.heights[side]
+        return self.integrals[side][segment] + tau * (h[segment] + 0.5 * tau * self.slopes[side][segment])
