@@ -79,6 +79,17 @@ def test_every_built_in_component_gives_the_same_trace_on_both_backends(name):
     assert_same_trace(python, native)
 
 
+@pytest.mark.parametrize("lift_off", [True, False])
+def test_lift_off_and_bridging_give_the_same_trace_on_both_backends(lift_off):
+    """Class G at 15 m/s over a 1 m contact: stations leave the road (or, glued, pull) at many steps, so the
+    compiled drive's clamp and count are exercised, and equal Python's to the last bit."""
+    o = {"hull.road_class": "G", "hull.speed": 15.0, "vehicle.contact_length": 1.0, "vehicle.lift_off": lift_off,
+         "metrics_start": 1.0}  # fmt: skip
+    python, native = run_both(SCENARIOS / "two_axis_terrain.toml", o, duration=2.0)
+    assert_same_trace(python, native)
+    assert native.metrics["hull"]["lift_off_fraction"] > 0.1
+
+
 def _rk4(loop: ClosedLoop) -> ClosedLoop:
     loop.model.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
     return loop

@@ -3,8 +3,10 @@ and the paper's one-axis results unchanged by the per-axis loop."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -192,22 +194,14 @@ def test_free_decay_matches_the_linear_modes_of_the_suspension(monkeypatch):
     assert -pitch_mode.real / abs(pitch_mode) == pytest.approx(0.3, abs=0.02)  # damping ratio near 0.3
 
 
-def test_hull_rates_on_a_class_e_road_match_the_linear_frequency_domain_prediction():
-    """Bounce velocity, pitch and roll rate rms over two road seeds (15 s each, from 2 s) against the linear
-    model excited by the class E PSD through every station's delay, independent tracks (within 12%)."""
-    speed = 10.0
-    sims = []
-    for seed in (1, 2):
-        s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=15.0, start=2.0, seed=seed)
-        h = run(s).metrics["hull"]
-        sims.append([h["bounce_velocity_rms"], h["pitch_rate_rms"], h["roll_rate_rms"]])
-    sim = np.sqrt(np.mean(np.square(sims), axis=0))
-    vehicle = VehicleSpec()
+def linear_hull_rms(vehicle: VehicleSpec, mass: np.ndarray, speed: float, road_class: str = "E") -> np.ndarray:
+    """Bounce velocity, pitch and roll rate and bounce acceleration rms of the linear model (K, C from the
+    stations, M from MuJoCo) excited through every station's delay x_j / speed by independent tracks of the
+    class PSD, each station seeing it through a moving average of ``contact_length``: PSD x sinc(n L)^2."""
     jac, k, c = suspension_matrices(vehicle)
-    mass = effective_mass(load_model(s))
     stations = vehicle.stations()
     f = np.linspace(speed * 0.011, speed * 2.83, 3000)
-    psd = np.zeros((len(f), 3))
+    psd = np.zeros((len(f), 4))
     for side in ("l", "r"):
         rows = [i for i, st in enumerate(stations) if st[0][8] == side]
         for i, fi in enumerate(f):
@@ -215,10 +209,203 @@ def test_hull_rates_on_a_class_e_road_match_the_linear_frequency_domain_predicti
             force = sum(jac[j] * (vehicle.spring + 1j * w * vehicle.damper) * np.exp(1j * w * stations[j][1] / speed)
                         for j in rows)  # fmt: skip
             x = np.linalg.solve(k - w * w * mass + 1j * w * c, force)
-            psd[i] += w * w * np.abs(x) ** 2 * road.psd(fi / speed, "E") / speed
-    predicted = np.sqrt(np.trapezoid(psd, f, axis=0))
-    np.testing.assert_allclose(sim, predicted, rtol=0.12)
+            road_psd = road.psd(fi / speed, road_class) / speed * np.sinc(fi / speed * vehicle.contact_length) ** 2
+            psd[i, :3] += w * w * np.abs(x) ** 2 * road_psd
+            psd[i, 3] += w**4 * np.abs(x[0]) ** 2 * road_psd
+    return np.sqrt(np.trapezoid(psd, f, axis=0))
+
+
+@functools.cache
+def class_e_hull(contact_length: float) -> tuple[np.ndarray, float, Any]:
+    """(bounce velocity, pitch and roll rate, bounce acceleration rms over two road seeds, 15 s each from 2 s;
+    the mean lift-off fraction; the scenario) on class E at 10 m/s."""
+    sims, lifted = [], []
+    for seed in (1, 2):
+        s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=15.0, start=2.0, seed=seed,
+                     extra=f"[vehicle]\ncontact_length = {contact_length}\n")  # fmt: skip
+        h = run(s).metrics["hull"]
+        sims.append([h["bounce_velocity_rms"], h["pitch_rate_rms"], h["roll_rate_rms"], h["bounce_acceleration_rms"]])
+        lifted.append(h["lift_off_fraction"])
+    return np.sqrt(np.mean(np.square(sims), axis=0)), float(np.mean(lifted)), s
+
+
+def test_hull_rates_on_a_class_e_road_match_the_linear_frequency_domain_prediction():
+    """Bounce velocity, pitch and roll rate rms over two road seeds (15 s each, from 2 s) against the linear
+    model excited by the class E PSD through every station's delay, independent tracks (within 12%; the
+    wheels are off the road 2% of the time, which the linear model ignores)."""
+    sim, lifted, s = class_e_hull(0.0)
+    predicted = linear_hull_rms(VehicleSpec(), effective_mass(load_model(s)), 10.0)
+    np.testing.assert_allclose(sim[:3], predicted[:3], rtol=0.12)
     assert predicted[1] == pytest.approx(0.07, rel=0.1)  # NOTES: about 0.07 rad/s pitch on class E at 10 m/s
+    assert 0.0 < lifted < 0.05
+
+
+@pytest.mark.parametrize("contact_length", [0.0, 1.0])
+def test_the_bounce_acceleration_with_and_without_bridging_matches_its_linear_prediction(contact_length):
+    """The hull's bounce acceleration rms on class E at 10 m/s against the linear model whose road PSD is
+    multiplied by sinc(n L)^2 (within 15%; measured 1.22 against 1.24 m/s^2 point-contact, 0.55 against
+    0.51 over 1 m): bridging removes most of it, the damper's direct path above 5 Hz."""
+    sim, lifted, s = class_e_hull(contact_length)
+    predicted = linear_hull_rms(VehicleSpec(contact_length=contact_length), effective_mass(load_model(s)), 10.0)
+    assert sim[3] == pytest.approx(predicted[3], rel=0.15)
+    point = linear_hull_rms(VehicleSpec(), effective_mass(load_model(s)), 10.0)[3]
+    if contact_length:  # the prediction itself moves: a check that could not pass with the point contact's
+        assert predicted[3] < 0.5 * point and sim[3] < 0.5 * class_e_hull(0.0)[0][3]
+        assert lifted < 0.5 * class_e_hull(0.0)[1]  # and the smoother road lifts the wheels less
+
+
+# --- track bridging: the moving average -------------------------------------------------------
+
+
+def cosine_road(monkeypatch, n: float) -> None:
+    """Every generated road becomes cos(2 pi n s') on the grid (s' from the profile's start)."""
+    monkeypatch.setattr(road, "profile", lambda *args: np.cos(2 * np.pi * n * RoadInput.SPACING
+                                                               * np.arange(RoadInput.SAMPLES)))  # fmt: skip
+
+
+@pytest.mark.parametrize(("n", "contact_length"), [(0.3, 1.0), (0.75, 1.0), (1.0, 1.0), (1.5, 1.0), (2.5, 1.0),
+                                                   (1.0, 0.6), (2.0, 0.05), (0.4, 2.0)])  # fmt: skip
+def test_a_moving_average_passes_a_cosine_road_with_the_sinc_gain(monkeypatch, n, contact_length):
+    """A cosine road of n cycles/m: the averaged station's height and rate are the point contact's times
+    sinc(n L) (numpy's normalized sinc: 0 at n L = 1, -0.21 at 1.5), with no phase shift (the average is
+    centred). Both see the same interpolated grid; the ratio of their components at n is the average's own
+    gain, over 40 whole periods sampled off the grid."""
+    cosine_road(monkeypatch, n)
+    s = two_axis('kind = "terrain"\nspeed = 10.0\nramp = 0.0', duration=30.0)
+    point, averaged = (RoadInput(s, VehicleSpec(contact_length=c)) for c in (0.0, contact_length))
+    length = 40 / n
+    samples = int(length / 0.0037)
+    distance = 5.0 + (np.arange(samples) + 0.5) * length / samples  # where the front station is (m)
+    times = (distance - 2.25) / 10.0
+    phasor = np.exp(-2j * np.pi * n * distance)
+    # the height within 1e-5 (measured 4e-7); the point's rate is a staircase whose images leak 6e-4
+    for which, tolerance in ((0, 1e-5), (1, 2e-3)):  # height, rate
+        p, a = (2 * np.mean(r.at(times)[which][:, 0] * phasor) for r in (point, averaged))
+        assert abs(p) > 0.9 * (1.0 if which == 0 else 2 * np.pi * n * 10.0)
+        gain = a / p
+        assert gain.real == pytest.approx(np.sinc(n * contact_length), abs=tolerance), which
+        assert abs(gain.imag) < tolerance, which
+
+
+def test_the_averaged_road_has_the_point_roads_psd_times_sinc_squared():
+    """The generated class E road over 3 km, seen by the front station with and without a 1 m contact,
+    sampled off the grid: the transfer estimate (cross-spectrum over the point's spectrum, Welch) is
+    sinc(n L) and the PSD ratio sinc(n L)^2 over the band, within 0.02."""
+    s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=320.0)
+    point, averaged = (RoadInput(s, VehicleSpec(contact_length=c)) for c in (0.0, 1.0))
+    spacing = 0.0137  # m between samples: off the 0.05 m grid
+    distance = 20.0 + spacing * np.arange(int(3000 / spacing))
+    times = (distance - 2.25) / 10.0
+    (u_point, du_point), (u_avg, du_avg) = ((u[:, 0], du[:, 0]) for u, du in (point.at(times), averaged.at(times)))
+    n, p_point = signal.welch(u_point, fs=1 / spacing, nperseg=1 << 14)
+    _, p_avg = signal.welch(u_avg, fs=1 / spacing, nperseg=1 << 14)
+    _, cross = signal.csd(u_point, u_avg, fs=1 / spacing, nperseg=1 << 14)
+    band = (n > 0.05) & (n < 2.7)
+    np.testing.assert_allclose((cross / p_point)[band].real, np.sinc(n[band]), atol=0.02)
+    np.testing.assert_allclose((p_avg / p_point)[band], np.sinc(n[band]) ** 2, atol=0.02)
+    # the height is the long waves' (1.5% less), the rate the short ones' (the ISO rate spectrum is flat)
+    assert np.std(du_avg) < 0.7 * np.std(du_point)
+
+
+def test_the_averaged_road_is_the_mean_of_the_interpolated_road_and_its_rate_the_derivative():
+    """Against a brute-force average of np.interp over 2001 points across the contact, and the rate against
+    the forward difference of the averaged height over 1e-5 m (the average is smooth: no grid-segment
+    restriction as for the point contact), for both tracks, at the front and the rear station."""
+    s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 8.0', duration=3.0)
+    r = RoadInput(s, VehicleSpec(contact_length=0.8))
+    assert r.grid[0] <= min(VehicleSpec().station_x) - 10.0 - 0.4  # the rear contact's end is on the grid
+    t = np.linspace(0.0, 3.0, 397)
+    u, du = r.at(t)
+    dt = 1e-5 / 8.0
+    later, _ = r.at(t + dt)
+    for j, (name, x, _) in enumerate(r.stations):
+        if name[-1] not in "16":
+            continue
+        s_mid = 8.0 * t + x
+        across = s_mid[:, None] + np.linspace(-0.4, 0.4, 2001)[None, :]
+        brute = np.trapezoid(np.interp(across, r.grid, r.heights[name[8]]), dx=0.8 / 2000, axis=1) / 0.8
+        np.testing.assert_allclose(u[:, j], brute, rtol=0, atol=1e-8, err_msg=name)
+        np.testing.assert_allclose(du[:, j], (later[:, j] - u[:, j]) / dt, rtol=1e-4, atol=2e-5, err_msg=name)
+        assert np.std(du[t > 1.5, j]) > 0.01, name  # a rough road: rates of cm/s
+
+
+# --- lift-off -----------------------------------------------------------------------------------
+
+
+def station_forces(backend: str, lift_off: bool, road_class: str = "G", speed: float = 15.0, duration: float = 1.5):
+    """Step a run one MuJoCo step at a time and read, per step and station, the force MuJoCo applied along the
+    station's tendon (the road actuator's, minus the tendon's spring k L and damper c dL, all of the step's
+    start), the force a glued wheel would apply, and the stations_lifted column: (applied, glued, column)."""
+    from contextlib import nullcontext
+
+    o = {"hull.road_class": road_class, "hull.speed": speed, "vehicle.lift_off": lift_off, "sim.backend": backend}
+    s = load_scenario(SCENARIOS / "two_axis_terrain.toml", o, duration=duration)
+    loop = ClosedLoop(s)
+    m, d, vehicle, native = loop.model, loop.data, loop.vehicle, loop.native
+    assert loop.backend == backend
+    first, width, tendon = vehicle.road_first, vehicle.road_width, vehicle.station_tendons[0]
+    k, c = s.vehicle.spring, s.vehicle.damper
+    applied, glued, column = [], [], []
+    passive, control = (native.passive, native.control) if native else (loop.passive, loop.control)
+    with installed_callbacks(passive, control), native.active() if native else nullcontext():
+        for step in range(loop.n_steps):
+            i = step % loop.steps_per_block
+            if i == 0:
+                loop.prepare_block(step)
+            mujoco.mj_step(m, d)
+            if native is not None:
+                native.check()
+            spring_damper = k * d.ten_length[tendon : tendon + width] + c * d.ten_velocity[tendon : tendon + width]
+            applied.append(d.actuator_force[first : first + width] - spring_damper)
+            glued.append(vehicle.road_block[i * width : (i + 1) * width] - spring_damper)
+            column.append(loop.block.vehicle["stations_lifted"][i])
+    return np.array(applied), np.array(glued), np.array(column)
+
+
+@pytest.mark.parametrize("backend", ["python", "compiled"])
+def test_no_station_ever_pulls_the_hull_toward_the_road(backend):
+    """Class G at 15 m/s: a glued wheel would pull the hull down with up to hundreds of kN at a third of the
+    station-steps; with lift-off no station's net force is ever below zero (beyond rounding), a station in
+    contact gets exactly the glued force, and the column counts the stations off the road at every step.
+    The same inspection with lift_off = false finds the pull."""
+    if backend == "compiled":
+        pytest.importorskip("numba")
+    applied, glued, column = station_forces(backend, lift_off=True)
+    off = glued < 0.0
+    assert off.mean() > 0.3
+    assert applied.min() >= -1e-6  # N: measured -1.5e-11
+    np.testing.assert_allclose(applied[off], 0.0, atol=1e-6)
+    np.testing.assert_allclose(applied[~off], glued[~off], rtol=1e-9, atol=1e-6)
+    np.testing.assert_array_equal(column, off.sum(axis=1))
+    applied, glued, column = station_forces(backend, lift_off=False)
+    assert applied.min() < -1e5  # the glued wheel pulls with more than 100 kN
+    np.testing.assert_allclose(applied, glued, rtol=1e-9, atol=1e-6)
+    np.testing.assert_array_equal(column, (glued < 0.0).sum(axis=1))
+
+
+def test_wheels_lift_off_on_a_rough_road_and_nothing_changes_while_they_stay_on_a_smooth_one():
+    """Class C at 10 m/s: no station ever leaves the road, and the run is bit for bit the glued suspension's
+    (lift-off changes nothing while every station is in contact). Class F at 15 m/s: stations leave the road
+    (hull.lift_off_fraction > 0, the column's mean over the window per station) and the hull moves otherwise
+    than glued; glued, the same fraction counts the stations that pull."""
+
+    def both(hull: str):
+        return [run(two_axis(hull, duration=2.5, start=1.0, extra=f"[vehicle]\nlift_off = {flag}\n"))
+                for flag in ("true", "false")]  # fmt: skip
+
+    free, glued = both('kind = "terrain"\nroad_class = "C"\nspeed = 10.0')
+    assert free.metrics["hull"]["lift_off_fraction"] == glued.metrics["hull"]["lift_off_fraction"] == 0.0
+    for (name, a), (_, b) in zip(free.trace.columns(), glued.trace.columns(), strict=True):
+        assert a.tobytes() == b.tobytes(), name
+    free, glued = both('kind = "terrain"\nroad_class = "F"\nspeed = 15.0')
+    window = free.trace.time >= 1.0 - 1e-12
+    for result in (free, glued):
+        fraction = result.metrics["hull"]["lift_off_fraction"]
+        assert fraction > 0.01
+        assert fraction == pytest.approx(np.mean(result.trace.vehicle["stations_lifted"][window]) / 12, rel=1e-12)
+    assert free.metrics["hull"]["bounce_acceleration_rms"] != glued.metrics["hull"]["bounce_acceleration_rms"]
+    prescribed = run(two_axis('kind = "prescribed"', duration=0.05)).metrics["hull"]
+    assert prescribed["lift_off_fraction"] is None  # no suspension, no wheels
 
 
 # --- kinematics: what a passive turret and gun pick up ------------------------------------
@@ -367,6 +554,10 @@ BAD = [
     ("[vehicle]\nspring = 0.0\n", "vehicle.spring: out of range"),
     ("[vehicle]\nstation_x = [1.0]\n", "vehicle.station_x: needs stations at two different x"),
     ("[vehicle]\nstation_x = [1.0, 1.0]\n", "vehicle.station_x: needs stations at two different x"),
+    ("[vehicle]\ncontact_length = -0.1\n", "vehicle.contact_length: out of range"),
+    ("[vehicle]\ncontact_length = 0.049\n", "vehicle.contact_length: out of range (got 0.049, expected 0 or 0.05"),
+    ("[vehicle]\ncontact_length = 2.001\n", "vehicle.contact_length: out of range (got 2.001, expected 0 or 0.05"),
+    ("[vehicle]\nlift_off = 1\n", "vehicle.lift_off: "),
     ("[azimuth]\nfrictoin = {}\n", "azimuth.frictoin: unknown key"),
     ('[friction]\nkind = "paper"\n', "friction: belongs to an axis in a two-axis model"),
     ("[azimuth.controller]\ntorque_limit = -5.0\n", "azimuth.controller.torque_limit: out of range"),
