@@ -139,11 +139,13 @@ def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
     import tomllib
 
     from turret_stab.drive import DriveSpec
+    from turret_stab.excitation import ExcitationSpec
     from turret_stab.scenario import CompensationSpec, SimSpec, _Top
     from turret_stab.sensors import SensorSpec
 
     block = README.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
-    classes = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec, "sensors": SensorSpec, "drive": DriveSpec}
+    classes = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec, "sensors": SensorSpec, "drive": DriveSpec,
+               "excitation": ExcitationSpec}  # fmt: skip
     section, stated = "", []
     for line in block.splitlines():
         if heading := re.match(r"\[+(\w+)\]+", line):

@@ -133,7 +133,7 @@ OBSERVER_KINDS = {ReducedOrderObserver: 0, StateObserver: 1, FriedlandParkObserv
  A_ORDER, A_COEFFS, A_Z, A_FEEDBACK_X, A_COMP_X, A_COMP_SIGNED, A_SIGN_MODE, A_N_OBS, A_COL_V, A_COL_VD, A_COL_VR,
  A_COL_ANGLE, A_COL_UF, A_COL_UC, A_COL_FR, A_NOISE_V, A_NOISE_VD, A_NOISE_VR, A_FLOATS, A_STATE, A_SECANT_QPOS,
  A_ROTOR_DOF, A_ROTOR_QPOS, A_LOAD_QPOS, A_SHAFT, A_GYRO_FILTERED, A_GYRO_DELAY, A_GYRO_STATE, A_GYRO_LINE,
- A_OBS) = range(40)  # fmt: skip
+ A_EXCITATION, A_OBS) = range(41)  # fmt: skip
 O_KIND, O_P, O_NP, O_X, O_NX, O_EST, O_RATE, O_SIZE = range(8)  # per observer, from iv[axis + A_OBS]
 AF_GYRO_SIGN, AF_BASE_SIGN, AF_SIGN_WIDTH, AF_LOW, AF_HIGH, AF_GYRO_ALPHA = range(
     6
@@ -213,8 +213,14 @@ def _sample_axis(iv, fv, sv, a, k, j, qvel, qpos, ctrl, sensors):
         order, c0 = iv[a + A_ORDER], iv[a + A_COEFFS]
         e = -(sv[fb_x + 1] if fb_x >= 0 else v_m)
         low, high = fv[af + AF_LOW], fv[af + AF_HIGH]
-        u_f = tdf2_update(fv, c0, c0 + order + 1, sv, iv[a + A_Z], order, e, low * c - u_c, high * c - u_c)
-        u_prev = u_f + u_c
+        if iv[a + A_EXCITATION] == 0:
+            u_f = tdf2_update(fv, c0, c0 + order + 1, sv, iv[a + A_Z], order, e, low * c - u_c, high * c - u_c)
+            u_prev = u_f + u_c
+        else:  # the excitation at the motor, within the limit with the rest (AxisLoop.sample)
+            u_x = _doubles(iv[a + A_EXCITATION], n)[j] * c
+            u_f = tdf2_update(fv, c0, c0 + order + 1, sv, iv[a + A_Z], order, e, low * c - u_c - u_x,
+                              high * c - u_c - u_x)  # fmt: skip
+            u_prev = u_f + u_c + u_x
         u = u_prev / c
         ctrl[iv[a + A_MOTOR]] = u
     else:
@@ -571,6 +577,7 @@ class CompiledCallbacks:
             r[A_SHAFT] = arrays.add_floats([drive.stiffness, drive.damping, 0.5 * drive.backlash])
         r[A_GYRO_FILTERED] = int(spec.sensors.gyro_bandwidth > 0.0)
         r[A_GYRO_DELAY] = axis.gyro_delay
+        r[A_EXCITATION] = arrays.address(axis.excitation, n) if axis.excitation is not None else 0
         r[A_GYRO_STATE] = arrays.add_state(axis.gyro_state)
         r[A_GYRO_LINE] = arrays.add_state(axis.gyro_line)
         self._copied_back.append((axis.gyro_state, r[A_GYRO_STATE]))

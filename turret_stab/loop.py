@@ -12,8 +12,8 @@ Per MuJoCo step (``mj_step``):
   (prescribed). Once per control sample k (derived from ``d.time``, so extra callback calls from
   ``mj_forward`` or multi-stage integrators never advance a state) every stabilized axis reads its
   sensors, adds noise (Eq. 24), updates its observers, runs its controller on ``0 - feedback`` and
-  sets its motor torque ``u = u_f + compensation`` (Eq. 19), clamped to the axis's torque limit
-  and held until the next sample.
+  sets its motor torque ``u = u_f + compensation`` (Eq. 19), plus a known excitation if the axis has
+  one (:mod:`turret_stab.excitation`), clamped to the axis's torque limit and held until the next sample.
 
 The axes are :class:`AxisLoop` objects built from the same code; the callbacks iterate over them.
 
@@ -268,6 +268,11 @@ class AxisLoop:
 
             self.shaft = shaft
 
+        self.excitation = None
+        """The excitation torque (N m at the motor) of each sample of the block, or None (no ``[excitation]``)."""
+        if spec.excitation is not None:
+            self.excitation = np.zeros(len(block.rate))
+        x_col = memoryview(self.excitation) if self.excitation is not None else None
         u_prev = 0.0
 
         def sample(k: int, j: int) -> None:
@@ -297,8 +302,14 @@ class AxisLoop:
                     rate_col[j] = x[1]
             if update_controller is not None:
                 u_c = compensation_torque(comp_x[0], s, comp_signed) if comp_x is not None else 0.0
-                u_f = update_controller(-(fb_x[1] if fb_x is not None else v_m), low * c - u_c, high * c - u_c)
-                u_prev = u_f + u_c  # the torque about the stabilized rate's axis: what the observers' plant sees
+                e = -(fb_x[1] if fb_x is not None else v_m)
+                if x_col is None:
+                    u_f = update_controller(e, low * c - u_c, high * c - u_c)
+                    u_prev = u_f + u_c  # the torque about the stabilized rate's axis: what the observers' plant sees
+                else:  # the excitation, at the motor, within the limit with the rest
+                    u_x = x_col[j] * c
+                    u_f = update_controller(e, low * c - u_c - u_x, high * c - u_c - u_x)
+                    u_prev = u_f + u_c + u_x
                 u = u_prev / c
                 ctrl[motor] = u
             else:
@@ -525,6 +536,11 @@ class ClosedLoop:
         for source, block in zip(self.noise_sources, self.noise_blocks, strict=True):
             source.fill(block)
         self._fill_commands(first_step)
+        sim = self.scenario.sim
+        for axis in self.axes:
+            if axis.excitation is not None:
+                times = (first_step // sim.steps_per_control + np.arange(self.block_samples)) * sim.period
+                axis.excitation[:] = axis.spec.excitation.torques(times)
 
     def _fill_commands(self, first_step: int) -> None:
         times = (first_step + np.arange(self.steps_per_block + 1)) * self.scenario.sim.timestep
@@ -555,6 +571,8 @@ class ClosedLoop:
             else:
                 a.angle[r] = b.hull_angle[r] + a.angle[r]
             a.control[r] = a.control_feedback[r] + a.control_compensation[r]
+            if axis.excitation is not None:  # the motor torque: the excitation is added at the motor
+                a.control[r] += axis.excitation[r]
 
     def _check_block(self, rows: int) -> None:
         """Per-block checks: every sample was taken, and no observer estimate left its limit."""

@@ -25,6 +25,7 @@ from .controller import ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
 from .drive import DriveSpec
 from .errors import ModelError, ScenarioError, short_repr
+from .excitation import ExcitationSpec
 from .friction import FRICTION_MODELS, PaperFriction
 from .inputs import MAX_TOML_BYTES, read_text_file, toml_error
 from .model import TurretModel, resolve_mjcf
@@ -121,6 +122,8 @@ class AxisSpec:
     gun-mounted gyro about the gun's own z (the bore's traverse rate) with the secant ``1 / cos(el)`` on the
     motor torque, or ``"turret"``, the turret's gyro about the azimuth axis; None: the model's default
     (:data:`REFERENCE_DEFAULT`)."""
+    excitation: ExcitationSpec | None = None
+    """A known torque added at the motor (``[axis.excitation]``, :mod:`turret_stab.excitation`); None: none."""
 
     def __post_init__(self) -> None:
         if isinstance(self.observers, list):
@@ -242,6 +245,8 @@ def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
     check(axis.compensation, f"{pre}compensation", problems)
     if axis.drive is not None:
         check(axis.drive, f"{pre}drive", problems)
+    if axis.excitation is not None:
+        check(axis.excitation, f"{pre}excitation", problems)
     if axis.controller is not None:
         check(axis.controller, f"{pre}controller", problems)
     if axis.friction is not None:
@@ -250,7 +255,7 @@ def _check_axis_fields(axis: AxisSpec, problems: Problems) -> None:
         check(spec, f"{pre}observer[{i}]", problems)
 
 
-AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation", "drive")
+AXIS_TABLES = ("friction", "sensors", "controller", "observer", "compensation", "drive", "excitation")
 REFERENCES = ("gun", "turret")
 """Where a two-axis azimuth loop's rate gyro sits (``[azimuth] reference``)."""
 REFERENCE_DEFAULT = {("two_axis", "azimuth"): "gun"}
@@ -415,6 +420,11 @@ def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model:
         )
     if compensation.observer and controller is None:
         problems.add(f"{pre}compensation.observer", "a passive axis (no [controller]) applies no compensation")
+    if axis.excitation is not None:
+        if controller is None:
+            problems.add(f"{pre}excitation", "a passive axis (no [controller]) has no motor to excite")
+        if sim is not None:
+            axis.excitation.check_sampling(sim.period, f"{pre}excitation", problems)
     if controller is not None and controller.feedback_observer is not None:
         fb = controller.feedback_observer
         if fb not in declared:
@@ -519,7 +529,12 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     drive = build(DriveSpec, doc["drive"], at(f"{prefix}drive"), problems) if "drive" in doc else None
     if drive is not None:
         drive.check(at(f"{prefix}drive"), problems)
-    drive_ok = drive is not None or "drive" not in doc
+    excitation = None
+    if "excitation" in doc:
+        excitation = build(ExcitationSpec, doc["excitation"], at(f"{prefix}excitation"), problems)
+        if excitation is not None:
+            excitation.check(at(f"{prefix}excitation"), problems)
+    drive_ok = (drive is not None or "drive" not in doc) and (excitation is not None or "excitation" not in doc)
     observers = []
     raw_observers = doc.get("observer", [])
     declared_tables = raw_observers if isinstance(raw_observers, list) else [raw_observers]
@@ -541,7 +556,8 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     if friction is None or sensors is None or controller is None or compensation is None or not ok or not drive_ok:
         return None, declared
     axis = AxisSpec(name=name, friction=friction, sensors=sensors, controller=controller,
-                    observers=tuple(observers), compensation=compensation, prefix=prefix, drive=drive)  # fmt: skip
+                    observers=tuple(observers), compensation=compensation, prefix=prefix, drive=drive,
+                    excitation=excitation)  # fmt: skip
     return axis, declared
 
 
