@@ -954,6 +954,7 @@ RANGES = {
                                    ">= 0.0"), "delay_samples": ">= 0"},  # a bandwidth of 0: no filter
     "DriveSpec": {"motor_inertia": "> 0.0", "stiffness": "> 0.0", "damping": ">= 0.0", "backlash": ">= 0.0",
                   "torque_bandwidth": ">= 0.0"},  # a torque bandwidth of 0: an ideal torque source
+    "ExcitationSpec": {"frequency": ">= 0.0", "ramp": ">= 0.0"},  # amplitudes of either sign; a ramp of 0: none
     "VehicleSpec": {"track_half_width": "> 0.0", "spring": "> 0.0", "damper": ">= 0.0"},
     "GunSpec": {},
     "Recorded": {},

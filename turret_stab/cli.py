@@ -1,4 +1,4 @@
-"""Command line: ``turret-stab run``, ``turret-stab reproduce`` and ``turret-stab compare``.
+"""Command line: ``turret-stab run``, ``reproduce``, ``compare``, ``response`` and ``list``.
 
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a scenario whose
 linear closed loop the stability pre-check finds unstable; one line per problem on stderr); 3 the
@@ -232,6 +232,63 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"  wall time {wall:.2f} s; wrote {', '.join(written)} in {out}")
     if RECORDING_FILE in written:
         print(f"  view: rerun {out / RECORDING_FILE}")
+    return 0
+
+
+DEFAULT_RESPONSE_RANGE = (1.0, 100.0, 16)
+"""Hz, Hz, points: ``turret-stab response``'s default frequencies, log-spaced (the top at most half the control
+period's Nyquist frequency)."""
+
+
+def _response_frequencies(args: argparse.Namespace, period: float) -> list[float]:
+    """The frequencies (Hz) of ``response``: ``--frequencies`` or ``--from``/``--to``/``--points`` (log-spaced)."""
+    import math
+
+    ranged = [args.low, args.high, args.points]
+    if args.frequencies is not None:
+        if any(x is not None for x in ranged):
+            raise ScenarioError(["--frequencies: give either the list or --from/--to/--points, not both"])
+        try:
+            values = [float(x) for x in args.frequencies.split(",")]
+        except ValueError:
+            raise ScenarioError([f"--frequencies: not a comma-separated list of numbers in Hz (got "
+                                 f"{safe_text(args.frequencies)!r}, expected e.g. 1,2,5,10)"]) from None  # fmt: skip
+        return values
+    low, high, points = DEFAULT_RESPONSE_RANGE
+    low = args.low if args.low is not None else low
+    high = args.high if args.high is not None else min(high, 0.25 / period)
+    points = args.points if args.points is not None else points
+    if not 0.0 < low <= high or not math.isfinite(high):
+        raise ScenarioError([f"--from/--to: expected 0 < from <= to (got from {low:g} Hz, to {high:g} Hz)"])
+    if points == 1 or low == high:
+        return [low]
+    return [low * (high / low) ** (i / (points - 1)) for i in range(points)]
+
+
+def cmd_response(args: argparse.Namespace) -> int:
+    from .shipped import resolve
+
+    path = resolve(args.scenario, "scenario")
+    check_target(args.out, args.force, [path])
+    from .response import format_table, measure, write_outputs
+    from .scenario import scenario_inputs
+
+    scenario = _scenario_from_args(args)
+    inputs = [path, *(p for _, p in scenario_inputs(scenario))]
+    check_target(args.out, args.force, inputs)
+    frequencies = _response_frequencies(args, scenario.sim.period)
+    kinds = (args.only,) if args.only else ("plant", "isolation")
+    if "isolation" in kinds:  # the plant's runs open the loop
+        _precheck(scenario, args.allow_unstable)
+    out = Path(args.out)
+    start = time.perf_counter()
+    report = _stderr_reporter()
+    with atomic_dir(out, force=args.force, protect=inputs) as tmp:
+        result = measure(scenario, args.axis, frequencies, kinds=kinds, amplitude=args.amplitude,
+                         base_amplitude=args.base_amplitude, jobs=args.jobs or 1, report=report)  # fmt: skip
+        written = write_outputs(result, tmp, figures=not args.no_figures)
+    print(format_table(result))
+    print(f"  wall time {time.perf_counter() - start:.2f} s; wrote {', '.join(written)} in {out}")
     return 0
 
 
@@ -478,10 +535,55 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_cmp.set_defaults(func=cmd_compare)
 
+    p_rsp = sub.add_parser(
+        "response",
+        help="measure an axis's plant and isolation frequency responses by stepped sines",
+        description="Measure, one run per frequency, the axis's plant (motor torque to measured rate, loop open) "
+        "and isolation (stabilized rate over base rate, loop closed, the base driven by a sine), and predict both "
+        "with the linear model of the same loop (python-control); write DIR/response.csv, response.json, plant.png "
+        "and isolation.png (Bode plots) and print a table.",
+    )
+    p_rsp.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (turret-stab list)")
+    p_rsp.add_argument("--axis", metavar="AXIS", help="azimuth or elevation (default: the scenario's first axis)")
+    _output_options(p_rsp, duration=False, unstable=True)
+    p_rsp.add_argument("--frequencies", metavar="F,F,...", help="the frequencies in Hz, comma-separated")
+    p_rsp.add_argument("--from", dest="low", type=_positive_hz, metavar="HZ", help="lowest frequency of a "
+                       f"log-spaced sweep (default {DEFAULT_RESPONSE_RANGE[0]:g} Hz)")  # fmt: skip
+    p_rsp.add_argument("--to", dest="high", type=_positive_hz, metavar="HZ", help="highest frequency (default "
+                       f"{DEFAULT_RESPONSE_RANGE[1]:g} Hz, at most half the control period's Nyquist "
+                       "frequency)")  # fmt: skip
+    p_rsp.add_argument("--points", type=_positive_int, metavar="N",
+                       help=f"frequencies of the sweep (default {DEFAULT_RESPONSE_RANGE[2]})")  # fmt: skip
+    p_rsp.add_argument("--amplitude", type=_positive_hz, metavar="NM", help="torque amplitude of the plant runs, N m "
+                       "at the motor (default: per frequency, 100 times the bearing's breakaway friction, or 0.05 J, "
+                       "over the share of the torque that accelerates the load; at most 0.9 x the torque "
+                       "limit)")  # fmt: skip
+    p_rsp.add_argument("--base-amplitude", type=_positive_hz, metavar="RAD_S", default=0.05,
+                       help="rate amplitude of the base sine of the isolation runs, rad/s (default 0.05)")  # fmt: skip
+    p_rsp.add_argument("--only", choices=("plant", "isolation"), help="measure only this response (the plant alone "
+                       "needs no stable loop: its runs open it)")  # fmt: skip
+    p_rsp.add_argument("--seed", type=_seed, metavar="N", help="noise seed (replaces the scenario's seed)")
+    p_rsp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key, as in run")
+    p_rsp.add_argument("--jobs", type=_positive_int, metavar="N", help="local worker processes, one run each "
+                       "(default 1: in this process; worth it for long sweeps)")  # fmt: skip
+    p_rsp.add_argument("--no-figures", action="store_true", help="do not draw plant.png and isolation.png")
+    _backend_option(p_rsp)
+    p_rsp.set_defaults(func=cmd_response, duration=None)
+
     p_list = sub.add_parser("list", help="list the shipped scenarios and studies", description="List the shipped "
                             "scenarios and studies with their descriptions; run them by name.")  # fmt: skip
     p_list.set_defaults(func=cmd_list)
     return parser
+
+
+def _positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
+    return value
 
 
 def _seed(text: str) -> int:

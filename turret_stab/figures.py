@@ -464,3 +464,54 @@ def comparison(
 ) -> Path:
     """comparison.png (see :func:`draw_comparison`)."""
     return _save(draw_comparison(feedback_alone, compensated, feedback_alone_noise_free, compensated_noise_free), path)
+
+
+def unwrap_near(phase_deg: np.ndarray, reference_deg: np.ndarray) -> np.ndarray:
+    """Each phase (degrees) plus the multiple of 360 that brings it nearest its reference."""
+    return phase_deg + 360.0 * np.round((reference_deg - phase_deg) / 360.0)
+
+
+def draw_bode(
+    frequencies: np.ndarray,
+    measured: np.ndarray,
+    line_frequencies: np.ndarray | None,
+    predicted: np.ndarray | None,
+    title: str,
+    unit: str,
+    markers: dict[str, float] | None = None,
+    line_label: str = "linear prediction",
+) -> Figure:
+    """A Bode plot: magnitude (dB of ``unit``) and phase (degrees) against frequency (Hz, log), the measured
+    points over the predicted line (if any, labelled ``line_label``), with vertical lines at ``markers``
+    ({label: Hz})."""
+    fig = Figure(figsize=(8, 6.4), layout="constrained")
+    ax_mag, ax_phase = fig.subplots(2, 1, sharex=True)
+    measured = np.asarray(measured, dtype=complex)
+    with np.errstate(divide="ignore"):
+        mag = 20 * np.log10(np.abs(measured))
+    phase = np.degrees(np.angle(measured))
+    if predicted is not None and line_frequencies is not None:
+        with np.errstate(divide="ignore"):
+            line_mag = 20 * np.log10(np.abs(predicted))
+        line_phase = np.degrees(np.unwrap(np.angle(predicted)))
+        ax_mag.semilogx(line_frequencies, line_mag, color="C0", lw=1.2, label=line_label)
+        ax_phase.semilogx(line_frequencies, line_phase, color="C0", lw=1.2, label=line_label)
+        phase = unwrap_near(phase, np.interp(np.log(frequencies), np.log(line_frequencies), line_phase))
+    else:
+        phase = np.degrees(np.unwrap(np.radians(phase)))
+    for ax, values in ((ax_mag, mag), (ax_phase, phase)):
+        ax.semilogx(frequencies, values, "o", color="C3", ms=5, label="measured (stepped sine)")
+        for i, (label, f) in enumerate((markers or {}).items()):
+            ax.axvline(f, color="0.4", ls=("--", ":")[i % 2], lw=0.9, label=label)
+        ax.grid(alpha=0.3, which="both")
+    ax_mag.set_ylabel(f"magnitude (dB re 1 {unit})")
+    ax_phase.set_ylabel("phase (degrees)")
+    ax_phase.set_xlabel("frequency (Hz)")
+    ax_mag.legend(loc="best", fontsize=8)
+    ax_mag.set_title(title, fontsize=10)
+    return fig
+
+
+def bode(path: str | Path, *args, **kwargs) -> Path:
+    """A Bode plot PNG (see :func:`draw_bode`)."""
+    return _save(draw_bode(*args, **kwargs), path)
