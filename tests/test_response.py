@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -314,6 +315,20 @@ def test_the_plant_alone_needs_no_stable_loop(tmp_path, capsys):
     # the delay's 14.4 degrees; Eq. (22)'s friction at the default torque leads by 4 F / (pi A) = 0.73 degrees
     assert float(row["plant_phase_deg"]) == pytest.approx(-90.0 - 360 * 10.0 * 40 * T + 0.73, abs=0.2)
     assert row["isolation_magnitude"] == "" and not (tmp_path / "plant" / "isolation.png").exists()
+
+
+def test_without_python_control_the_measurement_is_written_and_says_why_there_is_no_prediction(
+    tmp_path, capsys, monkeypatch
+):
+    monkeypatch.setitem(sys.modules, "control", None)  # import control: ImportError
+    assert main(["response", str(FIG3), "--out", str(tmp_path / "r"), "--frequencies", "20", "--only", "plant"]) == 0
+    assert 'no linear prediction: the linear prediction needs python-control (pip install "turret-stab[control]")' in (
+        capsys.readouterr().out
+    )
+    with open(tmp_path / "r" / "response.csv", newline="") as f:
+        row = next(csv.DictReader(f))
+    assert row["plant_predicted_magnitude"] == "" and float(row["plant_magnitude"]) > 0
+    assert json.loads((tmp_path / "r" / "response.json").read_text())["prediction"].startswith("the linear prediction")
 
 
 @pytest.mark.processes

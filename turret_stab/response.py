@@ -745,7 +745,7 @@ def format_table(result: Response) -> str:
     """The printed table: per frequency the plant and isolation in dB and degrees, measured and predicted."""
 
     def cell(value: float | None, fmt: str) -> str:
-        return "n/a" if value is None else format(value, fmt)
+        return "n/a".rjust(int(fmt.split(".")[0])) if value is None else format(value, fmt)
 
     def db(value: float | None) -> float | None:
         return None if value is None or value <= 0 else 20 * math.log10(value)
