@@ -147,3 +147,43 @@ def test_sampling_survives_the_drift_of_accumulated_time():
         fake.time = float(t)
         loop.control(loop.model, fake)
     assert not np.isnan(loop.block.rate).any()  # no sample skipped (a skipped row stays NaN)
+
+
+def test_a_clamped_pi_is_the_polynomial_anti_windup_written_by_hand():
+    """C(s) = K (s + wi) / s by hand: Tustin b = K [1 + wi T/2, -(1 - wi T/2)], a = [1, -1], its zero rho =
+    (1 - wi T/2) / (1 + wi T/2), so w = [1, -rho]; the direct form w y = b e + (w - a) y_a, y_a = clamp(y),
+    run on a random error that drives the output through both limits, equals the controller to 1e-12."""
+    k, wi, limit = 40.0, 30.0, 1.0
+    b = [k * (1 + wi * DT / 2), -k * (1 - wi * DT / 2)]
+    rho = (1 - wi * DT / 2) / (1 + wi * DT / 2)
+    c = DiscreteController(*tustin((k, k * wi), (1.0, 0.0), DT))
+    np.testing.assert_allclose(c.w, [1.0, -rho], rtol=1e-12)
+    t = np.arange(4000) * DT
+    e = 0.04 * np.sin(2 * np.pi * 5.0 * t) + np.random.default_rng(3).normal(0.0, 0.005, 4000)  # rad/s
+    y_prev = y_a_prev = e_prev = 0.0
+    clamped = 0
+    for x in e:
+        y = b[0] * x + b[1] * e_prev + rho * y_prev + (-rho + 1.0) * y_a_prev
+        y_a = min(max(y, -limit), limit)
+        assert c.update_limited(float(x), -limit, limit) == pytest.approx(y_a, rel=1e-12, abs=1e-12)
+        clamped += y_a != y
+        y_prev, y_a_prev, e_prev = y, y_a, float(x)
+    assert 500 < clamped < 3500  # both regimes were exercised
+
+
+def test_the_shipped_two_axis_controller_holds_its_limit_and_leaves_it_when_the_error_reverses():
+    """The 5th-order PI + low-pass + notch of two_axis_terrain (per unit inertia, times J = 22,854 kg m^2), a
+    constant error of 33 mrad/s against a 20 kN m limit: the output holds +20 kN m (with the applied output fed
+    back alone, w = 1, it chattered between the limits at a mean of 0: a(-1) = 31 reproduces an alternating
+    output); the error reversed, it reaches -20 kN m within 0.1 s and holds it."""
+    from conftest import SCENARIOS
+
+    from turret_stab.scenario import load_scenario
+
+    spec = load_scenario(SCENARIOS / "two_axis_terrain.toml").axis("azimuth").controller
+    c = DiscreteController.from_spec(spec, DT, 22854.0)
+    assert abs(sum(c.a[i] * (-1) ** i for i in range(len(c.a)))) > 30.0
+    up = np.array([c.update_limited(0.033, -2e4, 2e4) for _ in range(10000)])
+    assert np.all(up[500:] == 2e4)
+    down = np.array([c.update_limited(-0.033, -2e4, 2e4) for _ in range(10000)])
+    assert np.all(down[1000:] == -2e4)

@@ -40,13 +40,15 @@ def test_paper_friction_is_zero_at_rest_and_eq22_either_side():
 
 
 def test_the_difference_equation_clamps_at_the_limits_and_updates_with_the_applied_output():
-    """Order 1, b = [2, 1], a = [1, -0.5]: y = 2 e + z, z' = 1 e + 0.5 y_a."""
-    c, z = [2.0, 1.0, 1.0, -0.5], [0.25]
+    """Order 1, b = [2, 1], a = [1, -0.5], w = [1, -0.2]: y = 2 e + z; z' = 1 e + 0.5 y inside the limits,
+    z' = 1 e + 0.5 y_a - 0.2 (y_a - y) while clamped."""
+    c, z = [2.0, 1.0, 1.0, -0.5, 1.0, -0.2], [0.25]
     assert kernels.tdf2_update(c, 0, 2, z, 0, 1, 1.0, -1.0, 1.0) == 1.0  # 2.25 clamped to the high limit
-    assert z == [1.0 + 0.5 * 1.0]
-    assert kernels.tdf2_update(c, 0, 2, z, 0, 1, -2.0, -1.0, 1.0) == -1.0  # -2.5 clamped to the low limit
-    assert z == [-2.0 + 0.5 * -1.0]
-    assert kernels.tdf2_update(c, 0, 2, z, 0, 1, 1.5, -1.0, 1.0) == 0.5  # inside: not clamped
+    assert z == [pytest.approx(1.0 + 0.5 * 1.0 - 0.2 * (1.0 - 2.25), rel=1e-15)]
+    assert kernels.tdf2_update(c, 0, 2, z, 0, 1, -2.0, -1.0, 1.0) == -1.0  # -2.25 clamped to the low limit
+    assert z == [pytest.approx(-2.0 + 0.5 * -1.0 - 0.2 * (-1.0 + 2.25), rel=1e-15)]
+    assert kernels.tdf2_update(c, 0, 2, z, 0, 1, 1.5, -1.0, 1.0) == 0.25  # inside: not clamped
+    assert z == [pytest.approx(1.5 + 0.5 * 0.25, rel=1e-15)]
     assert kernels.tdf2_update([3.0], 0, 1, [], 0, 0, 2.0, -math.inf, math.inf) == 6.0  # order 0: a gain
 
 

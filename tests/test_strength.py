@@ -724,14 +724,17 @@ def test_controller_gain_scales_with_inertia_only_per_unit():
 
 @pytest.mark.parametrize("order", [1, 2, 3])
 def test_a_limited_controller_clamps_both_ways_and_its_state_follows_the_applied_output(order):
-    """y = b0 e + z[0] clamped to [low, high]; z[i] = z[i+1] + b[i+1] e - a[i+1] y_applied, by hand."""
+    """y = b0 e + z[0] clamped to [low, high]; z[i] = z[i+1] + b[i+1] e - a[i+1] y_applied + w[i+1] (y_applied
+    - y), by hand; these a have no root on the unit circle, so w = a (the linear controller runs on, clamped)."""
     b = [0.5, 0.3, -0.2, 0.1][: order + 1]
     a = [1.0, -0.9, 0.2, -0.05][: order + 1]
     c = DiscreteController(np.array(b), np.array(a))
     z = [0.0] * order
     for e, low, high in [(-10.0, -1.0, 1.0), (10.0, -1.0, 1.0), (0.4, -1.0, 1.0), (-3.0, -2.0, 0.5)]:
-        y = min(max(b[0] * e + z[0], low), high)
-        z = [(z[i + 1] if i + 1 < order else 0.0) + b[i + 1] * e - a[i + 1] * y for i in range(order)]
+        raw = b[0] * e + z[0]
+        y = min(max(raw, low), high)
+        z = [(z[i + 1] if i + 1 < order else 0.0) + b[i + 1] * e - a[i + 1] * y + a[i + 1] * (y - raw)
+             for i in range(order)]  # fmt: skip
         assert c.update_limited(e, low, high) == pytest.approx(y, rel=1e-15, abs=1e-15)
         np.testing.assert_allclose(c.state, z, rtol=1e-14, atol=1e-15)
     assert c.update_limited(-100.0, -1.0, 1.0) == -1.0

@@ -836,9 +836,18 @@ def test_a_torque_limit_clamps_the_motor_and_the_controller_does_not_wind_up():
         y_limited = limited.update_limited(1.0, -50.0, 50.0)
         free.update(1.0)
     assert y_limited == 50.0
-    after = [limited.update_limited(-1e-3, -50.0, 50.0) for _ in range(3)]
-    assert after[-1] < 50.0  # leaves saturation as soon as the error reverses: no windup
-    assert free.state[0] > 1e3 * abs(limited.state[0])  # the unlimited state ran away
+    # Clamped, w y = b e + (w - a) y_a with w = (1 - rho z^-1)(1 - p z^-1): the integrator moved to the PI's zero
+    # rho, the lag's pole p kept (both by Tustin). At rest y settles at y_a + e b(1) / w(1), as a(1) = 0 (the
+    # integrator); z[0] = y - b[0] e. The free state grows without bound.
+    rho, p = ((1 - x * 1e-4 / 2) / (1 + x * 1e-4 / 2) for x in (103.6, 603.5))
+    assert limited.state[0] == pytest.approx(50.0 + sum(b) / ((1 - rho) * (1 - p)) - b[0], rel=1e-9)
+    assert free.state[0] > 10 * abs(limited.state[0])  # the unlimited state ran away
+    # The error reversed to -1e-3: rho cancels in b / w, so the excess y - y_a (b(1) / w(1) e) moves from its value
+    # for e = 1 to the one for e = -1e-3 with the lag's pole p alone and crosses zero after ln(1000) / -ln(p)
+    # samples (114.4): the controller's own lag, not an unwinding integrator.
+    after = [limited.update_limited(-1e-3, -50.0, 50.0) for _ in range(400)]
+    leaves = next(k for k, y in enumerate(after) if y < 50.0)
+    assert leaves == math.floor(math.log(1e3) / -math.log(p))
 
 
 def test_a_two_axis_recording_has_each_axis_the_line_of_sight_and_the_vehicle(tmp_path):

@@ -4,8 +4,8 @@ The default is the paper's lag compensator with integrator, Eq. (23):
 ``C(s) = 1.509e5 (s + 103.6) / (s (s + 603.5))``, acting on ``0 - feedback`` (prefilter P(s) = 1).
 The paper's plant has unit inertia; with ``per_unit_inertia`` (the default) C(s) is read per unit
 inertia and the torque is ``J C(s)[e]`` for the axis's inertia J, so the loop is the paper's for
-any J. A ``torque_limit`` clamps the motor torque, and the controller's state is updated with the
-torque actually applied (anti-windup, see :class:`DiscreteController`).
+any J. A ``torque_limit`` clamps the motor torque, and while it is clamped the controller runs with its
+integrators moved to its own zeros (anti-windup, see :class:`DiscreteController`).
 """
 
 from __future__ import annotations
@@ -70,6 +70,24 @@ def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tup
     return b / a[0], a / a[0]
 
 
+def anti_windup_polynomial(b: list[float], a: list[float], tolerance: float = 1e-6) -> list[float]:
+    """``w`` (powers of z^-1, ``w[0] = 1``) for :class:`DiscreteController`'s clamped output: ``a`` with each
+    integrator (a root at z = 1, divided out exactly) and each other root of modulus >= 1 - ``tolerance``
+    replaced by a real zero of ``b`` in (0, 1) (nearest 1 first), else by 0."""
+    n = len(a) - 1
+    if n == 0:
+        return [1.0]
+    rest, integrators = np.asarray(a, dtype=float), 0
+    while len(rest) > 1 and abs(rest.sum()) <= 1e-12 * np.abs(rest).sum():
+        rest = np.polydiv(rest, [1.0, -1.0])[0]
+        integrators += 1
+    zeros = np.roots(b) if len(b) > 1 else np.array([])
+    spare = sorted((z.real for z in zeros if abs(z.imag) <= 1e-9 * abs(z) and 0.0 < z.real < 1.0), reverse=True)
+    roots = [1.0] * integrators + list(np.roots(rest) if len(rest) > 1 else [])
+    moved = [(spare.pop(0) if spare else 0.0) if abs(r) >= 1.0 - tolerance else r for r in roots]
+    return [float(x) for x in np.real(np.poly(moved))]
+
+
 class DiscreteController:
     """Difference equation of a discrete transfer function, transposed direct form II.
 
@@ -78,22 +96,29 @@ class DiscreteController:
 
         y    = b[0] e + z[0]
         y_a  = min(max(y, low), high)                       (the output actually applied)
-        z[i] = z[i+1] + b[i+1] e - a[i+1] y_a      (i = 0 .. n-1, z[n] = 0)
+        z[i] = z[i+1] + b[i+1] e - a[i+1] y_a + w[i+1] (y_a - y)      (i = 0 .. n-1, z[n] = 0)
 
     ``update(e)`` (no limits) and ``update_limited(e, low, high)`` are called once per control sample
     with the error e = 0 - feedback in rad/s and return the feedback torque in N m, held until the next
-    sample. Updating the state with the applied output is the anti-windup of a saturated loop: an
-    integrator's state then follows what the motor really gives instead of winding up. Without
-    limits (``low = -inf``, ``high = inf``) ``y_a = y`` exactly.
+    sample. While the output is inside the limits ``y_a = y`` and this is ``a y = b e`` exactly. While it
+    is clamped it is ``w y = b e + (w - a) y_a`` (the polynomial anti-windup of Astrom and Wittenmark,
+    *Computer-Controlled Systems*, sec. 9.4): the controller's poles are those of ``w``, which is ``a`` with
+    each pole on or outside the unit circle (an integrator) moved to one of the controller's real zeros in
+    (0, 1), the one nearest 1 first (a PI's zero: back-calculation with the tracking time Ti), or to 0
+    where none is left (``w = 1`` for an integrator without a zero: the applied torque fed back). The
+    integrator then follows the torque the motor really gives instead of winding up, and a high-order
+    C(s) cannot lock into a chatter between the limits (``w = 1`` on the shipped two-axis C(s) did: an
+    alternating output at the limits reproduces itself through ``a(-1) = 31``).
 
-    ``coefficients`` (``b`` then ``a``) and ``z`` are the kernel's parameter and state lists.
+    ``coefficients`` (``b``, ``a`` then ``w``) and ``z`` are the kernel's parameter and state lists.
     """
 
     def __init__(self, b: np.ndarray, a: np.ndarray) -> None:
         self.b = [float(x) for x in b]
         self.a = [float(x) for x in a]
         self.order = n = len(self.a) - 1
-        self.coefficients = self.b + self.a
+        self.w = anti_windup_polynomial(self.b, self.a)
+        self.coefficients = self.b + self.a + self.w
         self.z = [0.0] * n
         self.update_limited = partial(tdf2_update, self.coefficients, 0, n + 1, self.z, 0, n)
         """``update_limited(e, low, high)``: one sample, the output clamped to [low, high] N m."""

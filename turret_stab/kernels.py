@@ -64,20 +64,30 @@ def lugre_friction(p, x, v: float, time: float) -> float:
 def tdf2_update(c, b0: int, a0: int, x, z0: int, n: int, e: float, low: float, high: float) -> float:
     """One sample of the transposed direct form II of order ``n``, the output clamped to [low, high].
 
-    Coefficients ``b = c[b0 : b0 + n + 1]`` and ``a = c[a0 : a0 + n + 1]`` (``a[0] = 1``), state
-    ``z = x[z0 : z0 + n]`` (offsets, not slices: a list's slice is a copy)::
+    Coefficients ``b = c[b0 : b0 + n + 1]``, ``a = c[a0 : a0 + n + 1]`` (``a[0] = 1``) and, read only while
+    the output is clamped, the anti-windup polynomial ``w = c[a0 + n + 1 : a0 + 2 n + 2]`` (``w[0] = 1``);
+    state ``z = x[z0 : z0 + n]`` (offsets, not slices: a list's slice is a copy)::
 
-        y = b[0] e + z[0],  y_a = clamp(y),  z[i] = z[i+1] + b[i+1] e - a[i+1] y_a  (z[n] = 0)
+        y = b[0] e + z[0],  y_a = clamp(y),
+        z[i] = z[i+1] + b[i+1] e - a[i+1] y_a + w[i+1] (y_a - y)      (z[n] = 0)
 
-    Returns ``y_a``. See :class:`turret_stab.controller.DiscreteController`.
+    which is ``w y = b e + (w - a) y_a``: ``a y = b e`` while ``y_a = y``, and the poles of ``w`` while
+    clamped. Returns ``y_a``. See :class:`turret_stab.controller.DiscreteController`.
     """
     y = c[b0] * e + (x[z0] if n > 0 else 0.0)
-    y = low if y < low else (high if y > high else y)
-    for i in range(n - 1):
-        x[z0 + i] = x[z0 + i + 1] + c[b0 + i + 1] * e - c[a0 + i + 1] * y
-    if n > 0:
-        x[z0 + n - 1] = 0.0 + c[b0 + n] * e - c[a0 + n] * y
-    return y
+    y_a = low if y < low else (high if y > high else y)
+    w0 = a0 + n + 1
+    if y_a == y:
+        for i in range(n - 1):
+            x[z0 + i] = x[z0 + i + 1] + c[b0 + i + 1] * e - c[a0 + i + 1] * y
+        if n > 0:
+            x[z0 + n - 1] = 0.0 + c[b0 + n] * e - c[a0 + n] * y
+    else:
+        for i in range(n - 1):
+            x[z0 + i] = x[z0 + i + 1] + c[b0 + i + 1] * e - c[a0 + i + 1] * y_a + c[w0 + i + 1] * (y_a - y)
+        if n > 0:
+            x[z0 + n - 1] = 0.0 + c[b0 + n] * e - c[a0 + n] * y_a + c[w0 + n] * (y_a - y)
+    return y_a
 
 
 def compensation_sign(mode: int, v_rm: float, width: float, v_dm: float) -> float:
