@@ -188,18 +188,17 @@ def test_compare_on_a_short_study_writes_csv_json_and_charts(tmp_path, capsys):
     # the chart draws each level's mean (mrad/s) with its interval and the paired ratio on the bar
     from turret_stab.study import draw_bar_chart
 
-    fig = draw_bar_chart(load_study(path, seeds=2), rows, "rate_rms")
-    ax = fig.axes[0]
-    heights = sorted(round(p.get_height(), 12) for p in ax.patches)
+    fig = draw_bar_chart(load_study(path, seeds=2), rows, "rate_rms")  # a panel per noise level
+    heights = sorted(round(p.get_height(), 12) for ax in fig.axes for p in ax.patches)
     means = sorted(round(r["summary"]["rate_rms"]["mean"] * 1e3, 12) for r in rows)
     assert heights == means
-    texts = [t.get_text() for t in ax.texts]
+    texts = [t.get_text() for ax in fig.axes for t in ax.texts]
     ratios = [r["vs_reference"]["rate_rms"]["mean"] for r in rows if r["levels"]["observer"] != "feedback_alone"]
     assert sorted(texts) == sorted(f"{q:.2g}x" for q in ratios)
     levels = [v.levels["observer"] for v in load_study(path).variants]
-    legend = sorted(t.get_text() for t in ax.get_legend().get_texts())
+    legend = sorted(t.get_text() for t in fig.legends[0].get_texts())
     assert legend == sorted([*dict.fromkeys(levels), "feedback_alone (reference)"])  # one entry per level
-    assert "mrad/s" in ax.get_ylabel()
+    assert "mrad/s" in fig.axes[0].get_ylabel()
 
 
 def test_study_variant_equals_the_core_runner_exactly():

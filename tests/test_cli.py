@@ -163,7 +163,62 @@ def test_the_printed_table_gives_every_observer_its_error_and_coulomb_observers_
     assert "dob error vs applied friction (rms)" in table and "dob estimate mean" not in table
     assert "o2 estimate mean" in table and "o2 error vs Coulomb level (rms)" in table
     error = result.metrics["observers"]["dob"]["estimate_error_rms"]
-    assert f"{error:.4g}" in table
+    assert f"{error:.3g}" in table  # N m, 3 significant digits
+
+
+def _value(line: str) -> tuple[float, str]:
+    """(value, unit) of a row of run's one-axis table: ``  name ...  value  unit``."""
+    name_and_value, _, unit = line.rpartition("  ")
+    return float(name_and_value.split()[-1]), unit.strip()
+
+
+def test_runs_table_prints_rates_in_mrad_s_angles_in_mrad_and_each_estimate_beside_the_true_level():
+    """The README's display units: a value read off the table is the metric times the unit's factor."""
+    from turret_stab.cli import format_metrics
+
+    s = load_scenario("paper_fig5", duration=0.5)
+    m = run(s).metrics
+    rows = {line.split("  ")[1].strip(): line for line in format_metrics(m, s).splitlines()[1:]}
+    for key, unit, factor in (("rate_rms", "mrad/s", 1e3), ("rate_peak", "mrad/s", 1e3), ("angle_rms", "mrad", 1e3),
+                              ("angle_peak", "mrad", 1e3), ("gyro_noise_rms", "mrad/s", 1e3),
+                              ("gyro_noise_angle_rms", "mrad", 1e3), ("control_rms", "N m", 1.0)):  # fmt: skip
+        value, shown = _value(rows[key])
+        assert shown == unit and value == pytest.approx(m[key] * factor, rel=5e-3), key  # 3 significant digits
+    estimate = rows["obs2 estimate mean"]
+    assert estimate.endswith("N m  (true Coulomb level 0.05 N m)")  # Eq. 22's f_r, the paper's 0.05 N m
+    assert float(estimate.split()[3]) == pytest.approx(m["observers"]["obs2"]["estimate_mean"], rel=5e-3)
+
+
+def test_the_two_axis_table_prints_mrad_s_and_each_axiss_estimate_beside_its_true_level():
+    import re
+    import tomllib
+
+    from turret_stab.cli import format_metrics
+
+    s = load_scenario("two_axis_terrain", duration=0.3)
+    m = run(s).metrics
+    table = format_metrics(m, s)
+    doc = tomllib.loads((SCENARIOS / "two_axis_terrain.toml").read_text())
+    for axis in ("azimuth", "elevation"):
+        a = m["axes"][axis]
+        rate = re.search(rf"  {axis}: rate_rms (\S+) mrad/s, isolation \S+ dB, control_rms (\S+) N m", table)
+        assert float(rate[1]) == pytest.approx(a["rate_rms"] * 1e3, rel=5e-3)
+        assert float(rate[2]) == pytest.approx(a["control_rms"], rel=5e-3)
+        true = doc[axis]["friction"]["coulomb"]  # N m, as the file gives it (335 and 80)
+        estimate = re.search(rf"obs2: estimate mean (\S+) N m \(true Coulomb level {true:g} N m\)", table)
+        assert estimate is not None, axis
+        assert float(estimate[1]) == pytest.approx(a["observers"]["obs2"]["estimate_mean"], rel=5e-3)
+    hull = re.search(r"hull: steering (\S+), pitch (\S+), roll (\S+) mrad/s rms", table)
+    assert float(hull[2]) == pytest.approx(m["hull"]["pitch_rate_rms"] * 1e3, rel=5e-3)
+    los = re.search(r"line of sight: (\S+) mrad 1-sigma", table)
+    assert float(los[1]) == pytest.approx(m["los"]["std_mrad"], rel=5e-3)  # already in mrad
+
+
+def test_compare_help_prints_95_percent_once():
+    proc = subprocess.run([sys.executable, "-m", "turret_stab", "compare", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0
+    text = " ".join(proc.stdout.split())
+    assert "95% interval per variant" in text and "%%" not in text
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "inf", "nan", "ten"])

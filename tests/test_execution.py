@@ -216,20 +216,28 @@ def test_the_journal_resumes_only_its_own_study_and_drops_a_line_cut_by_a_kill(t
 
 
 def test_progress_counts_failures_and_gives_an_eta_from_this_sessions_rate(monkeypatch):
+    """The ETA is "?" until 3 runs of this session finished, then the rate since the first of them: the
+    first run's 60 s (workers starting, numba compiling) are not taken for the time of every run."""
     import io
 
-    clock = iter([-5.0, 1000.0, 1010.0, 1020.0])  # monotonic() has an arbitrary origin
+    clock = iter([-5.0, 1000.0, 1060.0, 1070.0, 1080.0, 1090.0])  # monotonic() has an arbitrary origin
     monkeypatch.setattr(time, "monotonic", lambda: next(clock))
     stream = io.StringIO()
     line = ProgressLine(stream, every=0.0)
     line.begin(total=12, already=2)  # t = 1000
-    line.update(Outcome("a", "ok"))  # t = 1010: 1 run in 10 s, 9 to go
-    line.update(Outcome("b", "refused", message="UNSTABLE"))  # t = 1020
+    line.update(Outcome("a", "ok"))  # t = 1060: the first run of this session
+    line.update(Outcome("b", "refused", message="UNSTABLE"))  # t = 1070
+    line.update(Outcome("c", "ok"))  # t = 1080: 2 runs in the 20 s since the first: 10 s a run, 7 to go
+    line.update(Outcome("d", "ok"))  # t = 1090: 3 runs in 30 s, 6 to go
     assert stream.getvalue().splitlines() == [
-        "turret-stab: [3/12], elapsed 0m10s, ETA 1m30s",
+        "turret-stab: [3/12], elapsed 1m00s, ETA ?",
         "turret-stab: run b refused: UNSTABLE",
-        "turret-stab: [4/12], 1 failed, elapsed 0m20s, ETA 1m20s",
+        "turret-stab: [4/12], 1 failed, elapsed 1m10s, ETA ?",
+        "turret-stab: [5/12], 1 failed, elapsed 1m20s, ETA 1m10s",  # elapsed / runs would say 3m07s
+        "turret-stab: [6/12], 1 failed, elapsed 1m30s, ETA 1m00s",
     ]
+    line.done = line.total
+    assert line.text(2000.0).endswith("ETA 0m00s")  # finished
 
 
 def _ignore_sigterm(conn) -> None:

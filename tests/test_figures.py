@@ -6,7 +6,8 @@ import json
 
 import numpy as np
 import pytest
-from conftest import paper_run
+from conftest import SCENARIOS, paper_run
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.image import imread
 
 from turret_stab import figures, load_scenario, run
@@ -52,6 +53,13 @@ def test_reproduce_summary_ratio_is_the_ratio_of_the_runs(reproduced, capsys):
     fig4 = json.loads((reproduced / "paper_fig4" / "metrics.json").read_text())
     assert summary["observers_fig4"]["obs2"]["estimate_std"] == fig4["observers"]["obs2"]["estimate_std"]
     assert fig3["window_s"] == [0.3, 1.5]  # metrics_start scaled with the duration
+    from turret_stab.reproduce import format_summary
+
+    assert summary["coulomb_level"] == 0.05  # Eq. 22's f_r
+    table = format_summary(summary)
+    (line,) = [t for t in table.splitlines() if t.split()[0] == "fig5"]
+    assert "rate_rms (mrad/s)" in table and float(line.split()[-1]) == pytest.approx(fig5["rate_rms"] * 1e3, rel=5e-3)
+    assert "(true Coulomb level 0.05 N m)" in table
 
 
 def test_reproduce_rejects_a_bad_duration(tmp_path, capsys):
@@ -137,3 +145,117 @@ def test_summary_has_only_the_panels_the_run_needs():
     assert not any(t == "Coulomb friction estimates" for t in titles)
     torque = fig.axes[-1]
     assert "compensation d_hat (dob, dob)" in labels(torque)
+
+
+# --- summary.png a person reads (issue 25) ----------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def two_axis_result():
+    """0.6 s of the shipped two-axis terrain run (its metrics window from 0.12 s)."""
+    return run(load_scenario(SCENARIOS / "two_axis_terrain.toml", duration=0.6))
+
+
+def _series(ax) -> list:
+    """The panel's data lines (not the axvline / axhline markers)."""
+    return [line for line in ax.get_lines() if len(line.get_xdata()) > 2]
+
+
+def _levels(ax) -> list[float]:
+    """The y of the panel's horizontal reference lines (axhline: x from 0 to 1 in axes coordinates)."""
+    return [line.get_ydata()[0] for line in ax.get_lines() if list(line.get_xdata()) == [0, 1]]
+
+
+def _drawn(fig):
+    FigureCanvasAgg(fig).draw()
+    return fig
+
+
+@pytest.mark.parametrize("which", ["one", "two"])
+def test_each_summary_panel_has_its_own_y_scale_set_from_the_windows_data(which, two_axis_result):
+    """The y-limits hold every value of the window (nothing of the metrics is clipped) and no more than the
+    documented margins: the start-up's transients do not squash the window's data."""
+    result = paper_run("paper_fig5") if which == "one" else two_axis_result
+    fig = figures.summary_figure(result)
+    start = result.scenario.metrics_start
+    assert start > 0
+    for ax in fig.axes:
+        values = [np.asarray(line.get_ydata())[np.asarray(line.get_xdata()) >= start - 1e-12] for line in _series(ax)]
+        values = np.concatenate([*values, _levels(ax)])
+        values = values[np.isfinite(values)]
+        low, high = ax.get_ylim()
+        assert low <= values.min() and values.max() <= high, ax.get_title()
+        span = values.max() - values.min()
+        assert high - low <= (1 + 2 * figures.Y_PAD) * span * (1 + 1e-9), ax.get_title()
+
+
+def test_the_two_axis_summary_draws_each_axiss_rate_and_its_base_rate_on_scales_of_their_own(two_axis_result):
+    """The issue: the stabilized rate was a flat line under the base rate on one scale."""
+    result = two_axis_result
+    fig = figures.summary_figure(result)
+    window = result.trace.time >= result.scenario.metrics_start - 1e-12
+    for name, a in result.trace.axes.items():
+        (rate_ax,) = [ax for ax in fig.axes if "v (inertial rate about the axis)" in labels(ax)
+                      and ax.get_title().startswith(name)]  # fmt: skip
+        (base_ax,) = [ax for ax in fig.axes if "v_d (its base's rate)" in labels(ax)
+                      and ax.get_title().startswith(name)]  # fmt: skip
+        assert rate_ax is not base_ax and "v_d (its base's rate)" not in labels(rate_ax)
+        for ax, values in ((rate_ax, a.rate[window] * 1e3), (base_ax, a.hull_rate[window] * 1e3)):
+            low, high = ax.get_ylim()
+            assert low <= values.min() and values.max() <= high
+            assert (values.max() - values.min()) / (high - low) > 0.8  # the data fills its own panel
+    elevation = result.trace.axes["elevation"]
+    assert np.ptp(elevation.rate[window]) < 0.5 * np.ptp(elevation.hull_rate[window])  # one scale would flatten it
+
+
+@pytest.mark.parametrize("which", ["one", "two"])
+def test_the_start_up_is_shaded_and_every_legend_is_outside_its_panel(which, two_axis_result):
+    result = paper_run("paper_fig5") if which == "one" else two_axis_result
+    fig = _drawn(figures.summary_figure(result))
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        (shade,) = [p for p in ax.patches if p.get_label() == figures.STARTUP_LABEL]
+        assert (shade.get_x(), shade.get_x() + shade.get_width()) == pytest.approx(
+            (result.trace.time[0], result.scenario.metrics_start)
+        )
+        box = ax.get_legend().get_window_extent(renderer)
+        assert not box.overlaps(ax.bbox) and box.x0 >= ax.bbox.x1, ax.get_title()
+
+
+def test_the_paper_figures_legends_are_outside_their_panels():
+    fig3 = figures.draw_fig3(paper_run("paper_fig3"), paper_run("paper_fig3_noisefree"))
+    fig4 = figures.draw_fig4(paper_run("paper_fig4"))
+    fig5 = figures.draw_fig5(paper_run("paper_fig5"))
+    comparison = figures.draw_comparison(paper_run("paper_fig3"), paper_run("paper_fig5"))
+    for fig in (fig3, fig4, fig5, comparison):
+        _drawn(fig)
+        for ax in fig.axes:
+            if ax.get_legend() is not None:
+                box = ax.get_legend().get_window_extent(fig.canvas.get_renderer())
+                assert not any(box.overlaps(other.bbox) for other in fig.axes), ax.get_title()
+
+
+def test_the_motor_torque_is_drawn_over_its_feedback_part_and_under_the_thin_lines(two_axis_result):
+    """The issue: u hid under u_f. Drawn order (zorder) and transparency decide what shows."""
+    fig = figures.summary_figure(paper_run("paper_fig5"))
+    torque = fig.axes[-1]
+    by = {line.get_label(): line for line in torque.get_lines()}
+    u, u_f = by["u (motor)"], by["u_f (feedback)"]
+    (comp,) = [line for label, line in by.items() if label.startswith("compensation")]
+    assert u_f.get_zorder() < u.get_zorder() < comp.get_zorder()
+    assert u_f.get_alpha() < 1 and u.get_alpha() < 1  # what is under shows through
+    vehicle = figures.summary_figure(two_axis_result)
+    panels = [ax for ax in vehicle.axes if "u (motor)" in labels(ax)]
+    assert len(panels) == 2
+    for ax in panels:
+        by = {line.get_label(): line for line in ax.get_lines()}
+        assert by["u (motor)"].get_zorder() < min(by["compensation"].get_zorder(), by["friction Fr(v_r)"].get_zorder())
+
+
+def test_the_coulomb_panel_shows_the_true_level_and_the_smooth_estimate_over_the_noisy_one():
+    result = paper_run("paper_fig5")
+    fig = figures.summary_figure(result)
+    (ax,) = [ax for ax in fig.axes if ax.get_title() == "Coulomb friction estimates"]
+    assert _levels(ax) == [0.05] and "true Coulomb level f_r = 0.05 N m" in labels(ax)
+    by = {line.get_label().split(":")[0]: line for line in _series(ax)}
+    assert by["f_hat obs2"].get_zorder() > by["f_hat obs1"].get_zorder()  # obs1's std is 13x obs2's

@@ -90,7 +90,7 @@ high = 3e-3
         assert r["parameters"] == {"sensors.turret_gyro_noise": pytest.approx(drawn, rel=1e-15)}
         assert r["metrics"]["gyro_noise_rms"] == pytest.approx(drawn, rel=0.08)
     s = row["summary"]["gyro_noise_rms"]
-    assert s["n"] == 12 and s["ci95_low"] < 2e-3 < s["ci95_high"] and s["interval"] in ("t", "bootstrap")
+    assert s["n"] == 12 and s["ci95_low"] < 2e-3 < s["ci95_high"] and s["interval"] in ("log", "bootstrap")  # positive
     assert s["ci95_high"] - s["ci95_low"] < 1.5e-3  # an interval, not the whole range
 
 

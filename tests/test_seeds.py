@@ -47,6 +47,71 @@ def test_summary_is_the_sample_mean_std_and_student_t_interval():
     assert summarize([2.0]).format() == "2"
 
 
+def cox_by_hand(xs) -> tuple[float, float]:
+    """Cox's 95% interval of a log-normal mean with Student's t, from the logs (the README's formula)."""
+    y = np.log(np.asarray(xs, dtype=float))
+    n, m, s2 = len(y), float(np.mean(y)), float(np.var(y, ddof=1))
+    half = scipy_stats.t.ppf(0.975, n - 1) * math.sqrt(s2 / n + s2**2 / (2 * (n - 1)))
+    return math.exp(m + s2 / 2 - half), math.exp(m + s2 / 2 + half)
+
+
+def test_a_positive_quantitys_interval_is_computed_on_the_logs_and_stays_positive():
+    """The issue's ``1.2x [-2.44, 4.85]``: a ratio of three seeds whose t-interval goes below zero. On the
+    logs it stays positive and holds the mean; a signed quantity keeps the t-interval."""
+    values = [0.35, 1.9, 1.35]
+    signed = summarize(values)
+    assert signed.interval == "t" and signed.ci95_low < 0  # the t-interval of a positive quantity, below 0
+    s = summarize(values, positive=True)
+    assert s.interval == "log" and s.n == 3
+    assert s.mean == pytest.approx(np.mean(values), rel=1e-15) and s.std == pytest.approx(np.std(values, ddof=1))
+    assert (s.ci95_low, s.ci95_high) == pytest.approx(cox_by_hand(values), rel=1e-12)
+    assert 0 < s.ci95_low < s.mean < s.ci95_high
+    # t(0.975, 2) = 4.302653 by table: the same interval from the printed quantile
+    y = np.log(values)
+    half = 4.302653 * math.sqrt(np.var(y, ddof=1) / 3 + np.var(y, ddof=1) ** 2 / 4)
+    assert s.ci95_high == pytest.approx(math.exp(np.mean(y) + np.var(y, ddof=1) / 2 + half), rel=1e-6)
+    with_zero = summarize([0.0, 1.0, 2.0], positive=True)  # no logs: the t-interval, clipped at 0
+    half = scipy_stats.t.ppf(0.975, 2) * 1.0 / math.sqrt(3)
+    assert (with_zero.interval, with_zero.ci95_low, with_zero.ci95_high) == ("t", 0.0, pytest.approx(1.0 + half))
+    flat = summarize([2.0, 2.0], positive=True).as_dict()  # no spread: the interval is the value itself
+    assert flat == {"n": 2, "mean": 2.0, "std": 0.0, "ci95_low": 2.0, "ci95_high": 2.0, "exact": False,
+                    "interval": "log"}  # fmt: skip
+    assert summarize([1e-300, 1.0], positive=True).as_dict()["ci95_high"] is None  # unbounded, not an overflow
+
+
+def test_on_the_logs_the_interval_covers_the_mean_where_the_exponentiated_log_t_interval_does_not():
+    """The README's numbers: log-normal (sigma 0.5) samples of 16; the t-interval of the logs, exponentiated,
+    is an interval of the geometric mean and covers the mean e^0.125 about 84% of the time, Cox's 95%."""
+    rng = np.random.default_rng(11)
+    true_mean = math.exp(0.125)
+    cox = log_t = 0
+    trials = 2000
+    for _ in range(trials):
+        x = rng.lognormal(0.0, 0.5, 16)
+        s = summarize(x, positive=True, interval="t")  # the parametric interval (auto may bootstrap ~5%)
+        cox += s.ci95_low <= true_mean <= s.ci95_high
+        y = np.log(x)
+        half = scipy_stats.t.ppf(0.975, 15) * np.std(y, ddof=1) / 4
+        log_t += math.exp(np.mean(y) - half) <= true_mean <= math.exp(np.mean(y) + half)
+    assert abs(cox / trials - 0.95) < 0.015  # binomial sd 0.005
+    assert 0.80 < log_t / trials < 0.88
+
+
+def test_auto_bootstraps_a_positive_sample_whose_logs_are_not_near_normal():
+    """Shapiro-Wilk on the logs decides for a positive quantity: a log-normal sample of 32 is near-normal
+    there (the log interval), a sample whose logs hold one far outlier is not (BCa, positive)."""
+    lognormal = np.random.default_rng(4).lognormal(0.0, 1.0, 32)
+    assert scipy_stats.shapiro(np.log(lognormal)).pvalue >= 0.05
+    assert summarize(lognormal, positive=True).interval == "log"
+    skewed = [1.0, 1.1, 0.9, 1.05, 0.95, 1.0, 1.02, 1e-4]
+    assert scipy_stats.shapiro(np.log(skewed)).pvalue < 0.05
+    s = summarize(skewed, positive=True)
+    direct = scipy_stats.bootstrap((np.array(skewed),), np.mean, n_resamples=9999, method="BCa",
+                                   rng=np.random.default_rng(0))  # fmt: skip
+    assert s.interval == "bootstrap" and s.ci95_low > 0
+    assert (s.ci95_low, s.ci95_high) == pytest.approx(tuple(direct.confidence_interval), rel=1e-12)
+
+
 def test_the_95_percent_interval_covers_the_true_mean_95_percent_of_the_time():
     rng = np.random.default_rng(7)
     hits = 0
@@ -113,6 +178,13 @@ def test_a_noise_free_variant_runs_once_and_its_statistics_are_exact(tmp_path):
     ref = rows[0]["runs"][0]["metrics"]["rate_rms"]
     per_seed = [ref / r["metrics"]["rate_rms"] for r in rows[1]["runs"]]
     assert ratio["n"] == 3 and ratio["mean"] == pytest.approx(np.mean(per_seed), rel=1e-12)
+    assert ratio["interval"] == "log"  # a ratio is positive: its interval on the logs
+    assert (ratio["ci95_low"], ratio["ci95_high"]) == pytest.approx(cox_by_hand(per_seed), rel=1e-12)
+    rms = rows[1]["summary"]["rate_rms"]  # and so is an rms
+    assert rms["interval"] == "log"
+    assert (rms["ci95_low"], rms["ci95_high"]) == pytest.approx(
+        cox_by_hand([r["metrics"]["rate_rms"] for r in rows[1]["runs"]]), rel=1e-12
+    )
 
 
 @pytest.fixture(scope="module")

@@ -81,11 +81,20 @@ def _progress_printer(label: str, stream=None):
     return show
 
 
-def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
-    """The printed table of a two-axis run: line of sight, each axis, the hull."""
+def _true_level(friction: object) -> str:
+    """The true Coulomb level beside an estimate: ``true Coulomb level 0.05 N m``."""
+    level = 0.0 if friction is None else friction.coulomb_level  # None: an ideal bearing
+    return f"true Coulomb level {level:.3g} N m"
 
-    def num(x: float | None, fmt: str = ".4g") -> str:
-        return "n/a" if x is None else format(x, fmt)
+
+def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
+    """The printed table of a two-axis run: line of sight, each axis, the hull; in the display units of
+    :mod:`turret_stab.units` (angles mrad, rates mrad/s, torques N m), each Coulomb estimate beside the
+    axis's true level."""
+    from .units import shown
+
+    def num(x: float | None, key: str = "") -> str:
+        return shown(x, key)
 
     start, end = metrics["window_s"]
     los, hull = metrics["los"], metrics["hull"]
@@ -97,52 +106,55 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
              f"  from the bore at the window's start: rms {num(los['rms_mrad'])} mrad, peak "
              f"{num(los['peak_mrad'])} mrad"]  # fmt: skip
     for name, a in metrics["axes"].items():
-        lines.append(f"  {name}: rate_rms {num(a['rate_rms'])} rad/s, isolation {num(a['isolation_db'], '.1f')} dB, "
-                     f"control_rms {num(a['control_rms'])} N m")  # fmt: skip
+        iso = "n/a" if a["isolation_db"] is None else f"{a['isolation_db']:.1f}"
+        lines.append(f"  {name}: rate_rms {num(a['rate_rms'], 'rate_rms')} mrad/s, isolation {iso} dB, "
+                     f"control_rms {num(a['control_rms'], 'control_rms')} N m")  # fmt: skip
+        axis = scenario.axis(name)
         for obs, o in a["observers"].items():
-            lines.append(
-                f"    {obs}: estimate mean {num(o['estimate_mean'])}, error rms {num(o['estimate_error_rms'])} N m"
-            )
+            error = num(o["estimate_error_rms"], "estimate_error_rms")
+            if type(axis.observer(obs)).estimates == "disturbance":
+                lines.append(f"    {obs}: error rms {error} N m against the applied friction")
+                continue
+            lines.append(f"    {obs}: estimate mean {num(o['estimate_mean'], 'estimate_mean')} N m "
+                         f"({_true_level(axis.friction)}), std {num(o['estimate_std'], 'estimate_std')}, "
+                         f"error rms {error} N m")  # fmt: skip
     bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
     lift_off = hull.get("lift_off_fraction")  # None: no suspension
-    lines.append(f"  hull: steering {num(hull['steering_rate_rms'])}, pitch {num(hull['pitch_rate_rms'])}, roll "
-                 f"{num(hull['roll_rate_rms'])} rad/s rms; bounce {bounce} m/s, {accel} m/s^2 rms"
+    lines.append(f"  hull: steering {num(hull['steering_rate_rms'], 'rate_rms')}, pitch "
+                 f"{num(hull['pitch_rate_rms'], 'rate_rms')}, roll {num(hull['roll_rate_rms'], 'rate_rms')} mrad/s "
+                 f"rms; bounce {bounce} m/s, {accel} m/s^2 rms"
                  + ("" if lift_off is None else f"; lift-off {100 * lift_off:.3g}% of station-samples"))  # fmt: skip
     return "\n".join(lines)
 
 
 def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
-    """A short human-readable table of a run's metrics.
+    """A short human-readable table of a run's metrics, in the display units of :mod:`turret_stab.units`
+    (rates mrad/s, angles mrad, torques N m; metrics.json stays SI).
 
-    Coulomb observers show their estimate's mean and std against the true level; disturbance
+    Coulomb observers show their estimate's mean and std, the mean beside the true level; disturbance
     observers (DOB, ESO), whose estimate is a signed torque, show only its error against the
     applied friction.
     """
     if "axes" in metrics and scenario is not None:
         return format_vehicle_metrics(metrics, scenario)
+    from .units import metric_unit, shown
 
-    def num(x: float | None, fmt: str = ".4g") -> str:
-        return "n/a" if x is None else format(x, fmt)
+    def row(label: str, value: float | None, key: str, note: str = "") -> tuple[str, str, str]:
+        text = ("n/a" if value is None else f"{value:.1f}") if key == "isolation_db" else shown(value, key)
+        return label, text, metric_unit(key)[0] + note
 
-    rows = [
-        ("rate_rms", num(metrics["rate_rms"]), "rad/s"),
-        ("rate_peak", num(metrics["rate_peak"]), "rad/s"),
-        ("angle_rms", num(metrics["angle_rms"]), "rad"),
-        ("angle_peak", num(metrics["angle_peak"]), "rad"),
-        ("control_rms", num(metrics["control_rms"]), "N m"),
-        ("hull_tracking_error", num(metrics["hull_tracking_error"]), "rad/s"),
-        ("isolation_db", num(metrics["isolation_db"], ".1f"), "dB"),
-        ("gyro_noise_rms", num(metrics["gyro_noise_rms"]), "rad/s"),
-        ("gyro_noise_angle_rms", num(metrics["gyro_noise_angle_rms"]), "rad"),
-    ]
+    keys = ("rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms", "hull_tracking_error", "isolation_db",
+            "gyro_noise_rms", "gyro_noise_angle_rms")  # fmt: skip
+    rows = [row(k, metrics[k], k) for k in keys]
     for name, obs in metrics["observers"].items():
         spec = scenario.observer(name) if scenario is not None else None
         if spec is not None and type(spec).estimates == "disturbance":
-            rows.append((f"{name} error vs applied friction (rms)", num(obs["estimate_error_rms"]), "N m"))
+            rows.append(row(f"{name} error vs applied friction (rms)", obs["estimate_error_rms"], "estimate_error_rms"))
             continue
-        rows.append((f"{name} estimate mean", num(obs["estimate_mean"]), "N m"))
-        rows.append((f"{name} estimate std", num(obs["estimate_std"]), "N m"))
-        rows.append((f"{name} error vs Coulomb level (rms)", num(obs["estimate_error_rms"]), "N m"))
+        level = f"  ({_true_level(scenario.friction)})" if scenario is not None else ""
+        rows.append(row(f"{name} estimate mean", obs["estimate_mean"], "estimate_mean", level))
+        rows.append(row(f"{name} estimate std", obs["estimate_std"], "estimate_std"))
+        rows.append(row(f"{name} error vs Coulomb level (rms)", obs["estimate_error_rms"], "estimate_error_rms"))
     start, end = metrics["window_s"]
     lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s"]
     width = max(len(r[0]) for r in rows)
@@ -449,7 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
         "compare",
         help="run a study: a base scenario and its variants, over noise seeds",
         description="Run every variant of a study over its noise seeds and write results.csv (mean, std, "
-        "95%% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
+        "95% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
         "into DIR; print the table. Each run is saved to DIR/results.jsonl as it finishes: a run that diverges, "
         "raises or is refused by the stability pre-check is recorded with its status and the study goes on "
         "(exit code 4 at the end); an interrupted study is finished with --resume.",

@@ -570,9 +570,18 @@ def _clock(seconds: float) -> str:
     return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
+ETA_MIN_RUNS = 3
+"""Runs of this session that must have finished before the progress line gives an ETA ("?" until then)."""
+
+
 class ProgressLine:
     """``done/total``, failures and an ETA on one live line (a terminal), or a line every ``every`` s;
-    a failed run gets a line of its own with its status and message."""
+    a failed run gets a line of its own with its status and message.
+
+    The ETA is "?" until :data:`ETA_MIN_RUNS` runs of this session have finished; then it is the remaining
+    runs at the rate since the first of them finished: the first run carries the workers' start and
+    numba's compilation, and parallel workers finish their first runs together (a rate from the first
+    run alone said 3 min for a study of 14 s)."""
 
     def __init__(self, stream: TextIO | None = None, every: float = 10.0) -> None:
         self.stream = stream if stream is not None else sys.stderr
@@ -607,14 +616,25 @@ class ProgressLine:
         """``total`` runs, ``already`` of them finished before (resumed: done, but not in the rate)."""
         self.total, self.already, self.done, self.failed = total, already, already, 0
         self.start = time.monotonic()
+        self._first = math.nan  # when this session's first run finished
         self._last = -math.inf
 
     def text(self, now: float | None = None) -> str:
         ran = self.done - self.already
-        elapsed = (time.monotonic() if now is None else now) - self.start
-        eta = elapsed / ran * (self.total - self.done) if ran else math.nan
+        now = time.monotonic() if now is None else now
+        elapsed = now - self.start
+        if self.done >= self.total:
+            eta = 0.0
+        elif ran >= ETA_MIN_RUNS:
+            eta = (now - self._first) / (ran - 1) * (self.total - self.done)
+        else:
+            eta = math.nan
         failed = f", {self.failed} failed" if self.failed else ""
         return f"[{self.done}/{self.total}]{failed}, elapsed {_clock(elapsed)}, ETA {_clock(eta)}"
+
+    def warn(self, text: str) -> None:
+        """A line of its own: ``turret-stab: warning: text``."""
+        self._print(safe_text(f"warning: {text}"), newline=True)
 
     def update(self, outcome: Outcome) -> None:
         self.done += 1
@@ -622,6 +642,8 @@ class ProgressLine:
         if not outcome.ok:
             self._print(safe_text(f"run {outcome.key} {outcome.status}: {outcome.message}"), newline=True)
         now = time.monotonic()
+        if self.done - self.already == 1:
+            self._first = now
         if self.live or now - self._last >= self.every or self.done == self.total:
             self._last = now
             self._print(self.text(now), newline=not self.live or self.done == self.total)

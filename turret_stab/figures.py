@@ -1,8 +1,11 @@
 """PNG figures of runs (matplotlib, Agg; no pyplot global state).
 
-Rates are drawn in mrad/s, angles in urad, torques in N m, time in s; the start of the metrics
-window is a labelled dashed line in every panel that has a time axis. The paper-figure functions
-follow the paper's arrangement, with what is needed to see its claims:
+Rates are drawn in mrad/s, angles in mrad, torques in N m, time in s (:mod:`turret_stab.units`); the
+start of the metrics window is a labelled dashed line in every panel that has a time axis, the start-up
+before it shaded, and every legend is outside its panel, on the right. In ``summary.png`` each panel has
+its own y scale, set from the window's data (the start-up's transients may leave it: they are not in the
+metrics), and the motor torque is drawn over its feedback part. The paper-figure functions follow the
+paper's arrangement, with what is needed to see its claims:
 
 * Fig. 3: (a) turret rate v under feedback alone (noisy run light, noise-free run dark), zero
   crossings of v_r marked; (b) hull and relative rate with the same crossings; (c) a zoom on one
@@ -30,9 +33,11 @@ if TYPE_CHECKING:
     from .runner import RunResult
 
 MRAD = 1e3  # rad -> mrad
-URAD = 1e6  # rad -> urad
 DPI = 120
 WINDOW_LABEL = "metrics window starts"
+STARTUP_LABEL = "start-up (not in the metrics)"
+Y_PAD = 0.08
+"""Margin above and below the window's data in a summary panel, as a fraction of its range."""
 
 ENVELOPE_BUCKETS = 5000
 """A series longer than twice this is drawn as its min/max envelope over this many time buckets."""
@@ -70,15 +75,36 @@ def _save(fig: Figure, path: str | Path) -> Path:
 
 
 def _window_line(ax: Axes, result: RunResult) -> None:
-    """The start of the metrics window, labelled (in the legend)."""
-    if result.scenario.metrics_start > 0:
-        ax.axvline(result.scenario.metrics_start, color="0.5", ls="--", lw=0.9, label=WINDOW_LABEL)
+    """The start of the metrics window, labelled (in the legend), and the start-up before it shaded."""
+    start = result.scenario.metrics_start
+    if start > 0:
+        ax.axvspan(float(result.trace.time[0]), start, color="0.9", zorder=0, lw=0, label=STARTUP_LABEL)
+        ax.axvline(start, color="0.5", ls="--", lw=0.9, label=WINDOW_LABEL)
 
 
-def _finish(ax: Axes, result: RunResult, legend: str = "upper right") -> None:
+def _legend_outside(ax: Axes) -> None:
+    """The legend beside the panel, on the right: it covers no data."""
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7, borderaxespad=0.0)
+
+
+def _finish(ax: Axes, result: RunResult) -> None:
     _window_line(ax, result)
     ax.grid(alpha=0.3)
-    ax.legend(loc=legend, fontsize=7)
+    _legend_outside(ax)
+
+
+def _window_ylim(ax: Axes, result: RunResult, *series: np.ndarray) -> None:
+    """y-limits from the metrics window's values of ``series`` (as drawn), with :data:`Y_PAD` margins;
+    the start-up outside them is clipped. Unchanged when the window holds no finite value."""
+    time = result.trace.time
+    window = time >= result.scenario.metrics_start - 1e-12
+    values = np.concatenate([np.asarray(x)[window] for x in series]) if series else np.array([])
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return
+    low, high = float(values.min()), float(values.max())
+    pad = Y_PAD * (high - low) or 0.05 * abs(high) or 1.0
+    ax.set_ylim(low - pad, high + pad)
 
 
 def crossing_times(x: np.ndarray, time: np.ndarray, merge_s: float = 0.005) -> np.ndarray:
@@ -118,25 +144,38 @@ def _compensation_label(result: RunResult) -> str:
     return f"compensation {formula} ({name}, {spec.kind})"
 
 
+def _torque_lines(ax: Axes, time: np.ndarray, u: np.ndarray, below: list, above: list) -> None:
+    """The motor torque u over the series of ``below`` (its feedback part: drawn light) and under those of
+    ``above`` (thin lines: the compensation, the friction), so that every trace shows."""
+    for values, style in below:
+        _line(ax, time, values, lw=0.6, alpha=0.55, zorder=2, **style)
+    _line(ax, time, u, lw=0.7, color="C0", alpha=0.85, zorder=3, label="u (motor)")
+    for values, style in above:
+        _line(ax, time, values, lw=0.9, zorder=4, **style)
+
+
 def draw_summary(result: RunResult) -> Figure:
     """One panel per thing the run has: turret rate (and v_hat), hull and relative rate, Coulomb
     estimates against the true level, disturbance estimates against the applied friction, pointing
-    angle, torques."""
+    angle, torques; each on its own y scale from the metrics window's data (:func:`_window_ylim`)."""
     tr = result.trace
     kinds = {spec.name: type(spec).estimates for spec in result.scenario.observers}
     coulomb = [n for n, k in kinds.items() if k == "coulomb"]
     disturbance = [n for n, k in kinds.items() if k == "disturbance"]
     panels = ["rate", "hull", *(["coulomb"] if coulomb else []), *(["disturbance"] if disturbance else []), "angle"]
     panels.append("torque")
-    fig = Figure(figsize=(10, 2.4 * len(panels) + 0.6), layout="constrained")
+    fig = Figure(figsize=(13, 2.4 * len(panels) + 0.6), layout="constrained")
     axes = dict(zip(panels, fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0], strict=True))
     m = result.metrics
 
     ax = axes["rate"]
+    shown = [tr.rate * MRAD]
     _line(ax, tr.time, tr.rate * MRAD, lw=0.7, color="C0", label="v (true absolute rate)")
     for i, (name, v_hat) in enumerate(tr.rate_estimate.items()):
         if np.isfinite(v_hat).any():
             _line(ax, tr.time, v_hat * MRAD, lw=0.6, color=f"C{i + 3}", alpha=0.8, label=f"v_hat {name}")
+            shown.append(v_hat * MRAD)
+    _window_ylim(ax, result, *shown)
     ax.set_ylabel("rate (mrad/s)")
     rms = m["rate_rms"]
     ax.set_title(f"Turret rate: rate_rms {rms * MRAD:.3g} mrad/s" if rms is not None else "Turret rate", fontsize=10)
@@ -144,16 +183,22 @@ def draw_summary(result: RunResult) -> Figure:
     ax = axes["hull"]
     _line(ax, tr.time, tr.hull_rate * MRAD, lw=0.8, color="C1", label="hull v_d")
     _line(ax, tr.time, tr.relative_rate * MRAD, lw=0.8, color="C2", label="relative v_r")
+    _window_ylim(ax, result, tr.hull_rate * MRAD, tr.relative_rate * MRAD)
     ax.set_ylabel("rate (mrad/s)")
     ax.set_title("Hull (disturbance) and relative rate", fontsize=10)
 
     if coulomb:
         ax = axes["coulomb"]
-        for i, name in enumerate(coulomb):
+        level = result.scenario.friction.coulomb_level
+        ax.axhline(level, color="k", ls="--", lw=1.0, zorder=2, label=f"true Coulomb level f_r = {level:.3g} N m")
+        spread = {n: m["observers"][n]["estimate_std"] for n in coulomb}
+        noisy_first = sorted(coulomb, key=lambda n: -(spread[n] if spread[n] is not None else np.inf))
+        for i, name in enumerate(coulomb):  # the noisiest below: a smooth estimate drawn over a noisy one shows
             obs = m["observers"][name]
             stats = f"mean {obs['estimate_mean']:.4f}, std {obs['estimate_std']:.4f} N m"
-            _line(ax, tr.time, tr.estimate[name], lw=0.7, color=f"C{i + 3}", label=f"f_hat {name}: {stats}")
-        ax.axhline(result.scenario.friction.coulomb_level, color="k", ls="--", lw=1.0, label="true Coulomb level f_r")
+            _line(ax, tr.time, tr.estimate[name], lw=0.9, color=f"C{i + 3}", zorder=3 + noisy_first.index(name),
+                  label=f"f_hat {name}: {stats}")  # fmt: skip
+        _window_ylim(ax, result, *(tr.estimate[n] for n in coulomb), np.full(len(tr.time), level))
         ax.set_ylabel("Coulomb level (N m)")
         ax.set_title("Coulomb friction estimates", fontsize=10)
     if disturbance:
@@ -163,26 +208,29 @@ def draw_summary(result: RunResult) -> Figure:
             err = m["observers"][name]["estimate_error_rms"]
             _line(ax, tr.time, tr.estimate[name], lw=0.6, color=f"C{i + 5}", alpha=0.8,
                   label=f"d_hat {name}: error rms {err:.3g} N m")  # fmt: skip
+        _window_ylim(ax, result, tr.friction, *(tr.estimate[n] for n in disturbance))
         ax.set_ylabel("torque (N m)")
         ax.set_title("Disturbance estimates against the applied (signed) friction torque", fontsize=10)
 
     ax = axes["angle"]
     window = tr.time >= result.scenario.metrics_start - 1e-12
     mean = float(np.mean(tr.angle[window])) if window.any() else 0.0
-    _line(ax, tr.time, (tr.angle - mean) * URAD, lw=0.7, color="C0", label="turret azimuth - window mean")
-    ax.set_ylabel("angle (urad)")
+    _line(ax, tr.time, (tr.angle - mean) * MRAD, lw=0.7, color="C0", label="turret azimuth - window mean")
+    _window_ylim(ax, result, (tr.angle - mean) * MRAD)
+    ax.set_ylabel("angle (mrad)")
     angle = m["angle_rms"]
     walk = m["gyro_noise_angle_rms"]
-    title = f"Pointing angle: angle_rms {angle * URAD:.3g} urad" if angle is not None else "Pointing angle"
+    title = f"Pointing angle: angle_rms {angle * MRAD:.3g} mrad" if angle is not None else "Pointing angle"
     if walk:
-        title += f" (integrated gyro noise alone: {walk * URAD:.3g} urad)"
+        title += f" (integrated gyro noise alone: {walk * MRAD:.3g} mrad)"
     ax.set_title(title, fontsize=10)
 
     ax = axes["torque"]
-    _line(ax, tr.time, tr.control, lw=0.6, color="C0", label="u (motor)")
-    _line(ax, tr.time, tr.control_feedback, lw=0.6, color="C1", alpha=0.8, label="u_f (feedback)")
+    above = []
     if result.scenario.compensation.observer:
-        _line(ax, tr.time, tr.control_compensation, lw=0.6, color="C2", alpha=0.8, label=_compensation_label(result))
+        above.append((tr.control_compensation, {"color": "C2", "label": _compensation_label(result)}))
+    _torque_lines(ax, tr.time, tr.control, [(tr.control_feedback, {"color": "C1", "label": "u_f (feedback)"})], above)
+    _window_ylim(ax, result, tr.control, tr.control_feedback, *(values for values, _ in above))
     ax.set_ylabel("torque (N m)")
     ax.set_xlabel("time (s)")
     ax.set_title("Control torque", fontsize=10)
@@ -193,14 +241,17 @@ def draw_summary(result: RunResult) -> Figure:
 
 
 def draw_vehicle_summary(result: RunResult) -> Figure:
-    """A two-axis run: line-of-sight error, each axis's inertial rate (and its base's), each axis's torques
-    and friction, and the hull's rates."""
+    """A two-axis run: line-of-sight error; per axis its inertial rate, its base's rate and its torques and
+    friction, each in a panel of its own (a stabilized rate and the base rate it rejects differ by the
+    isolation: on one scale the first is a flat line); the hull's rates. Each panel's y scale is set from
+    the metrics window's data (:func:`_window_ylim`)."""
     from .metrics import bore_angles
 
     tr, m = result.trace, result.metrics
     names = list(tr.axes)
-    fig = Figure(figsize=(11, 2.3 * (2 + 2 * len(names)) + 0.6), layout="constrained")
-    axes = fig.subplots(2 + 2 * len(names), 1, sharex=True)
+    count = 2 + 3 * len(names)
+    fig = Figure(figsize=(13, 2.1 * count + 0.6), layout="constrained")
+    axes = fig.subplots(count, 1, sharex=True)
     v = tr.vehicle
     bore = np.column_stack([v["bore_x"], v["bore_y"], v["bore_z"]])
     window = tr.time >= result.scenario.metrics_start - 1e-12
@@ -218,22 +269,31 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
     _line(ax, tr.time, elevation * MRAD, lw=0.8, color="C3",
           label=f"elevation: {num(los['elevation_std_mrad'])} mrad 1-sigma, jitter "
           f"{num(los['elevation_jitter_mrad'])}, drift {num(los['elevation_drift_mrad_s'])} mrad/s")  # fmt: skip
+    _window_ylim(ax, result, traverse * MRAD, elevation * MRAD)
     ax.set_ylabel("LOS error (mrad)")
     ax.set_title(f"Line of sight from its direction at the window's start: {num(los['std_mrad'])} mrad 1-sigma "
                  f"(root-sum-square of both; peak {num(los['peak_mrad'])} mrad)", fontsize=10)  # fmt: skip
     for i, name in enumerate(names):
         a, am = tr.axes[name], m["axes"][name]
-        ax = axes[1 + 2 * i]
+        ax = axes[1 + 3 * i]
         _line(ax, tr.time, a.rate * MRAD, lw=0.7, color="C0", label="v (inertial rate about the axis)")
-        _line(ax, tr.time, a.hull_rate * MRAD, lw=0.7, color="C1", alpha=0.7, label="v_d (its base's rate)")
+        _window_ylim(ax, result, a.rate * MRAD)
         iso = am["isolation_db"]
         ax.set_title(f"{name}: rate_rms {am['rate_rms'] * MRAD:.3g} mrad/s, isolation "
                      f"{iso:.1f} dB" if iso is not None else name, fontsize=10)  # fmt: skip
         ax.set_ylabel("rate (mrad/s)")
-        ax = axes[2 + 2 * i]
-        _line(ax, tr.time, a.control, lw=0.6, color="C0", label="u (motor)")
-        _line(ax, tr.time, a.control_compensation, lw=0.6, color="C2", alpha=0.8, label="compensation")
-        _line(ax, tr.time, a.friction, lw=0.6, color="0.5", alpha=0.8, label="friction Fr(v_r)")
+        ax = axes[2 + 3 * i]
+        _line(ax, tr.time, a.hull_rate * MRAD, lw=0.7, color="C1", label="v_d (its base's rate)")
+        _window_ylim(ax, result, a.hull_rate * MRAD)
+        base = float(np.sqrt(np.mean(a.hull_rate[window] ** 2))) if window.any() else float("nan")
+        ax.set_title(f"{name}: its base's rate v_d, rms {base * MRAD:.3g} mrad/s over the window (own scale)",
+                     fontsize=10)  # fmt: skip
+        ax.set_ylabel("base rate (mrad/s)")
+        ax = axes[3 + 3 * i]
+        above = [(a.control_compensation, {"color": "C2", "label": "compensation"}),
+                 (a.friction, {"color": "k", "label": "friction Fr(v_r)"})]  # fmt: skip
+        _torque_lines(ax, tr.time, a.control, [], above)
+        _window_ylim(ax, result, a.control, a.control_compensation, a.friction)
         ax.set_ylabel("torque (N m)")
         ax.set_title(f"{name}: torques (control_rms {am['control_rms']:.3g} N m)", fontsize=10)
     ax = axes[-1]
@@ -241,6 +301,7 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
     _line(ax, tr.time, first.hull_rate * MRAD, lw=0.7, color="C1", label="yaw")
     _line(ax, tr.time, v["hull_pitch_rate"] * MRAD, lw=0.7, color="C2", label="pitch")
     _line(ax, tr.time, v["hull_roll_rate"] * MRAD, lw=0.7, color="C4", label="roll")
+    _window_ylim(ax, result, first.hull_rate * MRAD, v["hull_pitch_rate"] * MRAD, v["hull_roll_rate"] * MRAD)
     ax.set_ylabel("hull rate (mrad/s)")
     ax.set_xlabel("time (s)")
     hull = m["hull"]
@@ -252,10 +313,14 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
     return fig
 
 
+def summary_figure(result: RunResult) -> Figure:
+    """The Figure of summary.png: :func:`draw_summary`, or :func:`draw_vehicle_summary` for two axes."""
+    return draw_vehicle_summary(result) if len(result.trace.axes) > 1 else draw_summary(result)
+
+
 def summary(result: RunResult, path: str | Path) -> Path:
-    """summary.png of a run (see :func:`draw_summary`, or :func:`draw_vehicle_summary` for two axes)."""
-    draw = draw_vehicle_summary if len(result.trace.axes) > 1 else draw_summary
-    return _save(draw(result), path)
+    """summary.png of a run (see :func:`summary_figure`)."""
+    return _save(summary_figure(result), path)
 
 
 # --- the paper's figures -----------------------------------------------------------------------
@@ -323,7 +388,10 @@ def draw_fig3(result: RunResult, noise_free: RunResult | None = None) -> Figure:
         ax_c.text((c + peak) / 2, y, f" lag {lag * 1e3:.1f} ms", color="C3", ha="center", va="bottom", fontsize=9)
         ax_c.set_title(f"(c) One reversal, zoomed: the spike follows the crossing of v_r by {lag * 1e3:.1f} ms",
                        fontsize=10)  # fmt: skip
-        ax_c.legend(loc="upper left", fontsize=7)
+        handles = ax_c.get_legend_handles_labels()
+        extra = twin.get_legend_handles_labels()
+        ax_c.legend(handles[0] + extra[0], handles[1] + extra[1], loc="upper left", bbox_to_anchor=(1.08, 1.0),
+                    fontsize=7, borderaxespad=0.0)  # fmt: skip
     ax_c.set_ylabel("v (mrad/s)")
     ax_c.set_xlabel("time (s)")
     ax_c.grid(alpha=0.3)
@@ -382,7 +450,7 @@ def draw_fig4(result: RunResult) -> Figure:
         last.set_ylabel("Coulomb estimate (N m)")
     last.set_xlabel("time (s)")
     for ax in axes:
-        _finish(ax, result, legend="upper right")
+        _finish(ax, result)
     fig.suptitle(f"Fig. 4: friction estimation with measurement noise ({result.scenario.name})")
     return fig
 
@@ -420,7 +488,7 @@ def draw_fig5(result: RunResult, observer: str = "obs2") -> Figure:
     ax_b.set_xlabel("time (s)")
     ax_b.set_title(f"(b) {ZOOM_S:g} s from {start:g} s: the observer's v_hat filters the noisy v_m", fontsize=10)
     ax_b.grid(alpha=0.3)
-    ax_b.legend(loc="upper right", fontsize=7)
+    _legend_outside(ax_b)
     fig.suptitle(f"Fig. 5: stabilization with friction compensation ({result.scenario.name})")
     return fig
 

@@ -37,6 +37,7 @@ def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
         "rate_rms": rate,
         "improvement_ratio": rate["fig3"] / rate["fig5"],
         "improvement_ratio_noise_free": rate["fig3_noisefree"] / rate["fig5_noisefree"],
+        "coulomb_level": results["fig4"].scenario.friction.coulomb_level,
         "observers_fig4": {
             name: {"estimate_mean": m["estimate_mean"], "estimate_std": m["estimate_std"]}
             for name, m in results["fig4"].metrics["observers"].items()
@@ -47,17 +48,21 @@ def summarize(results: dict[str, RunResult]) -> dict[str, Any]:
 
 
 def format_summary(summary: dict[str, Any]) -> str:
-    """The printed table of ``reproduce``."""
-    lines = [f"  {'run':<16}{'scenario':<24}{'rate_rms (rad/s)':>18}"]
+    """The printed table of ``reproduce``, in the display units of :mod:`turret_stab.units`."""
+    from .units import shown
+
+    lines = [f"  {'run':<16}{'scenario':<24}{'rate_rms (mrad/s)':>18}"]
     for key, name in summary["scenarios"].items():
-        lines.append(f"  {key:<16}{name:<24}{summary['rate_rms'][key]:>18.4g}")
+        lines.append(f"  {key:<16}{name:<24}{shown(summary['rate_rms'][key], 'rate_rms'):>18}")
     lines.append(
         f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms (one seed; see the README)"
     )
     lines.append(f"  improvement noise-free: {summary['improvement_ratio_noise_free']:.2f}x in rate_rms")
-    lines.append(f"  {'observer (fig4)':<16}{'estimate mean (N m)':>24}{'std (N m)':>18}")
+    lines.append(f"  {'observer (fig4)':<16}{'estimate mean (N m)':>24}{'std (N m)':>18}"
+                 f"  (true Coulomb level {summary['coulomb_level']:.3g} N m)")  # fmt: skip
     for name, m in summary["observers_fig4"].items():
-        lines.append(f"  {name:<16}{m['estimate_mean']:>24.4f}{m['estimate_std']:>18.4f}")
+        lines.append(f"  {name:<16}{shown(m['estimate_mean'], 'estimate_mean'):>24}"
+                     f"{shown(m['estimate_std'], 'estimate_std'):>18}")  # fmt: skip
     return "\n".join(lines)
 
 

@@ -27,9 +27,11 @@ pre-check: the study layer adds nothing to the physics. Runs go through :mod:`tu
 
 ``seeds = N`` (default 1) runs every variant with N noise seeds, ``seed = s0, s0 + 1, ...`` from the
 variant's own seed s0; results give per variant and metric the mean, the sample std and a 95%
-t-interval (:mod:`turret_stab.stats`), and the paired ratio ``reference / variant`` of ``rate_rms``
-and ``angle_rms`` seed by seed. A variant with no noise on any channel is deterministic: it runs
-once and its statistics are exact.
+interval of the mean (:mod:`turret_stab.stats`: t for a signed metric, on the logs for a positive one,
+bootstrap where a sample of 8 or more is not near-normal), and the paired ratio ``reference / variant``
+of the headline metrics seed by seed (a positive quantity). Below :data:`~turret_stab.stats.MIN_SEEDS`
+seeds a study warns (the progress line, the table and the charts) that its intervals are unreliable.
+A variant with no noise on any channel is deterministic: it runs once and its statistics are exact.
 """
 
 from __future__ import annotations
@@ -67,10 +69,11 @@ from .scenario import (
     scenario_inputs,
 )
 from .shipped import other_kind, resolve
-from .stats import Summary, summarize
-from .sweep import SweepAxis, draw_sweep, draw_sweep_map, parse_sweep, sweep_variants
+from .stats import MIN_SEEDS, Summary, summarize
+from .sweep import SweepAxis, draw_sweep, draw_sweep_map, key_unit, parse_sweep, sweep_variants
 from .tune import TUNE_KEYS, TuneSettings, format_tune, parse_tune, run_tune, write_tune_results
 from .uncertainty import Uncertain, lookup, parse_uncertain
+from .units import is_positive, metric_unit
 
 STUDY_KEYS = (
     "name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain", "sweep", "metric",
@@ -485,6 +488,9 @@ def run_study(
         with JournaledRuns(executor, journal, fingerprint([], about), resume, progress, **book) as runs:
             return run_tune(study, runs, duration, allow_unstable, backend, run_timeout)
     plan, specs = plan_runs(study, duration, allow_unstable, backend, run_timeout)
+    note = few_seeds_note(study.seeds, any(not exact for _, exact in plan))
+    if note and progress is not None:
+        progress.warn(note)
     with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress, **book) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)
@@ -562,15 +568,17 @@ def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
 
 
 def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:
-    """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant."""
+    """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant; a
+    positive metric (:func:`~turret_stab.units.is_positive`: an rms, a peak) has its interval on the logs."""
     flat = [scalar_metrics(r["metrics"]) for r in runs]
     if not flat:
         return {}
-    return {k: summarize((f[k] for f in flat), exact=exact) for k in flat[0]}
+    return {k: summarize((f[k] for f in flat), exact=exact, positive=is_positive(k)) for k in flat[0]}
 
 
 def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Summary]:
-    """``reference / variant`` per seed (the same seeds, hence paired) for the :func:`headline_metrics`.
+    """``reference / variant`` per seed (the same seeds, hence paired) for the :func:`headline_metrics`,
+    summarized as a positive quantity (its interval computed on the logs, :mod:`turret_stab.stats`).
 
     A deterministic side is paired with every seed of the other; both deterministic gives an exact ratio.
     """
@@ -587,7 +595,7 @@ def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, S
         for s in seeds:
             a, b = scalar_metrics(ref[s]).get(key), scalar_metrics(own[s]).get(key)
             ratios.append(a / b if a is not None and b else None)
-        out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"])
+        out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"], positive=True)
     return out
 
 
@@ -633,15 +641,26 @@ def write_results(study: Study, rows: Any, out: Path) -> list[str]:
         metric = study.metric or headline_metrics(rows)[0]
         unit, scale = chart_unit(metric)
         name = f"sweep_{metric.replace('.', '_')}"
-        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}.png")
+        units = sweep_units(study)
+        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name, units, _rows_note(study, rows)),
+              out / f"{name}.png")  # fmt: skip
         written.append(f"{name}.png")
         if len(study.sweep) == 2:
-            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
+            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name, units), out / f"{name}_map.png")
             written.append(f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "window_s": study_windows(rows),
            "rows": rows}  # fmt: skip
     write_text(out / "results.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return [*written, "results.json"]
+
+
+def sweep_units(study: Study) -> tuple[str, ...]:
+    """The unit of each swept key (:func:`~turret_stab.sweep.key_unit`, on the first variant's scenario)."""
+    try:
+        scenario = load_scenario(study.base, study.variants[0].overrides)
+    except ScenarioError:
+        return tuple("" for _ in study.sweep)
+    return tuple(key_unit(scenario, a.key) for a in study.sweep)
 
 
 @contextmanager
@@ -691,81 +710,126 @@ def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[s
 
 
 def chart_unit(metric: str) -> tuple[str, float]:
-    """(unit, scale from SI) a chart or table shows ``metric`` in."""
-    if metric.endswith("_mrad"):
-        return "mrad", 1.0
-    if metric.endswith("angle_rms"):
-        return "urad", 1e6
-    return "mrad/s", 1e3
+    """(unit, scale from the stored value) a chart or table shows ``metric`` in
+    (:func:`turret_stab.units.metric_unit`: mrad/s, mrad, N m, ...)."""
+    return metric_unit(metric)
+
+
+def few_seeds_note(seeds: int, noisy: bool) -> str:
+    """The warning of a study with noisy variants and fewer than :data:`~turret_stab.stats.MIN_SEEDS` seeds
+    (its intervals rest on an assumption nothing can test), or ""."""
+    if not noisy or seeds >= MIN_SEEDS:
+        return ""
+    if seeds == 1:
+        return f"1 seed per noisy variant: no intervals (use at least {MIN_SEEDS} seeds: --seeds {MIN_SEEDS})"
+    return (f"{seeds} seeds per noisy variant: the 95% intervals are unreliable below {MIN_SEEDS} seeds "
+            f"(--seeds {MIN_SEEDS})")  # fmt: skip
+
+
+def _rows_note(study: Study, rows: list[dict[str, Any]]) -> str:
+    return few_seeds_note(study.seeds, any(not r["deterministic"] for r in rows))
+
+
+PANEL_COLUMNS = 4
+"""Panels per row of a bar chart, at most."""
 
 
 def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Figure:
-    """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
-    combination of the other factors; the reference level drawn as a dashed line across its group and
-    each bar labelled with its paired ratio to it (reference / bar: above 1 is better)."""
+    """Bars of the mean of ``metric`` over seeds with their 95% intervals, one panel per combination of the
+    other factors (its own linear y axis from zero: a bar's height is its value), one bar per level of the
+    first factor; the reference level's mean drawn as a dashed line across its panel and each other bar
+    labelled above its interval with its paired ratio to it (reference / bar: above 1 is better). The legend
+    is outside the panels, on the right; below :data:`~turret_stab.stats.MIN_SEEDS` seeds a note says the
+    intervals are unreliable."""
     unit, scale = chart_unit(metric)
     bars, groups, table = _groups(study, rows)
-    fig = Figure(figsize=(max(8.0, 0.45 * len(groups) * max(1, len(bars)) + 3.0), 5.5), layout="constrained")
-    ax = fig.subplots()
-    width = 0.8 / max(1, len(bars))
-    x = np.arange(len(groups))
-    for i, bar in enumerate(bars):
-        cells = [table.get((bar, g)) for g in groups]
-        summary = [c["summary"].get(metric) if c else None for c in cells]
-        mean = np.array([s["mean"] * scale if s and s["mean"] is not None else np.nan for s in summary])
-        low = np.array([s["ci95_low"] * scale if s and s["ci95_low"] is not None else np.nan for s in summary])
-        high = np.array([s["ci95_high"] * scale if s and s["ci95_high"] is not None else np.nan for s in summary])
-        xs = x + (i - (len(bars) - 1) / 2) * width
-        ax.bar(xs, mean, width, label=bar, color=f"C{i}")
+    first = study.factors[0] if study.factors else "variant"
+    panel_width = max(2.8, 0.55 * len(bars) + 1.2)
+    columns = max(1, min(math.ceil(math.sqrt(len(groups))), PANEL_COLUMNS, int(18 // panel_width)))
+    lines = math.ceil(len(groups) / columns)
+    fig = Figure(figsize=(columns * panel_width + 2.8, 2.9 * lines + 1.2), layout="constrained")
+    grid = fig.subplots(lines, columns, squeeze=False, sharex=True)
+    for extra in grid.ravel()[len(groups) :]:
+        extra.remove()
+    x = np.arange(len(bars), dtype=float)
+    handles: dict[str, Any] = {}
+
+    def part(cell: dict[str, Any] | None, key: str) -> float:
+        value = ((cell or {}).get("summary", {}).get(metric) or {}).get(key)
+        return value * scale if value is not None else math.nan
+
+    for gi, (ax, group) in enumerate(zip(grid.ravel(), groups, strict=False)):
+        cells = [table.get((bar, group)) for bar in bars]
+        mean, low, high = (np.array([part(c, key) for c in cells]) for key in ("mean", "ci95_low", "ci95_high"))
+        for i, bar in enumerate(bars):
+            if np.isfinite(mean[i]):
+                handles[bar] = ax.bar(x[i], mean[i], 0.75, color=f"C{i % 10}", label=bar)
         has = np.isfinite(low) & np.isfinite(high)
-        ax.errorbar(xs[has], mean[has], yerr=[mean[has] - low[has], high[has] - mean[has]], fmt="none", ecolor="k",
-                    elinewidth=0.8, capsize=2)  # fmt: skip
-        for xi, c, m in zip(xs, cells, mean, strict=True):
-            ratio = (c or {}).get("vs_reference") or {}
-            if metric in ratio and ratio[metric]["mean"] is not None and np.isfinite(m) and bar != study.reference:
-                ax.annotate(f"{ratio[metric]['mean']:.2g}x", (xi, m), xytext=(0, 3), textcoords="offset points",
-                            ha="center", va="bottom", fontsize=6, rotation=90)  # fmt: skip
-    if study.reference in bars:
-        for gi, g in enumerate(groups):
-            ref = table.get((study.reference, g))
-            if ref is not None and (ref["summary"].get(metric) or {}).get("mean") is not None:
-                ax.hlines(ref["summary"][metric]["mean"] * scale, gi - 0.45, gi + 0.45, colors="k", linestyles="--",
-                          linewidth=1.2)  # fmt: skip
-        ax.plot([], [], "k--", label=f"{study.reference} (reference)")
-    ax.set_yscale("log")
-    ax.set_xticks(x, groups, rotation=20, ha="right")
+        if has.any():  # drawn from low to high: an interval need not be symmetric about the mean
+            ax.errorbar(x[has], (low[has] + high[has]) / 2, yerr=(high[has] - low[has]) / 2, fmt="none", ecolor="k",
+                        elinewidth=0.9, capsize=3)  # fmt: skip
+        tops = np.where(has, np.fmax(high, mean), mean)
+        for i, (cell, top) in enumerate(zip(cells, tops, strict=True)):
+            ratio = ((cell or {}).get("vs_reference") or {}).get(metric)
+            if ratio and ratio["mean"] is not None and np.isfinite(top) and bars[i] != study.reference:
+                ax.annotate(f"{ratio['mean']:.2g}x", (x[i], top), xytext=(0, 2), textcoords="offset points",
+                            ha="center", va="bottom", fontsize=8,
+                            bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5})  # fmt: skip
+        ref = table.get((study.reference, group))
+        if ref is not None and np.isfinite(part(ref, "mean")):
+            handles[f"{study.reference} (reference)"] = ax.axhline(part(ref, "mean"), color="k", ls="--", lw=1.1)
+        top = float(np.nanmax(tops)) if np.isfinite(tops).any() else 1.0
+        ax.set_ylim(0.0, 1.2 * top if top > 0 else 1.0)  # room for the ratio labels
+        ax.set_xlim(-0.6, len(bars) - 0.4)
+        if group:
+            ax.set_title(group, fontsize=9)
+        if gi % columns == 0:
+            ax.set_ylabel(f"{metric} ({unit})")
+        ax.grid(axis="y", alpha=0.3)
+    for ax in grid.ravel()[: len(groups)]:
+        ax.set_xticks(x, bars, rotation=30, ha="right", fontsize=8)
+        ax.set_xlabel(first)
+        ax.tick_params(axis="x", labelbottom=True)
     seeds = f"mean over {study.seeds} seeds, 95% interval; " if study.seeds > 1 else ""
-    ax.set_ylabel(f"{metric} ({unit}, log scale)")
-    ax.set_title(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
-    ax.grid(axis="y", alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.suptitle(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
+    fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize=8, title=first)
+    note = _rows_note(study, rows)
+    if note:
+        fig.supxlabel(f"warning: {note}", fontsize=8, color="C3")
     return fig
 
 
 def format_table(study: Study, rows: Any) -> str:
     """The printed table: per variant its successful runs (and failed ones), the headline metrics (mean ± std
-    over seeds) and their paired ratios to the reference (reference / variant: mean and 95% interval)."""
+    over seeds, in the units of :mod:`turret_stab.units`) and, with a reference, their paired ratios to it
+    (reference / variant: mean and 95% interval); below :data:`~turret_stab.stats.MIN_SEEDS` seeds a last
+    line warns that the intervals are unreliable."""
     if study.kind == "tune":
         return format_tune(study, rows)
-    ref = study.reference or "reference"
     keys = headline_metrics(rows)
     windows = study_windows(rows)
     window = ("metrics window " + ", ".join(f"{a:g}-{b:g} s" for a, b in windows)) if windows else "no run finished"
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
     heads = [f"{k} ({chart_unit(k)[0]})" for k in keys]
     cw = max(20, *(len(h) + 2 for h in heads))
-    lines = [f"  {window}",
-             f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + f"  {ref} / variant:",
-             f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys)]  # fmt: skip
+    ratios_head = f"  {study.reference} / variant:" if study.reference else ""
+    lines = [f"  {window}", f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + ratios_head]
+    if study.reference:
+        lines.append(f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys))
     for row in rows:
         values = [_summary(row["summary"][k]).format(chart_unit(k)[1]) if k in row["summary"] else "-" for k in keys]
-        is_ref = row["variant"] == study.reference or (
-            study.factors and row["levels"].get(study.factors[0]) == study.reference
-        )
-        ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
         runs = f"{len(row['runs'])}" + (f" ({len(row['failures'])} failed)" if row["failures"] else "")
-        line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
-        lines.append((line + "".join(f"{r:<28}" for r in ratios)).rstrip())
+        line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values)
+        if study.reference:
+            is_ref = row["variant"] == study.reference or (
+                study.factors and row["levels"].get(study.factors[0]) == study.reference
+            )
+            ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
+            line += "  " + "".join(f"{r:<28}" for r in ratios)
+        lines.append(line.rstrip())
+    note = _rows_note(study, rows)
+    if note:
+        lines.append(f"  warning: {note}")
     return "\n".join(lines)
 
 

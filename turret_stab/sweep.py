@@ -20,6 +20,7 @@ interval, one line per value of the second key, and for two keys also as a heat 
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from dataclasses import dataclass
 from typing import Any
@@ -30,6 +31,7 @@ from matplotlib.ticker import FuncFormatter
 
 from .errors import short_repr
 from .params import is_finite_number, is_number
+from .units import is_positive
 
 MAX_SWEEP_VALUES = 1000
 SPACINGS = ("values", "linspace", "geomspace", "logspace")
@@ -134,15 +136,65 @@ def sweep_variants(axes: list[SweepAxis]) -> list[tuple[str, dict[str, str], dic
     return out
 
 
+AXIS_PARTS = ("friction", "sensors", "controller", "compensation", "drive")
+"""A scenario's parts that belong to an axis (the first one's in the one-axis schema's top level)."""
+
+
+def key_unit(scenario: Any, key: str) -> str:
+    """The unit of a scenario's dotted ``key`` (``observer.obs2.k1`` -> ``1/s``,
+    ``elevation.sensors.turret_gyro_noise`` -> ``rad/s``): the ``unit`` of the parameter's field
+    (:func:`turret_stab.params.param`) reached by the key's parts through ``scenario``; "" where a part
+    leads nowhere or the field has no unit."""
+    from .scenario import _Top
+
+    parts = key.split(".")
+    node: Any = _Top if len(parts) == 1 else scenario
+    names = {a.name for a in scenario.axes}
+    i = 0
+    try:
+        while i < len(parts) - 1:
+            part = parts[i]
+            if node is scenario and part in names:
+                node = scenario.axis(part)
+            elif node is scenario and part in (*AXIS_PARTS, "observer"):
+                node = scenario.axes[0]  # the one-axis schema: the first axis's tables at the top level
+                continue
+            elif part == "observer":
+                node = node.observer(parts[i + 1])
+                i += 1
+            else:
+                node = getattr(node, part)
+            i += 1
+    except (AttributeError, KeyError, IndexError):
+        return ""
+    if node is None or not dataclasses.is_dataclass(node):
+        return ""
+    field = next((f for f in dataclasses.fields(node) if f.name == parts[-1]), None)
+    return "" if field is None else str(field.metadata.get("unit", ""))
+
+
 def _numeric(values: tuple[Any, ...]) -> bool:
     return all(is_number(v) for v in values)
 
 
+def _axis_label(key: str, unit: str) -> str:
+    return f"{key} ({unit})" if unit else key
+
+
 def draw_sweep(
-    axes: list[SweepAxis], rows: list[dict[str, Any]], metric: str, unit: str, scale: float, title: str
+    axes: list[SweepAxis],
+    rows: list[dict[str, Any]],
+    metric: str,
+    unit: str,
+    scale: float,
+    title: str,
+    key_units: tuple[str, ...] = (),
+    note: str = "",
 ) -> Figure:
     """``metric`` (mean over seeds, times ``scale`` in ``unit``) against the first key, with its 95% interval
-    as a band, one line per value of the second key; a run-less point is left out."""
+    as a band, one line per value of the second key; a run-less point is left out. ``key_units``: each
+    key's unit (:func:`key_unit`), on the axis labels; a metric that is never negative is drawn from 0;
+    the legend is outside, right; ``note`` (a warning) goes below the chart."""
     first = axes[0]
     series = axes[1].values if len(axes) > 1 else (None,)
     numeric = _numeric(first.values)
@@ -165,19 +217,31 @@ def draw_sweep(
         ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
     if not numeric or len(x) <= 12:  # the swept values themselves
         ax.set_xticks(x, [f"{v:g}" if isinstance(v, float) else str(v) for v in first.values])
-    ax.set_xlabel(first.key)
-    ax.set_ylabel(f"{metric} ({unit})")
+    units = (*key_units, "", "")
+    ax.set_xlabel(_axis_label(first.key, units[0]))
+    ax.set_ylabel(_axis_label(metric, unit))
+    if is_positive(metric):
+        ax.set_ylim(bottom=0.0)
     ax.set_title(f"{title}: {metric}, mean and 95% interval over seeds", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     if per > 1:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), title=_axis_label(axes[1].key, units[1]))
+    if note:
+        fig.supxlabel(f"warning: {note}", fontsize=8, color="C3")
     return fig
 
 
 def draw_sweep_map(
-    axes: list[SweepAxis], rows: list[dict[str, Any]], metric: str, unit: str, scale: float, title: str
+    axes: list[SweepAxis],
+    rows: list[dict[str, Any]],
+    metric: str,
+    unit: str,
+    scale: float,
+    title: str,
+    key_units: tuple[str, ...] = (),
 ) -> Figure:
-    """Heat map of ``metric``'s mean over the two keys, each cell labelled with its value."""
+    """Heat map of ``metric``'s mean over the two keys, each cell labelled with its value; the axes'
+    labels with ``key_units``."""
     a, b = axes
     grid = np.full((len(b.values), len(a.values)), np.nan)
     for i in range(len(a.values)):
@@ -196,8 +260,9 @@ def draw_sweep_map(
             ax.text(i, j, f"{v:.3g}", ha="center", va="center", fontsize=7, color="k" if light else "w")
     ax.set_xticks(range(len(a.values)), [f"{v:.3g}" if isinstance(v, float) else str(v) for v in a.values])
     ax.set_yticks(range(len(b.values)), [f"{v:.3g}" if isinstance(v, float) else str(v) for v in b.values])
-    ax.set_xlabel(a.key)
-    ax.set_ylabel(b.key)
-    fig.colorbar(image, ax=ax, label=f"{metric} ({unit})")
+    units = (*key_units, "", "")
+    ax.set_xlabel(_axis_label(a.key, units[0]))
+    ax.set_ylabel(_axis_label(b.key, units[1]))
+    fig.colorbar(image, ax=ax, label=_axis_label(metric, unit))
     ax.set_title(f"{title}: mean {metric}", fontsize=10)
     return fig

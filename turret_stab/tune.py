@@ -37,6 +37,7 @@ from typing import Any
 
 from .errors import ScenarioError, name_problems, short_repr
 from .params import is_finite_number, is_number
+from .units import is_positive
 
 SPACE_TYPES = ("float", "int", "choice")
 TUNE_KEYS = ("space", "trials", "batch", "sampler_seed", "start", "validation_seeds")
@@ -193,7 +194,7 @@ def _trial_record(number: int, params: dict[str, Any], outcomes: list[Any], seed
         state = "failed"
     else:
         state = "complete"
-    summary = summarize(values).as_dict()
+    summary = summarize(values, positive=is_positive(metric)).as_dict()
     value = summary["mean"] if state == "complete" else None
     return {"number": number, "params": params, "state": state, "value": value, "values": values,
             "summary": summary, "failures": failures}  # fmt: skip
@@ -265,12 +266,13 @@ def run_tune(
                     for sp in pairs[name]]  # fmt: skip
 
         b, s0 = metric_of("best"), metric_of("start")
+        positive = is_positive(study.metric)
         doc["validation"] = {
             "seeds": fresh,
-            "best": summarize(b).as_dict(),
-            "start": summarize(s0).as_dict(),
+            "best": summarize(b, positive=positive).as_dict(),
+            "start": summarize(s0, positive=positive).as_dict(),
             "start_over_best": summarize(
-                x / y if x is not None and y else None for x, y in zip(s0, b, strict=True)
+                (x / y if x is not None and y else None for x, y in zip(s0, b, strict=True)), positive=positive
             ).as_dict(),
         }
     return doc
@@ -362,12 +364,15 @@ def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:
             ax.plot(xs, [top] * len(xs), marker, color=color, label=f"{state} ({len(xs)})")
     if doc["start"] is not None and doc["start"]["state"] == "complete":
         ax.plot([0], [doc["start"]["value"] * scale], "o", mfc="none", mec="k", ms=10, label="start")
-    ax.set_yscale("log")
-    ax.set_xlabel("trial")
-    ax.set_ylabel(f"{doc['metric']} ({unit})")
+    ax.set_yscale("log")  # points, not bars: a log axis has no floor to mislead
+    if (y > 0).any():  # whole decades at both ends: at least two labelled decade lines
+        ax.set_ylim(10.0 ** np.floor(np.log10(np.min(y[y > 0]))), 10.0 ** np.ceil(np.log10(top * 1.01)))
+    ax.set_xlabel("trial number")
+    ax.set_ylabel(f"{doc['metric']} ({unit}, log scale)" if unit else f"{doc['metric']} (log scale)")
     ax.set_title(f"{doc['study']}: optimization history ({len(doc['trials'])} trials)", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.grid(alpha=0.5, which="major")  # the decades
+    ax.grid(alpha=0.15, which="minor")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig
 
 
@@ -379,7 +384,8 @@ def draw_importance(importance: dict[str, float], metric: str) -> Any:
     ax = fig.subplots()
     keys = list(importance)[::-1]
     ax.barh(keys, [importance[k] for k in keys], color="C0")
-    ax.set_xlabel(f"importance for {metric} (PED-ANOVA, sums to 1)")
+    ax.set_xlabel(f"importance for {metric} (PED-ANOVA, fraction: sums to 1)")
+    ax.set_ylabel("searched key")
     ax.set_xlim(0, 1)
     return fig
 
