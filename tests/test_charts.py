@@ -63,7 +63,7 @@ def cell(rows: list[dict], observer: str, noise: str) -> dict:
 def test_each_group_is_a_panel_of_its_own_linear_from_zero_and_its_bars_are_the_means_in_mrad_s():
     rows = make_rows()
     fig = drawn(draw_bar_chart(make_study(), rows, "rate_rms"))
-    assert [ax.get_title() for ax in fig.axes] == list(LEVELS)
+    assert [ax.get_title() for ax in fig.axes] == [f"noise = {n}" for n in LEVELS]  # factor = level
     for ax, noise in zip(fig.axes, LEVELS, strict=True):
         assert ax.get_yscale() == "linear" and ax.get_ylim()[0] == 0.0  # a bar's height is its value
         cells = [cell(rows, obs, noise)["summary"]["rate_rms"] for obs in OBSERVERS]
@@ -204,3 +204,75 @@ def test_the_tuning_charts_label_their_axes_and_the_history_is_log_with_decades(
     assert not ax.get_legend().get_window_extent(fig.canvas.get_renderer()).overlaps(ax.bbox)
     imp = draw_importance({"observer.obs2.k1": 0.7, "observer.obs2.k2": 0.3}, "rate_rms").axes[0]
     assert imp.get_xlabel().startswith("importance for rate_rms") and imp.get_ylabel() == "searched key"
+
+
+def test_an_exact_bar_has_no_interval_drawn_and_a_sweeps_keys_carry_their_units():
+    """A noise-free variant's value is exact (its interval is the value): no cap drawn on it. In a sweep's bar
+    chart the first key labels the x axis and the legend, the others title the panels, each with its unit."""
+    rows = make_rows()
+    for obs in OBSERVERS:
+        r = cell(rows, obs, "noise_free")
+        r["summary"]["rate_rms"] = summarize([r["summary"]["rate_rms"]["mean"]], exact=True).as_dict()
+    fig = drawn(draw_bar_chart(make_study(), rows, "rate_rms"))
+    quiet, noisy = fig.axes
+    assert not [c for c in quiet.containers if c.__class__.__name__ == "ErrorbarContainer"]
+    (caps,) = [c for c in noisy.containers if c.__class__.__name__ == "ErrorbarContainer"]
+    assert len(caps.lines[2][0].get_segments()) == len(OBSERVERS)
+    keys = ("observer.obs2.k1", "sensors.turret_gyro_noise")
+    swept = []
+    for k1 in ("45", "90"):
+        for noise in ("0", "0.00162"):
+            r = {**cell(make_rows(), "obs2", "20dB"), "variant": f"k1={k1}-n={noise}", "vs_reference": None}
+            swept.append({**r, "levels": {keys[0]: k1, keys[1]: noise}})
+    study = Study("sw", Path("base.toml"), [], list(keys), "", seeds=3)
+    fig = drawn(draw_bar_chart(study, swept, "rate_rms", {keys[0]: "1/s", keys[1]: "rad/s"}))
+    assert [ax.get_title() for ax in fig.axes] == ["sensors.turret_gyro_noise = 0 rad/s",
+                                                   "sensors.turret_gyro_noise = 0.00162 rad/s"]  # fmt: skip
+    assert all(ax.get_xlabel() == "observer.obs2.k1 (1/s)" for ax in fig.axes)
+    assert fig.legends[0].get_title().get_text() == "observer.obs2.k1 (1/s)"
+    assert "label:" not in fig.get_suptitle()  # no reference: no ratio labels to explain
+    title = drawn(draw_bar_chart(make_study(), make_rows(), "rate_rms")).get_suptitle()
+    assert "label: feedback_alone / bar, above 1 is better" in title
+
+
+def test_a_bode_plant_is_drawn_in_mrad_s_per_n_m_with_a_phase_axis_of_20_degrees_at_least():
+    """A rigid 1 kg m^2 plant 1 / (J j w): at 1 and 10 Hz, 20 log10(1000 / (2 pi f)) dB re 1 mrad/s per N m
+    (44.04 and 24.04 dB), phase -90 degrees; the legend below the panels."""
+    from turret_stab.figures import MIN_PHASE_SPAN, draw_bode
+
+    f = np.array([1.0, 10.0])
+    plant = 1 / (1j * 2 * np.pi * f)  # rad/s per N m
+    fig = drawn(draw_bode(f, plant, None, None, "rigid", "mrad/s per N m", scale=1e3))
+    mag, phase = fig.axes
+    (points,) = mag.get_lines()
+    np.testing.assert_allclose(points.get_ydata(), [44.0364, 24.0364], atol=1e-4)
+    assert mag.get_ylabel() == "magnitude (dB re 1 mrad/s per N m)"
+    np.testing.assert_allclose(phase.get_lines()[0].get_ydata(), [-90.0, -90.0], atol=1e-9)
+    low, high = phase.get_ylim()
+    assert MIN_PHASE_SPAN == 20.0 and high - low == pytest.approx(20.0) and low < -90 < high
+    box = fig.legends[0].get_window_extent(fig.canvas.get_renderer())
+    assert not any(box.overlaps(ax.bbox) for ax in fig.axes)
+    ratio = drawn(draw_bode(f, np.array([0.1, 0.01]), None, None, "isolation", ""))
+    assert ratio.axes[0].get_ylabel() == "magnitude (dB of the ratio)"
+    np.testing.assert_allclose(ratio.axes[0].get_lines()[0].get_ydata(), [-20.0, -40.0], atol=1e-9)
+
+
+def test_the_response_table_prints_the_plant_in_db_re_1_mrad_s_per_n_m_and_the_csv_stays_si(tmp_path, capsys):
+    import csv
+    import math
+
+    from turret_stab.cli import main
+
+    out = tmp_path / "r"
+    assert main(["response", str(SCENARIOS / "paper_fig3_noisefree.toml"), "--out", str(out), "--frequencies", "30",
+                 "--only", "plant", "--no-figures", "--set", "friction.coulomb=0.0", "--set",
+                 "friction.stribeck=0.0"]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    assert "plant dB re 1 mrad/s per N m (response.csv: rad/s per N m)" in printed
+    assert "(base sine 50 mrad/s)" in printed  # the default 0.05 rad/s
+    with open(out / "response.csv", newline="") as f:
+        row = next(csv.DictReader(f))
+    w = 2 * math.pi * 30.0
+    assert float(row["plant_magnitude"]) == pytest.approx(1 / w, rel=2e-3)  # SI: the 1 kg m^2 turret's 1 / (J w)
+    (line,) = [t for t in printed.splitlines() if t.split() and t.split()[0] == "30"]
+    assert float(line.split()[1]) == pytest.approx(20 * math.log10(1e3 / w), abs=0.02)  # 14.47 dB

@@ -245,11 +245,37 @@ def test_the_motor_torque_is_drawn_over_its_feedback_part_and_under_the_thin_lin
     assert u_f.get_zorder() < u.get_zorder() < comp.get_zorder()
     assert u_f.get_alpha() < 1 and u.get_alpha() < 1  # what is under shows through
     vehicle = figures.summary_figure(two_axis_result)
-    panels = [ax for ax in vehicle.axes if "u (motor)" in labels(ax)]
+    panels = [ax for ax in vehicle.axes if any(label.startswith("u (motor)") for label in labels(ax))]
     assert len(panels) == 2
     for ax in panels:
-        by = {line.get_label(): line for line in ax.get_lines()}
-        assert by["u (motor)"].get_zorder() < min(by["compensation"].get_zorder(), by["friction Fr(v_r)"].get_zorder())
+        by = {line.get_label().split(":")[0]: line for line in ax.get_lines()}  # a chattering u: "u (motor): ..."
+        u = max(by["u (motor)"].get_zorder(), by.get("u, mean over 10 ms", by["u (motor)"]).get_zorder())
+        assert u < min(by["compensation"].get_zorder(), by["friction Fr(v_r)"].get_zorder())
+
+
+def test_a_chattering_torque_is_a_light_band_off_scale_under_its_running_mean():
+    """A bang-bang limit cycle at the torque limit (the shipped two-axis azimuth from 0.45 s: +-20000 N m
+    sample by sample) fills a panel solid and squashes the friction under it. Made here: u alternates
+    +-1000 N m every 1 ms sample over a slow 2 N m sine; the friction is a 1 N m square wave."""
+    from matplotlib.figure import Figure
+
+    time = np.arange(0.0, 2.0, 1e-3)
+    sine = 2.0 * np.sin(2 * np.pi * time)
+    u = sine + 1000.0 * np.where(np.arange(len(time)) % 2, 1.0, -1.0)
+    friction = np.sign(np.sin(2 * np.pi * 3 * time))
+    ax = Figure().subplots()
+    scale = figures._torque_lines(ax, time, u, [], [(friction, {"color": "k", "label": "friction"})])
+    by = {line.get_label().split(":")[0]: line for line in ax.get_lines()}
+    band, mean = by["u (motor)"], by["u, mean over 10 ms"]
+    jumps = int(np.sum(np.abs(np.diff(u)) >= 0.5 * np.ptp(u)))  # every step: 1999
+    assert jumps == len(time) - 1 and f"{jumps} reversals (off scale)" in band.get_label()
+    assert band.get_alpha() <= 0.25 and band.get_zorder() < mean.get_zorder() < by["friction"].get_zorder()
+    # the running mean over 10 ms (11 samples, centred) by hand: the alternation averages to +-1000/11 at most
+    by_hand = np.convolve(u, np.ones(11) / 11, mode="valid")
+    np.testing.assert_allclose(mean.get_ydata()[5:-5], by_hand, rtol=1e-12, atol=1e-9)
+    assert np.max(np.abs(by_hand - sine[5:-5])) <= 1000.0 / 11 + 0.01  # the sine bends 0.001 over 11 ms
+    assert by["friction"].get_alpha() is None  # 6 reversals a second: drawn as it is
+    assert all(np.max(np.abs(s)) < 200 for s in scale)  # the panel's scale: the mean and the friction, not +-1000
 
 
 def test_the_coulomb_panel_shows_the_true_level_and_the_smooth_estimate_over_the_noisy_one():

@@ -116,7 +116,7 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
                 lines.append(f"    {obs}: error rms {error} N m against the applied friction")
                 continue
             lines.append(f"    {obs}: estimate mean {num(o['estimate_mean'], 'estimate_mean')} N m "
-                         f"({_true_level(axis.friction)}), std {num(o['estimate_std'], 'estimate_std')}, "
+                         f"({_true_level(axis.friction)}), std {num(o['estimate_std'], 'estimate_std')} N m, "
                          f"error rms {error} N m")  # fmt: skip
     bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
     lift_off = hull.get("lift_off_fraction")  # None: no suspension

@@ -144,14 +144,59 @@ def _compensation_label(result: RunResult) -> str:
     return f"compensation {formula} ({name}, {spec.kind})"
 
 
-def _torque_lines(ax: Axes, time: np.ndarray, u: np.ndarray, below: list, above: list) -> None:
+CHATTER_JUMPS = 500
+"""A torque with more than this many jumps of half its range or more (a bang-bang limit cycle) fills a panel
+solid: it is drawn as a light band with its :data:`MEAN_S` running mean over it."""
+MEAN_S = 0.01
+"""s: the running mean drawn over a chattering torque."""
+
+
+def chatter_jumps(u: np.ndarray) -> int:
+    """Sample-to-sample changes of ``u`` of at least half its range (max - min): its reversals in a chatter."""
+    finite = u[np.isfinite(u)]
+    if len(finite) < 2:
+        return 0
+    span = float(finite.max() - finite.min())
+    return int(np.count_nonzero(np.abs(np.diff(finite)) >= 0.5 * span)) if span > 0 else 0
+
+
+def running_mean(time: np.ndarray, values: np.ndarray, seconds: float = MEAN_S) -> np.ndarray:
+    """The mean of ``values`` over the ``seconds`` centred on each sample (fewer at the ends), by cumulative sums."""
+    step = float(np.median(np.diff(time))) if len(time) > 1 else seconds
+    half = max(0, round(seconds / step / 2))
+    total = np.concatenate([[0.0], np.cumsum(values, dtype=float)])
+    i = np.arange(len(values))
+    low, high = np.maximum(i - half, 0), np.minimum(i + half + 1, len(values))
+    return (total[high] - total[low]) / (high - low)
+
+
+def _torque_trace(ax: Axes, time: np.ndarray, values: np.ndarray, style: dict, **line) -> np.ndarray:
+    """One torque series in ``style`` (its colour and label) and ``line`` (lw, alpha, zorder); a chattering one
+    (:data:`CHATTER_JUMPS`) as a light band, off the panel's scale, under its :data:`MEAN_S` running mean.
+    Returns what the panel's y scale is to hold: the series, or its running mean."""
+    jumps = chatter_jumps(values)
+    if jumps <= CHATTER_JUMPS:
+        _line(ax, time, values, **line, **style)
+        return values
+    label, zorder = style.get("label", ""), line.get("zorder", 3)
+    lo, hi = float(np.nanmin(values)), float(np.nanmax(values))
+    _line(ax, time, values, lw=0.5, alpha=0.2, zorder=zorder, color=style.get("color"),
+          label=f"{label}: chatters {lo:.3g} to {hi:.3g} N m, {jumps} reversals (off scale)")  # fmt: skip
+    mean = running_mean(time, values)
+    _line(ax, time, mean, lw=1.0, zorder=zorder + 0.5, color=style.get("color"),
+          label=f"{label.split(' (')[0]}, mean over {MEAN_S * 1e3:g} ms")  # fmt: skip
+    return mean
+
+
+def _torque_lines(ax: Axes, time: np.ndarray, u: np.ndarray, below: list, above: list) -> list[np.ndarray]:
     """The motor torque u over the series of ``below`` (its feedback part: drawn light) and under those of
-    ``above`` (thin lines: the compensation, the friction), so that every trace shows."""
-    for values, style in below:
-        _line(ax, time, values, lw=0.6, alpha=0.55, zorder=2, **style)
-    _line(ax, time, u, lw=0.7, color="C0", alpha=0.85, zorder=3, label="u (motor)")
-    for values, style in above:
-        _line(ax, time, values, lw=0.9, zorder=4, **style)
+    ``above`` (thin lines: the compensation, the friction), so that every trace shows; a chattering series is
+    a light band under its running mean (:func:`_torque_trace`). Returns the series the panel's y scale is to
+    hold."""
+    scale = [_torque_trace(ax, time, values, style, lw=0.6, alpha=0.55, zorder=2) for values, style in below]
+    scale.append(_torque_trace(ax, time, u, {"color": "C0", "label": "u (motor)"}, lw=0.7, alpha=0.85, zorder=3))
+    scale += [_torque_trace(ax, time, values, style, lw=0.9, zorder=4) for values, style in above]
+    return scale
 
 
 def draw_summary(result: RunResult) -> Figure:
@@ -190,7 +235,7 @@ def draw_summary(result: RunResult) -> Figure:
     if coulomb:
         ax = axes["coulomb"]
         level = result.scenario.friction.coulomb_level
-        ax.axhline(level, color="k", ls="--", lw=1.0, zorder=2, label=f"true Coulomb level f_r = {level:.3g} N m")
+        ax.axhline(level, color="k", ls="--", lw=1.0, zorder=9, label=f"true Coulomb level f_r = {level:.3g} N m")
         spread = {n: m["observers"][n]["estimate_std"] for n in coulomb}
         noisy_first = sorted(coulomb, key=lambda n: -(spread[n] if spread[n] is not None else np.inf))
         for i, name in enumerate(coulomb):  # the noisiest below: a smooth estimate drawn over a noisy one shows
@@ -229,8 +274,8 @@ def draw_summary(result: RunResult) -> Figure:
     above = []
     if result.scenario.compensation.observer:
         above.append((tr.control_compensation, {"color": "C2", "label": _compensation_label(result)}))
-    _torque_lines(ax, tr.time, tr.control, [(tr.control_feedback, {"color": "C1", "label": "u_f (feedback)"})], above)
-    _window_ylim(ax, result, tr.control, tr.control_feedback, *(values for values, _ in above))
+    feedback = [(tr.control_feedback, {"color": "C1", "label": "u_f (feedback)"})]
+    _window_ylim(ax, result, *_torque_lines(ax, tr.time, tr.control, feedback, above))
     ax.set_ylabel("torque (N m)")
     ax.set_xlabel("time (s)")
     ax.set_title("Control torque", fontsize=10)
@@ -292,8 +337,7 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
         ax = axes[3 + 3 * i]
         above = [(a.control_compensation, {"color": "C2", "label": "compensation"}),
                  (a.friction, {"color": "k", "label": "friction Fr(v_r)"})]  # fmt: skip
-        _torque_lines(ax, tr.time, a.control, [], above)
-        _window_ylim(ax, result, a.control, a.control_compensation, a.friction)
+        _window_ylim(ax, result, *_torque_lines(ax, tr.time, a.control, [], above))
         ax.set_ylabel("torque (N m)")
         ax.set_title(f"{name}: torques (control_rms {am['control_rms']:.3g} N m)", fontsize=10)
     ax = axes[-1]
@@ -539,6 +583,10 @@ def unwrap_near(phase_deg: np.ndarray, reference_deg: np.ndarray) -> np.ndarray:
     return phase_deg + 360.0 * np.round((reference_deg - phase_deg) / 360.0)
 
 
+MIN_PHASE_SPAN = 20.0
+"""degrees: the least span of a Bode plot's phase axis."""
+
+
 def draw_bode(
     frequencies: np.ndarray,
     measured: np.ndarray,
@@ -548,13 +596,16 @@ def draw_bode(
     unit: str,
     markers: dict[str, float] | None = None,
     line_label: str = "linear prediction",
+    scale: float = 1.0,
 ) -> Figure:
-    """A Bode plot: magnitude (dB of ``unit``) and phase (degrees) against frequency (Hz, log), the measured
-    points over the predicted line (if any, labelled ``line_label``), with vertical lines at ``markers``
-    ({label: Hz})."""
-    fig = Figure(figsize=(8, 6.4), layout="constrained")
+    """A Bode plot: magnitude (dB re 1 ``unit``; "" for a ratio) and phase (degrees) against frequency (Hz,
+    log), the measured points over the predicted line (if any, labelled ``line_label``), with vertical lines
+    at ``markers`` ({label: Hz}); the magnitudes times ``scale`` (the display unit's factor: 1e3 for a plant in
+    mrad/s per N m, :mod:`turret_stab.units`), the legend below the panels."""
+    fig = Figure(figsize=(8, 7.2), layout="constrained")
     ax_mag, ax_phase = fig.subplots(2, 1, sharex=True)
-    measured = np.asarray(measured, dtype=complex)
+    measured = np.asarray(measured, dtype=complex) * scale
+    predicted = None if predicted is None else np.asarray(predicted, dtype=complex) * scale
     with np.errstate(divide="ignore"):
         mag = 20 * np.log10(np.abs(measured))
     phase = np.degrees(np.angle(measured))
@@ -572,10 +623,15 @@ def draw_bode(
         for i, (label, f) in enumerate((markers or {}).items()):
             ax.axvline(f, color="0.4", ls=("--", ":")[i % 2], lw=0.9, label=label)
         ax.grid(alpha=0.3, which="both")
-    ax_mag.set_ylabel(f"magnitude (dB re 1 {unit})")
+    ax_mag.set_ylabel(f"magnitude (dB re 1 {unit})" if unit else "magnitude (dB of the ratio)")
     ax_phase.set_ylabel("phase (degrees)")
     ax_phase.set_xlabel("frequency (Hz)")
-    ax_mag.legend(loc="best", fontsize=8)
+    low, high = ax_phase.get_ylim()
+    if high - low < MIN_PHASE_SPAN:  # a fraction of a degree would fill the panel and look like a large error
+        middle = (low + high) / 2
+        ax_phase.set_ylim(middle - MIN_PHASE_SPAN / 2, middle + MIN_PHASE_SPAN / 2)
+    handles, labels = ax_mag.get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", fontsize=8, ncols=min(2, len(labels)))
     ax_mag.set_title(title, fontsize=10)
     return fig
 

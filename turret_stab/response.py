@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ScenarioError, SimulationError, short_repr
+from .units import MRAD, RATE, shown
 
 SETTLE_PERIODS = 3
 """Periods of the sine discarded before the window, at least."""
@@ -734,40 +735,56 @@ def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[
 
         linear = result.linear
         markers = {f"drive resonance {linear.resonance_hz:.4g} Hz": linear.resonance_hz} if linear.resonance_hz else {}
-        shown = {k: v for k, v in markers.items() if result.frequencies.min() / 2 <= v <= result.frequencies.max() * 2}
+        visible = {
+            k: v for k, v in markers.items() if result.frequencies.min() / 2 <= v <= result.frequencies.max() * 2
+        }
         label = f"linear prediction (viscous bearing {linear.viscous:g} N m s/rad, no Coulomb friction)"
-        if result.plant is not None:
+        if result.plant is not None:  # in the display units: mrad/s per N m
             bode(folder / PLANT_FIGURE, result.frequencies, result.plant, result.line_frequencies, result.line_plant,
                  f"{result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
-                 "rad/s per N m", shown, label)  # fmt: skip
+                 PLANT_UNIT, visible, label, scale=MRAD)  # fmt: skip
             written.append(PLANT_FIGURE)
         if result.isolation is not None:
             bode(folder / ISOLATION_FIGURE, result.frequencies, result.isolation, result.line_frequencies,
                  result.line_isolation, f"{result.scenario}, {result.axis}: isolation, stabilized rate over base rate "
-                 f"(loop closed, base {result.base_amplitude:g} rad/s)", "rad/s per rad/s", shown, label)  # fmt: skip
+                 f"(loop closed, base sine {_base(result)})", "", visible, label)  # fmt: skip
             written.append(ISOLATION_FIGURE)
     return written
 
 
+PLANT_UNIT = "mrad/s per N m"
+"""The plant's display unit (:mod:`turret_stab.units`: rates in mrad/s) in the table and plant.png; 60 dB above
+the rad/s per N m of response.csv and response.json."""
+
+
+def _base(result: Response) -> str:
+    """The base sine's rate amplitude in the display unit: ``50 mrad/s``."""
+    return f"{shown(result.base_amplitude, 'rate_rms')} {RATE}"
+
+
 def format_table(result: Response) -> str:
-    """The printed table: per frequency the plant and isolation in dB and degrees, measured and predicted."""
+    """The printed table: per frequency the plant (dB re 1 mrad/s per N m: :data:`PLANT_UNIT`) and the isolation
+    (dB of a ratio) in dB and degrees, measured and predicted."""
 
     def cell(value: float | None, fmt: str) -> str:
         return "n/a".rjust(int(fmt.split(".")[0])) if value is None else format(value, fmt)
 
-    def db(value: float | None) -> float | None:
-        return None if value is None or value <= 0 else 20 * math.log10(value)
+    def db(value: float | None, kind: str) -> float | None:
+        scale = MRAD if kind == "plant" else 1.0
+        return None if value is None or value <= 0 else 20 * math.log10(value * scale)
 
     lines = [f"scenario {result.scenario}, axis {result.axis}: {result.linear.description}; backend {result.backend}",
+             f"  plant dB re 1 {PLANT_UNIT} (response.csv: rad/s per N m); isolation dB of the stabilized rate over "
+             f"the base's (base sine {_base(result)})",
              f"  {'Hz':>9}  {'plant dB':>9} {'deg':>7} {'pred dB':>9} {'deg':>7} {'resid':>7}   "
              f"{'isol dB':>8} {'deg':>7} {'pred dB':>8} {'deg':>7} {'resid':>7}"]  # fmt: skip
     for r in rows(result):
         cells = [f"  {r['frequency_hz']:9.4g} "]
         for kind, width in (("plant", 9), ("isolation", 8)):
             cells += [
-                cell(db(r[f"{kind}_magnitude"]), f"{width}.2f"),
+                cell(db(r[f"{kind}_magnitude"], kind), f"{width}.2f"),
                 cell(r[f"{kind}_phase_deg"], "7.1f"),
-                cell(db(r[f"{kind}_predicted_magnitude"]), f"{width}.2f"),
+                cell(db(r[f"{kind}_predicted_magnitude"], kind), f"{width}.2f"),
                 cell(r[f"{kind}_predicted_phase_deg"], "7.1f"),
                 cell(r[f"{kind}_residual"], "7.2g") + "  ",
             ]

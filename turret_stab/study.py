@@ -633,15 +633,16 @@ def write_results(study: Study, rows: Any, out: Path) -> list[str]:
     written = ["results.csv", "runs.csv"]
     _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
     _write_csv(out / "runs.csv", per_run)
-    charts = [(f"{m.replace('.', '_')}.png", draw_bar_chart, m) for m in headline_metrics(rows)]
-    for name, draw, metric in charts:
-        _save(draw(study, rows, metric), out / name)
+    units = sweep_units(study) if study.sweep else ()
+    key_units = dict(zip((a.key for a in study.sweep), units, strict=True))
+    for metric in headline_metrics(rows):
+        name = f"{metric.replace('.', '_')}.png"
+        _save(draw_bar_chart(study, rows, metric, key_units), out / name)
         written.append(name)
     if study.sweep:
         metric = study.metric or headline_metrics(rows)[0]
         unit, scale = chart_unit(metric)
         name = f"sweep_{metric.replace('.', '_')}"
-        units = sweep_units(study)
         _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name, units, _rows_note(study, rows)),
               out / f"{name}.png")  # fmt: skip
         written.append(f"{name}.png")
@@ -734,16 +735,29 @@ PANEL_COLUMNS = 4
 """Panels per row of a bar chart, at most."""
 
 
-def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Figure:
+def draw_bar_chart(
+    study: Study, rows: list[dict[str, Any]], metric: str, key_units: dict[str, str] | None = None
+) -> Figure:
     """Bars of the mean of ``metric`` over seeds with their 95% intervals, one panel per combination of the
     other factors (its own linear y axis from zero: a bar's height is its value), one bar per level of the
     first factor; the reference level's mean drawn as a dashed line across its panel and each other bar
     labelled above its interval with its paired ratio to it (reference / bar: above 1 is better). The legend
     is outside the panels, on the right; below :data:`~turret_stab.stats.MIN_SEEDS` seeds a note says the
-    intervals are unreliable."""
+    intervals are unreliable. Each panel is titled ``factor = level`` for the other factors, the factors
+    labelled with their ``key_units`` (a sweep's keys: ``observer.obs2.k1 (1/s)``); an exact (noise-free)
+    bar has no interval drawn."""
     unit, scale = chart_unit(metric)
     bars, groups, table = _groups(study, rows)
     first = study.factors[0] if study.factors else "variant"
+    units = key_units or {}
+
+    def named(key: str) -> str:  # a factor with its unit
+        return f"{key} ({units[key]})" if units.get(key) else key
+
+    titles = {}  # group -> "factor = level, ..." of the other factors
+    for r in rows:
+        titles.setdefault(_group_of(study, r), ", ".join(f"{k} = {v}" + (f" {units[k]}" if units.get(k) else "")
+                                                         for k, v in r["levels"].items() if k != first))  # fmt: skip
     panel_width = max(2.8, 0.55 * len(bars) + 1.2)
     columns = max(1, min(math.ceil(math.sqrt(len(groups))), PANEL_COLUMNS, int(18 // panel_width)))
     lines = math.ceil(len(groups) / columns)
@@ -764,7 +778,8 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
         for i, bar in enumerate(bars):
             if np.isfinite(mean[i]):
                 handles[bar] = ax.bar(x[i], mean[i], 0.75, color=f"C{i % 10}", label=bar)
-        has = np.isfinite(low) & np.isfinite(high)
+        exact = np.array([bool(((c or {}).get("summary", {}).get(metric) or {}).get("exact")) for c in cells])
+        has = np.isfinite(low) & np.isfinite(high) & ~exact  # an exact value's interval is the value itself
         if has.any():  # drawn from low to high: an interval need not be symmetric about the mean
             ax.errorbar(x[has], (low[has] + high[has]) / 2, yerr=(high[has] - low[has]) / 2, fmt="none", ecolor="k",
                         elinewidth=0.9, capsize=3)  # fmt: skip
@@ -781,18 +796,21 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
         top = float(np.nanmax(tops)) if np.isfinite(tops).any() else 1.0
         ax.set_ylim(0.0, 1.2 * top if top > 0 else 1.0)  # room for the ratio labels
         ax.set_xlim(-0.6, len(bars) - 0.4)
-        if group:
-            ax.set_title(group, fontsize=9)
+        if titles.get(group):
+            ax.set_title(titles[group], fontsize=9)
         if gi % columns == 0:
             ax.set_ylabel(f"{metric} ({unit})")
         ax.grid(axis="y", alpha=0.3)
     for ax in grid.ravel()[: len(groups)]:
         ax.set_xticks(x, bars, rotation=30, ha="right", fontsize=8)
-        ax.set_xlabel(first)
+        ax.set_xlabel(named(first))
         ax.tick_params(axis="x", labelbottom=True)
-    seeds = f"mean over {study.seeds} seeds, 95% interval; " if study.seeds > 1 else ""
-    fig.suptitle(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
-    fig.legend(list(handles.values()), list(handles), loc="outside right upper", fontsize=8, title=first)
+    about = [f"mean over {study.seeds} seeds, 95% interval"] if study.seeds > 1 else []
+    if study.reference:
+        about.append(f"label: {study.reference} / bar, above 1 is better")
+    fig.suptitle(f"{study.name}: {metric}" + (f" ({'; '.join(about)})" if about else ""), fontsize=10)
+    # beside the panels, centred on them: clear of the title above
+    fig.legend(list(handles.values()), list(handles), loc="outside right center", fontsize=8, title=named(first))
     note = _rows_note(study, rows)
     if note:
         fig.supxlabel(f"warning: {note}", fontsize=8, color="C3")
