@@ -31,7 +31,9 @@ class ControllerSpec:
     den: tuple[float, ...] = param(PAPER_DEN, doc="denominator of C(s), descending powers of s", nonempty=True)
     feedback: str = param("measured", doc='"measured" (v_m) or "observer:<name>" (that observer\'s v_hat)')
     per_unit_inertia: bool = param(True, doc="C(s) is per unit inertia: the torque is J C(s)[e] (J of the axis)")
-    torque_limit: float | None = param(None, unit="N m", doc="motor torque limit |u| <= torque_limit", gt=0.0)
+    torque_limit: float | None = param(
+        None, unit="N m", doc="motor torque limit |u| <= torque_limit (anti-windup); none: no limit", gt=0.0
+    )
 
     def check(self, where: str, problems: Problems) -> None:
         """C(s) must be proper with a nonzero leading denominator coefficient."""

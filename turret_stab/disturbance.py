@@ -112,18 +112,20 @@ class Prescribed:
     drives (yaw, pitch and roll rates in rad/s; bounce velocity in m/s), each
     ``sum_i amplitude_i sin(2 pi frequency_i t + phase_i)``. An empty degree of freedom is held still."""
 
-    yaw_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="yaw rate harmonics")
-    yaw_frequency: tuple[float, ...] = param((), unit="Hz", doc="", ge=0.0)
-    yaw_phase: tuple[float, ...] = param((), unit="rad", doc="(default zeros)")
-    pitch_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="pitch rate harmonics")
-    pitch_frequency: tuple[float, ...] = param((), unit="Hz", doc="", ge=0.0)
-    pitch_phase: tuple[float, ...] = param((), unit="rad", doc="(default zeros)")
-    roll_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="roll rate harmonics")
-    roll_frequency: tuple[float, ...] = param((), unit="Hz", doc="", ge=0.0)
-    roll_phase: tuple[float, ...] = param((), unit="rad", doc="(default zeros)")
-    bounce_amplitude: tuple[float, ...] = param((), unit="m/s", doc="bounce velocity harmonics")
-    bounce_frequency: tuple[float, ...] = param((), unit="Hz", doc="", ge=0.0)
-    bounce_phase: tuple[float, ...] = param((), unit="rad", doc="(default zeros)")
+    yaw_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="amplitude of each yaw rate harmonic")
+    yaw_frequency: tuple[float, ...] = param((), unit="Hz", doc="frequency of each yaw rate harmonic", ge=0.0)
+    yaw_phase: tuple[float, ...] = param((), unit="rad", doc="phase of each yaw rate harmonic (default zeros)")
+    pitch_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="amplitude of each pitch rate harmonic")
+    pitch_frequency: tuple[float, ...] = param((), unit="Hz", doc="frequency of each pitch rate harmonic", ge=0.0)
+    pitch_phase: tuple[float, ...] = param((), unit="rad", doc="phase of each pitch rate harmonic (default zeros)")
+    roll_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="amplitude of each roll rate harmonic")
+    roll_frequency: tuple[float, ...] = param((), unit="Hz", doc="frequency of each roll rate harmonic", ge=0.0)
+    roll_phase: tuple[float, ...] = param((), unit="rad", doc="phase of each roll rate harmonic (default zeros)")
+    bounce_amplitude: tuple[float, ...] = param((), unit="m/s", doc="amplitude of each bounce velocity harmonic")
+    bounce_frequency: tuple[float, ...] = param((), unit="Hz", doc="frequency of each bounce velocity harmonic", ge=0.0)
+    bounce_phase: tuple[float, ...] = param(
+        (), unit="rad", doc="phase of each bounce velocity harmonic (default zeros)"
+    )
 
     def check(self, where: str, problems: Problems) -> None:
         for prefix in ("yaw_", "pitch_", "roll_", "bounce_"):
@@ -165,7 +167,7 @@ class Recorded:
     ``yaw_rate``, ``pitch_rate``, ``roll_rate`` (rad/s) and optionally ``bounce_velocity`` (m/s), no other. Times
     must increase strictly and cover the run; every value must be finite."""
 
-    path: str = param(doc="CSV file of hull rates (see the class docstring)")
+    path: str = param(doc="CSV file of hull rates, relative to the scenario file (its columns: above)")
     base: str = param("", doc="folder the path is relative to (set by the loader)")
 
     def _table(self) -> dict[str, np.ndarray]:
@@ -286,9 +288,9 @@ class Terrain:
     tracks: str = param("independent", doc="left and right profiles", choices=("independent", "identical"))
     road_seed: int | None = param(None, doc="seed of the road (default: the scenario's seed)", ge=0)
     ramp: float = param(10.0, unit="m", doc="distance over which the road's roughness fades in", ge=0.0)
-    yaw_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="steering yaw-rate harmonics")
-    yaw_frequency: tuple[float, ...] = param((), unit="Hz", doc="", ge=0.0)
-    yaw_phase: tuple[float, ...] = param((), unit="rad", doc="(default zeros)")
+    yaw_amplitude: tuple[float, ...] = param((), unit="rad/s", doc="amplitude of each steering yaw rate harmonic")
+    yaw_frequency: tuple[float, ...] = param((), unit="Hz", doc="frequency of each yaw rate harmonic", ge=0.0)
+    yaw_phase: tuple[float, ...] = param((), unit="rad", doc="phase of each yaw rate harmonic (default zeros)")
 
     def check(self, where: str, problems: Problems) -> None:
         _check_harmonics(self, "yaw_", where, problems)

@@ -40,7 +40,8 @@ coupling through the passive callback stays accurate (symplectic Euler is stable
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DriveSpec:
-    """The drive train of one axis (see the module docstring)."""
+    """The drive train of one axis: the motor a body of its own, coupled to the load by a spring and a damper
+    with optional backlash, behind an optional torque lag (the module docstring has the model)."""
 
     motor_inertia: float = param(unit="kg m^2", doc="rotor inertia reflected to the axis (times the gear ratio^2)",
                                  gt=0.0)  # fmt: skip

@@ -30,7 +30,8 @@ MAX_EXCITATION = 1e6
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ExcitationSpec:
-    """Motor torque harmonics added to an axis's command (see the module docstring)."""
+    """Motor torque harmonics added to an axis's command at every control sample, inside its torque limit (the
+    module docstring has the details)."""
 
     amplitude: tuple[float, ...] = param(unit="N m", doc="amplitude of each harmonic, at the motor", nonempty=True)
     frequency: tuple[float, ...] = param(unit="Hz", doc="frequency of each harmonic", ge=0.0, nonempty=True)

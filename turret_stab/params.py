@@ -25,6 +25,21 @@ MAX_UNKNOWN_KEYS = 50
 """Unknown keys of one table that are reported one by one (with a suggestion); the rest are counted."""
 
 
+class KeyDoc(typing.NamedTuple):
+    """The reference entry of a key that a loader checks by hand rather than through :func:`param` (a study's
+    keys, an axis's ``reference``): what :mod:`turret_stab.schema_doc` prints for it."""
+
+    type: str
+    """What the value is: "a string", "an integer from 1 to 10000", "a table", ..."""
+    default: str
+    """The default as TOML text, "required", or "" for none."""
+    doc: str
+    """What the key means."""
+    unit: str = ""
+    allowed: str = ""
+    """The values accepted, in words (a range, choices)."""
+
+
 class Registry(dict):
     """Component classes by ``kind``, as selected in one scenario table (``[friction] kind = ...``)."""
 

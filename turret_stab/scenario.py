@@ -30,7 +30,7 @@ from .friction import FRICTION_MODELS, PaperFriction
 from .inputs import MAX_TOML_BYTES, read_text_file, toml_error
 from .model import TurretModel, resolve_mjcf
 from .observers import OBSERVERS
-from .params import Problems, build, check, param
+from .params import KeyDoc, Problems, build, check, param
 from .sensors import SensorSpec
 from .shipped import other_kind, resolve
 
@@ -57,11 +57,14 @@ class _Top:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SimSpec:
-    """Simulation settings."""
+    """Simulation settings: the MuJoCo timestep, the control period, the model and the backend."""
 
     timestep: float = param(1e-4, unit="s", doc="MuJoCo timestep", gt=0.0)
     control_period: float | None = param(
-        None, unit="s", doc="controller/observer sample period, an integer multiple of timestep", gt=0.0
+        None,
+        unit="s",
+        doc="controller/observer sample period, an integer multiple of timestep; none: the timestep",
+        gt=0.0,
     )
     model: str = param("turret_azimuth", doc="MJCF file name under mjcf/ without .xml, or a path")
     backend: str = param(
@@ -260,6 +263,16 @@ REFERENCES = ("gun", "turret")
 """Where a two-axis azimuth loop's rate gyro sits (``[azimuth] reference``)."""
 REFERENCE_DEFAULT = {("two_axis", "azimuth"): "gun"}
 """The reference of an axis whose scenario names none, by (layout, axis); any other axis: "turret"."""
+AXIS_KEY_DOCS = {
+    "reference": KeyDoc(
+        "string",
+        '"gun"',
+        "where the azimuth's rate gyro sits: \"gun\", the gun gyro about its own z, the bore's traverse rate (the "
+        'motor torque carries 1 / cos(el)); "turret", the turret gyro about the azimuth axis',
+        allowed='"gun", "turret"; [azimuth] only',
+    ),
+}
+"""The keys of a two-axis ``[azimuth]`` or ``[elevation]`` table besides its :data:`AXIS_TABLES`."""
 _SECTIONS = ("sim", "hull", *AXIS_TABLES, "azimuth", "elevation", "gun", "vehicle")
 
 

@@ -29,16 +29,26 @@ def gyro_filter_gain(bandwidth: float, period: float) -> float:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class SensorSpec:
-    """The rate sensors of an axis: noise standard deviations in rad/s (``None`` takes the MJCF sensor's
+    """The rate sensors of an axis: noise standard deviations in rad/s (absent: the MJCF sensor's
     ``noise`` attribute), and the axis gyro's dynamics: a first-order low-pass of ``gyro_bandwidth`` Hz
     (:func:`gyro_filter_gain`) and then ``delay_samples`` whole control samples of transport delay. The
     controller and the observers see the gyro through both; the base gyro and the joint's rate
     sensor are unfiltered, and the trace's ``rate_measured`` is the gyro's raw reading v + n."""
 
-    turret_gyro_noise: float | None = param(None, unit="rad/s", doc="std of n on v (Eq. 24)", ge=0.0)
-    hull_gyro_noise: float | None = param(None, unit="rad/s", doc="std of the noise on v_d", ge=0.0)
+    turret_gyro_noise: float | None = param(
+        None,
+        unit="rad/s",
+        doc="std of n on the axis gyro v (Eq. 24); none: the MJCF sensor's noise attribute (0)",
+        ge=0.0,
+    )
+    hull_gyro_noise: float | None = param(
+        None,
+        unit="rad/s",
+        doc="std of the noise on the base gyro v_d; none: the MJCF sensor's noise attribute (0)",
+        ge=0.0,
+    )
     relative_rate_noise: float | None = param(
-        None, unit="rad/s", doc="std of the noise on v_r, the source of s(v_r)", ge=0.0
+        None, unit="rad/s", doc="std of the noise on v_r, the source of s(v_r); none: the MJCF sensor's (0)", ge=0.0
     )
     gyro_bandwidth: float = param(
         0.0, unit="Hz", doc="the axis gyro's first-order low-pass (0: none), see gyro_filter_gain", ge=0.0

@@ -55,7 +55,7 @@ from .errors import ScenarioError, name_problems, short_repr
 from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor, time_limit
 from .inputs import MAX_MJCF_BYTES, MAX_RECORDED_BYTES, MAX_TOML_BYTES, digest, study_base
 from .model import TurretModel
-from .params import is_finite_number
+from .params import KeyDoc, is_finite_number
 from .scenario import (
     MAX_NAME_CHARS,
     Scenario,
@@ -78,6 +78,58 @@ STUDY_KEYS = (
 )  # fmt: skip
 KINDS = ("grid", "monte_carlo", "sweep", "tune")
 MAX_SEEDS = 10_000
+STUDY_KEY_DOCS = {
+    "name": KeyDoc("string", "required", "the study's name", allowed="printable, at most 200 characters"),
+    "description": KeyDoc("string", '""', "free text"),
+    "kind": KeyDoc(
+        "string",
+        '"grid"',
+        "grid: the variants as given; monte_carlo: replicates, with [uncertain] draws; "
+        "sweep: the [[sweep]] values; tune: optuna's TPE over [space]",
+        allowed=", ".join(KINDS),
+    ),
+    "base": KeyDoc("string", "required", "the base scenario: a path relative to the study file, or a shipped name"),
+    "reference": KeyDoc(
+        "string",
+        '""',
+        "the variant (or level of the first factor) the others are compared with, seed by seed",
+        allowed="a variant or a level of the first factor",
+    ),
+    "seeds": KeyDoc(
+        "integer",
+        "1",
+        "noise seeds per variant, seed = s0 .. s0 + N - 1 from the variant's own; a "
+        "variant without noise runs once; --seeds replaces it",
+        allowed=f"1 to {MAX_SEEDS} (a Monte Carlo: at least 2)",
+    ),
+    "factors": KeyDoc(
+        "tables",
+        "",
+        "[factors.NAME]: level = {overrides}; the variants are the product of the levels, named level-level",
+        allowed="grid, monte_carlo",
+    ),
+    "variant": KeyDoc("array of tables", "", "[[variant]]: explicit variants (see below)", allowed="grid, monte_carlo"),
+    "uncertain": KeyDoc(
+        "tables", "", '[uncertain."KEY"]: scenario keys drawn per replicate (see below)', allowed="monte_carlo"
+    ),
+    "sweep": KeyDoc("array of tables", "", "[[sweep]]: the swept keys (see below)", allowed="sweep: 1 or 2 tables"),
+    "metric": KeyDoc(
+        "string",
+        "",
+        "the metric a sweep draws (absent: the first headline metric) or a tuning minimizes (required there)",
+        allowed="a metric of the run: rate_rms, los.std_mrad, ...",
+    ),
+}
+"""The reference of each of :data:`STUDY_KEYS` but the tuning's (:data:`turret_stab.tune.TUNE_KEY_DOCS`)."""
+VARIANT_KEY_DOCS = {
+    "name": KeyDoc("string", "required", "the variant's name", allowed="printable, unique in the study"),
+    "overrides": KeyDoc(
+        "table",
+        "{}",
+        'dotted scenario keys and values: { "compensation.observer" = "obs2" }; a table value replaces the whole table',
+    ),
+}
+"""The keys of a ``[[variant]]`` table."""
 
 
 @dataclass(frozen=True)

@@ -29,10 +29,33 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
 from .errors import short_repr
-from .params import is_finite_number, is_number
+from .params import KeyDoc, is_finite_number, is_number
 
 MAX_SWEEP_VALUES = 1000
 SPACINGS = ("values", "linspace", "geomspace", "logspace")
+SWEEP_KEY_DOCS = {
+    "key": KeyDoc("string", "required", 'the swept key, e.g. "observer.obs2.k1"', allowed="a dotted scenario key"),
+    "values": KeyDoc("array", "", "the values as given", allowed=f"1 to {MAX_SWEEP_VALUES} distinct values"),
+    "linspace": KeyDoc(
+        "[start, stop, count]",
+        "",
+        "count values evenly spaced from start to stop",
+        allowed=f"count 2 to {MAX_SWEEP_VALUES}",
+    ),
+    "geomspace": KeyDoc(
+        "[start, stop, count]",
+        "",
+        "count values geometrically spaced between the end values",
+        allowed=f"count 2 to {MAX_SWEEP_VALUES}",
+    ),
+    "logspace": KeyDoc(
+        "[start, stop, count]",
+        "",
+        "numpy's logspace: 10^start to 10^stop (exponents)",
+        allowed=f"count 2 to {MAX_SWEEP_VALUES}",
+    ),
+}
+"""The keys of a ``[[sweep]]`` table: ``key`` and exactly one of :data:`SPACINGS`."""
 
 
 @dataclass(frozen=True)

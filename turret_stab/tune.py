@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError, name_problems, short_repr
-from .params import is_finite_number, is_number
+from .params import KeyDoc, is_finite_number, is_number
 
 SPACE_TYPES = ("float", "int", "choice")
 TUNE_KEYS = ("space", "trials", "batch", "sampler_seed", "start", "validation_seeds")
@@ -44,6 +44,38 @@ MAX_TRIALS = 10_000
 MAX_BATCH = 64
 VALIDATION_SEED_OFFSET = 1_000_000
 """Validation replicates use seeds from the base seed plus this, apart from every tuning seed."""
+TUNE_KEY_DOCS = {
+    "space": KeyDoc("tables", "required", '[space."KEY"]: the searched scenario keys (see below)'),
+    "trials": KeyDoc("integer", "32", "trials TPE runs, each over the study's seeds", allowed=f"1 to {MAX_TRIALS}"),
+    "batch": KeyDoc(
+        "integer",
+        "2",
+        "trials asked together and run in parallel (the results do not depend on --jobs)",
+        allowed=f"1 to {MAX_BATCH}",
+    ),
+    "sampler_seed": KeyDoc("integer", "0", "the TPE sampler's seed", allowed="0 to 2^32 - 1"),
+    "start": KeyDoc(
+        "table",
+        "{}",
+        "[start]: the first trial (e.g. the paper's gains)",
+        allowed="searched keys, values inside the space",
+    ),
+    "validation_seeds": KeyDoc(
+        "integer",
+        "0",
+        "the best and the start trial re-run on this many fresh seeds, paired (needs [start])",
+        allowed="0 to 10000",
+    ),
+}
+"""The reference of each of :data:`TUNE_KEYS` (``kind = "tune"`` only)."""
+SPACE_KEY_DOCS = {
+    "type": KeyDoc("string", "required", "a number, an integer, or one of the choices", allowed=", ".join(SPACE_TYPES)),
+    "low": KeyDoc("number", "required", "float, int: lower end", allowed="finite (an integer for int)"),
+    "high": KeyDoc("number", "required", "float, int: upper end", allowed="above low"),
+    "log": KeyDoc("boolean", "false", "float, int: sample in log space", allowed="true needs low > 0"),
+    "choices": KeyDoc("array", "required", "choice: the values tried", allowed="2 or more distinct values"),
+}
+"""The keys of a ``[space."KEY"]`` table: float and int take type, low, high, log; choice takes type, choices."""
 
 
 @dataclass(frozen=True)

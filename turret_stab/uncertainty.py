@@ -25,10 +25,21 @@ from typing import Any
 import numpy as np
 
 from .errors import short_repr
-from .params import is_finite_number, is_number
+from .params import KeyDoc, is_finite_number, is_number
 
 DISTRIBUTIONS = {"uniform": ("low", "high"), "normal": ("mean", "std"), "lognormal": ("median", "sigma")}
 """Each distribution's two parameters, in the order :class:`Uncertain` keeps them."""
+UNCERTAIN_KEY_DOCS = {
+    "distribution": KeyDoc("string", "required", "the distribution drawn from", allowed=", ".join(DISTRIBUTIONS)),
+    "low": KeyDoc("number", "required", "uniform: lower end", allowed="finite"),
+    "high": KeyDoc("number", "required", "uniform: upper end", allowed="above low"),
+    "mean": KeyDoc("number", "required", "normal: mean", allowed="finite"),
+    "std": KeyDoc("number", "required", "normal: standard deviation", allowed="> 0"),
+    "median": KeyDoc("number", "required", "lognormal: median (the log is normal about ln(median))", allowed="> 0"),
+    "sigma": KeyDoc("number", "required", "lognormal: standard deviation of the log", allowed="> 0"),
+    "relative": KeyDoc("boolean", "false", "the draw multiplies the variant's own value of the key"),
+}
+"""The keys of an ``[uncertain."KEY"]`` table: ``distribution``, its two parameters, ``relative``."""
 
 
 @dataclass(frozen=True)

@@ -59,7 +59,8 @@ would pull the hull toward the road at the sample's step (off the road with ``li
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class VehicleSpec:
-    """Suspension of the two-axis vehicle (see the module docstring)."""
+    """Suspension of the two-axis vehicle: per road-wheel station a spring and a damper between the hull and the
+    road, the same stations on both tracks (the module docstring has the model)."""
 
     station_x: tuple[float, ...] = param(
         DEFAULT_STATIONS, unit="m", doc="road-wheel stations forward of the pitch/roll axes (each side)", nonempty=True,
