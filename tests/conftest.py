@@ -19,8 +19,12 @@ if "MUTANT_UNDER_TEST" in os.environ:  # under mutmut: numba cannot compile mutm
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENARIOS = ROOT / "scenarios"
-README = (ROOT / "README.md").read_text(encoding="utf-8")
-"""The README's text: tests check the statements it makes."""
+DOCS = ROOT / "docs"
+
+
+def doc(page: str) -> str:
+    """The text of the manual's page ``docs/PAGE``: tests check the statements it makes."""
+    return (DOCS / page).read_text(encoding="utf-8")
 
 
 def scenario(name: str, **overrides: Any) -> Scenario:

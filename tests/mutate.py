@@ -1,4 +1,4 @@
-"""Mutation run for developers (slow, not in CI; see the README, "Mutation testing").
+"""Mutation run for developers (slow, not in CI; see docs/testing.md, "Mutation testing").
 
 Single-point AST mutations of ``turret_stab/`` (``+ - * / **`` swapped, comparisons flipped, ``is``
 and ``in`` negated, ``and``/``or`` swapped, ``not`` and unary minus dropped, numbers + 1, booleans

@@ -23,7 +23,7 @@ from pathlib import Path
 import dask
 import distributed
 import pytest
-from conftest import README
+from conftest import doc
 
 from turret_stab import execution
 from turret_stab.cli import main
@@ -129,7 +129,7 @@ def test_workers_are_checked_for_version_and_threads():
 
 
 def test_the_cluster_limits_are_the_readmes_and_the_retries_dasks_default():
-    text = " ".join(README.split())
+    text = " ".join(doc("studies.md").split())
     assert execution.CLUSTER_RETRIES == dask.config.get("distributed.scheduler.allowed-failures") == 3
     assert "up to 3 times (dask's default `allowed-failures`)" in text
     assert execution.NO_WORKER_WAIT == 60 and "no usable worker for 60 s, stops the study with exit 5" in text

@@ -169,3 +169,51 @@ def test_the_reference_states_the_papers_values_and_units():
     assert "| `stribeck_decay` | number | `138.0` | s/rad |" in text
     assert f"| `num` | array of numbers | `[{1.509e5!r}, {1.509e5 * 103.6!r}]` |" in text
     assert "| `k2` | number | required | 1/s^2 | > 0 |" in text
+
+
+def _anchors(text: str) -> set[str]:
+    """GitHub's heading anchors: lowercased, punctuation but '-' and '_' dropped, spaces as '-', repeats
+    numbered."""
+    seen: dict[str, int] = {}
+    out = set()
+    body = re.sub(r"```.*?```", "", text, flags=re.S)
+    for heading in re.findall(r"^#+ (.+)$", body, re.M):
+        slug = re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        n = seen.get(slug, 0)
+        seen[slug] = n + 1
+        out.add(slug if n == 0 else f"{slug}-{n}")
+    return out
+
+
+PAGES = [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_every_relative_link_resolves(page):
+    text = page.read_text(encoding="utf-8")
+    prose = re.sub(r"```.*?```", "", text, flags=re.S)
+    links = re.findall(r"\]\(([^)\s]+)\)", prose)
+    assert page.name != "README.md" or len(links) >= 10
+    for link in links:
+        if re.match(r"[a-z]+:", link):  # https:, mailto:
+            continue
+        target, _, anchor = link.partition("#")
+        path = (page.parent / target).resolve() if target else page
+        assert path.exists(), f"{page.name}: {link}: no such file"
+        assert ROOT in path.parents or path == ROOT, f"{page.name}: {link}: outside the repository"
+        if anchor:
+            assert path.suffix == ".md", f"{page.name}: {link}: an anchor into a file that is not Markdown"
+            assert anchor in _anchors(path.read_text(encoding="utf-8")), f"{page.name}: {link}: no such heading"
+
+
+def test_the_docs_have_a_contents_page_that_links_every_page():
+    index = (DOCS / "README.md").read_text(encoding="utf-8")
+    for page in DOCS.glob("*.md"):
+        if page.name != "README.md":
+            assert f"]({page.name})" in index, f"docs/README.md does not link {page.name}"
+            assert page.read_text(encoding="utf-8").startswith("# "), f"{page.name} has no title"
+
+
+def test_no_page_points_at_a_folder_a_clone_lacks():
+    for path in [*PAGES, *ROOT.glob("tests/*.py"), *ROOT.glob("turret_stab/*.py"), *ROOT.glob("scenarios/**/*.toml")]:
+        assert "shared/" + "seed" not in path.read_text(encoding="utf-8"), path

@@ -1,4 +1,4 @@
-"""The README's extension example, run as written: a user friction model registered at run time
+"""The extension example of docs/extending.md, run as written: a user friction model registered at run time
 plugs into validation and the loop without touching either."""
 
 from __future__ import annotations
@@ -21,11 +21,11 @@ from turret_stab.params import param
 from turret_stab.scenario import load_model
 from turret_stab.stability import axis_poles
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+EXTENDING = Path(__file__).resolve().parents[1] / "docs" / "extending.md"
 
 
 def _example() -> str:
-    section = README.read_text(encoding="utf-8").split("## Extending", 1)[1]
+    section = EXTENDING.read_text(encoding="utf-8").split("# Extending", 1)[1]
     return re.search(r"```python\n(.*?)```", section, re.S).group(1)
 
 
@@ -41,7 +41,7 @@ def coulomb_only(tmp_path, monkeypatch):
         sys.modules.pop("user_friction", None)
 
 
-def test_the_readme_friction_model_registers_validates_and_runs(coulomb_only):
+def test_the_manuals_friction_model_registers_validates_and_runs(coulomb_only):
     assert FRICTION_MODELS["coulomb_only"] is coulomb_only and coulomb_only.kind == "coulomb_only"
     with pytest.raises(ScenarioError) as exc:
         scenario("paper_fig3", friction={"kind": "coulomb_only", "coulomb": -1.0})

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import README, ROOT, SCENARIOS
+from conftest import ROOT, SCENARIOS, doc
 
 from turret_stab import ConcurrentRunError, ScenarioError, load_scenario, run
 from turret_stab.cli import main
@@ -103,7 +103,7 @@ SCENARIO_CASES = [
     ("study_too_many_variants", "compare", study("[factors.x]\n" + levels(40) + "[factors.y]\n" + levels(40)),
      "too many variants (got 1600"),
     ("study_1001_variants", "compare", study("[factors.x]\n" + levels(1001)),
-     "too many variants (got 1001, expected at most 1000;"),  # the README: "1,000 study variants"
+     "too many variants (got 1001, expected at most 1000;"),  # docs/running.md: "1,000 study variants"
     ("study_too_many_runs", "compare", study("seeds = 100\n[factors.x]\n" + levels(200)), "too many runs"),
     ("study_nested", "compare", study("x = " + "[" * 3000 + "]" * 3000 + "\n"), "nested too deeply"),
     ("study_missing_base", "compare", lambda f: write(f, 'name = "s"\n', "study.toml"), "base: missing"),
@@ -267,11 +267,11 @@ def test_the_run_count_adds_the_explicit_variants_to_the_factor_grid(tmp_path):
 
 def test_study_validation_stops_after_200_problems_and_says_how_many_variants_it_left(tmp_path):
     """250 variants with one bad value each: the first 201 are reported, then where checking stopped (the
-    README: "until more than 200 problems are found").
+    docs/running.md: "until more than 200 problems are found").
     (Before, a study's first refused variant hid the problems of every later one.)"""
     from turret_stab.study import load_study
 
-    assert "checked until more than 200 problems are found" in " ".join(README.split())
+    assert "checked until more than 200 problems are found" in " ".join(doc("running.md").split())
     bad = "".join(f'[[variant]]\nname = "v{i}"\noverrides = {{ "duration" = -1.0 }}\n' for i in range(250))
     with pytest.raises(ScenarioError) as exc:
         load_study(study(bad)(tmp_path))

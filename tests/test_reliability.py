@@ -13,7 +13,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
-from conftest import README, SCENARIOS, scenario
+from conftest import SCENARIOS, doc, scenario
 
 from turret_stab import run
 from turret_stab.cli import main
@@ -104,7 +104,7 @@ def test_a_saturated_unstable_loop_trips_the_rate_limit_at_the_time_of_its_last_
     assert err.signal == "rate/v" and abs(err.trace.rate[-1]) > 1e3 >= np.max(np.abs(err.trace.rate[:-1]))
     assert err.time == pytest.approx((len(err.trace) - 1) * 1e-4, abs=1e-12) == pytest.approx(0.279, abs=0.01)
     assert f"diverged at t = {err.time:.6g} s: rate/v = " in str(err) and str(err).endswith("rad/s (limit 1000)")
-    assert "(|v| > 1e3 rad/s)" in README  # the limit, as documented
+    assert "(|v| > 1e3 rad/s)" in doc("running.md")  # the limit, as documented
 
 
 def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
@@ -272,8 +272,8 @@ def test_two_threads_cannot_run_at_once_and_the_callbacks_are_restored(monkeypat
 
 
 def test_an_observer_estimate_at_the_documented_1e6_limit_is_kept_and_beyond_it_diverges():
-    """The README: an estimate "> 1e6" is a divergence. Observer 1 starts at its ``initial`` (sample 0)."""
-    assert "observer estimate (> 1e6)" in README
+    """docs/running.md: an estimate "> 1e6" is a divergence. Observer 1 starts at its ``initial`` (sample 0)."""
+    assert "observer estimate (> 1e6)" in doc("running.md")
     watching = {"name": "o", "kind": "reduced_order", "gain": 20.0}
     at_limit = scenario(
         "paper_fig3_noisefree", duration=0.01, metrics_start=0.0, observer=[{**watching, "initial": 1e6}]

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import README, SCENARIOS, parameter_classes, scenario
+from conftest import SCENARIOS, doc, parameter_classes, scenario
 
 from turret_stab import load_scenario, run
 from turret_stab.cli import main
@@ -114,14 +114,14 @@ def test_scenario_tables_and_components_are_frozen_keyword_only_values():
             setattr(value, dataclasses.fields(value)[0].name, "changed")
 
 
-def test_the_readme_states_each_friction_models_defaults_as_the_code_has_them():
+def test_the_manual_states_each_friction_models_defaults_as_the_code_has_them():
     """The "More friction kinds" table (``| `kind` | `key` value unit, ... |``), read back; the paper's
     row is Eq. (22)'s values, an independent statement of the defaults."""
     import re
 
     from turret_stab.friction import FRICTION_MODELS
 
-    rows = dict(re.findall(r"^\| `(\w+)` \| (`.*?) \| ", README, re.M))
+    rows = dict(re.findall(r"^\| `(\w+)` \| (`.*?) \| ", doc("scenarios.md"), re.M))
     assert set(FRICTION_MODELS) <= set(rows)
     for kind, cls in FRICTION_MODELS.items():
         stated = re.findall(r"`(\w+)` ([0-9.e]+)(/[0-9.]+)?", rows[kind])
@@ -133,8 +133,8 @@ def test_the_readme_states_each_friction_models_defaults_as_the_code_has_them():
     assert (FRICTION_MODELS["paper"]().coulomb, FRICTION_MODELS["paper"]().stribeck_decay) == (0.05, 138.0)
 
 
-def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
-    """Lines ``key = ...  # ... (default X)`` of the README's schema block, under their ``[section]``."""
+def test_the_manual_schema_states_each_default_it_names_as_the_code_has_it():
+    """Lines ``key = ...  # ... (default X)`` of the schema block in docs/scenarios.md, under their ``[section]``."""
     import re
     import tomllib
 
@@ -143,7 +143,7 @@ def test_the_readme_schema_states_each_default_it_names_as_the_code_has_it():
     from turret_stab.scenario import CompensationSpec, SimSpec, _Top
     from turret_stab.sensors import SensorSpec
 
-    block = README.split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
+    block = doc("scenarios.md").split("Schema (TOML", 1)[1].split("```toml", 1)[1].split("```", 1)[0]
     classes = {"": _Top, "sim": SimSpec, "compensation": CompensationSpec, "sensors": SensorSpec, "drive": DriveSpec,
                "excitation": ExcitationSpec}  # fmt: skip
     section, stated = "", []
@@ -164,7 +164,7 @@ def test_documents_nested_to_the_readmes_32_levels_load_and_one_level_more_is_re
     from turret_stab.errors import ScenarioError
     from turret_stab.scenario import nesting_depth, parse_toml
 
-    assert "32 levels of nesting" in README
+    assert "32 levels of nesting" in doc("running.md")
     assert [nesting_depth(v) for v in (1.0, [], [1], {"a": [1, {"b": 2}]}, [[[]], 1])] == [0, 0, 1, 3, 2]
     arrays = lambda n: "x = " + "[" * n + "1" + "]" * n + "\n"  # noqa: E731  (n arrays in the root table)
     tables = lambda n: "x = " + "{a = " * n + "1" + "}" * n + "\n"  # noqa: E731

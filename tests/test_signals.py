@@ -1,6 +1,6 @@
 """Signals wherever they land, and a damaged numba cache: the faults injected at a known point, the promise checked.
 
-The promise (README, "Reliability"): Ctrl-C, SIGTERM, SIGHUP and SIGQUIT end a command with 128 + n (130
+The promise (docs/running.md, "Reliability"): Ctrl-C, SIGTERM, SIGHUP and SIGQUIT end a command with 128 + n (130
 for Ctrl-C) and one line on stderr, no traceback, no "Exception ignored", and nothing left: no output
 folder, no partial folder, no lock; a study keeps its journal. A damaged or unusable numba cache costs a
 compilation, never the run. Each process test places its fault at an observed point (a harness hook in

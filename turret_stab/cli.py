@@ -525,7 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
                        "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
-                       "runs code on its workers: see the README)")  # fmt: skip
+                       "runs code on its workers: see docs/studies.md)")  # fmt: skip
     p_cmp.add_argument("--tls-ca-file", metavar="PEM", help="with --cluster tls://: the CA certificate that signed "
                        "the scheduler's and workers' certificates")  # fmt: skip
     p_cmp.add_argument("--tls-cert", metavar="PEM", help="with --cluster tls://: this client's certificate (signed by "

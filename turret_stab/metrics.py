@@ -171,8 +171,8 @@ class _AxisMetrics:
 class MetricsAccumulator:
     """A sink (``add(block, start)``) that accumulates the metrics of a run.
 
-    The paper's one-axis turret gives the keys of the README's table at the top level. A two-axis run
-    gives them per axis under ``axes.<name>`` (without ``hull_tracking_error``, which moves to ``hull``),
+    The paper's one-axis turret gives the keys of the table in docs/running.md ("Metrics") at the top level. A
+    two-axis run gives them per axis under ``axes.<name>`` (without ``hull_tracking_error``, which moves to ``hull``),
     and ``los`` (line of sight) and ``hull`` (the hull's motion) sections.
     """
 
@@ -222,7 +222,7 @@ class MetricsAccumulator:
         m["lifted"].add(v["stations_lifted"][window])
 
     def result(self) -> dict[str, Any]:
-        """Metrics (see README, "Metrics"); keys and units are part of the product."""
+        """Metrics (see docs/running.md, "Metrics"); keys and units are part of the product."""
         head = {
             "scenario": self.scenario.name,
             "window_s": [float(self.scenario.metrics_start), float(self.scenario.duration)],

@@ -52,7 +52,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     for key, name in summary["scenarios"].items():
         lines.append(f"  {key:<16}{name:<24}{summary['rate_rms'][key]:>18.4g}")
     lines.append(
-        f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms (one seed; see the README)"
+        f"  improvement fig3 -> fig5: {summary['improvement_ratio']:.2f}x in rate_rms "
+        "(one seed; over seeds: docs/findings.md)"
     )
     lines.append(f"  improvement noise-free: {summary['improvement_ratio_noise_free']:.2f}x in rate_rms")
     lines.append(f"  {'observer (fig4)':<16}{'estimate mean (N m)':>24}{'std (N m)':>18}")
