@@ -30,6 +30,24 @@ def test_the_committed_reference_is_the_generated_one():
     assert REFERENCE.read_text(encoding="utf-8") == reference(), "docs/reference.md is stale: regenerate it"
 
 
+def test_a_users_registered_kind_does_not_change_the_reference():
+    """A plugin's kinds are its own to document: the reference is the package's whatever was imported."""
+    from dataclasses import dataclass
+
+    from turret_stab.friction import FRICTION_MODELS, register
+    from turret_stab.params import param
+
+    @register("zz_user_kind")
+    @dataclass(frozen=True, slots=True, kw_only=True)
+    class UserKind:
+        level: float = param(0.1, unit="N m", doc="a user's level")
+
+    try:
+        assert reference() == REFERENCE.read_text(encoding="utf-8")
+    finally:
+        FRICTION_MODELS.pop("zz_user_kind")
+
+
 def _sections() -> dict[str, set[str]]:
     """Heading -> the keys of the table rows under it (up to the next heading), for the scenario part and the
     study part apart (their headings repeat: "Top level")."""

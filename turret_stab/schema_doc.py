@@ -113,10 +113,16 @@ def summary(cls: type) -> str:
     return markdown(" ".join(doc.split("\n\n", 1)[0].split()))
 
 
+def builtin(registry: dict[str, type]) -> dict[str, type]:
+    """The kinds of ``registry`` that this package defines."""
+    return {kind: cls for kind, cls in registry.items() if cls.__module__.split(".")[0] == __package__}
+
+
 def _kinds(heading: str, registry: dict[str, type], default: str | None, level: str = "####") -> list[str]:
-    """One section per registered kind of a ``kind``-selected table."""
+    """One section per built-in kind of a ``kind``-selected table (a user's or a plugin's registered kinds are
+    theirs to document: the reference is the same whatever was imported)."""
     out = []
-    for kind, cls in registry.items():
+    for kind, cls in builtin(registry).items():
         mark = " (the default)" if kind == default else ""
         out += [f'{level} {heading} kind = "{kind}"', "", f'`kind = "{kind}"`{mark}: {summary(cls)}', ""]
         out += [table(field_rows(cls)), ""]
@@ -166,7 +172,7 @@ def reference() -> str:
         "",
         "### [hull]",
         "",
-        f'The hull\'s motion, chosen by `kind` (one of {", ".join(HULL_PROFILES)}; default `"harmonics"`). '
+        f'The hull\'s motion, chosen by `kind` (one of {", ".join(builtin(HULL_PROFILES))}; default `"harmonics"`). '
         "Required. `harmonics` moves the yaw only (the paper's hull); `prescribed`, `recorded` and `terrain` need "
         "the two-axis model.",
         "",
@@ -185,7 +191,7 @@ def reference() -> str:
         "",
         "#### [friction]",
         "",
-        f'The bearing\'s friction, chosen by `kind` (one of {", ".join(FRICTION_MODELS)}; default `"paper"`, '
+        f'The bearing\'s friction, chosen by `kind` (one of {", ".join(builtin(FRICTION_MODELS))}; default `"paper"`, '
         "Eq. (22)).",
         "",
         *_kinds("[friction]", FRICTION_MODELS, "paper", "#####"),
@@ -203,8 +209,8 @@ def reference() -> str:
         "",
         "#### [[observer]]",
         "",
-        f"Any number of observers side by side, each chosen by `kind` (required: one of {', '.join(OBSERVERS)}) "
-        "and named by `name`.",
+        "Any number of observers side by side, each chosen by `kind` (required: one of "
+        f"{', '.join(builtin(OBSERVERS))}) and named by `name`.",
         "",
         *_kinds("[[observer]]", OBSERVERS, None, "#####"),
         "#### [compensation]",
