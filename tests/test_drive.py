@@ -155,3 +155,34 @@ def test_an_elevated_gun_on_a_compliant_drive_starts_untwisted():
     tm = load_model(s)
     el = tm.axis("elevation")
     assert tm.initial_qpos[el.qpos] == tm.initial_qpos[el.rotor_qpos] == 0.3
+
+
+def test_a_disturbance_observers_compensation_enters_the_pre_check():
+    """On the rigid plant the DOB's inverse model is exact, so the loop keeps its poles and adds Q's Tustin pole
+    (1 - w T/2) / (1 + w T/2) and two at 0 (the last reading and the last torque). On the 7.1 Hz drive under
+    a 1 Hz PI, a DOB at 1 rad/s is stable and at 10 rad/s unstable (its inverse model is the rigid one), and
+    MuJoCo agrees: frictionless, the 10 rad/s run grows out of bounds while the 1 rad/s run stays put."""
+    from turret_stab.errors import SimulationError
+    from turret_stab.stability import closed_loop_matrix
+
+    def dob(bandwidth: float) -> dict:
+        return {"observer": [{"name": "dob", "kind": "dob", "bandwidth": bandwidth}], "compensation.observer": "dob",
+                "controller.feedback": "measured"}  # fmt: skip
+
+    plain = np.linalg.eigvals(closed_loop_matrix(load_scenario(FIG5).axes[0], 1e-4, 1.0)[0])
+    matrix, feedback, _ = closed_loop_matrix(load_scenario(FIG5, dob(200.0)).axes[0], 1e-4, 1.0)
+    q_pole = (1 - 200.0 * 1e-4 / 2) / (1 + 200.0 * 1e-4 / 2)
+    expected = np.sort_complex(np.concatenate([plain, [q_pole, 0.0, 0.0]]))
+    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(matrix)), expected, atol=1e-7)
+    assert "compensation from dob (its linear loop)" in feedback
+
+    slow = {**drive(damping=0.2 * math.sqrt(K * 5.0) / 5.0), **IDEAL, "controller.num": [2 * math.pi, math.pi**2],
+            "controller.den": [1.0, 0.0], "duration": 6.0}  # fmt: skip
+    assert closed_loop_poles(load_scenario(FIG5, {**slow, **dob(1.0)})).stable
+    unstable = load_scenario(FIG5, {**slow, **dob(10.0)})
+    report = closed_loop_poles(unstable)
+    assert not report.stable and 7.0 < report.mode_frequency < 8.0  # at the drive's 7.1 Hz
+    settled = run(load_scenario(FIG5, {**slow, **dob(1.0)})).trace.rate
+    assert np.max(np.abs(settled[-10000:])) < 2 * np.max(np.abs(settled[10000:20000]))
+    with pytest.raises(SimulationError):
+        run(unstable)

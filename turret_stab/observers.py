@@ -205,6 +205,29 @@ class DisturbanceObserverSpec:
     def build(self, period: float, inertia: float = 1.0) -> DisturbanceObserver:
         return DisturbanceObserver(self.name, self.bandwidth, self.order, period, inertia)
 
+    def compensation_model(self, period: float, inertia: float = 1.0) -> tuple[np.ndarray, ...]:
+        """(A, B_u, B_v, C, D_u, D_v) of the compensated ``d_hat``, for the stability pre-check: with the state
+        ``x = [z_0..z_{n-1}, v_m[k-1]]`` (Q's and the last reading), ``x[k+1] = A x + B_u u[k-1] + B_v v_m[k]``
+        and ``d_hat[k] = C x + D_u u[k-1] + D_v v_m[k]`` (the update above, exactly; linear in all)."""
+        b, a = tustin(*_binomial_lowpass(self.bandwidth, self.order), period)
+        n, gain = len(a) - 1, inertia / period
+
+        def update(x: np.ndarray, u: float, v: float) -> tuple[np.ndarray, float]:
+            residual = u - gain * (v - x[n])
+            d_hat = b[0] * residual + (x[0] if n else 0.0)
+            nxt = np.zeros(n + 1)
+            for i in range(n):
+                nxt[i] = (x[i + 1] if i + 1 < n else 0.0) + b[i + 1] * residual - a[i + 1] * d_hat
+            nxt[n] = v
+            return nxt, d_hat
+
+        columns = [update(e, 0.0, 0.0) for e in np.eye(n + 1)] + [update(np.zeros(n + 1), 1.0, 0.0),
+                                                                  update(np.zeros(n + 1), 0.0, 1.0)]  # fmt: skip
+        big_a = np.column_stack([c[0] for c in columns[: n + 1]])
+        c_row = np.array([c[1] for c in columns[: n + 1]])
+        (b_u, d_u), (b_v, d_v) = columns[n + 1], columns[n + 2]
+        return big_a, b_u[:, None], b_v[:, None], c_row, np.array([d_u]), np.array([d_v])
+
 
 class DisturbanceObserver(KernelObserver):
     """Tustin Q on u[k-1] - J (v_m[k] - v_m[k-1]) / T; 0 at the first sample."""

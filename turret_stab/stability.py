@@ -10,10 +10,13 @@ Per axis the loop is a discrete linear system at the control period T:
   prediction's linear friction) acts on the load.
 * the gyro's low-pass and transport delay (:class:`~turret_stab.sensors.SensorSpec`), as the loop runs them;
 * the Tustin controller (times J when it is given per unit inertia), and, when the feedback is an
-  observer's ``v_hat``, that observer's rate dynamics with s(v_r) = 0, driven by the measured rate.
+  observer's ``v_hat``, that observer's rate dynamics with s(v_r) = 0, driven by the measured rate;
+* a compensation whose observer is linear (``compensation_model``: the disturbance observer, its Q on
+  ``u[k-1] - J (v_m[k] - v_m[k-1]) / T`` added to the torque); a Coulomb observer's ``f_hat s(v_r)`` is
+  left out (s(v_r) = 0), and the report says which.
 
-J is the axis's (load plus rotor). Friction and compensation are left out, so a stable pre-check
-does not prove the nonlinear loop stable; an unstable one means it is not. The report names the
+J is the axis's (load plus rotor). Friction is left out, so a stable pre-check does not prove the
+nonlinear loop stable; an unstable one means it is not. The report names the
 frequency of the least stable mode, ``|arg z| / (2 pi T)``.
 """
 
@@ -165,24 +168,42 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
             feedback += " (treated as measured: this observer kind gives no linear model)"
     a_o, b_u, b_v, c_o = estimator if estimator is not None else (np.zeros((0, 0)),) * 4
     m = a_o.shape[0]
+    compensation = None
+    comp_name = getattr(getattr(axis, "compensation", None), "observer", "") or ""
+    if comp_name:
+        comp_spec = axis.observer(comp_name)
+        if hasattr(comp_spec, "compensation_model"):
+            compensation = comp_spec.compensation_model(period, inertia)
+            feedback += f", compensation from {comp_name} (its linear loop)"
+        else:
+            feedback += f", compensation from {comp_name} left out (s(v_r) = 0)"
+    a_c, b_cu, b_cv, c_c, d_cu, d_cv = compensation if compensation is not None else (np.zeros((0, 0)),) * 6
+    mc = a_c.shape[0]
     f = int(filtered)
-    sizes = [p, f, delay, n, m]  # plant, the filter's last output, the delay line (oldest first), C(z), observer
+    held = int(compensation is not None)  # the last applied torque, which the compensation's observer reads
+    # plant, the filter's last output, the delay line (oldest first), C(z), v_hat's observer, the compensation's
+    sizes = [p, f, delay, n, m, mc, held]
     offsets = np.cumsum([0, *sizes])
 
     def step(x: np.ndarray) -> np.ndarray:
-        xp, y_prev, line, z, xo = (x[offsets[i] : offsets[i + 1]] for i in range(5))
+        xp, y_prev, line, z, xo, xc, u_held = (x[offsets[i] : offsets[i + 1]] for i in range(7))
         reading = float(plant.c[0] @ xp)
         y = y_prev[0] + alpha * (reading - y_prev[0]) if filtered else reading
         measured = line[0] if delay else y
         e = -(float(c_o @ xo) if m else measured)
-        u = b[0] * e + (z[0] if n else 0.0)
+        u_f = b[0] * e + (z[0] if n else 0.0)
         z_next = np.zeros(n)
         for i in range(n):
-            z_next[i] = (z[i + 1] if i + 1 < n else 0.0) + b[i + 1] * e - a[i + 1] * u
+            z_next[i] = (z[i + 1] if i + 1 < n else 0.0) + b[i + 1] * e - a[i + 1] * u_f
+        u = u_f
+        xc_next = xc
+        if compensation is not None:  # observers update before the controller, from u[k-1] and v_m[k]
+            u = u_f + float(c_c @ xc + d_cu[0] * u_held[0] + d_cv[0] * measured)
+            xc_next = a_c @ xc + b_cu[:, 0] * u_held[0] + b_cv[:, 0] * measured
         xo_next = a_o @ xo + (b_u[:, 0] * u + b_v[:, 0] * measured if m else 0.0)
         line_next = np.concatenate([line[1:], [y]]) if delay else line
         return np.concatenate([plant.a @ xp + plant.b[:, 0] * u, [y] if filtered else [], line_next, z_next,
-                               np.atleast_1d(xo_next)[:m]])  # fmt: skip
+                               np.atleast_1d(xo_next)[:m], xc_next, [u] if held else []])  # fmt: skip
 
     size = int(offsets[-1])
     matrix = np.column_stack([step(col) for col in np.eye(size)])
