@@ -79,15 +79,19 @@ def test_a_shortened_run_that_still_reaches_metrics_start_keeps_it_and_says_so(e
 @pytest.mark.parametrize(
     ("option", "words"),
     [
-        ("sensors.turret_gyro_nois=0", "sensors.turret_gyro_nois: unknown key"),
-        ("friction.coulomb=-1", "friction.coulomb: out of range (got -1.0"),
+        ("sensors.turret_gyro_nois=0", "error: --set sensors.turret_gyro_nois=0: unknown key"),
+        ("friction.coulomb=-1", "error: --set friction.coulomb=-1: out of range (got -1.0"),
+        ("compensation.sign=measurd", "error: --set compensation.sign=measurd: unknown value (got 'measurd'"),
         ("compensation.sign=measurd", "did you mean 'measured'?"),
         ("novalue", "expected key=value"),
     ],
 )
 def test_set_is_validated_like_the_file(elsewhere, capsys, option, words):
+    """A problem in a key --set changed names that --set, not the shipped file it was applied to."""
     assert main(["run", "paper_fig5", "--out", "o", "--set", option, *FAST]) == 2
-    assert words in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert words in err
+    assert "paper_fig5.toml" not in err
     assert not (elsewhere / "o").exists()
 
 

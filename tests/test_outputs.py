@@ -142,7 +142,7 @@ def test_a_symlinked_out_is_written_through(workdir):
     (workdir / "link").symlink_to(workdir / "real")
     assert main(["run", str(scenario), "--out", "link", "--force", *FAST]) == 0
     assert (workdir / "link").is_symlink() and os.readlink(workdir / "link") == str(workdir / "real")
-    assert sorted(p.name for p in (workdir / "real").iterdir()) == ["metrics.json"]
+    assert sorted(p.name for p in (workdir / "real").iterdir()) == ["metrics.json", "provenance.json", "scenario.toml"]
     assert sorted(p.name for p in workdir.iterdir()) == ["inputs", "link", "real"]
 
 
@@ -177,7 +177,7 @@ def test_a_replaced_folder_that_cannot_be_deleted_leaves_the_new_results_in_plac
 
     monkeypatch.setattr(os, "unlink", refuse)
     assert main(["run", str(scenario), "--out", "out", "--force", *FAST]) == 0
-    assert listing(workdir / "out") == ["metrics.json"]
+    assert listing(workdir / "out") == ["metrics.json", "provenance.json", "scenario.toml"]
     assert [p.name for p in workdir.glob(".out.replaced-*")] == [f".out.replaced-{os.getpid()}"]
 
 

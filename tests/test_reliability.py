@@ -191,7 +191,7 @@ def test_non_empty_out_is_refused_unless_forced(tmp_path, capsys):
     assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures"]) == 2
     assert "not empty" in capsys.readouterr().err and (out / "keep.txt").exists()
     assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures", "--force"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "provenance.json", "scenario.toml"]
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["run", str(path), "--out", str(empty), "--no-recording", "--no-figures"]) == 0

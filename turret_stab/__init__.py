@@ -22,6 +22,7 @@ __all__ = [
     "load_scenario",
     "parse_scenario",
     "run",
+    "with_component",
 ]
 __version__ = "0.1.0"
 
@@ -31,6 +32,7 @@ _LAZY = {
     "Scenario": "scenario",
     "load_scenario": "scenario",
     "parse_scenario": "scenario",
+    "with_component": "scenario",
 }
 
 

@@ -176,16 +176,46 @@ def parse_set(items: list[str]) -> dict:
     return overrides
 
 
-def _scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario of ``run``: the file (or shipped name), ``--set`` overrides, --seed, --duration."""
-    from .scenario import load_scenario
-
+def _overrides_from_args(args: argparse.Namespace) -> tuple[dict, dict[str, str]]:
+    """(the overrides of ``run``: ``--set``, --seed, --backend; the option each came from, for messages)."""
     overrides = parse_set(args.set or [])
+    labels = {item.partition("=")[0].strip(): f"--set {item.strip()}" for item in args.set or []}
     if args.seed is not None:
         overrides["seed"] = args.seed
+        labels["seed"] = f"--seed {args.seed}"
     if args.backend is not None:
         overrides["sim.backend"] = args.backend
-    return load_scenario(args.scenario, overrides or None, duration=args.duration)
+        labels["sim.backend"] = f"--backend {args.backend}"
+    if args.duration is not None:
+        labels["duration"] = f"--duration {args.duration:g}"
+    return overrides, labels
+
+
+def _scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``run``: the file (or shipped name), ``--set`` overrides, --seed, --duration; a problem in
+    a key an option set names that option (``--set sensors.x=0: unknown key ...``)."""
+    from .scenario import load_scenario
+
+    overrides, labels = _overrides_from_args(args)
+    return load_scenario(args.scenario, overrides or None, duration=args.duration, labels=labels)
+
+
+def _plugin_specs(args: argparse.Namespace) -> tuple[str, ...]:
+    """``--plugin``'s modules and files (made absolute), nothing imported yet."""
+    from .plugins import normalize
+
+    return tuple(dict.fromkeys(normalize(p) for p in getattr(args, "plugin", None) or []))
+
+
+def _load_plugins(args: argparse.Namespace) -> tuple[str, ...]:
+    """Import ``--plugin``'s modules and files (a failure: one line naming it, exit 2)."""
+    from .plugins import load_all
+
+    return load_all(getattr(args, "plugin", None) or [], "--plugin", indexed=False)
+
+
+def _command_line(args: argparse.Namespace) -> list[str]:
+    return list(getattr(args, "command_line", None) or ["turret-stab", *sys.argv[1:]])
 
 
 def _precheck(scenario: Scenario, force: bool) -> None:
@@ -203,19 +233,28 @@ def _precheck(scenario: Scenario, force: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from .provenance import plugin_files
     from .shipped import resolve
 
     path = resolve(args.scenario, "scenario")
-    check_target(args.out, args.force, [path])  # the package and its shipped data are always protected
+    given = [path, *plugin_files(_plugin_specs(args))]
+    check_target(args.out, args.force, given)  # the package and its shipped data are always protected
     from .outputs import run_to_dir
+    from .provenance import now_utc, write_run
     from .scenario import scenario_inputs
 
+    plugins = _load_plugins(args)
     scenario = _scenario_from_args(args)
-    inputs = [path, *(p for _, p in scenario_inputs(scenario))]  # the scenario, its MJCF and hull CSV
+    inputs = [*given, *(p for _, p in scenario_inputs(scenario))]  # the scenario, plugins, its MJCF and hull CSV
     check_target(args.out, args.force, inputs)
     _precheck(scenario, args.allow_unstable)
     out = Path(args.out)
-    start = time.perf_counter()
+    overrides, _ = _overrides_from_args(args)
+    if args.duration is not None:  # as load_scenario applied it
+        overrides.update(duration=args.duration, metrics_start=scenario.metrics_start)
+    options = {"set": parse_set(args.set or []), "seed": args.seed, "duration": args.duration,
+               "backend": args.backend, "plugin": list(plugins)}  # fmt: skip
+    started, start = now_utc(), time.perf_counter()
     with atomic_dir(out, force=args.force, protect=inputs) as tmp:
         result, written = run_to_dir(
             scenario,
@@ -225,6 +264,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress=_progress_printer(scenario.name),
             record_every=args.record_every,
         )
+        written += write_run(tmp, path, overrides, result, _command_line(args), options, started,
+                             time.perf_counter() - start, plugins)  # fmt: skip
     wall = time.perf_counter() - start
     if result.backend_note:
         print(f"turret-stab: note: {result.backend_note}", file=sys.stderr)
@@ -263,31 +304,56 @@ def _stderr_reporter():
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    check_target(args.out, args.force)  # its inputs are the shipped scenarios and MJCF, always protected
+    from .provenance import plugin_files
+
+    protect = plugin_files(_plugin_specs(args))
+    check_target(args.out, args.force, protect)  # its inputs are the shipped scenarios and MJCF, always protected
     from .reproduce import format_summary, reproduce
 
+    plugins = _load_plugins(args)
     out = Path(args.out)
     report = _stderr_reporter()
-    with atomic_dir(out, force=args.force) as tmp:
+    options = {"duration": args.duration, "backend": args.backend, "plugin": list(plugins)}
+    with atomic_dir(out, force=args.force, protect=protect) as tmp:
         summary = reproduce(
-            tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend
-        )
+            tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend,
+            provenance=(_command_line(args), options, plugins),
+        )  # fmt: skip
     print(format_summary(summary))
-    print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
+    print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run (metrics.json, "
+          f"recording.rrd, summary.png, scenario.toml, provenance.json) in {out}")  # fmt: skip
     return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    check_study_target(args.out, args.force, args.resume, _study_files(args.study))
+    from .provenance import plugin_files
+
+    given = plugin_files(_plugin_specs(args))
+    check_study_target(args.out, args.force, args.resume, [*_study_files(args.study), *given])
+    import dataclasses
+
     from .execution import ProgressLine, local_executor
     from .outputs import STUDY_JOURNAL, study_dir
+    from .plugins import merged
+    from .provenance import now_utc, write_study
     from .study import failed_runs, format_table, load_study, run_study, write_results
 
+    plugins = _load_plugins(args)
     study = load_study(args.study, allow_large=args.allow_large, seeds=args.seeds)
-    protect = [path for _, path in study.inputs]  # the study, its base, every MJCF and hull CSV its runs read
+    changed = dict(study.overrides)
+    for key, value in (("duration", args.duration), ("backend", args.backend)):
+        if value is not None and value != getattr(study, key):
+            changed[key] = value
+    study = dataclasses.replace(
+        study, plugins=tuple(merged(study.plugins, plugins)), overrides=changed,
+        inputs=(*study.inputs, *(("plugin", p) for p in given if ("plugin", p) not in study.inputs)),
+        duration=args.duration if args.duration is not None else study.duration,
+        backend=args.backend if args.backend is not None else study.backend,
+    )  # fmt: skip
+    protect = [*given, *(path for _, path in study.inputs)]  # the study, its base, plugins, every MJCF and hull CSV
     check_study_target(args.out, args.force, args.resume, protect)
     out = Path(args.out)
-    start = time.perf_counter()
+    started, start = now_utc(), time.perf_counter()
     report = _stderr_reporter()
     tls = (args.tls_ca_file, args.tls_cert, args.tls_key)
     if args.cluster:
@@ -307,14 +373,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
         try:
             try:
                 with progress.ticking():
-                    rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
+                    rows = run_study(study, duration=study.duration, progress=progress, executor=executor,
                                      journal=folder / STUDY_JOURNAL, resume=args.resume,
-                                     allow_unstable=args.allow_unstable, backend=args.backend,
+                                     allow_unstable=args.allow_unstable, backend=study.backend,
                                      run_timeout=args.run_timeout)  # fmt: skip
             finally:
                 with interrupts.deferred():  # the workers are stopped whatever arrives meanwhile
                     executor.close()
-            written = write_results(study, rows, folder)
+            options = {"seeds": args.seeds, "duration": args.duration, "backend": args.backend,
+                       "plugin": list(plugins), "resume": args.resume}  # fmt: skip
+            where = f"dask cluster {args.cluster}" if args.cluster else f"{executor.workers} local worker(s)"
+            written = write_study(folder, study, rows, _command_line(args), options, started,
+                                  time.perf_counter() - start, where, plugins)  # fmt: skip
+            written += write_results(study, rows, folder)
         except ClusterError as exc:
             print(f"turret-stab: error: {safe_text(str(exc))}; stopped with {progress.done} of {progress.total} runs "
                   f"saved in {folder / STUDY_JOURNAL}; --resume finishes the study, on this or another cluster",
@@ -391,6 +462,17 @@ def _backend_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _plugin_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plugin",
+        action="append",
+        metavar="MODULE_OR_FILE",
+        help="import a module (by name) or a .py file that registers components (friction models, observers, hull "
+        "profiles) before the scenario is read, here and in every worker; repeatable. Installed packages with an "
+        "entry point in group turret_stab.components need none",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -432,6 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
     _backend_option(p_run)
+    _plugin_option(p_run)
     p_run.set_defaults(func=cmd_run)
 
     p_rep = sub.add_parser(
@@ -443,6 +526,7 @@ def build_parser() -> argparse.ArgumentParser:
     _output_options(p_rep)
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
     _backend_option(p_rep)
+    _plugin_option(p_rep)
     p_rep.set_defaults(func=cmd_reproduce)
 
     p_cmp = sub.add_parser(
@@ -463,6 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--allow-unstable", action="store_true", help="run the variants the stability pre-check "
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
     _backend_option(p_cmp)
+    _plugin_option(p_cmp)
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
@@ -515,6 +600,7 @@ def _command(argv: list[str] | None) -> int:
         # ask the library its version (a signal meanwhile left that process's BrokenPipeError traceback).
         os.environ.setdefault("MUJOCO_GL", "disable")
         args = build_parser().parse_args(argv)
+        args.command_line = ["turret-stab", *(sys.argv[1:] if argv is None else argv)]
         return args.func(args)
     except Exception as exc:
         if interrupts.stop_code() is not None:  # a signal's exception surfaced wrapped (e.g. in an ImportError)

@@ -80,6 +80,9 @@ class RunSpec:
     time_limit: float | None = None
     """Wall-clock s the run may take on a worker (:func:`time_limit`); None: no limit. Not part of what the
     run is: a journal resumes with another limit."""
+    plugins: tuple[str, ...] = ()
+    """Plugins to import before the run (:mod:`turret_stab.plugins`: module names, absolute .py paths): a
+    study's ``plugins`` and ``--plugin``, so that spawned and dask workers know the components its runs name."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,10 @@ def perform(spec: RunSpec) -> Outcome:
     from .stability import closed_loop_poles
 
     try:
+        if spec.plugins:
+            from .plugins import load_all
+
+            load_all(list(spec.plugins), "plugin", indexed=False)  # once per process: a worker's first run
         overrides = spec.overrides if spec.backend is None else {**spec.overrides, "sim.backend": spec.backend}
         scenario = load_scenario(spec.base, overrides, duration=spec.duration)
         if not spec.allow_unstable:
@@ -326,7 +333,8 @@ def local_executor(jobs: int | None, warn: Callable[[str], None] | None = None) 
 
 def fingerprint(specs: Sequence[RunSpec], about: dict[str, Any]) -> str:
     """sha256 of what the runs are (every spec, and ``about``): a journal is resumed only by the same study."""
-    doc = {"about": about, "specs": [{k: v for k, v in asdict(s).items() if k != "time_limit"} for s in specs]}
+    doc = {"about": about, "specs": [{k: v for k, v in asdict(s).items() if k != "time_limit" and (k != "plugins" or v)}
+                                     for s in specs]}  # fmt: skip
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 

@@ -188,7 +188,7 @@ def draw_summary(result: RunResult) -> Figure:
     ax.set_title("Control torque", fontsize=10)
     for ax in axes.values():
         _finish(ax, result)
-    fig.suptitle(result.scenario.name, fontsize=12)
+    fig.suptitle(result.scenario.title, fontsize=12)
     return fig
 
 
@@ -248,7 +248,7 @@ def draw_vehicle_summary(result: RunResult) -> Figure:
                  f"rms; bounce acceleration {hull['bounce_acceleration_rms']:.3g} m/s^2 rms", fontsize=10)  # fmt: skip
     for ax in axes:
         _finish(ax, result)
-    fig.suptitle(result.scenario.name, fontsize=12)
+    fig.suptitle(result.scenario.title, fontsize=12)
     return fig
 
 

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -67,19 +68,31 @@ def reproduce(
     recording: bool = True,
     report: Callable[[str], None] | None = None,
     backend: str | None = None,
+    provenance: tuple[Sequence[str], dict[str, Any], Sequence[str]] | None = None,
 ) -> dict[str, Any]:
     """Run the paper scenarios into ``out``: figures, summary.json, and one run folder each.
 
     Each run folder (``out/paper_fig3`` ...) is what ``turret-stab run`` writes: metrics.json,
-    recording.rrd and summary.png.
+    recording.rrd, summary.png and, with ``provenance`` (the command line, its options, the plugins it
+    imported), scenario.toml and provenance.json (:mod:`turret_stab.provenance`).
     """
+    from .provenance import now_utc, write_run
+
     results = {}
     for i, (key, stem) in enumerate(PAPER_SCENARIOS.items(), start=1):
+        started, start = now_utc(), time.perf_counter()
         scenario = paper_scenario(stem, duration, backend)
         if report is not None:
             report(f"[{i}/{len(PAPER_SCENARIOS)}] running {scenario.name} ({scenario.duration:g} s simulated)")
         (out / stem).mkdir()
         results[key], _ = run_to_dir(scenario, out / stem, recording=recording)
+        if provenance is not None:
+            overrides = {"sim.backend": backend} if backend is not None else {}
+            if duration is not None:  # as load_scenario applied it
+                overrides.update(duration=duration, metrics_start=scenario.metrics_start)
+            command, options, plugins = provenance
+            write_run(out / stem, shipped_dir("scenarios") / f"{stem}.toml", overrides, results[key], command, options,
+                      started, time.perf_counter() - start, plugins)  # fmt: skip
     if report is not None:
         report("drawing figures")
     figures.fig3(results["fig3"], out / "fig3.png", noise_free=results["fig3_noisefree"])

@@ -30,6 +30,7 @@ from .inputs import MAX_TOML_BYTES, read_text_file, toml_error
 from .model import TurretModel, resolve_mjcf
 from .observers import OBSERVERS
 from .params import Problems, build, check, param
+from .plugins import is_file, load_all, load_entry_points
 from .sensors import SensorSpec
 from .shipped import other_kind, resolve
 
@@ -164,6 +165,11 @@ class Scenario:
     vehicle: Any = None
     source: str = ""
     text: str = ""
+    plugins: tuple[str, ...] = field(default=(), compare=False)
+    """The plugins its file's ``plugins`` key imported (:mod:`turret_stab.plugins`), files as absolute paths."""
+    overrides: dict[str, Any] = field(default_factory=dict, compare=False)
+    """The overrides applied to its file that changed a value there (``{"hull.speed": 15}``), as
+    :func:`load_scenario` got them: for titles and provenance (:func:`override_label`)."""
 
     def __post_init__(self) -> None:
         """Validate every field (types, ranges, cross-field rules) however the scenario was made:
@@ -195,6 +201,14 @@ class Scenario:
         if problems:
             raise ScenarioError([f"{where}: {m}" for m in problems.messages])
 
+    @property
+    def title(self) -> str:
+        """Its name and the overrides that changed it, in short, for a figure's title:
+        ``two_axis_terrain (hull.speed=15)``."""
+        from .provenance import title
+
+        return title(self.name, self.overrides)
+
     def axis(self, name: str) -> AxisSpec:
         """The axis called ``name``."""
         for axis in self.axes:
@@ -203,7 +217,10 @@ class Scenario:
         raise KeyError(name)
 
     def replace_axis(self, name: str | None = None, **changes: Any) -> Scenario:
-        """A copy with axis ``name`` (default: the first) changed, validated like any scenario."""
+        """A copy with axis ``name`` (default: the first) changed, validated like any scenario: the fields of
+        :class:`AxisSpec` (``friction=CoulombOnly(coulomb=0.03)``, ``observers=(...)``). ``friction``,
+        ``sensors`` ... of a Scenario are views of its first axis, not fields, so ``dataclasses.replace(scenario,
+        friction=...)`` is a TypeError: use this, or :func:`with_component` (which also takes a TOML table)."""
         name = name or self.axes[0].name
         axes = tuple(dataclasses.replace(a, **changes) if a.name == name else a for a in self.axes)
         return dataclasses.replace(self, axes=axes)
@@ -258,6 +275,72 @@ REFERENCE_DEFAULT = {("two_axis", "azimuth"): "gun"}
 _SECTIONS = ("sim", "hull", *AXIS_TABLES, "azimuth", "elevation", "gun", "vehicle")
 
 
+AXIS_COMPONENTS = {"friction": "friction", "sensors": "sensors", "controller": "controller", "observers": "observers",
+                   "observer": "observers", "compensation": "compensation", "drive": "drive"}  # fmt: skip
+"""The components of an axis :func:`with_component` replaces (its table name -> the AxisSpec field)."""
+SCENARIO_COMPONENTS = ("hull", "sim", "gun", "vehicle")
+
+
+def with_component(scenario: Scenario, table: str, spec: Any, axis: str | None = None) -> Scenario:
+    """A copy of ``scenario`` with one component replaced, validated like any scenario (the documented way to
+    change a component in Python; ``dataclasses.replace(scenario, friction=...)`` is a TypeError, friction being
+    a view of the first axis).
+
+    ``table``: an axis's ``"friction"``, ``"sensors"``, ``"controller"``, ``"compensation"``, ``"drive"`` or
+    ``"observers"`` (of axis ``axis``, default the first), or the scenario's ``"hull"``, ``"sim"``, ``"gun"`` or
+    ``"vehicle"``. ``spec``: the component itself (``CoulombOnly(coulomb=0.03)``; ``None`` for an ideal bearing,
+    a passive axis, a rigid drive), or its TOML table as a dict, read as in a file (``{"kind": "coulomb_only",
+    "coulomb": 0.03}``, kinds of plugins included; observers: a list of tables). The copy's
+    :attr:`Scenario.overrides` (a figure's title) records the change. Raises :class:`ScenarioError`.
+    """
+    from .vehicle import GunSpec, VehicleSpec
+
+    if table not in AXIS_COMPONENTS and table not in SCENARIO_COMPONENTS:
+        raise ScenarioError([f"with_component: unknown table {short_repr(table)} (expected one of "
+                             f"{', '.join([*AXIS_COMPONENTS, *SCENARIO_COMPONENTS])})"])  # fmt: skip
+    if table in SCENARIO_COMPONENTS and axis is not None:
+        raise ScenarioError([f"with_component: {table} is the scenario's, not an axis's (got axis={axis!r})"])
+    names = [a.name for a in scenario.axes]
+    if axis is not None and axis not in names:
+        raise ScenarioError([f"with_component: no axis {short_repr(axis)} (expected one of {', '.join(names)})"])
+    name = axis or names[0]
+    prefix = scenario.axis(name).prefix
+    where = f"{prefix}{table}" if table in AXIS_COMPONENTS else table
+    problems = Problems()
+    built = spec
+    if isinstance(spec, dict) or (table in ("observers", "observer") and isinstance(spec, list)):
+        if table == "friction":
+            built = _kind_table(spec, where, FRICTION_MODELS, "paper", problems)
+        elif table == "hull":
+            built = _kind_table(spec, where, HULL_PROFILES, "harmonics", problems)
+        elif table in ("observers", "observer"):
+            tables = spec if isinstance(spec, list) else [spec]
+            built = tuple(_kind_table(t, f"{prefix}observer[{i}]", OBSERVERS, None, problems)
+                          for i, t in enumerate(tables))  # fmt: skip
+        else:
+            cls = {"sensors": SensorSpec, "controller": ControllerSpec, "compensation": CompensationSpec,
+                   "drive": DriveSpec, "sim": SimSpec, "gun": GunSpec, "vehicle": VehicleSpec}[table]  # fmt: skip
+            built = build(cls, spec, where, problems)
+            if built is not None and hasattr(built, "check"):
+                built.check(where, problems)
+            if table == "sim" and built is not None:
+                built = _resolve_model_path(built, scenario.source)
+        if problems:
+            raise ScenarioError([f"with_component: {m}" for m in problems.messages])
+    elif table in ("observers", "observer") and not isinstance(spec, tuple):
+        built = (spec,)
+    shown = spec if isinstance(spec, (dict, list)) or spec is None else {
+        **({"kind": spec.kind} if hasattr(spec, "kind") else {}),
+        **(dataclasses.asdict(spec) if dataclasses.is_dataclass(spec) else {"class": type(spec).__name__})}  # fmt: skip
+    key = f"{prefix}{table}" if table in AXIS_COMPONENTS else table
+    overrides = {**scenario.overrides, key: shown}
+    if table in SCENARIO_COMPONENTS:
+        return dataclasses.replace(scenario, **{table: built}, overrides=overrides)
+    axes = tuple(dataclasses.replace(a, **{AXIS_COMPONENTS[table]: built}) if a.name == name else a
+                 for a in scenario.axes)  # fmt: skip
+    return dataclasses.replace(scenario, axes=axes, overrides=overrides)
+
+
 def _kind_table(table: Any, where: str, registry: dict, default: str | None, problems: Problems) -> Any:
     """Build a component chosen by ``kind`` from ``registry``."""
     if not isinstance(table, dict):
@@ -267,9 +350,13 @@ def _kind_table(table: Any, where: str, registry: dict, default: str | None, pro
     if kind is None:
         problems.add(f"{where}.kind", f"missing required field (expected one of {', '.join(registry)})")
         return None
+    failed = load_entry_points() if isinstance(kind, str) and kind not in registry else []  # an installed plugin's?
     if not isinstance(kind, str) or kind not in registry:
         near = difflib.get_close_matches(kind, list(registry), n=1, cutoff=0.5) if isinstance(kind, str) else []
         hint = f"; did you mean {near[0]!r}?" if near else ""
+        if isinstance(kind, str) and not near and not failed:
+            hint = "; a plugin's kind needs the plugin: --plugin MODULE_OR_FILE, plugins = [...] or an entry point"
+        hint += "".join(f"; a plugin failed to load: {why}" for why in failed)
         problems.add(
             f"{where}.kind", f"unknown kind (got {short_repr(kind)}, expected one of {', '.join(registry)}){hint}"
         )
@@ -293,9 +380,11 @@ def _resolve_model_path(sim: SimSpec, source: str) -> SimSpec:
 
 
 def scenario_inputs(scenario: Scenario) -> list[tuple[str, Path]]:
-    """(role, path) of every file a run of ``scenario`` reads: its file ("scenario"), the MJCF ("MJCF") and a
-    recorded hull's CSV ("hull CSV"). An output folder must hold none of them (:mod:`turret_stab.outputs`)."""
+    """(role, path) of every file a run of ``scenario`` reads: its file ("scenario"), the plugin files its
+    ``plugins`` key names ("plugin"), the MJCF ("MJCF") and a recorded hull's CSV ("hull CSV"). An output folder
+    must hold none of them (:mod:`turret_stab.outputs`)."""
     files = [] if not scenario.source or scenario.source.startswith("<") else [("scenario", Path(scenario.source))]
+    files += [("plugin", Path(p)) for p in scenario.plugins if is_file(p)]
     files.append(("MJCF", resolve_mjcf(scenario.sim.model)))
     if hasattr(scenario.hull, "file"):
         files.append(("hull CSV", scenario.hull.file()))
@@ -545,16 +634,23 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     return axis, declared
 
 
-def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Scenario:
-    """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem."""
+def parse_scenario(
+    doc: dict, source: str = "<scenario>", text: str = "", overrides: dict[str, Any] | None = None
+) -> Scenario:
+    """Validate a parsed TOML document; raises :class:`ScenarioError` listing every problem. ``overrides``: those
+    that made ``doc`` from its file, kept as :attr:`Scenario.overrides` (they change nothing here)."""
     from .vehicle import GunSpec, VehicleSpec
 
     if "base" in doc and "duration" not in doc:
         raise ScenarioError([f"{source}: this is a study, not a scenario: run it with turret-stab compare {source}"])
+    plugins: tuple[str, ...] = ()
+    if "plugins" in doc:  # first: they register the kinds the tables name (a failure is the only problem shown)
+        folder = Path(source).parent if not source.startswith("<") else None
+        plugins = load_all(doc["plugins"], f"{source}: plugins", base=folder)
     problems = Problems()
     pre = source
-    top_table = {k: v for k, v in doc.items() if k not in _SECTIONS}
-    top = build(_Top, top_table, "", problems, also_known=_SECTIONS)
+    top_table = {k: v for k, v in doc.items() if k not in _SECTIONS and k != "plugins"}
+    top = build(_Top, top_table, "", problems, also_known=(*_SECTIONS, "plugins"))
     problems.messages = [f"{pre}: {m}" for m in problems.messages]
 
     def at(name: str) -> str:
@@ -648,6 +744,8 @@ def parse_scenario(doc: dict, source: str = "<scenario>", text: str = "") -> Sce
         vehicle=vehicle,
         source=source,
         text=text,
+        plugins=plugins,
+        overrides=dict(overrides or {}),
     )
 
 
@@ -714,33 +812,155 @@ def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
     return out
 
 
-def scenario_from_text(text: str, source: str = "<scenario>", overrides: dict[str, Any] | None = None) -> Scenario:
-    """Parse and validate scenario TOML ``text``; ``source`` names it in messages."""
-    doc = parse_toml(text, source)
+def _lookup(doc: Any, dotted: str) -> Any:
+    """The value at override key ``dotted`` in ``doc`` (a list's entry by name), or :data:`_ABSENT`."""
+    node = doc
+    for part in dotted.split("."):
+        if isinstance(node, list):
+            node = next((x for x in node if isinstance(x, dict) and x.get("name") == part), _ABSENT)
+        elif isinstance(node, dict):
+            node = node.get(part, _ABSENT)
+        else:
+            return _ABSENT
+        if node is _ABSENT:
+            return _ABSENT
+    return node
+
+
+_ABSENT = object()
+
+
+def _field_path(doc: Any, dotted: str) -> str:
+    """Override key ``dotted`` as validation messages name the field: a list's entry by its index
+    (``observer.obs2.k1`` -> ``observer[1].k1``)."""
+    node, path = doc, ""
+    for part in dotted.split("."):
+        if isinstance(node, list):
+            index = next((i for i, x in enumerate(node) if isinstance(x, dict) and x.get("name") == part), None)
+            if index is None:
+                return f"{path}.{part}"
+            path, node = f"{path}[{index}]", node[index]
+        else:
+            path = f"{path}.{part}" if path else part
+            node = node.get(part) if isinstance(node, dict) else None
+    return path
+
+
+def _blame(lines: list[str], source: str, doc: dict, original: dict, labels: dict[str, str]) -> list[str]:
+    """Validation ``lines`` of ``source`` with overrides applied, each problem in a field an override set named
+    by that override's label (``--set sensors.x=0: unknown key ...``) instead of the file. An override of a
+    table's ``kind`` that leaves the file's other keys of that table, unknown to the new kind, is one line
+    that says to replace the whole table."""
+    fields = sorted(((_field_path(doc, key), key) for key in labels), key=lambda x: -len(x[0]))
+    kinds = {path.removesuffix(".kind"): key for path, key in fields if path.endswith(".kind")}
+    out: list[str] = []
+    stale: dict[str, list[str]] = {}
+    for line in lines:
+        field, sep, what = line.removeprefix(f"{source}: ").partition(": ")
+        if not line.startswith(f"{source}: ") or not sep:
+            out.append(line)
+            continue
+        table, _, name = field.rpartition(".")
+        if table in kinds and what.startswith("unknown key"):
+            key = kinds[table]
+            before = _lookup(original, key.removesuffix(".kind"))
+            if isinstance(before, dict) and name in before and _lookup(original, key) != _lookup(doc, key):
+                stale.setdefault(table, []).append(name)  # the file's key, kept under the new kind
+                continue
+        owner = next((key for path, key in fields if field == path or field.startswith((f"{path}.", f"{path}["))),
+                     None)  # fmt: skip
+        if owner is None:
+            owner = next((key for table, key in kinds.items() if field.startswith(f"{table}.")), None)
+        if owner is None:
+            out.append(line)
+        else:
+            at = "" if field == _field_path(doc, owner) else f"{field}: "
+            out.append(f"{labels[owner]}: {at}{what}")
+    for table, names in stale.items():
+        key = kinds[table]
+        kind = _lookup(doc, key)
+        table_key = key.removesuffix(".kind")
+        whole = (f"--set '{table_key}={{kind=\"{kind}\"}}'" if labels[key].startswith("--set ")
+                 else f'"{table_key}" = {{ kind = "{kind}" }}')  # fmt: skip
+        out.append(f"{labels[key]}: keeps the file's other {table} keys ({', '.join(names)}), unknown to kind "
+                   f"{short_repr(kind)}: replace the whole table instead, {whole} (its other keys inside the "
+                   "braces)")  # fmt: skip
+    return out
+
+
+def scenario_from_text(
+    text: str, source: str = "<scenario>", overrides: dict[str, Any] | None = None, labels: dict[str, str] | None = None
+) -> Scenario:
+    """Parse and validate scenario TOML ``text``; ``source`` names it in messages. ``labels`` names where each
+    override came from (``{"hull.speed": "--set hull.speed=15"}``): a problem in a field it set is reported
+    under that label instead of ``source``. The scenario keeps the overrides that changed a value of the file
+    (:attr:`Scenario.overrides`)."""
+    doc = original = parse_toml(text, source)
+    changed: dict[str, Any] = {}
+    labels = {k: v for k, v in (labels or {}).items() if overrides and k in overrides}
     if overrides:
-        doc = apply_overrides(doc, overrides)
+        try:
+            doc = apply_overrides(doc, overrides)
+        except ScenarioError as exc:
+            raise ScenarioError([_relabel_override(line, labels) for line in exc.problems]) from None
         text += "".join(f"\n# override: {k} = {v!r}" for k, v in overrides.items())
-    return parse_scenario(doc, source, text)
+        changed = {k: v for k, v in overrides.items() if _lookup(original, k) != (_ABSENT if v is None else v)}
+    try:
+        return parse_scenario(doc, source, text, changed)
+    except ScenarioError as exc:
+        if not labels:
+            raise
+        raise ScenarioError(_blame(exc.problems, source, doc, original, labels)) from None
 
 
-def load_scenario(path: str | Path, overrides: dict[str, Any] | None = None, duration: float | None = None) -> Scenario:
+def _relabel_override(line: str, labels: dict[str, str]) -> str:
+    """A message of :func:`apply_overrides` (``override KEY: ...``) under KEY's label, if it has one."""
+    for key, label in labels.items():
+        if line.startswith(f"override {key}: "):
+            return f"{label}: {line.removeprefix(f'override {key}: ')}"
+    return line
+
+
+def load_scenario(
+    path: str | Path,
+    overrides: dict[str, Any] | None = None,
+    duration: float | None = None,
+    labels: dict[str, str] | None = None,
+) -> Scenario:
     """Read and validate a scenario TOML file, with optional dotted-key ``overrides``.
 
     ``duration`` (s) replaces the run's duration; the metrics window keeps its start (the transients
     before ``metrics_start``, a road's ramp and the observers' convergence, take as long in a shorter run)
     unless the run now ends before it: then it starts at the same fraction of the run
-    (:func:`window_start`). Raises :class:`ScenarioError` listing every problem.
+    (:func:`window_start`). Raises :class:`ScenarioError` listing every problem; ``labels`` name where
+    overrides came from in its messages (:func:`scenario_from_text`).
     """
-    if duration is not None:
-        full = load_scenario(path, overrides)
-        start = window_start(full.metrics_start, full.duration, duration)
-        return load_scenario(path, {**(overrides or {}), "duration": duration, "metrics_start": start})
+    return scenario_from_text(*_scenario_text(path), resolved_overrides(path, overrides, duration, labels), labels)
+
+
+def resolved_overrides(
+    path: str | Path,
+    overrides: dict[str, Any] | None = None,
+    duration: float | None = None,
+    labels: dict[str, str] | None = None,
+) -> dict[str, Any]:
+    """The overrides :func:`load_scenario` applies to the file at ``path``: ``overrides`` and, with ``duration``,
+    ``duration`` and the ``metrics_start`` :func:`window_start` gives."""
+    if duration is None:
+        return dict(overrides or {})
+    full = scenario_from_text(*_scenario_text(path), overrides, labels)
+    start = window_start(full.metrics_start, full.duration, duration)
+    return {**(overrides or {}), "duration": duration, "metrics_start": start}
+
+
+def _scenario_text(path: str | Path) -> tuple[str, str]:
+    """(the text, the resolved path) of scenario file ``path`` (or a shipped scenario's name)."""
     if other_kind(path, "scenario") is not None:
         raise ScenarioError(
             [f"{path}: this is a shipped study, not a scenario: run it with turret-stab compare {path}"]
         )
     path = resolve(path, "scenario")
-    return scenario_from_text(read_text_file(path, "scenario"), str(path), overrides)
+    return read_text_file(path, "scenario"), str(path)
 
 
 def window_start(metrics_start: float, duration: float, new_duration: float) -> float:

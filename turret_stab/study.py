@@ -56,6 +56,7 @@ from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerpri
 from .inputs import MAX_MJCF_BYTES, MAX_RECORDED_BYTES, MAX_TOML_BYTES, digest, study_base
 from .model import TurretModel
 from .params import is_finite_number
+from .plugins import is_file, load_all
 from .scenario import (
     MAX_NAME_CHARS,
     Scenario,
@@ -74,8 +75,9 @@ from .uncertainty import Uncertain, lookup, parse_uncertain
 
 STUDY_KEYS = (
     "name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain", "sweep", "metric",
-    *TUNE_KEYS,
+    *TUNE_KEYS, "duration", "backend", "plugins",
 )  # fmt: skip
+BACKENDS = ("auto", "python", "compiled")
 KINDS = ("grid", "monte_carlo", "sweep", "tune")
 MAX_SEEDS = 10_000
 
@@ -112,6 +114,25 @@ class Study:
     """(role, absolute path) of every file the study reads: the study file ("study"), its base ("base
     scenario"), every MJCF ("MJCF") and recorded hull CSV ("hull CSV") a run may use. No output folder may
     hold them; a journal keeps their sha256 (:func:`input_digests`)."""
+    plugins: tuple[str, ...] = ()
+    """Plugins its runs import (:mod:`turret_stab.plugins`): its file's ``plugins`` (and ``--plugin``), module
+    names and absolute .py paths, sent to every worker in the runs' specs."""
+    duration: float | None = None
+    """s: every run's duration (the file's ``duration``, as ``--duration``, which replaces it); None: each its own."""
+    backend: str | None = None
+    """``sim.backend`` of every run (the file's ``backend``, as ``--backend``, which replaces it); None: each its
+    own."""
+    source: Path | None = None
+    """The study file."""
+    overrides: dict[str, Any] = field(default_factory=dict, compare=False)
+    """What the command changed of its file (``{"seeds": 32, "duration": 5.0}``): for the charts' titles."""
+
+    @property
+    def title(self) -> str:
+        """Its name and what the command changed of its file, in short: the charts' title."""
+        from .provenance import title
+
+        return title(self.name, self.overrides)
 
     def replicate_overrides(self, variant: Variant, seed: int) -> dict[str, Any]:
         """The overrides of replicate ``seed`` of ``variant``: its own, the seed and the drawn parameters."""
@@ -157,8 +178,12 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
     doc = parse_toml(read_text_file(path, "study"), str(path))
     if "duration" in doc and "base" not in doc:
         raise ScenarioError([f"{path}: this is a scenario, not a study: run it with turret-stab run {path}"])
+    changed = {"seeds": seeds} if seeds is not None and doc.get("seeds", 1) != seeds else {}
     if seeds is not None:
         doc["seeds"] = seeds
+    plugins: tuple[str, ...] = ()
+    if "plugins" in doc:  # first: the variants' kinds may be theirs
+        plugins = load_all(doc["plugins"], f"{path}: plugins", base=path.parent)
     problems = [
         f"{path}: {short_repr(key)}: unknown key (expected one of {', '.join(STUDY_KEYS)})"
         for key in list(doc)[:50]
@@ -177,6 +202,15 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(
             f"{path}: seeds: out of range (got {short_repr(seeds)}, expected an integer from 1 to {MAX_SEEDS})"
         )
+    duration = doc.get("duration")
+    if duration is not None and not (is_finite_number(duration) and duration > 0):
+        problems.append(f"{path}: duration: out of range (got {short_repr(duration)}, expected a positive number of "
+                        "seconds, as --duration)")  # fmt: skip
+        duration = None
+    backend = doc.get("backend")
+    if backend is not None and backend not in BACKENDS:
+        problems.append(f"{path}: backend: unknown (got {short_repr(backend)}, expected one of {', '.join(BACKENDS)})")
+        backend = None
     kind = doc.get("kind", "grid")
     if kind not in KINDS:
         problems.append(f"{path}: kind: unknown (got {short_repr(kind)}, expected one of {', '.join(KINDS)})")
@@ -294,8 +328,10 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         raise ScenarioError([f"{path}: base: {line}" for line in exc.problems]) from None
     keys = list(factors) or [a.key for a in axes]
     study = Study(doc["name"], base, variants, keys, reference, doc.get("description", ""), seeds, kind, uncertain,
-                  axes, metric, settings)  # fmt: skip
+                  axes, metric, settings, plugins=plugins, duration=float(duration) if duration is not None else None,
+                  backend=backend, source=Path(os.path.abspath(path)), overrides=changed)  # fmt: skip
     files = {Path(os.path.abspath(path)): "study", base: "base scenario"}
+    files.update({Path(p): "plugin" for p in plugins if is_file(p)})
 
     def note(found: list[tuple[str, Path]]) -> None:
         for role, file in found:
@@ -438,6 +474,7 @@ def plan_runs(
             allow_unstable,
             backend=backend,
             time_limit=limit,
+            plugins=study.plugins,
         )
         for v, (seeds, _), limit in zip(study.variants, plan, limits, strict=True)
         for seed in seeds
@@ -469,7 +506,10 @@ def run_study(
     its runs and its inputs (:func:`input_digests`) are the same, and an ``ok`` record only if its metrics
     are a run's (:func:`metrics_problem`). A run on a worker that takes
     longer than its time limit (``run_timeout`` s, or :func:`run_time_limit`) is recorded ``timeout``.
+    ``duration`` and ``backend`` default to the study's own (its file's ``duration`` and ``backend``).
     """
+    duration = duration if duration is not None else study.duration
+    backend = backend if backend is not None else study.backend
     if executor is None:
         with_own = local_executor(jobs)
         try:
@@ -633,10 +673,10 @@ def write_results(study: Study, rows: Any, out: Path) -> list[str]:
         metric = study.metric or headline_metrics(rows)[0]
         unit, scale = chart_unit(metric)
         name = f"sweep_{metric.replace('.', '_')}"
-        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}.png")
+        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.title), out / f"{name}.png")
         written.append(f"{name}.png")
         if len(study.sweep) == 2:
-            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
+            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.title), out / f"{name}_map.png")
             written.append(f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "window_s": study_windows(rows),
            "rows": rows}  # fmt: skip
@@ -736,7 +776,7 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
     ax.set_xticks(x, groups, rotation=20, ha="right")
     seeds = f"mean over {study.seeds} seeds, 95% interval; " if study.seeds > 1 else ""
     ax.set_ylabel(f"{metric} ({unit}, log scale)")
-    ax.set_title(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
+    ax.set_title(f"{study.title}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
     ax.grid(axis="y", alpha=0.3, which="both")
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig

@@ -233,7 +233,7 @@ def run_tune(
             except ScenarioError:  # the run itself reports it
                 limits[text] = run_timeout if run_timeout is not None else time_limit(0)
         return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable, backend,
-                       limits[text])  # fmt: skip
+                       limits[text], plugins=getattr(study, "plugins", ()))  # fmt: skip
 
     trials: list[dict[str, Any]] = []
     for first in range(0, settings.trials, settings.batch):
@@ -291,16 +291,11 @@ def best_scenario_text(study: Any, best: dict[str, Any]) -> str:
     """The base scenario with the best trial's values, as a runnable TOML file (paths made absolute)."""
     from pathlib import Path
 
+    from .provenance import portable
     from .scenario import apply_overrides, parse_toml, read_text_file, to_toml
 
     doc = apply_overrides(parse_toml(read_text_file(study.base, "scenario"), str(study.base)), best["params"])
-    folder = Path(study.base).parent
-    sim, hull = doc.get("sim", {}), doc.get("hull", {})
-    model = sim.get("model")
-    if isinstance(model, str) and (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute():
-        sim["model"] = str((folder / model).resolve())
-    if isinstance(hull.get("path"), str) and not Path(hull["path"]).is_absolute():
-        hull["path"] = str((folder / hull["path"]).resolve())
+    doc = portable(doc, Path(study.base).parent, getattr(study, "plugins", ()))
     doc["name"] = f"{doc.get('name', 'scenario')}-tuned"
     values = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in best["params"].items())
     header = f"# Best trial {best['number']} of tuning study {study.name!r}: {values}\n"
@@ -332,7 +327,7 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
         write_text(out / "best.toml", best_scenario_text(study, doc["best"]))
         written.append("best.toml")
     unit, scale = chart_unit(study.metric)
-    _save(draw_history(doc, unit, scale), out / "history.png")
+    _save(draw_history(doc, unit, scale, getattr(study, "title", study.name)), out / "history.png")
     written.append("history.png")
     if doc["importance"]:
         _save(draw_importance(doc["importance"], study.metric), out / "importance.png")
@@ -341,9 +336,9 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
     return [*written, "results.json"]
 
 
-def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:
+def draw_history(doc: dict[str, Any], unit: str, scale: float, title: str | None = None) -> Any:
     """Each complete trial's value (log scale), the best so far as a step line, infeasible and failed trials
-    marked along the top, the start trial circled."""
+    marked along the top, the start trial circled; ``title`` (default: the study's name) heads it."""
     import numpy as np
     from matplotlib.figure import Figure
 
@@ -365,7 +360,7 @@ def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:
     ax.set_yscale("log")
     ax.set_xlabel("trial")
     ax.set_ylabel(f"{doc['metric']} ({unit})")
-    ax.set_title(f"{doc['study']}: optimization history ({len(doc['trials'])} trials)", fontsize=10)
+    ax.set_title(f"{title or doc['study']}: optimization history ({len(doc['trials'])} trials)", fontsize=10)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     return fig
