@@ -89,7 +89,7 @@ def _where_in_plugin(exc: BaseException) -> str:
 
 
 def _why(exc: BaseException) -> str:
-    lines = str(exc).strip().splitlines()
+    lines = str(exc.msg if isinstance(exc, SyntaxError) and exc.msg else exc).strip().splitlines()
     text = f"{type(exc).__name__}: {lines[0][:200]}" if lines else type(exc).__name__
     return text + _where_in_plugin(exc)
 
