@@ -95,6 +95,54 @@ def test_set_is_validated_like_the_file(elsewhere, capsys, option, words):
     assert not (elsewhere / "o").exists()
 
 
+@pytest.mark.parametrize("table", ["friction", "azimuth.friction"])
+def test_set_of_a_tables_kind_that_keeps_the_files_keys_says_to_replace_the_table_and_that_runs(
+    elsewhere, capsys, table
+):
+    """``--set friction.kind=lugre`` keeps the file's other friction keys; those LuGre does not have (the file's
+    keys less LuGre's fields) are one line that gives the table form, which then runs."""
+    import dataclasses
+    import re
+    import tomllib
+
+    from turret_stab.friction import LuGreFriction
+
+    name = "two_axis_terrain" if "." in table else "paper_fig5"
+    doc = tomllib.loads((SCENARIOS / f"{name}.toml").read_text())
+    kept = doc["azimuth"]["friction"] if "." in table else doc["friction"]
+    stale = [k for k in kept if k != "kind" and k not in {f.name for f in dataclasses.fields(LuGreFriction)}]
+    assert stale  # the case this test is about
+    assert main(["run", name, "--out", "o", "--set", f"{table}.kind=lugre", *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"turret-stab: error: --set {table}.kind=lugre: keeps the file's other {table} keys ({', '.join(stale)}), "
+        f"unknown to kind 'lugre': replace the whole table instead, --set '{table}={{kind=\"lugre\"}}' (its other "
+        "keys inside the braces)\n"
+    )
+    suggested = re.search(r"--set '([^']*)'", err).group(1)
+    assert main(["run", name, "--out", "o", "--set", suggested, "--duration", "0.02", *FAST]) == 0
+
+
+@pytest.mark.parametrize(
+    ("options", "line"),
+    [
+        (["--set", "observer.obs2.k1=-1"], "--set observer.obs2.k1=-1: out of range (got -1.0, expected > 0.0 1/s)"),
+        (["--set", "observer.obs9.k1=1"], "--set observer.obs9.k1=1: no entry named 'obs9' (got obs1, obs2)"),
+        (["--set", 'friction={kind="lugre", sigma0=-1}'], '--set friction={kind="lugre", sigma0=-1}: friction.sigma0: '
+         "out of range (got -1.0, expected > 0.0 N m/rad)"),
+        (["--duration", "1e9"], "--duration 1e+09: too many steps (got duration / timestep = 1e+13, expected at most "
+         "1e+09: 1e+05 s at this timestep)"),
+        (["--set", "sim.timestep=0.5", "--seed", "3"], f"{SCENARIOS / 'paper_fig5.toml'}: hull.frequency: above the "
+         "Nyquist frequency of the timestep (got 7.1 Hz, expected < 1 Hz); given --set sim.timestep=0.5, --seed 3"),
+    ],
+)  # fmt: skip
+def test_a_problem_an_option_caused_names_the_option(elsewhere, capsys, options, line):
+    """An override's own key names its option; a problem elsewhere that the file alone does not have names the
+    file and the options given."""
+    assert main(["run", "paper_fig5", "--out", "o", *options, *FAST]) == 2
+    assert capsys.readouterr().err == f"turret-stab: error: {line}\n"
+
+
 def test_set_values_are_toml_and_bare_words_are_strings():
     assert parse_set(["a.b=1e-3", "c=lugre", "d=[1, 2]", 'e={kind="x"}', "f=true"]) == {
         "a.b": 1e-3, "c": "lugre", "d": [1, 2], "e": {"kind": "x"}, "f": True,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import os
 import platform
 import re
 import sys
@@ -110,7 +111,8 @@ def run_header(scenario: Any, command: Sequence[str]) -> str:
     """The comment lines at the top of a run's scenario.toml."""
     from .errors import safe_text
 
-    lines = [f"# The scenario {scenario.name!r} as it ran: {scenario.source}" + override_text(scenario.overrides, ""),
+    source = os.path.abspath(scenario.source) if not scenario.source.startswith("<") else scenario.source
+    lines = [f"# The scenario {scenario.name!r} as it ran: {source}" + override_text(scenario.overrides, ""),
              f"# written by: {safe_text(' '.join(command))}",
              "# run it again: turret-stab run scenario.toml --out DIR"]  # fmt: skip
     return "".join(f"{line}\n" for line in lines)
@@ -151,7 +153,7 @@ def run_record(scenario: Any, metrics: dict[str, Any], command: Sequence[str], o
         "command": list(command),
         "options": options,
         "scenario": scenario.name,
-        "source": scenario.source,
+        "source": os.path.abspath(scenario.source) if not scenario.source.startswith("<") else scenario.source,
         "changed": scenario.overrides,
         "seed": scenario.seed,
         "duration_s": scenario.duration,

@@ -910,7 +910,15 @@ def scenario_from_text(
     except ScenarioError as exc:
         if not labels:
             raise
-        raise ScenarioError(_blame(exc.problems, source, doc, original, labels)) from None
+        lines = _blame(exc.problems, source, doc, original, labels)
+    try:  # what the file alone gets wrong is the file's; a new problem elsewhere comes of the overrides together
+        parse_scenario(original, source)
+        own: list[str] = []
+    except ScenarioError as exc:
+        own = exc.problems
+    given = "; given " + ", ".join(labels[k] for k in labels if k in changed) if changed.keys() & labels.keys() else ""
+    raise ScenarioError([f"{line}{given}" if line.startswith(f"{source}: ") and line not in own else line
+                         for line in lines]) from None  # fmt: skip
 
 
 def _relabel_override(line: str, labels: dict[str, str]) -> str:
