@@ -24,9 +24,9 @@ from turret_stab.stability import axis_poles
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def _example() -> str:
-    section = README.read_text(encoding="utf-8").split("## Extending", 1)[1]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+def _example(number: int = 0) -> str:
+    section = README.read_text(encoding="utf-8").split("## Extending", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```python\n(.*?)```", section, re.S)[number]
 
 
 @pytest.fixture
@@ -54,6 +54,18 @@ def test_the_readme_friction_model_registers_validates_and_runs(coulomb_only):
                       friction={"kind": "coulomb_only", "coulomb": 0.03})).trace  # fmt: skip
     moving = tr.relative_rate != 0.0
     assert moving.mean() > 0.99
+    np.testing.assert_array_equal(tr.friction[moving], 0.03 * np.sign(tr.relative_rate[moving]))
+
+
+def test_the_readmes_python_example_changes_the_friction_with_a_table_or_the_object_alike(coulomb_only):
+    """The README's with_component example, run as written (after the model above)."""
+    namespace = {"CoulombOnly": coulomb_only}
+    exec(_example(1), namespace)
+    mine, same, result = namespace["mine"], namespace["same"], namespace["result"]
+    assert mine.axes == same.axes and mine.friction == coulomb_only(coulomb=0.03)
+    assert mine.axes[0].sensors == namespace["s"].axes[0].sensors  # the rest unchanged
+    tr = result.trace
+    moving = tr.relative_rate != 0.0
     np.testing.assert_array_equal(tr.friction[moving], 0.03 * np.sign(tr.relative_rate[moving]))
 
 
