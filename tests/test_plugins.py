@@ -22,6 +22,7 @@ from conftest import SCENARIOS
 
 from turret_stab import ScenarioError, load_scenario, plugins, run, with_component
 from turret_stab.cli import main
+from turret_stab.controller import CONTROLLERS
 from turret_stab.disturbance import HULL_PROFILES
 from turret_stab.friction import FRICTION_MODELS
 from turret_stab.observers import OBSERVERS
@@ -30,9 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 HANG_GUARD = 300.0
 """s: the longest a test waits for a command it started (only a hang takes that long)."""
 
-PACKAGE = '''"""A plugin package: its import registers a friction model (entry point group turret_stab.components)."""
+PACKAGE = '''"""A plugin package: its import registers a friction model and a controller (entry point group
+turret_stab.components)."""
 from dataclasses import dataclass
 
+from turret_stab import controller
 from turret_stab.friction import register, sign
 from turret_stab.params import param
 
@@ -48,6 +51,34 @@ class EntryPointCoulomb:
 
     def torque(self, relative_rate: float) -> float:
         return self.coulomb * sign(relative_rate)
+
+
+class PI:
+    """u_k = J (kp e_k + x_k), x_k = x_(k-1) + ki T e_k; x held where u is clamped (anti-windup)."""
+
+    def __init__(self, kp, ki_t, inertia):
+        self.kp, self.ki_t, self.inertia, self.x = kp, ki_t, inertia, 0.0
+
+    def update_limited(self, e, low, high):
+        x = self.x + self.ki_t * e
+        u = self.inertia * (self.kp * e + x)
+        if low <= u <= high:
+            self.x = x
+            return u
+        return min(max(u, low), high)
+
+
+@controller.register("ep_pi")
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PISpec(controller.ControllerBase):
+    kp: float = param(400.0, unit="1/s", doc="proportional gain per unit inertia", gt=0.0)
+    ki: float = param(4.0e4, unit="1/s^2", doc="integral gain per unit inertia", ge=0.0)
+
+    def build(self, period, inertia=1.0):
+        return PI(self.kp, self.ki * period, inertia)
+
+    def discrete(self, period, inertia=1.0):
+        return [inertia * (self.kp + self.ki * period), -inertia * self.kp], [1.0, -1.0]
 '''
 OBSERVER_FILE = '''"""A plugin file: an observer written from the protocol alone, f_hat = 0.4 u_prev."""
 from dataclasses import dataclass
@@ -76,6 +107,8 @@ class FractionSpec:
         return Fraction(self.name)
 '''
 DURATION = 0.05
+EP_PI = {"kind": "ep_pi", "kp": 300.0}
+"""The installed package's controller, as the tests' scenarios and studies name it."""
 
 
 def _wheel(folder: Path, name: str, version: str, files: dict[str, str], entry_points: str) -> Path:
@@ -116,7 +149,7 @@ def site(tmp_path_factory) -> Path:
 @pytest.fixture
 def isolated():
     """The registries, the plugin bookkeeping and sys.modules as they were before the test."""
-    registries = [(r, dict(r)) for r in (FRICTION_MODELS, OBSERVERS, HULL_PROFILES)]
+    registries = [(r, dict(r)) for r in (FRICTION_MODELS, OBSERVERS, HULL_PROFILES, CONTROLLERS)]
     state = (dict(plugins._entry_points), dict(plugins._files), list(plugins._loaded))
     modules = set(sys.modules)
     try:
@@ -180,6 +213,88 @@ def test_the_installed_packages_component_is_found_through_its_entry_point_and_r
     np.testing.assert_array_equal(tr.estimate["frac"], 0.4 * np.concatenate([[0.0], tr.control[:-1]]))
 
 
+def pi_torques(e: np.ndarray, kp: float, ki_t: float, inertia: float, limit: float = np.inf) -> np.ndarray:
+    """The plugin's PI, written out again: u_k = J (kp e_k + x_(k-1) + ki T e_k), clamped to +-limit, the
+    integral kept only where u is not clamped."""
+    out, x = np.empty(len(e)), 0.0
+    for k, ek in enumerate(e):
+        u = inertia * (kp * ek + x + ki_t * ek)
+        if abs(u) <= limit:
+            x += ki_t * ek
+        out[k] = min(max(u, -limit), limit)
+    return out
+
+
+@pytest.mark.parametrize("limit", [None, 0.05])
+def test_the_installed_packages_controller_gives_its_own_equations_torques(installed, limit):
+    """The entry point's controller (kind "ep_pi") drives the turret: its torque is J (kp e + ki T sum e) of the
+    measured rate (e = -v_m), computed here from the trace; with a torque limit, clamped with the integral held.
+    The stability pre-check analyses it from its ``discrete`` form (an integrator: a pole at z = 1 closed)."""
+    from turret_stab.scenario import load_model
+    from turret_stab.stability import closed_loop_poles
+
+    table = {"kind": "ep_pi", "kp": 300.0, "ki": 2.0e4, **({"torque_limit": limit} if limit else {})}
+    s = load_scenario(SCENARIOS / "paper_fig3.toml", {"controller": table}, duration=0.3)
+    assert type(s.controller).__module__ == "ts_heldout" and s.controller.kp == 300.0
+    tr = run(s).trace
+    inertia = load_model(s).axis("azimuth").inertia
+    want = pi_torques(-tr.rate_measured, 300.0, 2.0e4 * s.sim.period, inertia, limit or np.inf)
+    np.testing.assert_allclose(tr.control_feedback, want, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(tr.control, tr.control_feedback)  # no compensation
+    if limit:
+        assert np.abs(tr.control).max() == limit  # it saturated, and never beyond
+    else:
+        assert np.abs(tr.control).max() > 0.05
+    report = closed_loop_poles(s)
+    assert report.stable and len(report.poles) > 0
+
+
+def test_a_user_controller_runs_on_python_under_auto_and_is_refused_by_compiled(installed, tmp_path, capsys):
+    """The compiled backend runs the built-in transfer function only: ``auto`` falls back to Python with the
+    reason in one line, ``compiled`` is refused (exit 2) with that reason."""
+    pytest.importorskip("numba")
+    args = ["run", "paper_fig3", "--out", str(tmp_path / "a"), "--no-recording", "--no-figures", "--duration", "0.05",
+            "--set", 'controller={kind="ep_pi", kp=300.0}']  # fmt: skip
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "turret-stab: note: Python backend: the azimuth axis's controller PISpec has no compiled form\n" in err
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["backend"] == "python"
+    args[3] = str(tmp_path / "c")
+    assert main([*args, "--backend", "compiled"]) == 2
+    assert capsys.readouterr().err == (
+        'turret-stab: error: sim.backend: "compiled" is not possible: the azimuth axis\'s controller PISpec has no '
+        'compiled form (use "auto" or "python")\n'
+    )
+
+
+def test_a_controller_class_without_the_interface_is_refused_when_registered(isolated):
+    from turret_stab.controller import CONTROLLERS, ControllerBase, register
+
+    @dataclasses.dataclass(frozen=True)
+    class Loose:
+        gain: float = 1.0
+
+        def build(self, period, inertia=1.0):
+            return None
+
+    with pytest.raises(
+        TypeError,
+        match=r"controller kind 'loose': .*Loose must derive from "
+        r"turret_stab.controller.ControllerBase and have build\(period, inertia\)",
+    ):
+        register("loose")(Loose)
+
+    @dataclasses.dataclass(frozen=True)
+    class NoBuild(ControllerBase):
+        pass
+
+    with pytest.raises(TypeError, match="NoBuild must derive"):
+        register("nobuild")(NoBuild)
+    with pytest.raises(ValueError, match=re.escape("already registered by turret_stab.controller.ControllerSpec")):
+        register("transfer_function")(type("Twice", (ControllerBase,), {"build": lambda self, p, i=1.0: None}))
+    assert "loose" not in CONTROLLERS and "nobuild" not in CONTROLLERS
+
+
 @pytest.mark.processes
 def test_run_finds_the_installed_plugin_with_nothing_to_say_and_a_plugins_key_relative_to_the_file(installed, tmp_path):
     """``turret-stab run`` in a process of its own: the entry point's friction and the scenario's ``plugins`` key
@@ -188,6 +303,7 @@ def test_run_finds_the_installed_plugin_with_nothing_to_say_and_a_plugins_key_re
     (tmp_path / "components" / "obs.py").write_text(OBSERVER_FILE)
     text = re.sub(r"\[friction\][^\[]*", '[friction]\nkind = "ep_coulomb"\ncoulomb = 0.02\n\n',
                   (SCENARIOS / "paper_fig3.toml").read_text())  # fmt: skip
+    text = re.sub(r"\[controller\].*", '[controller]\nkind = "ep_pi"\nkp = 300.0\n', text, flags=re.S)  # the last table
     text = f'plugins = ["components/obs.py"]\n{text}\n[[observer]]\nname = "frac"\nkind = "file_fraction"\n'
     (tmp_path / "mine.toml").write_text(text)
     cwd = tmp_path / "elsewhere"
@@ -196,7 +312,7 @@ def test_run_finds_the_installed_plugin_with_nothing_to_say_and_a_plugins_key_re
                        "--no-figures", cwd=cwd, site=installed)  # fmt: skip
     assert done.returncode == 0, done.stderr
     got = json.loads((cwd / "out" / "metrics.json").read_text())
-    want = metrics_here({"friction": {"kind": "ep_coulomb", "coulomb": 0.02},
+    want = metrics_here({"friction": {"kind": "ep_coulomb", "coulomb": 0.02}, "controller": EP_PI,
                          "plugins": [str(tmp_path / "components" / "obs.py")],
                          "observer": [{"name": "frac", "kind": "file_fraction"}]})  # fmt: skip
     assert got == want and got["backend"] == "python"
@@ -215,7 +331,7 @@ seeds = 2
 {plugins}
 [factors.friction]
 paper = {{}}
-ep = {{ friction = {{ kind = "ep_coulomb", coulomb = 0.02 }} }}
+ep = {{ friction = {{ kind = "ep_coulomb", coulomb = 0.02 }}, controller = {{ kind = "ep_pi", kp = 300.0 }} }}
 
 [factors.observer]
 none = {{}}
@@ -224,8 +340,8 @@ frac = {{ observer = [{{ name = "frac", kind = "file_fraction" }}] }}
 VARIANTS = {
     "paper-none": {},
     "paper-frac": {"observer": [{"name": "frac", "kind": "file_fraction"}]},
-    "ep-none": {"friction": {"kind": "ep_coulomb", "coulomb": 0.02}},
-    "ep-frac": {"friction": {"kind": "ep_coulomb", "coulomb": 0.02},
+    "ep-none": {"friction": {"kind": "ep_coulomb", "coulomb": 0.02}, "controller": EP_PI},
+    "ep-frac": {"friction": {"kind": "ep_coulomb", "coulomb": 0.02}, "controller": EP_PI,
                 "observer": [{"name": "frac", "kind": "file_fraction"}]},
 }  # fmt: skip
 
@@ -325,7 +441,7 @@ def test_a_plugin_that_fails_is_one_line_naming_it(tmp_path, monkeypatch, capsys
         ("syntax.py", "--plugin syntax.py: cannot import it (SyntaxError: invalid syntax at "
                       "syntax.py:1)"),
         ("twice.py", "--plugin twice.py: cannot import it (ValueError: friction kind 'paper' is already registered "
-                     "by turret_stab.friction.PaperFriction; choose another name at twice.py:8)"),
+                     "by turret_stab.friction.PaperFriction; choose another name at twice.py:10)"),
         ("gone.py", f"--plugin gone.py: cannot import it (FileNotFoundError: no such file: {tmp_path / 'gone.py'})"),
         ("no_such_module", "--plugin no_such_module: cannot import it (ModuleNotFoundError: No module named "
                            "'no_such_module')"),

@@ -936,6 +936,7 @@ def test_a_hull_rate_peak_of_exactly_the_limit_is_accepted_and_beyond_it_refused
 # sets a time constant (gains, bandwidths, timesteps, stiffness, speeds).
 RANGES = {
     "ControllerSpec": {"torque_limit": "> 0.0"},
+    "ControllerBase": {"torque_limit": "> 0.0"},  # what a user controller derives from
     "Harmonics": {"frequency": ">= 0.0"},
     "Prescribed": {f"{axis}_frequency": ">= 0.0" for axis in ("yaw", "pitch", "roll", "bounce")},
     "Terrain": {"speed": "> 0.0", "waviness": "> 0.0", "road_seed": ">= 0", "ramp": ">= 0.0",

@@ -437,10 +437,15 @@ def callbacks() -> tuple:
 
 def unsupported(loop) -> str | None:
     """Why ``loop``'s components have no compiled form (a user's friction model or observer), or None."""
+    from .controller import DiscreteController
+
     for axis in loop.axes:
         friction = axis.spec.friction
         if type(friction) not in FRICTION_KINDS:
             return f"the {axis.spec.name} axis's friction model {type(friction).__name__} has no compiled form"
+        if axis.controller is not None and type(axis.controller) is not DiscreteController:
+            return (f"the {axis.spec.name} axis's controller {type(axis.spec.controller).__name__} has no compiled "
+                    "form")  # fmt: skip
         for obs in axis.observers:
             if type(obs) not in OBSERVER_KINDS:
                 return f"observer {obs.name!r} ({type(obs).__name__}) has no compiled form"

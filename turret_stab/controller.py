@@ -17,12 +17,68 @@ from functools import partial
 import numpy as np
 
 from .kernels import tdf2_update
-from .params import Problems, param
+from .params import Problems, Registry, param
 
 PAPER_NUM = (1.509e5, 1.509e5 * 103.6)
 PAPER_DEN = (1.0, 603.5, 0.0)
 
+CONTROLLERS = Registry("controller")
 
+
+def register(kind: str):
+    """Class decorator: make a user's controller selectable as ``[controller] kind = <kind>`` (the default kind is
+    ``"transfer_function"``, :class:`ControllerSpec`).
+
+    A controller spec is a frozen dataclass (fields made with :func:`~turret_stab.params.param`) deriving from
+    :class:`ControllerBase` (``feedback``, ``torque_limit``) with ``build(period, inertia)``: the object the loop
+    runs, whose ``update_limited(e, low, high)`` is called once per control sample with the error ``e = 0 -
+    feedback`` (rad/s) and returns the feedback torque in N m within ``[low, high]`` (the torque limit, net of
+    the compensation; +-inf without one: a controller with an integrator uses them against windup; the loop
+    clamps what it returns to them in any case). Optionally ``discrete(period, inertia) -> (b, a)``, its linear
+    form in powers of z^-1 (``a[0] = 1``, N m per rad/s), which the stability pre-check analyses; without it the
+    pre-check leaves the axis out and says so. Only a :class:`DiscreteController` has a compiled form.
+
+    A class that does not derive from :class:`ControllerBase`, or has no ``build``, is refused (``TypeError``)
+    when it is registered, as a kind already taken is (``ValueError``)."""
+    add = CONTROLLERS.register(kind)
+
+    def checked(cls: type) -> type:
+        if not (isinstance(cls, type) and issubclass(cls, ControllerBase) and callable(getattr(cls, "build", None))):
+            raise TypeError(
+                f"controller kind {kind!r}: {cls.__qualname__} must derive from turret_stab.controller.ControllerBase "
+                "and have build(period, inertia)"
+            )
+        return add(cls)
+
+    return checked
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ControllerBase:
+    """What every controller spec has: the feedback signal and the motor's torque limit."""
+
+    feedback: str = param("measured", doc='"measured" (v_m) or "observer:<name>" (that observer\'s v_hat)')
+    torque_limit: float | None = param(None, unit="N m", doc="motor torque limit |u| <= torque_limit", gt=0.0)
+
+    def check(self, where: str, problems: Problems) -> None:
+        """``feedback`` is "measured" or "observer:<name>"."""
+        check_feedback(self.feedback, where, problems)
+
+    @property
+    def feedback_observer(self) -> str | None:
+        """Name of the observer whose v_hat is fed back, or None for the measured rate."""
+        return self.feedback.split(":", 1)[1] if self.feedback.startswith("observer:") else None
+
+
+def check_feedback(feedback: str, where: str, problems: Problems) -> None:
+    """``feedback`` must be "measured" or "observer:<name>"."""
+    if not (feedback == "measured" or feedback.startswith("observer:")):
+        problems.add(
+            f"{where}.feedback", f'unknown feedback (got {feedback!r}, expected "measured" or "observer:<name>")'
+        )
+
+
+@CONTROLLERS.register("transfer_function")
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ControllerSpec:
     """C(s) as numerator and denominator polynomials in s, descending powers."""
@@ -42,16 +98,21 @@ class ControllerSpec:
                 f"{where}.num",
                 f"C(s) is improper (got {len(self.num)} coefficients, expected at most {len(self.den)})",
             )
-        if not (self.feedback == "measured" or self.feedback.startswith("observer:")):
-            problems.add(
-                f"{where}.feedback",
-                f'unknown feedback (got {self.feedback!r}, expected "measured" or "observer:<name>")',
-            )
+        check_feedback(self.feedback, where, problems)
 
     @property
     def feedback_observer(self) -> str | None:
         """Name of the observer whose v_hat is fed back, or None for the measured rate."""
         return self.feedback.split(":", 1)[1] if self.feedback.startswith("observer:") else None
+
+    def discrete(self, period: float, inertia: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """(b, a) of C(z) by Tustin at ``period`` s, b times ``inertia`` if per unit inertia."""
+        b, a = tustin(self.num, self.den, period)
+        return (b * inertia if self.per_unit_inertia else b), a
+
+    def build(self, period: float, inertia: float = 1.0) -> DiscreteController:
+        """The difference equation the loop runs (:class:`DiscreteController`)."""
+        return DiscreteController.from_spec(self, period, inertia)
 
 
 def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tuple[np.ndarray, np.ndarray]:

@@ -121,6 +121,17 @@ def _reset_error(time: float) -> SimulationError:
     )
 
 
+def _clamped(update):
+    """A user controller's ``update_limited(e, low, high)`` with its output kept within [low, high] N m (the
+    built-in :class:`~turret_stab.controller.DiscreteController` clamps its own, for its anti-windup)."""
+
+    def limited(e: float, low: float, high: float) -> float:
+        u = update(e, low, high)
+        return low if u < low else high if u > high else u
+
+    return limited
+
+
 def build_observer(spec, period: float, inertia: float):
     """``spec.build(period, inertia)``; a user observer whose ``build`` takes only the period gets it alone
     (and sees the paper's unit inertia)."""
@@ -192,8 +203,8 @@ class AxisLoop:
         comp = observers[names.index(comp_name)] if comp_name else None
         controller_spec = spec.controller
         self.controller = controller = (
-            DiscreteController.from_spec(controller_spec, period, inertia) if controller_spec is not None else None
-        )
+            controller_spec.build(period, inertia) if controller_spec is not None else None
+        )  # a DiscreteController for the built-in kind
         fb_name = controller_spec.feedback_observer if controller_spec is not None else None
         fb = observers[names.index(fb_name)] if fb_name else None
         limit = (controller_spec.torque_limit if controller_spec is not None else None) or math.inf
@@ -218,6 +229,8 @@ class AxisLoop:
         comp_x = estimates[observers.index(comp)][1] if comp is not None else None
         fb_x = estimates[observers.index(fb)][1] if fb is not None else None
         update_controller = controller.update_limited if controller is not None else None
+        if controller is not None and not isinstance(controller, DiscreteController):
+            update_controller = _clamped(update_controller)  # a user's controller: the limit holds whatever it gives
         comp_signed = comp is not None and type(spec.observer(comp.name)).estimates == "coulomb"
         sign_mode = {"measured": SIGN_MEASURED, "smooth": SIGN_SMOOTH, "command": SIGN_COMMAND}[spec.compensation.sign]
         sign_width = spec.compensation.sign_width

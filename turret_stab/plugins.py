@@ -2,8 +2,9 @@
 
 A plugin is a Python module imported for its side effect: it registers components with the registries'
 ``register`` decorators (:data:`~turret_stab.friction.FRICTION_MODELS`, :data:`~turret_stab.observers.OBSERVERS`,
-:data:`~turret_stab.disturbance.HULL_PROFILES`). It reaches every process that reads a scenario (the CLI,
-each spawned local worker, each dask worker, a Python session) in three ways:
+:data:`~turret_stab.controller.CONTROLLERS`, :data:`~turret_stab.disturbance.HULL_PROFILES`). It reaches every
+process that reads a scenario (the CLI, each spawned local worker, each dask worker, a Python session) in three
+ways:
 
 * **Entry points** of group :data:`ENTRY_POINT_GROUP` (``turret_stab.components``), declared by an installed
   package (``[project.entry-points."turret_stab.components"] mine = "my_package.components"``). They are

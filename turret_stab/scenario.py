@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .controller import ControllerSpec, tustin
+from .controller import CONTROLLERS, ControllerSpec, tustin
 from .disturbance import HULL_PROFILES
 from .drive import DriveSpec
 from .errors import ModelError, ScenarioError, short_repr
@@ -311,6 +311,8 @@ def with_component(scenario: Scenario, table: str, spec: Any, axis: str | None =
     if isinstance(spec, dict) or (table in ("observers", "observer") and isinstance(spec, list)):
         if table == "friction":
             built = _kind_table(spec, where, FRICTION_MODELS, "paper", problems)
+        elif table == "controller":
+            built = _kind_table(spec, where, CONTROLLERS, "transfer_function", problems)
         elif table == "hull":
             built = _kind_table(spec, where, HULL_PROFILES, "harmonics", problems)
         elif table in ("observers", "observer"):
@@ -318,7 +320,7 @@ def with_component(scenario: Scenario, table: str, spec: Any, axis: str | None =
             built = tuple(_kind_table(t, f"{prefix}observer[{i}]", OBSERVERS, None, problems)
                           for i, t in enumerate(tables))  # fmt: skip
         else:
-            cls = {"sensors": SensorSpec, "controller": ControllerSpec, "compensation": CompensationSpec,
+            cls = {"sensors": SensorSpec, "compensation": CompensationSpec,
                    "drive": DriveSpec, "sim": SimSpec, "gun": GunSpec, "vehicle": VehicleSpec}[table]  # fmt: skip
             built = build(cls, spec, where, problems)
             if built is not None and hasattr(built, "check"):
@@ -480,7 +482,8 @@ def _check_axis(axis: AxisSpec, declared: list[str], sim: SimSpec | None, model:
         if am is not None and am.compliant:
             axis.drive.check_timestep(sim.timestep, am.load_inertia, f"{pre}drive", problems)
     controller, compensation = axis.controller, axis.compensation
-    proper = controller is not None and len(controller.num) <= len(controller.den) and controller.den[0] != 0.0
+    proper = (isinstance(controller, ControllerSpec) and len(controller.num) <= len(controller.den)
+              and controller.den[0] != 0.0)  # fmt: skip
     if sim is not None and proper:
         with np.errstate(all="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # scipy's LinAlgWarning for absurd periods: judged by the result
@@ -601,9 +604,8 @@ def _parse_axis(doc: dict, name: str, prefix: str, at, problems: Problems) -> tu
     sensors = build(SensorSpec, doc.get("sensors", {}), at(f"{prefix}sensors"), problems)
     if sensors is not None:
         sensors.check(at(f"{prefix}sensors"), problems)
-    controller = build(ControllerSpec, doc.get("controller", {}), at(f"{prefix}controller"), problems)
-    if controller is not None:
-        controller.check(at(f"{prefix}controller"), problems)
+    controller = _kind_table(doc.get("controller", {}), at(f"{prefix}controller"), CONTROLLERS, "transfer_function",
+                             problems)  # fmt: skip
     compensation = build(CompensationSpec, doc.get("compensation", {}), at(f"{prefix}compensation"), problems)
     drive = build(DriveSpec, doc["drive"], at(f"{prefix}drive"), problems) if "drive" in doc else None
     if drive is not None:

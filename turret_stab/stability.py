@@ -26,7 +26,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .controller import tustin
 from .scenario import Scenario, load_model
 from .sensors import gyro_filter_gain
 
@@ -124,8 +123,12 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
     with a controller; the report is the axis with the largest pole magnitude."""
     model = load_model(scenario)
     reports = []
+    unchecked = []
     for axis in scenario.axes:
         if axis.controller is None:
+            continue
+        if not hasattr(axis.controller, "discrete"):  # a user's controller without a linear form
+            unchecked.append(f"{axis.name}: {type(axis.controller).__name__} has no linear form, not checked")
             continue
         am = model.axis(axis.name)
         report = axis_poles(axis, scenario.sim.period, am.inertia, am.load_inertia if am.compliant else am.inertia)
@@ -133,8 +136,10 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
             report = dataclasses.replace(report, feedback=f"{axis.name}: {report.feedback}")
         reports.append(report)
     if not reports:
-        return StabilityReport(np.zeros(0), 0.0, scenario.sim.period, "none (every axis is passive)")
-    return max(reports, key=lambda r: r.max_magnitude)
+        what = "; ".join(unchecked) or "none (every axis is passive)"
+        return StabilityReport(np.zeros(0), 0.0, scenario.sim.period, what)
+    worst = max(reports, key=lambda r: r.max_magnitude)
+    return dataclasses.replace(worst, feedback="; ".join([worst.feedback, *unchecked])) if unchecked else worst
 
 
 def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: float | None = None,
@@ -143,9 +148,7 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
     its plant (:func:`axis_plant`), the gyro's filter and delay, its controller (times J if per unit
     inertia) and, with v_hat feedback, that observer's rate dynamics with s(v_r) = 0."""
     controller = axis.controller
-    b, a = tustin(controller.num, controller.den, period)
-    if controller.per_unit_inertia:
-        b = b * inertia
+    b, a = (np.asarray(x, dtype=float) for x in controller.discrete(period, inertia))
     n = len(a) - 1
     plant = axis_plant(axis, period, inertia if load_inertia is None else load_inertia, inertia, viscous)
     p = plant.a.shape[0]
