@@ -490,3 +490,26 @@ def test_an_unknown_kind_says_a_plugins_kind_needs_the_plugin(capsys, tmp_path):
         "lugre, mujoco_frictionloss); a plugin's kind needs the plugin: --plugin MODULE_OR_FILE, plugins = [...] or "
         "an entry point\n"
     )
+
+
+@pytest.mark.processes
+def test_response_on_local_workers_gets_a_plugin_file_and_the_installed_controller(installed, tmp_path):
+    """``response --jobs 2 --plugin FILE``: the spawned workers import the parent's plugin file before they read a
+    task whose scenario holds its friction model, and the installed package's controller closes the loop of the
+    isolation runs (its ``discrete`` form gives the settling time and the prediction). Each worker's points equal
+    those measured in one process."""
+    from turret_stab.execution import available_cores
+
+    if available_cores() < 2:
+        pytest.skip("--jobs 2 runs in one process on a machine of one core")
+    (tmp_path / "fric.py").write_text(PACKAGE.split("\n\n\nclass PI:")[0].replace("ep_coulomb", "file_coulomb"))
+    common = ["--plugin", "fric.py", "--set", 'friction={kind="file_coulomb", coulomb=0.02}', "--set",
+              'controller={kind="ep_pi", kp=300.0}', "--frequencies", "10,20", "--no-figures"]  # fmt: skip
+    two = turret_stab("response", "paper_fig3", "--out", "two", "--jobs", "2", *common, cwd=tmp_path, site=installed)
+    assert two.returncode == 0, two.stderr
+    one = turret_stab("response", "paper_fig3", "--out", "one", *common, cwd=tmp_path, site=installed)
+    assert one.returncode == 0, one.stderr
+    assert (tmp_path / "two" / "response.json").read_bytes() == (tmp_path / "one" / "response.json").read_bytes()
+    record = json.loads((tmp_path / "two" / "provenance.json").read_text())
+    assert any(p.startswith("file ") and p.endswith("fric.py") for p in record["plugins"])
+    assert f'plugins = ["{tmp_path / "fric.py"}"]' in (tmp_path / "two" / "scenario.toml").read_text()

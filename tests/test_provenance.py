@@ -97,6 +97,10 @@ def test_a_run_records_its_scenario_after_every_override_and_it_runs_again_elsew
     assert titles == ["paper-fig5 (sensors.turret_gyro_noise=0.002, seed=5, sim.backend=python, duration=0.2, "
                       "metrics_start=0.04)"]  # fmt: skip
 
+    # provenance.json read back: its source with the overrides it names gives the same metrics
+    again = turret_stab.load_scenario(record["source"], record["changed"])
+    assert json.loads(json.dumps(turret_stab.run(again).metrics)) == metrics
+
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
@@ -164,3 +168,41 @@ def test_a_study_records_study_and_base_and_they_run_again_to_the_same_results(t
     for name in ("results.csv", "runs.csv"):
         assert (tmp_path / "other" / "again" / name).read_bytes() == (tmp_path / "s" / name).read_bytes(), name
     assert titles[-1].startswith("paper-seeds: ")  # the record's own values change nothing of it
+
+
+def test_a_response_records_its_scenario_and_measures_again_from_it_to_the_same_points(tmp_path, monkeypatch,
+                                                                                       capsys):  # fmt: skip
+    """``turret-stab response`` with --set, --seed and a log-spaced sweep: scenario.toml holds the overrides,
+    provenance.json the axis, the frequencies and each run's duration and window, and the command it gives
+    (``again``), run from another folder on that scenario.toml, measures the same response.json byte for byte."""
+    monkeypatch.chdir(tmp_path)
+    argv = ["response", "paper_fig3", "--out", "r", "--only", "plant", "--from", "8", "--to", "20", "--points", "2",
+            "--set", "sensors.turret_gyro_noise=0.001", "--set", "friction.coulomb=0.04", "--seed", "3",
+            "--no-figures"]  # fmt: skip
+    before = utc_now()
+    assert main(argv) == 0
+    after = utc_now()
+    assert "response.json, scenario.toml, provenance.json in r" in capsys.readouterr().out
+    doc = tomllib.loads((tmp_path / "r" / "scenario.toml").read_text())
+    assert (doc["sensors"]["turret_gyro_noise"], doc["friction"]["coulomb"], doc["seed"]) == (0.001, 0.04, 3)
+    record = json.loads((tmp_path / "r" / "provenance.json").read_text())
+    measured = json.loads((tmp_path / "r" / "response.json").read_text())
+    assert record["command"] == ["turret-stab", *argv] and record["seed"] == 3
+    assert record["changed"] == {"sensors.turret_gyro_noise": 0.001, "friction.coulomb": 0.04, "seed": 3}
+    assert record["frequencies_hz"] == [p["frequency_hz"] for p in measured["points"]] == [8.0, 20.0]
+    assert record["axis"] == "azimuth" and record["backend"] == measured["backend"]
+    settle, window = measured["settle_s"]["plant"], measured["window_s"]["plant"]
+    assert record["window_s"] == {"plant": [[a, a + b] for a, b in zip(settle, window, strict=True)]}
+    assert record["duration_s"] == {"plant": [a + b for a, b in zip(settle, window, strict=True)]}
+    assert record["versions"] == versions()
+    assert before <= datetime.datetime.fromisoformat(record["started_utc"]) <= after
+    assert record["again"][:3] == ["turret-stab", "response", "scenario.toml"]
+
+    shutil.copy(tmp_path / "r" / "scenario.toml", tmp_path / "elsewhere.toml")
+    (tmp_path / "other").mkdir()
+    monkeypatch.chdir(tmp_path / "other")
+    assert main([*record["again"][1:2], str(tmp_path / "elsewhere.toml"), *record["again"][3:], "--out", "again",
+                 "--no-figures"]) == 0  # fmt: skip
+    assert (tmp_path / "other" / "again" / "response.json").read_bytes() == (
+        tmp_path / "r" / "response.json"
+    ).read_bytes()

@@ -338,7 +338,13 @@ def station_forces(backend: str, lift_off: bool, road_class: str = "G", speed: f
     start), the force a glued wheel would apply, and the stations_lifted column: (applied, glued, column)."""
     from contextlib import nullcontext
 
-    o = {"hull.road_class": road_class, "hull.speed": speed, "vehicle.lift_off": lift_off, "sim.backend": backend}
+    o = {
+        "hull.road_class": road_class,
+        "hull.speed": speed,
+        "vehicle.lift_off": lift_off,
+        "sim.backend": backend,
+        "vehicle.contact_length": 0.0,
+    }  # point contacts: the roughest input
     s = load_scenario(SCENARIOS / "two_axis_terrain.toml", o, duration=duration)
     loop = ClosedLoop(s)
     m, d, vehicle, native = loop.model, loop.data, loop.vehicle, loop.native

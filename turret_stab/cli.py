@@ -1,4 +1,4 @@
-"""Command line: ``turret-stab run``, ``turret-stab reproduce`` and ``turret-stab compare``.
+"""Command line: ``turret-stab run``, ``reproduce``, ``compare``, ``response`` and ``list``.
 
 Exit codes: 0 success; 2 bad input (invalid scenario or model, unusable --out, or a scenario whose
 linear closed loop the stability pre-check finds unstable; one line per problem on stderr); 3 the
@@ -280,6 +280,74 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_RESPONSE_RANGE = (1.0, 100.0, 16)
+"""Hz, Hz, points: ``turret-stab response``'s default frequencies, log-spaced (the top at most half the control
+period's Nyquist frequency)."""
+
+
+def _response_frequencies(args: argparse.Namespace, period: float) -> list[float]:
+    """The frequencies (Hz) of ``response``: ``--frequencies`` or ``--from``/``--to``/``--points`` (log-spaced)."""
+    import math
+
+    ranged = [args.low, args.high, args.points]
+    if args.frequencies is not None:
+        if any(x is not None for x in ranged):
+            raise ScenarioError(["--frequencies: give either the list or --from/--to/--points, not both"])
+        try:
+            values = [float(x) for x in args.frequencies.split(",")]
+        except ValueError:
+            raise ScenarioError([f"--frequencies: not a comma-separated list of numbers in Hz (got "
+                                 f"{safe_text(args.frequencies)!r}, expected e.g. 1,2,5,10)"]) from None  # fmt: skip
+        return values
+    low, high, points = DEFAULT_RESPONSE_RANGE
+    low = args.low if args.low is not None else low
+    high = args.high if args.high is not None else min(high, 0.25 / period)
+    points = args.points if args.points is not None else points
+    if not 0.0 < low <= high or not math.isfinite(high):
+        raise ScenarioError([f"--from/--to: expected 0 < from <= to (got from {low:g} Hz, to {high:g} Hz)"])
+    if points == 1 or low == high:
+        return [low]
+    return [low * (high / low) ** (i / (points - 1)) for i in range(points)]
+
+
+def cmd_response(args: argparse.Namespace) -> int:
+    from .provenance import plugin_files
+    from .shipped import resolve
+
+    path = resolve(args.scenario, "scenario")
+    given = [path, *plugin_files(_plugin_specs(args))]
+    check_target(args.out, args.force, given)
+    from .provenance import now_utc, write_response
+    from .response import format_table, measure, write_outputs
+    from .scenario import scenario_inputs
+
+    plugins = _load_plugins(args)
+    scenario = _scenario_from_args(args)
+    inputs = [*given, *(p for _, p in scenario_inputs(scenario))]
+    check_target(args.out, args.force, inputs)
+    frequencies = _response_frequencies(args, scenario.sim.period)
+    kinds = (args.only,) if args.only else ("plant", "isolation")
+    if "isolation" in kinds:  # the plant's runs open the loop
+        _precheck(scenario, args.allow_unstable)
+    out = Path(args.out)
+    overrides, _ = _overrides_from_args(args)
+    options = {"set": parse_set(args.set or []), "seed": args.seed, "backend": args.backend, "axis": args.axis,
+               "frequencies": args.frequencies, "from": args.low, "to": args.high, "points": args.points,
+               "amplitude": args.amplitude, "base_amplitude": args.base_amplitude, "only": args.only,
+               "plugin": list(plugins)}  # fmt: skip
+    started, start = now_utc(), time.perf_counter()
+    report = _stderr_reporter()
+    with atomic_dir(out, force=args.force, protect=inputs) as tmp:
+        result = measure(scenario, args.axis, frequencies, kinds=kinds, amplitude=args.amplitude,
+                         base_amplitude=args.base_amplitude, jobs=args.jobs or 1, report=report)  # fmt: skip
+        written = write_outputs(result, tmp, figures=not args.no_figures)
+        written += write_response(tmp, path, overrides, scenario, result, _command_line(args), options, started,
+                                  time.perf_counter() - start, plugins)  # fmt: skip
+    print(format_table(result))
+    print(f"  wall time {time.perf_counter() - start:.2f} s; wrote {', '.join(written)} in {out}")
+    return 0
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     from .shipped import catalogue, shipped_dir
 
@@ -467,9 +535,9 @@ def _plugin_option(p: argparse.ArgumentParser) -> None:
         "--plugin",
         action="append",
         metavar="MODULE_OR_FILE",
-        help="import a module (by name) or a .py file that registers components (friction models, observers, hull "
-        "profiles) before the scenario is read, here and in every worker; repeatable. Installed packages with an "
-        "entry point in group turret_stab.components need none",
+        help="import a module (by name) or a .py file that registers components (friction models, observers, "
+        "controllers, hull profiles) before the scenario is read, here and in every worker; repeatable. Installed "
+        "packages with an entry point in group turret_stab.components need none",
     )
 
 
@@ -573,10 +641,57 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_cmp.set_defaults(func=cmd_compare)
 
+    p_rsp = sub.add_parser(
+        "response",
+        help="measure an axis's plant and isolation frequency responses by stepped sines",
+        description="Measure, one run per frequency, the axis's plant (motor torque to measured rate, loop open) "
+        "and isolation (stabilized rate over base rate, loop closed, the base driven by a sine), and predict both "
+        "with the linear model of the same loop (python-control); write DIR/response.csv, response.json, plant.png "
+        "and isolation.png (Bode plots), scenario.toml and provenance.json (what was measured, as it ran), and print "
+        "a table.",
+    )
+    p_rsp.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (turret-stab list)")
+    p_rsp.add_argument("--axis", metavar="AXIS", help="azimuth or elevation (default: the scenario's first axis)")
+    _output_options(p_rsp, duration=False, unstable=True)
+    p_rsp.add_argument("--frequencies", metavar="F,F,...", help="the frequencies in Hz, comma-separated")
+    p_rsp.add_argument("--from", dest="low", type=_positive_hz, metavar="HZ", help="lowest frequency of a "
+                       f"log-spaced sweep (default {DEFAULT_RESPONSE_RANGE[0]:g} Hz)")  # fmt: skip
+    p_rsp.add_argument("--to", dest="high", type=_positive_hz, metavar="HZ", help="highest frequency (default "
+                       f"{DEFAULT_RESPONSE_RANGE[1]:g} Hz, at most half the control period's Nyquist "
+                       "frequency)")  # fmt: skip
+    p_rsp.add_argument("--points", type=_positive_int, metavar="N",
+                       help=f"frequencies of the sweep (default {DEFAULT_RESPONSE_RANGE[2]})")  # fmt: skip
+    p_rsp.add_argument("--amplitude", type=_positive_hz, metavar="NM", help="torque amplitude of the plant runs, N m "
+                       "at the motor (default: per frequency, 100 times the bearing's breakaway friction, or 0.05 J, "
+                       "over the share of the torque that accelerates the load; at most 0.9 x the torque "
+                       "limit)")  # fmt: skip
+    p_rsp.add_argument("--base-amplitude", type=_positive_hz, metavar="RAD_S", default=0.05,
+                       help="rate amplitude of the base sine of the isolation runs, rad/s (default 0.05)")  # fmt: skip
+    p_rsp.add_argument("--only", choices=("plant", "isolation"), help="measure only this response (the plant alone "
+                       "needs no stable loop: its runs open it)")  # fmt: skip
+    p_rsp.add_argument("--seed", type=_seed, metavar="N", help="noise seed (replaces the scenario's seed)")
+    p_rsp.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a scenario key, as in run")
+    p_rsp.add_argument("--jobs", type=_positive_int, metavar="N", help="local worker processes, one run each "
+                       "(default 1: in this process; worth it for long sweeps)")  # fmt: skip
+    p_rsp.add_argument("--no-figures", action="store_true", help="do not draw plant.png and isolation.png")
+    _backend_option(p_rsp)
+    _plugin_option(p_rsp)
+    p_rsp.set_defaults(func=cmd_response, duration=None)
+
     p_list = sub.add_parser("list", help="list the shipped scenarios and studies", description="List the shipped "
                             "scenarios and studies with their descriptions; run them by name.")  # fmt: skip
     p_list.set_defaults(func=cmd_list)
     return parser
+
+
+def _positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
+    return value
 
 
 def _seed(text: str) -> int:

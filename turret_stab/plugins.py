@@ -50,6 +50,8 @@ _entry_points: dict[tuple[str, str, str], str] = {}
 _loaded: list[str] = []
 """What was imported in this process, in order (``entry point NAME = VALUE (DIST VERSION)``, ``module X``,
 ``file PATH``): the provenance of the components a run could use."""
+_specs: list[str] = []
+"""The module names and (absolute) file paths :func:`load` imported in this process, in order."""
 
 
 def is_file(spec: str) -> bool:
@@ -141,6 +143,8 @@ def load(spec: Any, where: str, base: str | Path | None = None) -> str:
     what = f"file {normal}" if is_file(normal) else f"module {normal}"
     if what not in _loaded:
         _loaded.append(what)
+    if normal not in _specs:
+        _specs.append(normal)
     return normal
 
 
@@ -190,6 +194,12 @@ def load_entry_points() -> list[str]:
 def loaded() -> list[str]:
     """What plugins this process imported, in order (for provenance)."""
     return list(_loaded)
+
+
+def imported() -> tuple[str, ...]:
+    """The plugins (module names, absolute file paths) :func:`load` imported in this process: what a worker
+    that is handed this process's components must import first."""
+    return tuple(_specs)
 
 
 def merged(*lists: Any) -> list[str]:

@@ -1,11 +1,14 @@
 """What an output folder was made from: the resolved scenario or study as runnable TOML, and provenance.json.
 
-Every output folder of ``run``, each run folder of ``reproduce`` and every ``compare`` study folder gets
+Every output folder of ``run`` and ``response``, each run folder of ``reproduce`` and every ``compare`` study
+folder gets
 
 * ``scenario.toml`` (a run): its scenario file after every override (``--set``, ``--seed``, ``--duration``
   with the ``metrics_start`` it gave, ``--backend``), with the MJCF path, a recorded hull's CSV and plugin
   files made absolute and the ``--plugin`` modules in its ``plugins`` key: ``turret-stab run scenario.toml``
   runs it again, anywhere, to the same ``metrics.json``, byte for byte;
+* the same two files for ``response``: scenario.toml, and provenance.json with the axis, the frequencies and each
+  run's duration and window (``again``: the command that measures it again from scenario.toml);
 * ``study.toml`` and ``base.toml`` (a study): the study with its ``seeds``, ``duration``, ``backend`` and
   ``plugins`` as the command had them, naming ``base.toml``, its base scenario made portable the same way;
 * ``provenance.json``: the command line, the options that changed the run (``overrides``) and the overrides
@@ -189,6 +192,54 @@ def write_run(out: Path, path: str | Path, overrides: dict[str, Any], result: An
     scenario = result.scenario
     write_text(out / SCENARIO_FILE, scenario_text(path, overrides, plugins, run_header(scenario, command)))
     write_json(out / PROVENANCE_FILE, run_record(scenario, result.metrics, command, options, started, wall_s))
+    return [SCENARIO_FILE, PROVENANCE_FILE]
+
+
+def write_response(out: Path, path: str | Path, overrides: dict[str, Any], scenario: Any, result: Any,
+                   command: Sequence[str], options: dict[str, Any], started: str, wall_s: float,
+                   plugins: Sequence[str] = ()) -> list[str]:  # fmt: skip
+    """scenario.toml and provenance.json of ``turret-stab response`` (``path`` with ``overrides`` gave
+    ``scenario``, measured as ``result``, a :class:`~turret_stab.response.Response`) in ``out``. Each of its runs
+    has a duration and a window of its own: ``duration_s`` and ``window_s`` are per kind and frequency (s, the
+    settling time before the window, and the window)."""
+    source = os.path.abspath(scenario.source) if not scenario.source.startswith("<") else scenario.source
+    again = ["turret-stab", "response", "scenario.toml", "--axis", result.axis, "--frequencies",
+             ",".join(f"{f:.17g}" for f in result.frequencies), "--base-amplitude",
+             f"{result.base_amplitude:.17g}"]  # fmt: skip
+    if options.get("amplitude") is not None:
+        again += ["--amplitude", f"{options['amplitude']:.17g}"]
+    if options.get("only"):
+        again += ["--only", options["only"]]
+    from .errors import safe_text
+
+    header = "".join(f"{line}\n" for line in (
+        f"# The scenario {scenario.name!r} as `turret-stab response` measured it: {source}"
+        + override_text(scenario.overrides, ""),
+        f"# written by: {safe_text(' '.join(command))}",
+        f"# measure it again: {' '.join(again)} --out DIR"))  # fmt: skip
+    write_text(out / SCENARIO_FILE, scenario_text(path, overrides, plugins, header))
+    record = {
+        "command": list(command),
+        "options": options,
+        "again": again,
+        "scenario": scenario.name,
+        "source": source,
+        "changed": scenario.overrides,
+        "seed": scenario.seed,
+        "axis": result.axis,
+        "frequencies_hz": [float(f) for f in result.frequencies],
+        "duration_s": {k: (v + result.window_s[k]).tolist() for k, v in result.settle_s.items()},
+        "window_s": {
+            k: [[float(a), float(a + b)] for a, b in zip(v, result.window_s[k], strict=True)]
+            for k, v in result.settle_s.items()
+        },
+        "backend": result.backend,
+        "versions": versions(),
+        "plugins": loaded(),
+        "started_utc": started,
+        "wall_s": round(wall_s, 3),
+    }
+    write_json(out / PROVENANCE_FILE, record)
     return [SCENARIO_FILE, PROVENANCE_FILE]
 
 
