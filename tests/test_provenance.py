@@ -171,18 +171,19 @@ def test_a_study_records_study_and_base_and_they_run_again_to_the_same_results(t
 
 
 def test_a_response_records_its_scenario_and_measures_again_from_it_to_the_same_points(tmp_path, monkeypatch,
-                                                                                       capsys):  # fmt: skip
+                                                                                       capsys, titles):  # fmt: skip
     """``turret-stab response`` with --set, --seed and a log-spaced sweep: scenario.toml holds the overrides,
     provenance.json the axis, the frequencies and each run's duration and window, and the command it gives
     (``again``), run from another folder on that scenario.toml, measures the same response.json byte for byte."""
     monkeypatch.chdir(tmp_path)
     argv = ["response", "paper_fig3", "--out", "r", "--only", "plant", "--from", "8", "--to", "20", "--points", "2",
-            "--set", "sensors.turret_gyro_noise=0.001", "--set", "friction.coulomb=0.04", "--seed", "3",
-            "--no-figures"]  # fmt: skip
+            "--set", "sensors.turret_gyro_noise=0.001", "--set", "friction.coulomb=0.04", "--seed", "3"]  # fmt: skip
     before = utc_now()
     assert main(argv) == 0
     after = utc_now()
-    assert "response.json, scenario.toml, provenance.json in r" in capsys.readouterr().out
+    assert "response.json, plant.png, scenario.toml, provenance.json in r" in capsys.readouterr().out
+    assert titles == ["paper-fig3 (sensors.turret_gyro_noise=0.001, friction.coulomb=0.04, seed=3), azimuth: plant, "
+                      "motor torque to measured rate (loop open)"]  # fmt: skip
     doc = tomllib.loads((tmp_path / "r" / "scenario.toml").read_text())
     assert (doc["sensors"]["turret_gyro_noise"], doc["friction"]["coulomb"], doc["seed"]) == (0.001, 0.04, 3)
     record = json.loads((tmp_path / "r" / "provenance.json").read_text())

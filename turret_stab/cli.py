@@ -340,7 +340,7 @@ def cmd_response(args: argparse.Namespace) -> int:
     with atomic_dir(out, force=args.force, protect=inputs) as tmp:
         result = measure(scenario, args.axis, frequencies, kinds=kinds, amplitude=args.amplitude,
                          base_amplitude=args.base_amplitude, jobs=args.jobs or 1, report=report)  # fmt: skip
-        written = write_outputs(result, tmp, figures=not args.no_figures)
+        written = write_outputs(result, tmp, figures=not args.no_figures, title=scenario.title)
         written += write_response(tmp, path, overrides, scenario, result, _command_line(args), options, started,
                                   time.perf_counter() - start, plugins)  # fmt: skip
     print(format_table(result))

@@ -731,8 +731,9 @@ def summary(result: Response) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[str]:
-    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``; the names written."""
+def write_outputs(result: Response, folder: Path, figures: bool = True, title: str | None = None) -> list[str]:
+    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``, titled with
+    ``title`` (default the scenario's name; the CLI gives its name and overrides); the names written."""
     import csv
     import json
 
@@ -753,13 +754,14 @@ def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[
         label = f"linear prediction (viscous bearing {linear.viscous:g} N m s/rad, no Coulomb friction)"
         if result.plant is not None:
             bode(folder / PLANT_FIGURE, result.frequencies, result.plant, result.line_frequencies, result.line_plant,
-                 f"{result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
+                 f"{title or result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
                  "rad/s per N m", shown, label)  # fmt: skip
             written.append(PLANT_FIGURE)
         if result.isolation is not None:
+            what = (f"{title or result.scenario}, {result.axis}: isolation, stabilized rate over base rate (loop "
+                    f"closed, base {result.base_amplitude:g} rad/s)")  # fmt: skip
             bode(folder / ISOLATION_FIGURE, result.frequencies, result.isolation, result.line_frequencies,
-                 result.line_isolation, f"{result.scenario}, {result.axis}: isolation, stabilized rate over base rate "
-                 f"(loop closed, base {result.base_amplitude:g} rad/s)", "rad/s per rad/s", shown, label)  # fmt: skip
+                 result.line_isolation, what, "rad/s per rad/s", shown, label)  # fmt: skip
             written.append(ISOLATION_FIGURE)
     return written
 
