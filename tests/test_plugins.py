@@ -265,6 +265,13 @@ def test_a_user_controller_runs_on_python_under_auto_and_is_refused_by_compiled(
         'turret-stab: error: sim.backend: "compiled" is not possible: the azimuth axis\'s controller PISpec has no '
         'compiled form (use "auto" or "python")\n'
     )
+    args[-1] = "controller.kind=ep_pi"  # keeps the file's num and den, which the PI does not have
+    assert main(args) == 2
+    assert capsys.readouterr().err == (
+        "turret-stab: error: --set controller.kind=ep_pi: keeps the file's other controller keys (num, den), unknown "
+        "to kind 'ep_pi': replace the whole table instead, --set 'controller={kind=\"ep_pi\"}' (its other keys "
+        "inside the braces)\n"
+    )
 
 
 def test_a_controller_class_without_the_interface_is_refused_when_registered(isolated):
