@@ -150,7 +150,7 @@ def site(tmp_path_factory) -> Path:
 def isolated():
     """The registries, the plugin bookkeeping and sys.modules as they were before the test."""
     registries = [(r, dict(r)) for r in (FRICTION_MODELS, OBSERVERS, HULL_PROFILES, CONTROLLERS)]
-    state = (dict(plugins._entry_points), dict(plugins._files), list(plugins._loaded))
+    state = (dict(plugins._entry_points), dict(plugins._files), list(plugins._loaded), list(plugins._specs))
     modules = set(sys.modules)
     try:
         yield
@@ -161,6 +161,7 @@ def isolated():
         plugins._entry_points.clear(), plugins._entry_points.update(state[0])
         plugins._files.clear(), plugins._files.update(state[1])
         plugins._loaded[:] = state[2]
+        plugins._specs[:] = state[3]
         for name in set(sys.modules) - modules:
             if name.startswith(("ts_heldout", "turret_stab_plugin_", "broken_plugin")):
                 del sys.modules[name]

@@ -199,7 +199,7 @@ def loaded() -> list[str]:
 def imported() -> tuple[str, ...]:
     """The plugins (module names, absolute file paths) :func:`load` imported in this process: what a worker
     that is handed this process's components must import first."""
-    return tuple(_specs)
+    return tuple(spec for spec in _specs if not is_file(spec) or spec in _files)
 
 
 def merged(*lists: Any) -> list[str]:
