@@ -170,11 +170,11 @@ def test_a_disturbance_observers_compensation_enters_the_pre_check():
                 "controller.feedback": "measured"}  # fmt: skip
 
     plain = np.linalg.eigvals(closed_loop_matrix(load_scenario(FIG5).axes[0], 1e-4, 1.0)[0])
-    matrix, feedback, _ = closed_loop_matrix(load_scenario(FIG5, dob(200.0)).axes[0], 1e-4, 1.0)
+    matrix, _, what = closed_loop_matrix(load_scenario(FIG5, dob(200.0)).axes[0], 1e-4, 1.0)
     q_pole = (1 - 200.0 * 1e-4 / 2) / (1 + 200.0 * 1e-4 / 2)
     expected = np.sort_complex(np.concatenate([plain, [q_pole, 0.0, 0.0]]))
     np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(matrix)), expected, atol=1e-7)
-    assert "compensation from dob (its linear loop)" in feedback
+    assert "compensation from dob (its linear loop)" in what
 
     slow = {**drive(damping=0.2 * math.sqrt(K * 5.0) / 5.0), **IDEAL, "controller.num": [2 * math.pi, math.pi**2],
             "controller.den": [1.0, 0.0], "duration": 6.0}  # fmt: skip

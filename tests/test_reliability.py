@@ -95,16 +95,23 @@ def test_diverged_run_keeps_the_partial_trace_for_the_api_caller():
 
 
 def test_a_saturated_unstable_loop_trips_the_rate_limit_at_the_time_of_its_last_sample():
-    """The 1000x gain with the motor saturated at 5e5 N m (below the 1e6 N m control limit): v reaches
-    1e3 rad/s first (measured at t = 0.279 s), and the error names the time of the sample that broke it."""
-    s = scenario("paper_fig3_noisefree", duration=2.0, metrics_start=0.0, controller__torque_limit=5e5, **UNSTABLE)
+    """The 1000x gain of the wrong sign (positive feedback) with the motor saturated at 5e5 N m (below the 1e6 N m
+    control limit): at the limit v grows by T L / J = 50 rad/s per sample, passes 1e3 rad/s first, and the error
+    names the time of the sample that broke it. (With the right sign the saturated loop is a bounded chatter
+    at the limits: the anti-windup keeps the controller's own poles stable while it is clamped.)"""
+    wrong = {"controller__num": [-1.509e8, -1.509e8 * 103.6]}
+    s = scenario("paper_fig3_noisefree", duration=2.0, metrics_start=0.0, controller__torque_limit=5e5, **wrong)
     with pytest.raises(SimulationError) as exc:
         run(s)
     err = exc.value
     assert err.signal == "rate/v" and abs(err.trace.rate[-1]) > 1e3 >= np.max(np.abs(err.trace.rate[:-1]))
-    assert err.time == pytest.approx((len(err.trace) - 1) * 1e-4, abs=1e-12) == pytest.approx(0.279, abs=0.01)
+    assert err.trace.rate[-1] - err.trace.rate[-2] == pytest.approx(1e-4 * 5e5, rel=1e-4)
+    assert err.time == pytest.approx((len(err.trace) - 1) * 1e-4, abs=1e-12)
     assert f"diverged at t = {err.time:.6g} s: rate/v = " in str(err) and str(err).endswith("rad/s (limit 1000)")
     assert "(|v| > 1e3 rad/s)" in doc("running.md")  # the limit, as documented
+    chatter = run(scenario("paper_fig3_noisefree", duration=0.5, metrics_start=0.0, controller__torque_limit=5e5,
+                           **UNSTABLE)).trace.rate  # fmt: skip
+    assert np.max(np.abs(chatter)) < 1e3
 
 
 def test_mujoco_instability_is_caught_not_silently_reset(tmp_path, monkeypatch):
@@ -191,7 +198,7 @@ def test_non_empty_out_is_refused_unless_forced(tmp_path, capsys):
     assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures"]) == 2
     assert "not empty" in capsys.readouterr().err and (out / "keep.txt").exists()
     assert main(["run", str(path), "--out", str(out), "--no-recording", "--no-figures", "--force"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["metrics.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["metrics.json", "provenance.json", "scenario.toml"]
     empty = tmp_path / "empty"
     empty.mkdir()
     assert main(["run", str(path), "--out", str(empty), "--no-recording", "--no-figures"]) == 0

@@ -641,7 +641,8 @@ def test_precheck_message_of_one_axis_names_the_feedback_without_an_axis():
     report = closed_loop_poles(scenario("paper_fig5"))
     assert report.feedback == "observer:obs2"
     assert report.message().startswith(
-        "closed loop (plant 1/s, C(s) by Tustin at T = 0.0001 s, feedback observer:obs2, friction ignored) is stable"
+        "closed loop (plant 1/s, compensation from obs2 left out (s(v_r) = 0), C(s) by Tustin at T = 0.0001 s, "
+        "feedback observer:obs2, friction ignored) is stable"
     )
 
 
@@ -939,6 +940,7 @@ def test_a_hull_rate_peak_of_exactly_the_limit_is_accepted_and_beyond_it_refused
 # sets a time constant (gains, bandwidths, timesteps, stiffness, speeds).
 RANGES = {
     "ControllerSpec": {"torque_limit": "> 0.0"},
+    "ControllerBase": {"torque_limit": "> 0.0"},  # what a user controller derives from
     "Harmonics": {"frequency": ">= 0.0"},
     "Prescribed": {f"{axis}_frequency": ">= 0.0" for axis in ("yaw", "pitch", "roll", "bounce")},
     "Terrain": {"speed": "> 0.0", "waviness": "> 0.0", "road_seed": ">= 0", "ramp": ">= 0.0",

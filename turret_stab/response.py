@@ -46,6 +46,7 @@ to ``(w T)^2 / 12`` for the base). Mass coupling of the base's motion (the gun's
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import signal
 from collections.abc import Callable, Sequence
@@ -133,9 +134,8 @@ def open_loop(scenario: Any, axis: str) -> Any:
     from .controller import ControllerSpec
     from .scenario import CompensationSpec
 
-    spec = scenario.axis(axis)
-    controller = spec.controller or ControllerSpec()
-    opened = dataclasses.replace(controller, num=(0.0,), den=(1.0,), feedback="measured")
+    limit = getattr(scenario.axis(axis).controller, "torque_limit", None)  # of any controller kind
+    opened = ControllerSpec(num=(0.0,), den=(1.0,), feedback="measured", torque_limit=limit)
     return scenario.replace_axis(axis, controller=opened, compensation=CompensationSpec(), observers=())
 
 
@@ -251,12 +251,23 @@ def _plant_poles(linear: Linear) -> np.ndarray:
     return np.array(poles)
 
 
+def _linear_form(linear: Linear) -> None:
+    """A :class:`ScenarioError` if the axis's controller (a user's) has no linear form ``discrete(period,
+    inertia)``, which the closed loop's settling time and its prediction are taken from."""
+    controller = linear.spec.controller
+    if controller is not None and not hasattr(controller, "discrete"):
+        raise ScenarioError([f"isolation: the {linear.spec.name} axis's controller {type(controller).__name__} has "
+                             "no linear form (discrete(period, inertia)); measure the plant alone (--only plant) or "
+                             "give it one"])  # fmt: skip
+
+
 def _loop_poles(linear: Linear) -> np.ndarray:
     """The closed loop's poles (1/s), from the pre-check's matrix; the plant's for a passive axis."""
     from .stability import closed_loop_matrix
 
     if linear.spec.controller is None:
         return _plant_poles(linear)
+    _linear_form(linear)
     matrix, _, _ = closed_loop_matrix(linear.spec, linear.period, linear.inertia, linear.load_inertia, linear.viscous)
     z = np.linalg.eigvals(matrix)
     z = z[np.abs(z) > 0.0]
@@ -317,14 +328,11 @@ def _feedback(linear: Linear, z: np.ndarray, ctl) -> np.ndarray:
     with v_hat fed back, ``C O_v / (1 + C O_u)`` for the observer's rate dynamics ``v_hat = O_u u + O_v y_m``."""
     import inspect
 
-    from .controller import tustin
-
     controller, period = linear.spec.controller, linear.period
     if controller is None:
         return np.zeros_like(z)
-    b, a = tustin(controller.num, controller.den, period)
-    if controller.per_unit_inertia:
-        b = b * linear.inertia
+    _linear_form(linear)
+    b, a = (np.asarray(x, dtype=float) for x in controller.discrete(period, linear.inertia))  # Tustin for C(s)
     c = ctl.tf(list(b), list(a), dt=period)(z)
     name = controller.feedback_observer
     spec = linear.spec.observer(name) if name is not None else None
@@ -462,10 +470,16 @@ def _outcome(task: Task):
         return Outcome(task.key, "error", message=f"{type(exc).__name__}: {exc}")
 
 
-def _worker_main(conn: Any) -> None:
-    """A local worker of :func:`measure` (``LocalPool.worker_main``): a task in, its outcome out."""
+def _worker_main(conn: Any, plugins: Sequence[str] = ()) -> None:
+    """A local worker of :func:`measure` (``LocalPool.worker_main``): a task in, its outcome out. ``plugins``
+    (the parent's, :func:`~turret_stab.plugins.imported`) are imported first: a task's scenario may hold their
+    components (a plugin file's module exists in a process only once it is imported)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if plugins:
+        from .plugins import load_all
+
+        load_all(list(plugins), "plugin", indexed=False)
     while True:
         try:
             task = conn.recv()
@@ -622,9 +636,10 @@ def _execute(tasks: list[Task], jobs: int, report: Callable[[str], None] | None)
             done(_Done(task.key, metrics))
         return results
     from .execution import available_cores
+    from .plugins import imported
 
     pool = LocalPool(min(jobs, len(tasks), available_cores()))
-    pool.worker_main = _worker_main
+    pool.worker_main = functools.partial(_worker_main, plugins=imported())
     with pool:
         pool.execute(tasks, done)
     return results
@@ -717,8 +732,9 @@ def summary(result: Response) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[str]:
-    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``; the names written."""
+def write_outputs(result: Response, folder: Path, figures: bool = True, title: str | None = None) -> list[str]:
+    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``, titled with
+    ``title`` (default the scenario's name; the CLI gives its name and overrides); the names written."""
     import csv
     import json
 
@@ -741,13 +757,14 @@ def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[
         label = f"linear prediction (viscous bearing {linear.viscous:g} N m s/rad, no Coulomb friction)"
         if result.plant is not None:  # in the display units: mrad/s per N m
             bode(folder / PLANT_FIGURE, result.frequencies, result.plant, result.line_frequencies, result.line_plant,
-                 f"{result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
+                 f"{title or result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
                  PLANT_UNIT, visible, label, scale=MRAD)  # fmt: skip
             written.append(PLANT_FIGURE)
         if result.isolation is not None:
+            what = (f"{title or result.scenario}, {result.axis}: isolation, stabilized rate over base rate (loop "
+                    f"closed, base sine {_base(result)})")  # fmt: skip
             bode(folder / ISOLATION_FIGURE, result.frequencies, result.isolation, result.line_frequencies,
-                 result.line_isolation, f"{result.scenario}, {result.axis}: isolation, stabilized rate over base rate "
-                 f"(loop closed, base sine {_base(result)})", "", visible, label)  # fmt: skip
+                 result.line_isolation, what, "", visible, label)  # fmt: skip
             written.append(ISOLATION_FIGURE)
     return written
 

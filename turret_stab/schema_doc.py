@@ -137,7 +137,7 @@ def reference() -> str:
     from .excitation import ExcitationSpec
     from .friction import FRICTION_MODELS
     from .observers import OBSERVERS
-    from .scenario import AXIS_KEY_DOCS, AXIS_TABLES, CompensationSpec, SimSpec, _Top
+    from .scenario import AXIS_KEY_DOCS, AXIS_TABLES, TOP_KEY_DOCS, CompensationSpec, SimSpec, _Top
     from .sensors import SensorSpec
     from .study import STUDY_KEY_DOCS, VARIANT_KEY_DOCS
     from .sweep import SPACINGS, SWEEP_KEY_DOCS
@@ -162,7 +162,7 @@ def reference() -> str:
         "",
         "### Top level",
         "",
-        table(field_rows(_Top)),
+        table(field_rows(_Top) + keydoc_rows(TOP_KEY_DOCS)),
         "",
         "### [sim]",
         "",
@@ -205,7 +205,19 @@ def reference() -> str:
         "",
         summary(ControllerSpec) + " Absent: the paper's Eq. (23).",
         "",
-        table(field_rows(ControllerSpec)),
+        table(
+            keydoc_rows(
+                {
+                    "kind": KeyDoc(
+                        "string",
+                        '"transfer_function"',
+                        "the controller's kind: the built-in "
+                        "C(s), or a registered controller of your own (docs/extending.md)",
+                    )
+                }
+            )
+            + field_rows(ControllerSpec)
+        ),
         "",
         "#### [[observer]]",
         "",

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .controller import tustin
 from .scenario import Scenario, load_model
 from .sensors import gyro_filter_gain
 
@@ -127,8 +126,12 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
     with a controller; the report is the axis with the largest pole magnitude."""
     model = load_model(scenario)
     reports = []
+    unchecked = []
     for axis in scenario.axes:
         if axis.controller is None:
+            continue
+        if not hasattr(axis.controller, "discrete"):  # a user's controller without a linear form
+            unchecked.append(f"{axis.name}: {type(axis.controller).__name__} has no linear form, not checked")
             continue
         am = model.axis(axis.name)
         report = axis_poles(axis, scenario.sim.period, am.inertia, am.load_inertia if am.compliant else am.inertia)
@@ -136,8 +139,10 @@ def closed_loop_poles(scenario: Scenario) -> StabilityReport:
             report = dataclasses.replace(report, feedback=f"{axis.name}: {report.feedback}")
         reports.append(report)
     if not reports:
-        return StabilityReport(np.zeros(0), 0.0, scenario.sim.period, "none (every axis is passive)")
-    return max(reports, key=lambda r: r.max_magnitude)
+        what = "; ".join(unchecked) or "none (every axis is passive)"
+        return StabilityReport(np.zeros(0), 0.0, scenario.sim.period, what)
+    worst = max(reports, key=lambda r: r.max_magnitude)
+    return dataclasses.replace(worst, feedback="; ".join([worst.feedback, *unchecked])) if unchecked else worst
 
 
 def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: float | None = None,
@@ -146,9 +151,7 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
     its plant (:func:`axis_plant`), the gyro's filter and delay, its controller (times J if per unit
     inertia) and, with v_hat feedback, that observer's rate dynamics with s(v_r) = 0."""
     controller = axis.controller
-    b, a = tustin(controller.num, controller.den, period)
-    if controller.per_unit_inertia:
-        b = b * inertia
+    b, a = (np.asarray(x, dtype=float) for x in controller.discrete(period, inertia))
     n = len(a) - 1
     plant = axis_plant(axis, period, inertia if load_inertia is None else load_inertia, inertia, viscous)
     p = plant.a.shape[0]
@@ -168,15 +171,15 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
             feedback += " (treated as measured: this observer kind gives no linear model)"
     a_o, b_u, b_v, c_o = estimator if estimator is not None else (np.zeros((0, 0)),) * 4
     m = a_o.shape[0]
-    compensation = None
+    compensation, what_compensation = None, ""
     comp_name = getattr(getattr(axis, "compensation", None), "observer", "") or ""
     if comp_name:
         comp_spec = axis.observer(comp_name)
         if hasattr(comp_spec, "compensation_model"):
             compensation = comp_spec.compensation_model(period, inertia)
-            feedback += f", compensation from {comp_name} (its linear loop)"
+            what_compensation = f", compensation from {comp_name} (its linear loop)"
         else:
-            feedback += f", compensation from {comp_name} left out (s(v_r) = 0)"
+            what_compensation = f", compensation from {comp_name} left out (s(v_r) = 0)"
     a_c, b_cu, b_cv, c_c, d_cu, d_cv = compensation if compensation is not None else (np.zeros((0, 0)),) * 6
     mc = a_c.shape[0]
     f = int(filtered)
@@ -207,7 +210,7 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
 
     size = int(offsets[-1])
     matrix = np.column_stack([step(col) for col in np.eye(size)])
-    what = plant.description
+    what = plant.description + what_compensation
     if filtered:
         what += f", gyro low-pass {sensors.gyro_bandwidth:g} Hz"
     if delay:
