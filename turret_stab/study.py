@@ -718,8 +718,10 @@ def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Fig
         xs = x + (i - (len(bars) - 1) / 2) * width
         ax.bar(xs, mean, width, label=bar, color=f"C{i}")
         has = np.isfinite(low) & np.isfinite(high)
-        ax.errorbar(xs[has], mean[has], yerr=[mean[has] - low[has], high[has] - mean[has]], fmt="none", ecolor="k",
-                    elinewidth=0.8, capsize=2)  # fmt: skip
+        # yerr as one (2, n) array: matplotlib inspects a list's first item with math.isfinite, which numpy < 2.4
+        # answers for a 1-element array with a DeprecationWarning (an error under the suite's policy)
+        yerr = np.array([mean[has] - low[has], high[has] - mean[has]])
+        ax.errorbar(xs[has], mean[has], yerr=yerr, fmt="none", ecolor="k", elinewidth=0.8, capsize=2)
         for xi, c, m in zip(xs, cells, mean, strict=True):
             ratio = (c or {}).get("vs_reference") or {}
             if metric in ratio and ratio[metric]["mean"] is not None and np.isfinite(m) and bar != study.reference:
