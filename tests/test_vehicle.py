@@ -539,11 +539,29 @@ def test_without_the_equilibrator_the_static_moment_m_e_g_remains():
 
 @pytest.mark.parametrize("name", ["paper_fig3", "paper_fig3_noisefree", "paper_fig5", "paper_fig5_noisefree"])
 def test_the_paper_scenarios_give_the_metrics_of_the_one_axis_loop_before_the_axes_refactor(name):
-    """Metrics recorded with the one-axis loop before it became per-axis (tests/data/...): identical."""
+    """Metrics recorded with the one-axis loop before it became per-axis (tests/data/...): identical, bit for
+    bit, on numpy >= 2.3, whose float sums made the file. numpy < 2.3 rounds its sums differently (the
+    trajectory is the same; measured at most 8e-16 relative on the reduced metrics), so there within 1e-14."""
     before = json.loads((ROOT / "tests" / "data" / "paper_metrics_before_axes.json").read_text())[name]
     now = run(SCENARIOS / f"{name}.toml").metrics
+    exact = tuple(int(part) for part in np.__version__.split(".")[:2]) >= (2, 3)
     for key, value in before.items():
-        assert now[key] == value, key
+        assert now[key] == value if exact else _within(now[key], value, 1e-14), key
+
+
+def _within(now: Any, before: Any, rel: float) -> bool:
+    """``now`` equals ``before`` (nested dicts and lists alike), each float within ``rel`` relative."""
+    if isinstance(before, dict):
+        return (
+            isinstance(now, dict)
+            and now.keys() == before.keys()
+            and all(_within(now[k], v, rel) for k, v in before.items())
+        )
+    if isinstance(before, list):
+        return isinstance(now, list) and len(now) == len(before) and all(map(_within, now, before, [rel] * len(now)))
+    if isinstance(before, float):
+        return isinstance(now, float) and abs(now - before) <= rel * abs(before)
+    return now == before
 
 
 # --- validation of the two-axis keys ------------------------------------------------------
