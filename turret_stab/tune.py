@@ -32,6 +32,7 @@ fresh seeds, paired, for an unbiased comparison.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -171,8 +172,11 @@ def sampler_study(settings: TuneSettings) -> Any:
     except ImportError:
         raise ScenarioError(["tuning needs optuna, an optional extra: pip install 'turret-stab[tune]'"]) from None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    # constant_liar: trials asked together (a batch) are spread out instead of piling on one point
-    sampler = optuna.samplers.TPESampler(seed=settings.sampler_seed, constant_liar=True)
+    # constant_liar: trials asked together (a batch) are spread out instead of piling on one point. optuna 4.x
+    # marks it experimental (stable from 5.0): said once per study, it is noise, not news.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        sampler = optuna.samplers.TPESampler(seed=settings.sampler_seed, constant_liar=True)
     study = optuna.create_study(direction="minimize", sampler=sampler)
     if settings.start:
         study.enqueue_trial(settings.start)
@@ -283,7 +287,9 @@ def _importance(sampler: Any, dimensions: int, complete: int) -> dict[str, float
 
     if dimensions < 2 or complete < 4:
         return None
-    evaluator = optuna.importance.PedAnovaImportanceEvaluator()
+    with warnings.catch_warnings():  # experimental in optuna 4.x, stable from 5.0
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        evaluator = optuna.importance.PedAnovaImportanceEvaluator()
     return {k: float(v) for k, v in optuna.importance.get_param_importances(sampler, evaluator=evaluator).items()}
 
 
