@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import Problems, Registry, param
+from .params import Problems, Registry, check_harmonic_lengths, param
 
 MAX_HULL_RATE = 10.0
 """rad/s: the largest hull rate a profile may command (a tracked vehicle yaws, pitches and rolls at
@@ -44,14 +44,7 @@ class Harmonics:
 
     def check(self, where: str, problems: Problems) -> None:
         """Cross-field checks: one entry per harmonic in every array; a hull rate a vehicle can have."""
-        n = len(self.amplitude)
-        for name in ("frequency", "phase"):
-            got = len(getattr(self, name))
-            if got != n:
-                problems.add(
-                    f"{where}.{name}",
-                    f"length differs from amplitude (got {got} values, expected {n})",
-                )
+        check_harmonic_lengths(self, where, problems)
         peak = sum(abs(a) for a in self.amplitude)
         if peak > MAX_HULL_RATE:
             problems.add(

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .params import Problems, param
+from .params import Problems, check_harmonic_lengths, param
 
 MAX_EXCITATION = 1e6
 """N m: the largest peak torque an excitation may have (the loop's divergence limit on the motor torque)."""
@@ -44,11 +44,7 @@ class ExcitationSpec:
 
     def check(self, where: str, problems: Problems) -> None:
         """One entry per harmonic in every array; a peak the loop accepts."""
-        n = len(self.amplitude)
-        for name in ("frequency", "phase"):
-            got = len(getattr(self, name))
-            if got != n:
-                problems.add(f"{where}.{name}", f"length differs from amplitude (got {got} values, expected {n})")
+        check_harmonic_lengths(self, where, problems)
         peak = sum(abs(a) for a in self.amplitude)
         if not peak <= MAX_EXCITATION:
             problems.add(f"{where}.amplitude", f"too high (got a peak of {peak:g} N m, expected at most "

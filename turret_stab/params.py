@@ -238,3 +238,12 @@ def check(obj: Any, where: str, problems: Problems) -> None:
 
 def _optional(tp: Any) -> bool:
     return typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in typing.get_args(tp)
+
+
+def check_harmonic_lengths(spec: object, where: str, problems: Problems) -> None:
+    """A sum of harmonics' arrays (``amplitude``, ``frequency``, ``phase``) must have one entry per harmonic."""
+    n = len(spec.amplitude)  # type: ignore[attr-defined]
+    for name in ("frequency", "phase"):
+        got = len(getattr(spec, name))
+        if got != n:
+            problems.add(f"{where}.{name}", f"length differs from amplitude (got {got} values, expected {n})")
