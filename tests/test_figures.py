@@ -215,9 +215,8 @@ def test_the_start_up_is_shaded_and_every_legend_is_outside_its_panel(which, two
     renderer = fig.canvas.get_renderer()
     for ax in fig.axes:
         (shade,) = [p for p in ax.patches if p.get_label() == figures.STARTUP_LABEL]
-        assert (shade.get_x(), shade.get_x() + shade.get_width()) == pytest.approx(
-            (result.trace.time[0], result.scenario.metrics_start)
-        )
+        x = ax.transData.inverted().transform(shade.get_verts())[:, 0]  # a Rectangle (matplotlib >= 3.9) or Polygon
+        assert (x.min(), x.max()) == pytest.approx((result.trace.time[0], result.scenario.metrics_start))
         box = ax.get_legend().get_window_extent(renderer)
         assert not box.overlaps(ax.bbox) and box.x0 >= ax.bbox.x1, ax.get_title()
 
