@@ -350,12 +350,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.cluster:
         from .execution import DaskCluster, cluster_security
 
+        if args.executor == "batch":
+            raise ScenarioError(["--executor batch runs in this process: not with --cluster"])
         security = cluster_security(*tls) if any(f is not None for f in tls) else None
         executor = DaskCluster(args.cluster, security=security, warn=report)
     elif any(f is not None for f in tls):
         raise ScenarioError(["--tls-ca-file, --tls-cert and --tls-key are for --cluster tls://HOST:PORT"])
-    else:
+    elif args.executor == "local":
         executor = local_executor(args.jobs, warn=report)
+    else:
+        from .batch import BatchExecutor
+
+        executor = BatchExecutor(local_executor(args.jobs, warn=report).workers, args.executor, warn=report)
     what = (f"{study.tune.trials} trials of {study.seeds} seed(s)" if study.tune is not None
             else f"{len(study.variants)} variants, {study.seeds} seed(s) each")  # fmt: skip
     report(f"study {study.name}: {what}, {executor.workers} worker(s)")
@@ -522,6 +528,10 @@ def build_parser() -> argparse.ArgumentParser:
     _backend_option(p_cmp)
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
+    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="batch: every run a "
+                       "simulation of one mujoco.batch in this process, on --jobs threads (compiled backend; runs "
+                       "grouped by model layout); local: spawned worker processes; auto (default): batch when every "
+                       "run can, else local, saying why")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
                        "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "

@@ -388,10 +388,12 @@ class ClosedLoop:
     into ``block`` (``BLOCK_S`` of simulated time), which is handed to the sinks when full.
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, turret: TurretModel | None = None) -> None:
+        """``turret``: the scenario's compiled model (:func:`~turret_stab.scenario.load_model`) when the caller
+        has it already (the batch executor compiles a model once for its runs); None compiles it."""
         self.scenario = scenario
         sim = scenario.sim
-        self.turret = tm = load_model(scenario)
+        self.turret = tm = turret if turret is not None else load_model(scenario)
         self.model = tm.model
         self.data = d = mujoco.MjData(tm.model)
         for adr, value in tm.initial_qpos.items():

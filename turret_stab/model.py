@@ -226,10 +226,11 @@ class TurretModel:
     @classmethod
     def load(
         cls, model: str, timestep: float, edit: Callable[[mujoco.MjSpec], None] | None = None,
-        initial: dict[str, float] | None = None,
+        initial: dict[str, float] | None = None, userdata: int = 0,
     ) -> TurretModel:  # fmt: skip
         """Compile MJCF ``model`` (after ``edit``) and set its timestep in s; ``initial`` gives initial
-        joint positions by joint name (rad or m)."""
+        joint positions by joint name (rad or m). ``userdata`` more ``mjData.userdata`` values (the engine
+        never reads them; the batch executor keeps a simulation's identity in the last one)."""
         path = resolve_mjcf(model)
         try:  # stat first, never open a FIFO or device, bounded (MuJoCo then reads the file by its path)
             read_bounded(path, MAX_MJCF_BYTES, "an MJCF .xml file")
@@ -239,11 +240,13 @@ class TurretModel:
             raise ModelError(f"{path}: cannot read MJCF: {exc}") from None
         try:
             with installed_callbacks(None, None, warnings=[]):
-                if edit is None:
+                if edit is None and not userdata:
                     m = mujoco.MjModel.from_xml_path(str(path))
                 else:
                     spec = mujoco.MjSpec.from_file(str(path))
-                    edit(spec)
+                    if edit is not None:
+                        edit(spec)
+                    spec.nuserdata += userdata
                     m = spec.compile()
         except ValueError as exc:
             raise ModelError(f"{path}: malformed MJCF ({mjcf_error(str(exc))})") from None

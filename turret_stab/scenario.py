@@ -325,10 +325,10 @@ def document_inputs(doc: dict, source: str) -> list[tuple[str, Path]]:
     return files
 
 
-def load_model(scenario: Scenario) -> TurretModel:
+def load_model(scenario: Scenario, userdata: int = 0) -> TurretModel:
     """The scenario's compiled model: its MJCF with the vehicle's suspension, the gun's unbalance and the
-    axes' compliant drives."""
-    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes))
+    axes' compliant drives (``userdata``: more ``mjData.userdata`` values, :meth:`TurretModel.load`)."""
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes), userdata)
 
 
 def _drives(axes: Any) -> dict[str, DriveSpec]:
@@ -336,12 +336,12 @@ def _drives(axes: Any) -> dict[str, DriveSpec]:
     return {a.name: a.drive for a in axes if a is not None and a.drive is not None}
 
 
-def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None
-                ) -> TurretModel:  # fmt: skip
+def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None,
+                userdata: int = 0) -> TurretModel:  # fmt: skip
     from .vehicle import model_edit
 
     edit, initial = model_edit(hull, vehicle, gun, drives or {})
-    return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial)
+    return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial, userdata=userdata)
 
 
 def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:

@@ -1,0 +1,510 @@
+"""The batch executor: a study's runs as simulations of ``mujoco.batch`` in this process.
+
+``turret-stab compare STUDY --executor batch`` (and ``auto``, the default, whenever every run can): the runs
+are grouped by model layout (the same MJCF, timestep and vehicle: the same MjData sizes), and each group
+steps as the simulations of one :class:`mujoco.batch.Batch` on ``--jobs`` threads that release the GIL.
+
+How the compiled callbacks serve every simulation. MuJoCo's callbacks are process-global and are not told
+which simulation they serve, so each simulation carries its identity in the last ``mjData.userdata`` value
+(slot + 1; the model is compiled with one more userdata value, which the engine never reads). The two
+``cfunc`` s here (:func:`batch_callbacks`) read it, look up that slot's row of :data:`TABLE` (the
+addresses of the run's ``ints``, ``floats`` and ``state`` arrays built by
+:class:`turret_stab.compiled.CompiledCallbacks`, exactly as for a single run), write the addresses of the
+MjData arrays MuJoCo called them with into the run's ``ints`` (the batch's thread or simulation MjData, not
+the run's own), and call the same cached kernels. A slot of 0 (a simulation MuJoCo reset after an
+instability, which clears userdata) or an empty row makes the callbacks do nothing. Nothing per run runs
+in Python inside a block of steps; between blocks each run does what :meth:`ClosedLoop.run` does (its
+noise and commands for the next block, its checks, its metrics), one block (1 s of samples) per run at a
+time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread).
+
+Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
+pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
+(compiled once per distinct model and shared by its runs), the same kernels and per-block code.
+MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation whose
+warning counters rose during that call (if several did, by the warning's own text, then in order).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from . import interrupts
+from .errors import ScenarioError, SimulationError
+from .execution import Outcome, RunSpec, local_executor
+
+EXECUTORS = ("auto", "batch", "local")
+"""``--executor`` values: batch when every run can (auto), batch or a ScenarioError, spawned processes."""
+SLOTS_PER_THREAD = 8
+"""Simulations in a batch per thread (a slot is refilled with the next run when its run ends)."""
+MODEL_CACHE = 8
+"""Compiled models kept for the runs still to come (the most recently used)."""
+INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
+
+# --- the compiled side -----------------------------------------------------------------------------------
+# TABLE: header, then (ints slot, byte offset in mjData) pairs of the MjData arrays bound at each call.
+B_ROWS, B_NSIM, B_USERDATA, B_USERDATA_INDEX, B_TEN_LENGTH, B_TEN_VELOCITY, B_NBOUND, B_FOREIGN, B_HEADER = range(9)
+ROW = 6
+"""Per slot (in the rows array at TABLE[B_ROWS]): ints address, n ints, floats address, n, state address, n."""
+BOUND = ("qvel", "qpos", "ctrl", "qfrc_passive", "sensordata", "qfrc_constraint", "qfrc_damper", "qacc",
+         "qfrc_bias", "xmat")  # fmt: skip
+"""MjData arrays the kernels address through ``ints`` (their slots are :data:`BOUND_SLOTS`)."""
+TABLE = np.zeros(B_HEADER + 2 * len(BOUND), dtype=np.int64)
+"""The process's batch table (allocated once: the callbacks are compiled around its address)."""
+_rows_kept: list[np.ndarray] = []
+
+
+def _bound_slots(compiled) -> tuple[int, ...]:
+    c = compiled
+    return (c.I_QVEL, c.I_QPOS, c.I_CTRL, c.I_QFRC, c.I_SENSOR, c.I_CONSTRAINT, c.I_DAMPER, c.I_QACC, c.I_BIAS,
+            c.I_XMAT)  # fmt: skip
+
+
+_OFFSETS: dict[str, int] = {}
+
+
+def data_offsets(d: mujoco.MjData) -> dict[str, int]:
+    """Byte offsets in the mjData struct of the array pointers the callbacks read (the same for every MjData).
+
+    The pointers from ``qpos`` on are consecutive words in the order of :mod:`mujoco.introspect`'s mjData; the
+    ``qpos`` word is the one followed by the ``qvel`` pointer. Each offset found is checked against ``d``'s
+    own arrays (those of non-zero size); an error if anything does not match.
+    """
+    if _OFFSETS:
+        return _OFFSETS
+    import ctypes
+
+    from mujoco.introspect import structs
+
+    names = [f.name for f in structs.STRUCTS["mjData"].fields]
+    first = names.index("qpos")
+    base = d._address
+    words = np.ctypeslib.as_array((ctypes.c_uint64 * (1 << 20)).from_address(base))  # 8 MiB: the struct's head
+    hits = np.flatnonzero((words[:-1] == d.qpos.ctypes.data) & (words[1:] == d.qvel.ctypes.data))
+    if len(hits) != 1:
+        raise RuntimeError(f"mjData.qpos not found unambiguously in mjData ({len(hits)} candidates)")
+    qpos_word = int(hits[0])
+    found = {}
+    for name in (*BOUND, "ten_length", "ten_velocity", "userdata"):
+        index = names.index(name)
+        if any(names[i] == "signature" for i in range(first, index)):
+            raise RuntimeError(f"mjData.{name} is not among the struct's array pointers")
+        word = qpos_word + index - first
+        array = getattr(d, name)
+        if array.size and int(words[word]) != array.ctypes.data:
+            raise RuntimeError(f"mjData.{name}'s pointer is not where mujoco.introspect puts it")
+        found[name] = 8 * word
+    _OFFSETS.update(found)
+    return _OFFSETS
+
+
+def batch_callbacks() -> tuple[Any, Any]:
+    """The process's batch (passive, control) ``cfunc`` s around :data:`TABLE` (compiled at the first call)."""
+    if not _CALLBACKS:
+        _CALLBACKS.extend(_compile_callbacks())
+    return _CALLBACKS[0], _CALLBACKS[1]
+
+
+_CALLBACKS: list[Any] = []
+
+
+def _compile_callbacks() -> tuple[Any, Any]:
+    import numpy as np
+    from numba import carray, cfunc, njit, types
+
+    from .jitcache import load
+
+    compiled = load()[0]
+    as_pointer, doubles = compiled._as_pointer, compiled._doubles
+    vehicle_at, terrain = compiled.I_VEHICLE_AT, compiled.VEHICLE_TERRAIN
+    i_vehicle, v_length, v_velocity = compiled.I_VEHICLE, compiled.V_TEN_LENGTH, compiled.V_TEN_VELOCITY
+    table, n_table = TABLE.ctypes.data, TABLE.size
+
+    @njit(nogil=True, error_model="numpy")
+    def word(address):
+        return carray(as_pointer(address), 1, np.int64)[0]
+
+    def wrapper(entry):
+        call = entry.ctypes
+
+        @cfunc(types.void(types.intp, types.intp), nogil=True, error_model="numpy")
+        def callback(model, data):
+            t = carray(as_pointer(table), n_table, np.int64)
+            slot = int(doubles(word(data + t[B_USERDATA]), t[B_USERDATA_INDEX] + 1)[t[B_USERDATA_INDEX]]) - 1
+            if slot < 0:  # a simulation MuJoCo reset (userdata cleared): its run is over
+                return
+            if slot >= t[B_NSIM]:
+                t[B_FOREIGN] += 1
+                return
+            rows = carray(as_pointer(t[B_ROWS]), t[B_NSIM] * ROW, np.int64)
+            r = slot * ROW
+            ints = rows[r]
+            if ints == 0:
+                return
+            iv = carray(as_pointer(ints), rows[r + 1], np.int64)
+            for q in range(t[B_NBOUND]):
+                iv[t[B_HEADER + 2 * q]] = word(data + t[B_HEADER + 2 * q + 1])
+            if iv[i_vehicle] == terrain:
+                at = iv[vehicle_at]
+                iv[at + v_length] = word(data + t[B_TEN_LENGTH])
+                iv[at + v_velocity] = word(data + t[B_TEN_VELOCITY])
+            call(data, ints, rows[r + 1], rows[r + 2], rows[r + 3], rows[r + 4], rows[r + 5])
+
+        return callback
+
+    return wrapper(compiled.passive_entry), wrapper(compiled.control_entry)
+
+
+# --- the Python side -------------------------------------------------------------------------------------
+
+
+def model_key(scenario) -> str:
+    """What :func:`~turret_stab.scenario.load_model` compiles a scenario's model from (and what the loop writes
+    into it: MuJoCo's own friction), as text: scenarios with the same key share one compiled model."""
+    from .friction import MujocoFrictionloss
+
+    hull = scenario.hull
+    suspended = getattr(hull, "kind", "") == "terrain"
+    drives = sorted((a.name, repr(a.drive)) for a in scenario.axes if a.drive is not None)
+    frictions = [(a.name, repr(a.friction)) for a in scenario.axes if isinstance(a.friction, MujocoFrictionloss)]
+    sim = scenario.sim
+    return repr((str(sim.model), sim.timestep, suspended, repr(scenario.vehicle) if suspended else "",
+                 repr(scenario.gun), drives, frictions))  # fmt: skip
+
+
+LAYOUT_SIZES = (
+    "nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nsensor", "nsensordata", "ntendon", "neq", "nmocap",
+    "nuserdata", "nhistory", "nplugin", "npluginstate", "nflex", "nmesh", "ncam", "nlight",
+)  # fmt: skip
+"""MjModel sizes that decide MjData's layout (with the timestep and integrator: a batch's runs share them)."""
+
+
+def layout_key(m: mujoco.MjModel) -> tuple:
+    """Models with the same key give MjData the same layout: the runs of one batch."""
+    return (*(getattr(m, s, None) for s in LAYOUT_SIZES), m.opt.timestep, int(m.opt.integrator))
+
+
+def unbatchable(scenario, backend: str | None) -> str | None:
+    """Why a run of ``scenario`` (on ``backend``, None: the scenario's) cannot be a batch simulation, or None."""
+    from .loop import build_observer, numba_installed
+
+    requested = backend or scenario.sim.backend
+    if requested == "python":
+        return "a run is on the Python backend"
+    if not numba_installed():
+        return 'the compiled backend needs numba (pip install "turret-stab[fast]")'
+    from .jitcache import CompileError, load
+
+    try:
+        compiled = load()[0]
+    except CompileError as exc:
+        return f"the compiled backend is not possible: {exc}"
+    for axis in scenario.axes:
+        if type(axis.friction) not in compiled.FRICTION_KINDS:
+            return f"the {axis.name} axis's friction model {type(axis.friction).__name__} has no compiled form"
+        for spec in axis.observers:
+            obs = build_observer(spec, scenario.sim.period, 1.0)
+            if type(obs) not in compiled.OBSERVER_KINDS:
+                return f"observer {spec.name!r} ({type(obs).__name__}) has no compiled form"
+    return None
+
+
+def _failure(spec: RunSpec, exc: Exception) -> Outcome:
+    """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
+    if isinstance(exc, ScenarioError):
+        return Outcome(spec.key, "error", message="; ".join(exc.problems))
+    return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+
+
+@dataclasses.dataclass
+class _Run:
+    """A run in a slot of the batch: its loop, metrics and progress (in MuJoCo steps)."""
+
+    spec: RunSpec
+    loop: Any
+    metrics: Any
+    done: int = 0
+    nstep: int = 0
+    messages: list[str] = dataclasses.field(default_factory=list)
+
+
+class Prepared:
+    """The study's runs parsed and pre-checked, once per distinct scenario (runs differing only by seed share
+    it), with the outcomes already known (refused, error)."""
+
+    def __init__(self) -> None:
+        self._scenarios: dict[str, Any] = {}
+        self._checks: dict[str, str | None] = {}
+
+    @staticmethod
+    def _key(spec: RunSpec) -> str:
+        rest = {k: v for k, v in spec.overrides.items() if k != "seed"}
+        return repr((spec.base, sorted(rest.items(), key=lambda kv: kv[0]), spec.duration, spec.backend))
+
+    def scenario(self, spec: RunSpec) -> tuple[Any | None, Outcome | None]:
+        """(the run's scenario, None) or (None, its outcome: refused or error), as :func:`perform` gives them."""
+        from .scenario import load_scenario
+        from .stability import closed_loop_poles
+
+        key = self._key(spec)
+        overrides = spec.overrides if spec.backend is None else {**spec.overrides, "sim.backend": spec.backend}
+        try:
+            base = self._scenarios.get(key)
+            if base is None:
+                base = self._scenarios[key] = load_scenario(spec.base, overrides, duration=spec.duration)
+            seed = overrides.get("seed", base.seed)
+            scenario = base if seed == base.seed else dataclasses.replace(base, seed=seed)
+            if not spec.allow_unstable:
+                if key not in self._checks:
+                    check = closed_loop_poles(scenario)
+                    self._checks[key] = None if check.stable else check.message()
+                if self._checks[key] is not None:
+                    return None, Outcome(spec.key, "refused", message=self._checks[key])
+            return scenario, None
+        except ScenarioError as exc:
+            return None, Outcome(spec.key, "error", message="; ".join(exc.problems))
+        except Exception as exc:  # as perform: any failure of one run is its outcome
+            interrupts.check()
+            return None, Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+
+
+class BatchExecutor:
+    """Runs specs as simulations of ``mujoco.batch`` on ``workers`` threads (:mod:`turret_stab.batch`).
+
+    ``mode`` "auto": if a run cannot be a batch simulation, ``warn`` gets one line saying why and every run
+    goes to :func:`~turret_stab.execution.local_executor` instead; "batch": that is a ScenarioError.
+    """
+
+    def __init__(self, workers: int, mode: str = "auto", warn: Callable[[str], None] | None = None,
+                 slots: int | None = None) -> None:  # fmt: skip
+        if mode not in ("auto", "batch"):
+            raise ValueError(f"mode: expected 'auto' or 'batch' (got {mode!r})")
+        self.workers, self.mode, self.warn = workers, mode, warn
+        self.slots = slots or SLOTS_PER_THREAD * workers
+        self.fallback: Any = None
+        """The local executor auto fell back to (kept for the next :meth:`execute`), or None."""
+        self.reason: str | None = None
+        """Why auto fell back, or None."""
+
+    def close(self) -> None:
+        if self.fallback is not None:
+            self.fallback.close()
+
+    def execute(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> None:
+        if self.fallback is not None:
+            self.fallback.execute(specs, done)
+            return
+        prepared = Prepared()
+        runs: list[tuple[RunSpec, Any]] = []
+        known: list[Outcome] = []
+        for spec in specs:
+            scenario, outcome = prepared.scenario(spec)
+            if outcome is not None:
+                known.append(outcome)
+                continue
+            why = unbatchable(scenario, spec.backend)
+            if why is not None:
+                if self.mode == "batch":
+                    raise ScenarioError([f"--executor batch: run {spec.key} cannot be a batch simulation: {why}"])
+                self.reason = why
+                if self.warn is not None:
+                    self.warn(f"runs on {self.workers} spawned worker process(es), not in a batch: {why}")
+                self.fallback = local_executor(self.workers)
+                self.fallback.execute(specs, done)
+                return
+            runs.append((spec, scenario))
+        for outcome in known:
+            done(outcome)
+        _BatchRun(runs, self.workers, self.slots, done).run()
+
+
+class _BatchRun:
+    """One :meth:`BatchExecutor.execute`: the runs by model layout, each group one batch of refilled slots."""
+
+    def __init__(self, runs: list[tuple[RunSpec, Any]], workers: int, slots: int, done: Callable[[Outcome], None]):
+        self.workers, self.slots, self.done = workers, slots, done
+        self.models: OrderedDict[str, Any] = OrderedDict()
+        self.groups: dict[tuple, list[tuple[RunSpec, Any]]] = {}
+        for spec, scenario in runs:
+            tm = self.model(scenario)
+            self.groups.setdefault(layout_key(tm.model), []).append((spec, scenario))
+
+    def model(self, scenario) -> Any:
+        """The scenario's compiled model (with the identity's userdata), compiled once while it is in use."""
+        from .scenario import load_model
+
+        key = model_key(scenario)
+        tm = self.models.get(key)
+        if tm is None:
+            tm = self.models[key] = load_model(scenario, userdata=1)
+            while len(self.models) > MODEL_CACHE:
+                self.models.popitem(last=False)
+        else:
+            self.models.move_to_end(key)
+        return tm
+
+    def run(self) -> None:
+        for group in self.groups.values():
+            self._run_group(group)
+
+    def _run_group(self, group: list[tuple[RunSpec, Any]]) -> None:
+        import mujoco.batch as mb
+
+        from .jitcache import load
+        from .loop import ClosedLoop
+        from .metrics import MetricsAccumulator
+        from .model import installed_callbacks
+
+        compiled = load()[0]
+        queue = list(reversed(group))
+        nsim = min(self.slots, len(group))
+        first = self.model(group[0][1]).model
+        batch = mb.Batch(first, nsim, nthread=self.workers, persistent=True)
+        models: list[mujoco.MjModel] = [first] * nsim
+        rows = np.zeros(nsim * ROW, dtype=np.int64)
+        _rows_kept[:] = [rows]
+        slots: list[_Run | None] = [None] * nsim
+        userdata = batch.bind("userdata")
+        ud_index = first.nuserdata - 1
+        passive, control = batch_callbacks()
+        bound = _bound_slots(compiled)
+        TABLE[:] = 0
+        try:
+            while True:
+                refilled = False
+                for slot in range(nsim):
+                    if slots[slot] is None and queue:
+                        spec, scenario = queue.pop()
+                        tm = self.model(scenario)
+                        try:
+                            loop = ClosedLoop(scenario, turret=tm)
+                        except Exception as exc:  # as perform: any failure of one run is its outcome
+                            interrupts.check()
+                            self.done(_failure(spec, exc))
+                            continue
+                        offsets = data_offsets(loop.data)
+                        native = loop.native
+                        batch.reset(ids=[slot], stage=mujoco.mjtStage.mjSTAGE_NONE)
+                        mujoco.mj_getState(tm.model, loop.data, batch.state[slot],
+                                           mujoco.mjtState.mjSTATE_INTEGRATION)  # fmt: skip
+                        userdata[slot, ud_index] = slot + 1
+                        models[slot] = tm.model
+                        rows[slot * ROW : (slot + 1) * ROW] = (native.ints.ctypes.data, native.ints.size,
+                                                               native.floats.ctypes.data, native.floats.size,
+                                                               native.state.ctypes.data, native.state.size)  # fmt: skip
+                        slots[slot] = _Run(spec, loop, MetricsAccumulator(scenario))
+                        refilled = True
+                if not any(slots):
+                    return
+                if refilled:
+                    batch.set_models(models)
+                    TABLE[B_ROWS], TABLE[B_NSIM] = rows.ctypes.data, nsim
+                    TABLE[B_USERDATA], TABLE[B_USERDATA_INDEX] = offsets["userdata"], ud_index
+                    TABLE[B_TEN_LENGTH], TABLE[B_TEN_VELOCITY] = offsets["ten_length"], offsets["ten_velocity"]
+                    TABLE[B_NBOUND] = len(BOUND)
+                    for q, (slot_index, name) in enumerate(zip(bound, BOUND, strict=True)):
+                        TABLE[B_HEADER + 2 * q], TABLE[B_HEADER + 2 * q + 1] = slot_index, offsets[name]
+                by_nstep: dict[int, list[int]] = {}
+                for slot, run in enumerate(slots):
+                    if run is not None:
+                        loop = run.loop
+                        loop.prepare_block(run.done)
+                        run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control,
+                                        loop.n_steps - run.done)  # fmt: skip
+                        by_nstep.setdefault(run.nstep, []).append(slot)
+                failed: dict[int, str] = {}
+                for nstep, ids in by_nstep.items():
+                    before = batch.warning[ids, :, 1].sum(axis=1)
+                    messages: list[str] = []
+                    with installed_callbacks(passive.ctypes, control.ctypes, messages), interrupts.deferred():
+                        try:
+                            batch.step(ids=ids, nstep=nstep)
+                        except mb.SimulationError as exc:
+                            failed.update({i: batch.error(i) for i in exc.ids})
+                    if messages:
+                        self._attribute(batch, ids, before, messages, slots)
+                if TABLE[B_FOREIGN]:
+                    raise RuntimeError(f"the batch callbacks were called {int(TABLE[B_FOREIGN])} times with a "
+                                       "simulation outside the batch")  # fmt: skip
+                for slot, run in enumerate(slots):
+                    if run is None:
+                        continue
+                    try:
+                        over = self._after_block(slot, run, batch, failed.get(slot), compiled)
+                    except Exception as exc:  # as perform: any failure of one run is its outcome
+                        interrupts.check()
+                        self.done(_failure(run.spec, exc))
+                        over = True
+                    if over:
+                        rows[slot * ROW] = 0
+                        slots[slot] = None
+                interrupts.check()
+        finally:
+            TABLE[B_ROWS] = TABLE[B_NSIM] = 0
+            del batch
+
+    @staticmethod
+    def _attribute(batch, ids: list[int], before: np.ndarray, messages: list[str], slots: list[_Run | None]) -> None:
+        """Give MuJoCo's warning texts of a call to the simulations whose counters rose in it."""
+        rose = [i for i, b in zip(ids, before, strict=True) if batch.warning[i, :, 1].sum() > b]
+        if not rose:
+            return
+        texts = {}
+        for i in rose:
+            kinds = np.flatnonzero(batch.warning[i, :, 1])
+            texts[i] = [mujoco.mju_warningText(int(k), int(batch.warning[i, k, 0])) for k in kinds]
+        for message in messages:
+            owner = next((i for i in rose if any(message.startswith(t) for t in texts[i])), rose[0])
+            slots[owner].messages.append(message)
+
+    def _after_block(self, slot: int, run: _Run, batch, error: str | None, compiled) -> bool:
+        """What :meth:`ClosedLoop.run` does after a block, for the run in ``slot``; True if the run is over."""
+        loop = run.loop
+        sim = loop.scenario.sim
+        if error is not None:
+            self.done(Outcome(run.spec.key, "error", message=f"MuJoCo: {error}"))
+            return True
+        state = loop.native.state
+        try:
+            try:
+                if state[compiled.X_STATUS] != compiled.STATUS_OK:
+                    compiled._raise_status(state, loop)
+                counts = batch.warning[slot]
+                last = state[compiled.X_LAST_SAMPLE]
+                if last > 0 and any(counts[int(k), 1] > 0 for k in INSTABILITY):  # the loop's reset check
+                    raise compiled._reset_error(last * sim.period)
+                time = float(batch.bind("time")[slot, 0]) if batch.bind("time").ndim == 2 else float(
+                    batch.bind("time")[slot])  # fmt: skip
+                for kind in INSTABILITY:
+                    number, info = int(counts[int(kind), 1]), int(counts[int(kind), 0])
+                    if number > 0:
+                        said = f" (MuJoCo: {run.messages[0]})" if run.messages else ""
+                        raise SimulationError(
+                            f"MuJoCo warning {kind.name} at t = {time:.6g} s (DOF/element {info}): the simulation "
+                            f"became unstable{said}",
+                            time=time,
+                            signal=kind.name,
+                        )
+            except SimulationError as exc:
+                if run.messages and "(MuJoCo: " not in str(exc):
+                    exc.args = (f"{exc.args[0]} (MuJoCo: {run.messages[0]})",)
+                raise
+            run.done += run.nstep
+            block_rows = run.nstep // sim.steps_per_control
+            loop.complete_block(block_rows)
+            try:
+                loop._check_block(block_rows)
+            finally:
+                loop._flush([run.metrics.add], block_rows)
+        except SimulationError as exc:
+            self.done(Outcome(run.spec.key, "diverged", message=str(exc)))
+            return True
+        if run.done < loop.n_steps:
+            return False
+        self.done(Outcome(run.spec.key, "ok", metrics={**run.metrics.result(), "backend": loop.backend}))
+        return True
