@@ -313,7 +313,7 @@ class BatchExecutor:
                     raise ScenarioError([f"--executor batch: run {spec.key} cannot be a batch simulation: {why}"])
                 self.reason = why
                 if self.warn is not None:
-                    self.warn(f"runs on {self.workers} spawned worker process(es), not in a batch: {why}")
+                    self.warn(f"runs not in a batch ({why}): on local workers instead")
                 self.fallback = local_executor(self.workers)
                 self.fallback.execute(specs, done)
                 return

@@ -1,0 +1,172 @@
+"""The batch executor (turret_stab.batch): a study's runs as simulations of one mujoco.batch in this process give
+the outcomes of serial runs to the byte, and behave as local workers do (journal, resume, signals, exit codes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import pytest
+from conftest import SCENARIOS
+
+from turret_stab.errors import ScenarioError
+from turret_stab.execution import RunSpec, perform
+
+pytest.importorskip("numba")
+from turret_stab.batch import BatchExecutor
+
+FIG5 = str(SCENARIOS / "paper_fig5.toml")
+TWO_AXIS = str(SCENARIOS / "two_axis_terrain.toml")
+UNSTABLE = {"controller.num": [1.509e8, 1.509e8 * 103.6]}  # 1000x the paper's gain: refused, or diverges if allowed
+SHORT = 0.05
+
+
+def _batch(specs: list[RunSpec], workers: int = 2, slots: int | None = None, mode: str = "batch", warn=None) -> dict:
+    got = {}
+    executor = BatchExecutor(workers, mode, warn=warn, slots=slots)
+    try:
+        executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    finally:
+        executor.close()
+    assert len(got) == len(specs)  # each outcome once
+    return got
+
+
+def _same(a, b) -> bool:
+    return json.dumps(asdict(a), sort_keys=True) == json.dumps(asdict(b), sort_keys=True)
+
+
+def test_batch_outcomes_equal_serial_runs_byte_for_byte_with_every_kind_of_outcome():
+    """Mixed seeds (two share a scenario), a drawn friction level, a refused, a diverging and a malformed run, with
+    fewer slots than runs (slots refilled while others run): each outcome is perform()'s, to the byte; the ok
+    runs' metrics are also the Python backend's (which test_backends.py checks against the compiled one)."""
+    specs = [RunSpec(f"seed{s}/c{c}", FIG5, {"seed": s, "friction.coulomb": c}, SHORT, backend="compiled")
+             for s, c in ((1, 0.05), (2, 0.05), (3, 0.045), (4, 0.055))]  # fmt: skip
+    specs += [
+        RunSpec("refused", FIG5, UNSTABLE, SHORT, backend="compiled"),
+        RunSpec("diverged", FIG5, {**UNSTABLE, "seed": 2}, SHORT, allow_unstable=True, backend="compiled"),
+        RunSpec("bad", FIG5, {"controller.gain": -1.0}, SHORT, backend="compiled"),
+    ]
+    feedback = {"compensation.observer": "", "controller.feedback": "measured"}
+    specs.append(RunSpec("feedback", FIG5, feedback, 0.1, backend="compiled"))
+    got = _batch(specs, slots=3)
+    serial = {s.key: perform(s) for s in specs}
+    assert {k: o.status for k, o in got.items()} == {k: o.status for k, o in serial.items()}
+    assert got["diverged"].status == "diverged" and "diverged at t = " in got["diverged"].message
+    assert got["refused"].status == "refused" and got["bad"].status == "error"
+    for key in serial:
+        assert _same(got[key], serial[key]), key
+    for s in specs:
+        if serial[s.key].ok:
+            python = perform(RunSpec(s.key, s.base, s.overrides, s.duration, backend="python")).metrics
+            assert {**got[s.key].metrics, "backend": "python"} == python, s.key
+    assert got["seed1/c0.05"].metrics != got["seed2/c0.05"].metrics  # the seed reached the run
+
+
+def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_runs():
+    """A drawn gun unbalance gives each run its own model (set_models, the same layout): one batch, slots refilled;
+    the outcomes equal serial runs' to the byte."""
+    specs = [RunSpec(f"s{s}/u{u}", TWO_AXIS, {"seed": s, "gun.unbalance": u}, 0.15, backend="compiled")
+             for s, u in ((1, 0.0), (2, 0.0), (2, 0.07), (3, 0.12))]  # fmt: skip
+    got = _batch(specs, slots=2)
+    for s in specs:
+        serial = perform(s)
+        assert serial.ok and _same(got[s.key], serial), s.key
+
+
+def test_auto_falls_back_to_local_runs_with_one_line_and_batch_refuses():
+    """A run on the Python backend cannot be a batch simulation: auto says why in one line and runs everything
+    locally (the same outcomes), --executor batch is a ScenarioError naming the run."""
+    specs = [RunSpec(f"s{s}", FIG5, {"seed": s}, SHORT, backend="python") for s in (1, 2)]
+    said: list[str] = []
+    got = _batch(specs, workers=1, mode="auto", warn=said.append)
+    assert said == ["runs not in a batch (a run is on the Python backend): on local workers instead"]
+    for s in specs:
+        assert _same(got[s.key], perform(s))
+    with pytest.raises(ScenarioError, match=r"--executor batch: run s1 cannot be a batch simulation: a run is on "
+                       "the Python backend"):  # fmt: skip
+        _batch(specs, mode="batch")
+
+
+STUDY = """name = "batch-check"
+kind = "monte_carlo"
+base = "{base}"
+reference = "plain"
+seeds = 3
+
+[[variant]]
+name = "plain"
+overrides = {{}}
+
+[[variant]]
+name = "unstable"
+overrides = {{ "controller.num" = [1.509e8, 1.5633e10] }}
+
+[[variant]]
+name = "feedback"
+overrides = {{ "compensation.observer" = "", "controller.feedback" = "measured" }}
+
+[uncertain."friction.coulomb"]
+distribution = "uniform"
+low = 0.04
+high = 0.06
+"""
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "turret_stab", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)  # fmt: skip
+
+
+@pytest.mark.processes
+def test_a_study_gives_the_same_files_with_executor_batch_and_local_and_exit_4_for_diverged_runs(tmp_path):
+    """A Monte Carlo with a drawn friction level and a diverging variant (--allow-unstable): results.json,
+    results.csv and runs.csv are byte-identical from --executor batch and --executor local --jobs 2."""
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.format(base=FIG5))
+    args = ["compare", str(study), "--duration", "0.1", "--allow-unstable", "--jobs", "2"]
+    batch = _cli(*args, "--out", "batch", "--executor", "batch", cwd=tmp_path)
+    local = _cli(*args, "--out", "local", "--executor", "local", cwd=tmp_path)
+    assert batch.returncode == 4 and local.returncode == 4, batch.stderr + local.stderr
+    assert "failed run: unstable seed 1: diverged: diverged at t = " in batch.stderr
+    assert "not in a batch" not in batch.stderr
+    for name in ("results.json", "results.csv", "runs.csv"):
+        assert (tmp_path / "batch" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
+    python = _cli(*args, "--out", "python", "--executor", "batch", "--backend", "python", cwd=tmp_path)
+    assert python.returncode == 2 and [x for x in python.stderr.splitlines() if "error" in x] == [
+        "turret-stab: error: --executor batch: run plain/seed=1 cannot be a batch simulation: a run is on the Python "
+        "backend"
+    ]
+
+
+@pytest.mark.processes
+def test_a_batch_study_stopped_by_sigterm_exits_143_and_resumes_to_the_uninterrupted_files(tmp_path):
+    """SIGTERM while the batch steps (the refused runs are journaled first): exit 143, no results; --resume
+    then finishes the study in a batch and its files equal those of a study run in one go."""
+    study = tmp_path / "study.toml"
+    study.write_text(STUDY.format(base=FIG5))
+    args = ["compare", str(study), "--duration", "1.0", "--jobs", "2", "--executor", "batch"]
+    whole = _cli(*args, "--out", "whole", cwd=tmp_path)
+    assert whole.returncode == 4, whole.stderr
+    journal = tmp_path / "part" / "results.jsonl"
+    proc = subprocess.Popen([sys.executable, "-m", "turret_stab", *args, "--out", "part"], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and (not journal.exists() or len(journal.read_text().splitlines()) < 4):
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    assert "--resume finishes the study" in err and not (tmp_path / "part" / "results.json").exists()
+    lines = journal.read_text().splitlines()
+    assert len(lines) < 1 + 9 and all(json.loads(x)["key"] for x in lines[1:])  # stopped before the end
+    done = _cli(*args, "--out", "part", "--resume", cwd=tmp_path)
+    assert done.returncode == 4, done.stderr
+    for name in ("results.json", "results.csv", "runs.csv"):
+        assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
