@@ -247,7 +247,8 @@ class Prepared:
         return repr((spec.base, sorted(rest.items(), key=lambda kv: kv[0]), spec.duration, spec.backend))
 
     def scenario(self, spec: RunSpec) -> tuple[Any | None, Outcome | None]:
-        """(the run's scenario, None) or (None, its outcome: refused or error), as :func:`perform` gives them."""
+        """(the run's scenario, None) or (None, its outcome: refused or error), as :func:`perform` gives them.
+        Call it inside :func:`~turret_stab.scenario.model_memo` to compile each validation model once."""
         from .scenario import load_scenario
         from .stability import closed_loop_poles
 
@@ -299,6 +300,18 @@ class BatchExecutor:
         if self.fallback is not None:
             self.fallback.execute(specs, done)
             return
+        from .scenario import model_memo
+
+        with model_memo():
+            runs, known = self._prepare(specs, done)
+        if runs is None:
+            return
+        for outcome in known:
+            done(outcome)
+        _BatchRun(runs, self.workers, self.slots, done).run()
+
+    def _prepare(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> tuple[list | None, list]:
+        """(the runs to batch and their scenarios, the outcomes known already); (None, []) if they went local."""
         prepared = Prepared()
         runs: list[tuple[RunSpec, Any]] = []
         known: list[Outcome] = []
@@ -316,11 +329,9 @@ class BatchExecutor:
                     self.warn(f"runs not in a batch ({why}): on local workers instead")
                 self.fallback = local_executor(self.workers)
                 self.fallback.execute(specs, done)
-                return
+                return None, []
             runs.append((spec, scenario))
-        for outcome in known:
-            done(outcome)
-        _BatchRun(runs, self.workers, self.slots, done).run()
+        return runs, known
 
 
 class _BatchRun:

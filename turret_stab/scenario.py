@@ -15,6 +15,8 @@ import math
 import re
 import tomllib
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -336,12 +338,40 @@ def _drives(axes: Any) -> dict[str, DriveSpec]:
     return {a.name: a.drive for a in axes if a is not None and a.drive is not None}
 
 
+_MEMO: list[dict[str, TurretModel]] = []
+"""The models compiled inside :func:`model_memo` (innermost last), by what they were compiled from."""
+MEMO_SIZE = 64
+
+
+@contextmanager
+def model_memo() -> Iterator[None]:
+    """Inside the block, a model compiled for validation or a pre-check from the same inputs (MJCF, timestep,
+    vehicle, gun, drives) is compiled once and shared (the batch executor parses many runs of one model). Only
+    for readers: a run that writes into its model (MuJoCo's own friction does) gets its own."""
+    _MEMO.append({})
+    try:
+        yield
+    finally:
+        _MEMO.pop()
+
+
 def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None,
                 userdata: int = 0) -> TurretModel:  # fmt: skip
     from .vehicle import model_edit
 
+    key = None
+    if _MEMO:
+        suspended = getattr(hull, "kind", "") == "terrain"
+        key = repr((str(sim.model), sim.timestep, suspended, vehicle, gun, sorted((drives or {}).items()), userdata))
+        if key in _MEMO[-1]:
+            return _MEMO[-1][key]
     edit, initial = model_edit(hull, vehicle, gun, drives or {})
-    return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial, userdata=userdata)
+    tm = TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial, userdata=userdata)
+    if key is not None:
+        if len(_MEMO[-1]) >= MEMO_SIZE:
+            _MEMO[-1].clear()
+        _MEMO[-1][key] = tm
+    return tm
 
 
 def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:

@@ -1,0 +1,140 @@
+"""Study throughput against bare MuJoCo: the batch executor and the local workers on a two-axis Monte Carlo.
+
+    python benchmarks/bench_batch.py                    # 1,000 runs of 2 s (issue 26), 2 threads, 1 repeat
+    python benchmarks/bench_batch.py --runs 64 --repeats 3
+    python benchmarks/bench_batch.py --quick            # 8 runs of 0.2 s (a smoke run)
+
+The study: ``two_axis_terrain`` (its model, compiled backend) as a Monte Carlo of ``--runs`` seeds with the
+gun's unbalance drawn uniform in [0, 0.1] m per replicate (each run its own model: the batch's set_models).
+Cases, interleaved in each repeat: (a) bare ``mj_step`` of the same model (its suspension held by
+constant road forces, no callbacks) for one run's steps on one thread; (b) the study with
+``--executor batch --jobs N`` (``BatchExecutor``); (c) the same with ``--executor local --jobs N``
+(``LocalPool``: spawned workers, started in the timing). Throughput is the study's MuJoCo steps per
+wall-clock second; its ratio to (a)'s steps/s times N is the efficiency (1.0: the physics alone on N
+cores). Also the start-up-free cost: wall per run. Results go to ``runs/benchmarks/bench_batch.json``
+(untracked; ``--out PATH`` elsewhere). It asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import mujoco  # noqa: E402
+
+from turret_stab.batch import BatchExecutor  # noqa: E402
+from turret_stab.execution import LocalPool  # noqa: E402
+from turret_stab.scenario import load_model, load_scenario  # noqa: E402
+from turret_stab.study import load_study, run_study  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+BASE = ROOT / "scenarios" / "two_axis_terrain.toml"
+STUDY = """name = "bench-batch"
+kind = "monte_carlo"
+base = "{base}"
+seeds = {runs}
+
+[[variant]]
+name = "obs2"
+overrides = {{ "sim.backend" = "compiled" }}
+
+[uncertain."gun.unbalance"]
+distribution = "uniform"
+low = 0.0
+high = 0.1
+"""
+
+
+def bare(duration: float) -> tuple[float, int]:
+    """(wall s, steps) of bare mj_step of the two-axis model for one run, road forces held constant (as
+    bench_loop.py's case (e))."""
+    from turret_stab.vehicle import VehicleSpec, static_preload
+
+    s = load_scenario(BASE, duration=duration)
+    tm = load_model(s)
+    d = mujoco.MjData(tm.model)
+    preload = static_preload(tm, VehicleSpec())
+    d.ctrl[tm.model.nu - len(preload) :] = VehicleSpec().spring * preload
+    steps = round(duration / s.sim.timestep)
+    start = time.perf_counter()
+    mujoco.mj_step(tm.model, d, nstep=steps)
+    return time.perf_counter() - start, steps
+
+
+def study_wall(study, duration: float, executor) -> float:
+    start = time.perf_counter()
+    try:
+        rows = run_study(study, duration=duration, executor=executor)
+    finally:
+        executor.close()
+    wall = time.perf_counter() - start
+    failures = [f for r in rows for f in r["failures"]]
+    if failures:
+        raise SystemExit(f"benchmark study had failed runs: {failures[:2]}")
+    return wall
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", type=int, default=1000, help="Monte Carlo runs (default 1000, the issue's)")
+    p.add_argument("--duration", type=float, default=2.0, help="simulated s per run (default 2)")
+    p.add_argument("--jobs", type=int, default=2, help="threads (batch) and worker processes (local)")
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--skip-local", action="store_true", help="only bare and batch")
+    p.add_argument("--quick", action="store_true", help="8 runs of 0.2 s")
+    p.add_argument("--out", type=Path, default=ROOT / "runs" / "benchmarks" / "bench_batch.json")
+    args = p.parse_args()
+    if args.quick:
+        args.runs, args.duration = 8, 0.2
+    folder = Path(tempfile.mkdtemp())
+    (folder / "study.toml").write_text(STUDY.format(base=BASE, runs=args.runs))
+    study = load_study(folder / "study.toml", allow_large=True)
+    steps_per_run = round(args.duration / 1e-4)
+    total_steps = steps_per_run * args.runs
+    # warm-up: numba in this process, the batch callbacks
+    study_wall(load_study(folder / "study.toml", allow_large=True, seeds=2), 0.05, BatchExecutor(args.jobs, "batch"))
+    walls: dict[str, list[float]] = {"a_bare_per_step": [], "b_batch": [], "c_local": []}
+    for _ in range(args.repeats):
+        wall, steps = bare(args.duration)
+        walls["a_bare_per_step"].append(wall / steps)
+        walls["b_batch"].append(study_wall(study, args.duration, BatchExecutor(args.jobs, "batch")))
+        if not args.skip_local:
+            walls["c_local"].append(study_wall(study, args.duration, LocalPool(args.jobs)))
+    bare_rate = 1.0 / statistics.median(walls["a_bare_per_step"])
+    machine = {"platform": platform.platform(), "cores": len(os.sched_getaffinity(0)), "load_avg": os.getloadavg()}
+    result = {"machine": machine, "runs": args.runs, "duration_s": args.duration, "jobs": args.jobs}
+    result.update(repeats=args.repeats, bare_steps_per_s_one_thread=bare_rate)
+    print(f"two-axis Monte Carlo, {args.runs} runs of {args.duration:g} s ({total_steps:.3g} steps), "
+          f"--jobs {args.jobs}; load average {os.getloadavg()[0]:.2f}")  # fmt: skip
+    print(f"  (a) bare mj_step, one thread: {bare_rate:,.0f} steps/s; x {args.jobs} = {bare_rate * args.jobs:,.0f}")
+    for key, label in (("b_batch", "(b) --executor batch"), ("c_local", "(c) --executor local")):
+        if not walls[key]:
+            continue
+        wall = statistics.median(walls[key])
+        rate = total_steps / wall
+        efficiency = rate / (bare_rate * args.jobs)
+        result[key] = {"wall_s": walls[key], "steps_per_s": rate, "efficiency": efficiency,
+                       "wall_per_run_s": wall / args.runs}  # fmt: skip
+        print(f"  {label:<22} wall {wall:8.1f} s  {rate:>12,.0f} steps/s  efficiency {efficiency:.2f} of bare x "
+              f"{args.jobs}  ({1e3 * wall / args.runs:.0f} ms per run)")  # fmt: skip
+    if walls["c_local"]:
+        ratio = statistics.median(walls["c_local"]) / statistics.median(walls["b_batch"])
+        result["batch_speedup_over_local"] = ratio
+        print(f"  batch is {ratio:.2f}x the local executor's throughput")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2, default=float))
+    print(f"  results in {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
