@@ -11,8 +11,9 @@ constant road forces, no callbacks) for one run's steps on one thread; (b) the s
 ``--executor batch --jobs N`` (``BatchExecutor``); (c) the same with ``--executor local --jobs N``
 (``LocalPool``: spawned workers, started in the timing). Throughput is the study's MuJoCo steps per
 wall-clock second; its ratio to (a)'s steps/s times N is the efficiency (1.0: the physics alone on N
-cores). Also the start-up-free cost: wall per run. Results go to ``runs/benchmarks/bench_batch.json``
-(untracked; ``--out PATH`` elsewhere). It asserts nothing.
+cores). Also the wall per run, and the batch's by phase (``BatchExecutor.timings``: parsing and
+pre-checks, models, building the runs' loops, per-block Python work, the batch's steps). Results go to
+``runs/benchmarks/bench_batch.json`` (untracked; ``--out PATH`` elsewhere). It asserts nothing.
 """
 
 from __future__ import annotations
@@ -106,7 +107,8 @@ def main() -> int:
     for _ in range(args.repeats):
         wall, steps = bare(args.duration)
         walls["a_bare_per_step"].append(wall / steps)
-        walls["b_batch"].append(study_wall(study, args.duration, BatchExecutor(args.jobs, "batch")))
+        executor = BatchExecutor(args.jobs, "batch")
+        walls["b_batch"].append(study_wall(study, args.duration, executor))
         if not args.skip_local:
             walls["c_local"].append(study_wall(study, args.duration, LocalPool(args.jobs)))
     bare_rate = 1.0 / statistics.median(walls["a_bare_per_step"])
@@ -126,6 +128,10 @@ def main() -> int:
                        "wall_per_run_s": wall / args.runs}  # fmt: skip
         print(f"  {label:<22} wall {wall:8.1f} s  {rate:>12,.0f} steps/s  efficiency {efficiency:.2f} of bare x "
               f"{args.jobs}  ({1e3 * wall / args.runs:.0f} ms per run)")  # fmt: skip
+    phases = {k: v / args.runs for k, v in executor.timings.items()}
+    result["batch_phases_s_per_run"] = phases
+    shown = ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items())
+    print(f"  batch wall per run by phase (last repeat): {shown}")
     if walls["c_local"]:
         ratio = statistics.median(walls["c_local"]) / statistics.median(walls["b_batch"])
         result["batch_speedup_over_local"] = ratio

@@ -27,6 +27,7 @@ warning counters rose during that call (if several did, by the warning's own tex
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -44,6 +45,10 @@ SLOTS_PER_THREAD = 8
 """Simulations in a batch per thread (a slot is refilled with the next run when its run ends)."""
 MODEL_CACHE = 8
 """Compiled models kept for the runs still to come (the most recently used)."""
+PHASES = ("prepare", "models", "runs", "blocks", "steps")
+"""Where a batch's wall time goes: parsing and pre-checking the runs, compiling their models, building each
+run's loop (noise sources, road, compiled tables), the per-block Python work of every run (noise, commands,
+checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
@@ -291,6 +296,8 @@ class BatchExecutor:
         """The local executor auto fell back to (kept for the next :meth:`execute`), or None."""
         self.reason: str | None = None
         """Why auto fell back, or None."""
+        self.timings = dict.fromkeys(PHASES, 0.0)
+        """Wall-clock s spent in each of :data:`PHASES` (what a benchmark reports)."""
 
     def close(self) -> None:
         if self.fallback is not None:
@@ -302,13 +309,15 @@ class BatchExecutor:
             return
         from .scenario import model_memo
 
+        start = time.perf_counter()
         with model_memo():
             runs, known = self._prepare(specs, done)
+        self.timings["prepare"] += time.perf_counter() - start
         if runs is None:
             return
         for outcome in known:
             done(outcome)
-        _BatchRun(runs, self.workers, self.slots, done).run()
+        _BatchRun(runs, self.workers, self.slots, done, self.timings).run()
 
     def _prepare(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> tuple[list | None, list]:
         """(the runs to batch and their scenarios, the outcomes known already); (None, []) if they went local."""
@@ -337,13 +346,16 @@ class BatchExecutor:
 class _BatchRun:
     """One :meth:`BatchExecutor.execute`: the runs by model layout, each group one batch of refilled slots."""
 
-    def __init__(self, runs: list[tuple[RunSpec, Any]], workers: int, slots: int, done: Callable[[Outcome], None]):
-        self.workers, self.slots, self.done = workers, slots, done
+    def __init__(self, runs: list[tuple[RunSpec, Any]], workers: int, slots: int, done: Callable[[Outcome], None],
+                 timings: dict[str, float]) -> None:  # fmt: skip
+        self.workers, self.slots, self.done, self.timings = workers, slots, done, timings
+        start = time.perf_counter()
         self.models: OrderedDict[str, Any] = OrderedDict()
         self.groups: dict[tuple, list[tuple[RunSpec, Any]]] = {}
         for spec, scenario in runs:
             tm = self.model(scenario)
             self.groups.setdefault(layout_key(tm.model), []).append((spec, scenario))
+        timings["models"] += time.perf_counter() - start
 
     def model(self, scenario) -> Any:
         """The scenario's compiled model (with the identity's userdata), compiled once while it is in use."""
@@ -388,6 +400,7 @@ class _BatchRun:
         try:
             while True:
                 refilled = False
+                clock = time.perf_counter()
                 for slot in range(nsim):
                     if slots[slot] is None and queue:
                         spec, scenario = queue.pop()
@@ -410,6 +423,7 @@ class _BatchRun:
                                                                native.state.ctypes.data, native.state.size)  # fmt: skip
                         slots[slot] = _Run(spec, loop, MetricsAccumulator(scenario))
                         refilled = True
+                clock = self._lap("runs", clock)
                 if not any(slots):
                     return
                 if refilled:
@@ -422,12 +436,20 @@ class _BatchRun:
                         TABLE[B_HEADER + 2 * q], TABLE[B_HEADER + 2 * q + 1] = slot_index, offsets[name]
                 by_nstep: dict[int, list[int]] = {}
                 for slot, run in enumerate(slots):
-                    if run is not None:
-                        loop = run.loop
+                    if run is None:
+                        continue
+                    loop = run.loop
+                    try:
                         loop.prepare_block(run.done)
-                        run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control,
-                                        loop.n_steps - run.done)  # fmt: skip
-                        by_nstep.setdefault(run.nstep, []).append(slot)
+                    except Exception as exc:  # as perform: any failure of one run is its outcome
+                        interrupts.check()
+                        self.done(_failure(run.spec, exc))
+                        rows[slot * ROW] = 0
+                        slots[slot] = None
+                        continue
+                    run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control, loop.n_steps - run.done)
+                    by_nstep.setdefault(run.nstep, []).append(slot)
+                clock = self._lap("blocks", clock)
                 failed: dict[int, str] = {}
                 for nstep, ids in by_nstep.items():
                     before = batch.warning[ids, :, 1].sum(axis=1)
@@ -439,6 +461,7 @@ class _BatchRun:
                             failed.update({i: batch.error(i) for i in exc.ids})
                     if messages:
                         self._attribute(batch, ids, before, messages, slots)
+                clock = self._lap("steps", clock)
                 if TABLE[B_FOREIGN]:
                     raise RuntimeError(f"the batch callbacks were called {int(TABLE[B_FOREIGN])} times with a "
                                        "simulation outside the batch")  # fmt: skip
@@ -454,10 +477,16 @@ class _BatchRun:
                     if over:
                         rows[slot * ROW] = 0
                         slots[slot] = None
+                self._lap("blocks", clock)
                 interrupts.check()
         finally:
             TABLE[B_ROWS] = TABLE[B_NSIM] = 0
             del batch
+
+    def _lap(self, phase: str, since: float) -> float:
+        now = time.perf_counter()
+        self.timings[phase] += now - since
+        return now
 
     @staticmethod
     def _attribute(batch, ids: list[int], before: np.ndarray, messages: list[str], slots: list[_Run | None]) -> None:

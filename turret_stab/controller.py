@@ -57,8 +57,23 @@ class ControllerSpec:
 def tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tuple[np.ndarray, np.ndarray]:
     """Tustin (bilinear) discretization of C(s) at sample period ``period`` in s.
 
-    Returns ``(b, a)``, coefficients in powers of z^-1 with ``a[0] = 1`` and ``len(b) == len(a)``.
+    Returns ``(b, a)``, coefficients in powers of z^-1 with ``a[0] = 1`` and ``len(b) == len(a)`` (new arrays;
+    each distinct discretization is computed once per process: a study's runs share their controllers).
     """
+    key = (tuple(float(x) for x in num), tuple(float(x) for x in den), float(period))
+    known = _TUSTIN.get(key)
+    if known is None:
+        if len(_TUSTIN) >= TUSTIN_CACHE:
+            _TUSTIN.clear()
+        known = _TUSTIN[key] = _tustin(num, den, period)
+    return known[0].copy(), known[1].copy()
+
+
+_TUSTIN: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+TUSTIN_CACHE = 256
+
+
+def _tustin(num: tuple[float, ...], den: tuple[float, ...], period: float) -> tuple[np.ndarray, np.ndarray]:
     if not any(num):  # C(s) = 0: no feedback (scipy warns on an all-zero numerator)
         return np.zeros(len(den)), np.concatenate([[1.0], np.zeros(len(den) - 1)])
     from scipy import signal  # here, not at import: scipy.signal takes 0.85 s to load (every worker pays it)
