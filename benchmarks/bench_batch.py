@@ -7,7 +7,8 @@
 The study: ``two_axis_terrain`` (its model, compiled backend) as a Monte Carlo of ``--runs`` seeds with the
 gun's unbalance drawn uniform in [0, 0.1] m per replicate (each run its own model: the batch's set_models).
 Cases, interleaved in each repeat: (a) bare ``mj_step`` of the same model (its suspension held by
-constant road forces, no callbacks) for one run's steps on one thread; (b) the study with
+constant road forces, no callbacks) for one run's steps on one thread, and (a2) the same as a bare
+``mujoco.batch`` on N threads (what a busy machine gives N threads); (b) the study with
 ``--executor batch --jobs N`` (``BatchExecutor``); (c) the same with ``--executor local --jobs N``
 (``LocalPool``: spawned workers, started in the timing). Throughput is the study's MuJoCo steps per
 wall-clock second; its ratio to (a)'s steps/s times N is the efficiency (1.0: the physics alone on N
@@ -71,6 +72,24 @@ def bare(duration: float) -> tuple[float, int]:
     return time.perf_counter() - start, steps
 
 
+def bare_batch(duration: float, jobs: int, nsim: int) -> tuple[float, int]:
+    """(wall s, steps) of a bare ``mujoco.batch`` of ``nsim`` such simulations on ``jobs`` threads: what the
+    machine gives N threads of bare physics right now."""
+    import mujoco.batch as mb
+
+    from turret_stab.vehicle import VehicleSpec, static_preload
+
+    s = load_scenario(BASE, duration=duration)
+    tm = load_model(s, userdata=1)
+    preload = static_preload(tm, VehicleSpec())
+    b = mb.Batch(tm.model, nsim, nthread=jobs, persistent=True)
+    b.bind("ctrl")[:, tm.model.nu - len(preload) :] = VehicleSpec().spring * preload
+    steps = round(duration / s.sim.timestep)
+    start = time.perf_counter()
+    b.step(nstep=steps)
+    return time.perf_counter() - start, steps * nsim
+
+
 def study_wall(study, duration: float, executor) -> float:
     start = time.perf_counter()
     try:
@@ -103,21 +122,26 @@ def main() -> int:
     total_steps = steps_per_run * args.runs
     # warm-up: numba in this process, the batch callbacks
     study_wall(load_study(folder / "study.toml", allow_large=True, seeds=2), 0.05, BatchExecutor(args.jobs, "batch"))
-    walls: dict[str, list[float]] = {"a_bare_per_step": [], "b_batch": [], "c_local": []}
+    walls: dict[str, list[float]] = {"a_bare_per_step": [], "a2_bare_batch_per_step": [], "b_batch": [], "c_local": []}
     for _ in range(args.repeats):
         wall, steps = bare(args.duration)
         walls["a_bare_per_step"].append(wall / steps)
+        wall, steps = bare_batch(args.duration, args.jobs, 4 * args.jobs)
+        walls["a2_bare_batch_per_step"].append(wall / steps)
         executor = BatchExecutor(args.jobs, "batch")
         walls["b_batch"].append(study_wall(study, args.duration, executor))
         if not args.skip_local:
             walls["c_local"].append(study_wall(study, args.duration, LocalPool(args.jobs)))
     bare_rate = 1.0 / statistics.median(walls["a_bare_per_step"])
+    bare_threads = 1.0 / statistics.median(walls["a2_bare_batch_per_step"])
     machine = {"platform": platform.platform(), "cores": len(os.sched_getaffinity(0)), "load_avg": os.getloadavg()}
     result = {"machine": machine, "runs": args.runs, "duration_s": args.duration, "jobs": args.jobs}
-    result.update(repeats=args.repeats, bare_steps_per_s_one_thread=bare_rate)
+    result.update(repeats=args.repeats, bare_steps_per_s_one_thread=bare_rate, bare_batch_steps_per_s=bare_threads)
     print(f"two-axis Monte Carlo, {args.runs} runs of {args.duration:g} s ({total_steps:.3g} steps), "
           f"--jobs {args.jobs}; load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"  (a) bare mj_step, one thread: {bare_rate:,.0f} steps/s; x {args.jobs} = {bare_rate * args.jobs:,.0f}")
+    print(f"  (a2) bare mujoco.batch, {args.jobs} threads: {bare_threads:,.0f} steps/s "
+          f"({bare_threads / (bare_rate * args.jobs):.2f} of (a) x {args.jobs}: what the machine gives)")  # fmt: skip
     for key, label in (("b_batch", "(b) --executor batch"), ("c_local", "(c) --executor local")):
         if not walls[key]:
             continue
@@ -125,9 +149,9 @@ def main() -> int:
         rate = total_steps / wall
         efficiency = rate / (bare_rate * args.jobs)
         result[key] = {"wall_s": walls[key], "steps_per_s": rate, "efficiency": efficiency,
-                       "wall_per_run_s": wall / args.runs}  # fmt: skip
-        print(f"  {label:<22} wall {wall:8.1f} s  {rate:>12,.0f} steps/s  efficiency {efficiency:.2f} of bare x "
-              f"{args.jobs}  ({1e3 * wall / args.runs:.0f} ms per run)")  # fmt: skip
+                       "of_bare_batch": rate / bare_threads, "wall_per_run_s": wall / args.runs}  # fmt: skip
+        print(f"  {label:<22} wall {wall:8.1f} s  {rate:>10,.0f} steps/s  {efficiency:.2f} of (a) x {args.jobs}, "
+              f"{rate / bare_threads:.2f} of (a2)  ({1e3 * wall / args.runs:.0f} ms per run)")  # fmt: skip
     phases = {k: v / args.runs for k, v in executor.timings.items()}
     result["batch_phases_s_per_run"] = phases
     shown = ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items())

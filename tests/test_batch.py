@@ -170,3 +170,25 @@ def test_a_batch_study_stopped_by_sigterm_exits_143_and_resumes_to_the_uninterru
     assert done.returncode == 4, done.stderr
     for name in ("results.json", "results.csv", "runs.csv"):
         assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
+
+
+def test_a_cached_road_is_the_road_computed_afresh_and_a_longer_run_computes_it_again():
+    """Runs of one seed share the road's driven part (vehicle._ROADS); a second run of that seed gets exactly the
+    heights a fresh computation gives, and a longer run (more road) does not get a cut one."""
+    import dataclasses
+
+    from turret_stab import vehicle
+    from turret_stab.scenario import load_scenario
+
+    short = load_scenario(TWO_AXIS, {"seed": 5}, duration=0.5)
+    vehicle._ROADS.clear()
+    fresh = vehicle.RoadInput(short, short.vehicle).heights
+    again = vehicle.RoadInput(dataclasses.replace(short, seed=5), short.vehicle).heights  # from the cache
+    vehicle._ROADS.clear()
+    assert all((fresh[side] == again[side]).all() for side in "lr") and len(fresh["l"]) > 100
+    longer = load_scenario(TWO_AXIS, {"seed": 5}, duration=2.0)
+    vehicle.RoadInput(short, short.vehicle)  # caches the short road
+    extended = vehicle.RoadInput(longer, longer.vehicle).heights
+    vehicle._ROADS.clear()
+    alone = vehicle.RoadInput(longer, longer.vehicle).heights
+    assert len(alone["l"]) > len(fresh["l"]) and all((extended[s] == alone[s]).all() for s in "lr")

@@ -326,6 +326,11 @@ def static_preload(tm, vehicle: VehicleSpec) -> np.ndarray:
     return jac @ coefficients
 
 
+ROAD_CACHE = 16
+"""Road profiles kept per process (their driven part; two 2^20-point inverse FFTs are most of a run's set-up)."""
+_ROADS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+
 class RoadInput:
     """Road height u_j (m) and rate du_j/dt (m/s) under every station over time, from an ISO 8608 profile
     per track (see :class:`turret_stab.disturbance.Terrain`).
@@ -357,8 +362,16 @@ class RoadInput:
         length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0 + half
         used = min(self.SAMPLES, int(np.ceil(length / self.SPACING)) + 1)  # the rest is never driven on
         road = (terrain.road_class, self.LENGTH - self.SPACING, self.SPACING, tuple(terrain.band), terrain.waviness)
-        left = profile(*road, rng)[:used]
-        right = left if terrain.tracks == "identical" else profile(*road, rng)[:used]
+        key = (profile, *road, seed, terrain.tracks)  # (profile: a test may replace the generator)
+        cached = _ROADS.get(key)
+        if cached is not None and len(cached[0]) >= used:  # the same seed's road: a study's variants share it
+            left, right = cached[0][:used], cached[1][:used]
+        else:
+            left = profile(*road, rng)[:used].copy()
+            right = left if terrain.tracks == "identical" else profile(*road, rng)[:used].copy()
+            if len(_ROADS) >= ROAD_CACHE:
+                _ROADS.pop(next(iter(_ROADS)))
+            _ROADS[key] = (left, right)
         # a contact's rear end reaches L/2 behind the profile's start: flat road there (the fade is 0 before it)
         before = int(np.ceil(half / self.SPACING)) + 1 if contact > 0 else 0
         s = self.behind + self.SPACING * np.arange(-before, len(left))
