@@ -192,3 +192,45 @@ def test_a_cached_road_is_the_road_computed_afresh_and_a_longer_run_computes_it_
     vehicle._ROADS.clear()
     alone = vehicle.RoadInput(longer, longer.vehicle).heights
     assert len(alone["l"]) > len(fresh["l"]) and all((extended[s] == alone[s]).all() for s in "lr")
+
+
+def test_a_simulation_mujoco_resets_is_diverged_with_the_serial_message_and_the_others_finish(monkeypatch, tmp_path):
+    """One run's model has a hull spring far too stiff for the timestep (as test_reliability's instability): MuJoCo
+    warns and resets that simulation (clearing its userdata identity) in the middle of a batch. Its outcome is
+    the serial run's on that model, to the byte (MuJoCo's warning text included, none in MUJOCO_LOG.TXT), and
+    the other simulations of the batch finish as serial runs."""
+    import mujoco
+
+    from turret_stab import batch
+    from turret_stab.errors import SimulationError
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+    from turret_stab.scenario import load_model, load_scenario
+
+    monkeypatch.chdir(tmp_path)
+
+    def stiff(scenario):
+        tm = load_model(scenario, userdata=1)
+        tm.model.jnt_stiffness[mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_JOINT, "hull_yaw")] = 1e14
+        return tm
+
+    original = batch._BatchRun.model
+    unstable: dict[int, object] = {}
+
+    def model(self, scenario):
+        if scenario.seed != 2:
+            return original(self, scenario)
+        return unstable.setdefault(id(self), stiff(scenario))
+
+    monkeypatch.setattr(batch._BatchRun, "model", model)
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.3, backend="compiled") for s in (1, 2, 3)]
+    got = _batch(specs, slots=3)
+    s2 = load_scenario(FIG5, {"seed": 2, "sim.backend": "compiled"}, duration=0.3)
+    loop = ClosedLoop(s2, turret=stiff(s2))
+    with pytest.raises(SimulationError) as serial:
+        loop.run(sinks=[MetricsAccumulator(s2).add])
+    assert got["seed2"].status == "diverged" and got["seed2"].message == str(serial.value)
+    assert "(MuJoCo: Nan, Inf or huge value" in got["seed2"].message
+    for s in (specs[0], specs[2]):
+        assert _same(got[s.key], perform(s)), s.key
+    assert list(tmp_path.iterdir()) == []
