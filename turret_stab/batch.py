@@ -518,8 +518,7 @@ class _BatchRun:
                 last = state[compiled.X_LAST_SAMPLE]
                 if last > 0 and any(counts[int(k), 1] > 0 for k in INSTABILITY):  # the loop's reset check
                     raise compiled._reset_error(last * sim.period)
-                time = float(batch.bind("time")[slot, 0]) if batch.bind("time").ndim == 2 else float(
-                    batch.bind("time")[slot])  # fmt: skip
+                time = float(batch.bind("time")[slot])
                 for kind in INSTABILITY:
                     number, info = int(counts[int(kind), 1]), int(counts[int(kind), 0])
                     if number > 0:
