@@ -89,21 +89,26 @@ def data_offsets(d: mujoco.MjData) -> dict[str, int]:
     names = [f.name for f in structs.STRUCTS["mjData"].fields]
     first = names.index("qpos")
     base = d._address
-    words = np.ctypeslib.as_array((ctypes.c_uint64 * (1 << 20)).from_address(base))  # 8 MiB: the struct's head
-    hits = np.flatnonzero((words[:-1] == d.qpos.ctypes.data) & (words[1:] == d.qvel.ctypes.data))
-    if len(hits) != 1:
-        raise RuntimeError(f"mjData.qpos not found unambiguously in mjData ({len(hits)} candidates)")
-    qpos_word = int(hits[0])
+    qpos, qvel = d.qpos.ctypes.data, d.qvel.ctypes.data
+
+    def word(i: int) -> int:  # one word of the struct at a time: never a read past its end
+        return ctypes.c_uint64.from_address(base + 8 * i).value
+
+    qpos_word = 0
+    while not (word(qpos_word) == qpos and word(qpos_word + 1) == qvel):  # (mjData.buffer also points at qpos)
+        qpos_word += 1
+        if qpos_word > 1 << 22:
+            raise RuntimeError("mjData.qpos not found in mjData")
     found = {}
     for name in (*BOUND, "ten_length", "ten_velocity", "userdata"):
         index = names.index(name)
         if any(names[i] == "signature" for i in range(first, index)):
             raise RuntimeError(f"mjData.{name} is not among the struct's array pointers")
-        word = qpos_word + index - first
+        at = qpos_word + index - first
         array = getattr(d, name)
-        if array.size and int(words[word]) != array.ctypes.data:
+        if array.size and word(at) != array.ctypes.data:
             raise RuntimeError(f"mjData.{name}'s pointer is not where mujoco.introspect puts it")
-        found[name] = 8 * word
+        found[name] = 8 * at
     _OFFSETS.update(found)
     return _OFFSETS
 
