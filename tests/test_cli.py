@@ -79,16 +79,68 @@ def test_a_shortened_run_that_still_reaches_metrics_start_keeps_it_and_says_so(e
 @pytest.mark.parametrize(
     ("option", "words"),
     [
-        ("sensors.turret_gyro_nois=0", "sensors.turret_gyro_nois: unknown key"),
-        ("friction.coulomb=-1", "friction.coulomb: out of range (got -1.0"),
+        ("sensors.turret_gyro_nois=0", "error: --set sensors.turret_gyro_nois=0: unknown key"),
+        ("friction.coulomb=-1", "error: --set friction.coulomb=-1: out of range (got -1.0"),
+        ("compensation.sign=measurd", "error: --set compensation.sign=measurd: unknown value (got 'measurd'"),
         ("compensation.sign=measurd", "did you mean 'measured'?"),
         ("novalue", "expected key=value"),
     ],
 )
 def test_set_is_validated_like_the_file(elsewhere, capsys, option, words):
+    """A problem in a key --set changed names that --set, not the shipped file it was applied to."""
     assert main(["run", "paper_fig5", "--out", "o", "--set", option, *FAST]) == 2
-    assert words in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert words in err
+    assert "paper_fig5.toml" not in err
     assert not (elsewhere / "o").exists()
+
+
+@pytest.mark.parametrize("table", ["friction", "azimuth.friction"])
+def test_set_of_a_tables_kind_that_keeps_the_files_keys_says_to_replace_the_table_and_that_runs(
+    elsewhere, capsys, table
+):
+    """``--set friction.kind=lugre`` keeps the file's other friction keys; those LuGre does not have (the file's
+    keys less LuGre's fields) are one line that gives the table form, which then runs."""
+    import dataclasses
+    import re
+    import tomllib
+
+    from turret_stab.friction import LuGreFriction
+
+    name = "two_axis_terrain" if "." in table else "paper_fig5"
+    doc = tomllib.loads((SCENARIOS / f"{name}.toml").read_text())
+    kept = doc["azimuth"]["friction"] if "." in table else doc["friction"]
+    stale = [k for k in kept if k != "kind" and k not in {f.name for f in dataclasses.fields(LuGreFriction)}]
+    assert stale  # the case this test is about
+    assert main(["run", name, "--out", "o", "--set", f"{table}.kind=lugre", *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err == (
+        f"turret-stab: error: --set {table}.kind=lugre: keeps the file's other {table} keys ({', '.join(stale)}), "
+        f"unknown to kind 'lugre': replace the whole table instead, --set '{table}={{kind=\"lugre\"}}' (its other "
+        "keys inside the braces)\n"
+    )
+    suggested = re.search(r"--set '([^']*)'", err).group(1)
+    assert main(["run", name, "--out", "o", "--set", suggested, "--duration", "0.02", *FAST]) == 0
+
+
+@pytest.mark.parametrize(
+    ("options", "line"),
+    [
+        (["--set", "observer.obs2.k1=-1"], "--set observer.obs2.k1=-1: out of range (got -1.0, expected > 0.0 1/s)"),
+        (["--set", "observer.obs9.k1=1"], "--set observer.obs9.k1=1: no entry named 'obs9' (got obs1, obs2)"),
+        (["--set", 'friction={kind="lugre", sigma0=-1}'], '--set friction={kind="lugre", sigma0=-1}: friction.sigma0: '
+         "out of range (got -1.0, expected > 0.0 N m/rad)"),
+        (["--duration", "1e9"], "--duration 1e+09: too many steps (got duration / timestep = 1e+13, expected at most "
+         "1e+09: 1e+05 s at this timestep)"),
+        (["--set", "sim.timestep=0.5", "--seed", "3"], f"{SCENARIOS / 'paper_fig5.toml'}: hull.frequency: above the "
+         "Nyquist frequency of the timestep (got 7.1 Hz, expected < 1 Hz); given --set sim.timestep=0.5, --seed 3"),
+    ],
+)  # fmt: skip
+def test_a_problem_an_option_caused_names_the_option(elsewhere, capsys, options, line):
+    """An override's own key names its option; a problem elsewhere that the file alone does not have names the
+    file and the options given."""
+    assert main(["run", "paper_fig5", "--out", "o", *options, *FAST]) == 2
+    assert capsys.readouterr().err == f"turret-stab: error: {line}\n"
 
 
 def test_set_values_are_toml_and_bare_words_are_strings():
@@ -163,7 +215,62 @@ def test_the_printed_table_gives_every_observer_its_error_and_coulomb_observers_
     assert "dob error vs applied friction (rms)" in table and "dob estimate mean" not in table
     assert "o2 estimate mean" in table and "o2 error vs Coulomb level (rms)" in table
     error = result.metrics["observers"]["dob"]["estimate_error_rms"]
-    assert f"{error:.4g}" in table
+    assert f"{error:.3g}" in table  # N m, 3 significant digits
+
+
+def _value(line: str) -> tuple[float, str]:
+    """(value, unit) of a row of run's one-axis table: ``  name ...  value  unit``."""
+    name_and_value, _, unit = line.rpartition("  ")
+    return float(name_and_value.split()[-1]), unit.strip()
+
+
+def test_runs_table_prints_rates_in_mrad_s_angles_in_mrad_and_each_estimate_beside_the_true_level():
+    """The README's display units: a value read off the table is the metric times the unit's factor."""
+    from turret_stab.cli import format_metrics
+
+    s = load_scenario("paper_fig5", duration=0.5)
+    m = run(s).metrics
+    rows = {line.split("  ")[1].strip(): line for line in format_metrics(m, s).splitlines()[1:]}
+    for key, unit, factor in (("rate_rms", "mrad/s", 1e3), ("rate_peak", "mrad/s", 1e3), ("angle_rms", "mrad", 1e3),
+                              ("angle_peak", "mrad", 1e3), ("gyro_noise_rms", "mrad/s", 1e3),
+                              ("gyro_noise_angle_rms", "mrad", 1e3), ("control_rms", "N m", 1.0)):  # fmt: skip
+        value, shown = _value(rows[key])
+        assert shown == unit and value == pytest.approx(m[key] * factor, rel=5e-3), key  # 3 significant digits
+    estimate = rows["obs2 estimate mean"]
+    assert estimate.endswith("N m  (true Coulomb level 0.05 N m)")  # Eq. 22's f_r, the paper's 0.05 N m
+    assert float(estimate.split()[3]) == pytest.approx(m["observers"]["obs2"]["estimate_mean"], rel=5e-3)
+
+
+def test_the_two_axis_table_prints_mrad_s_and_each_axiss_estimate_beside_its_true_level():
+    import re
+    import tomllib
+
+    from turret_stab.cli import format_metrics
+
+    s = load_scenario("two_axis_terrain", duration=0.3)
+    m = run(s).metrics
+    table = format_metrics(m, s)
+    doc = tomllib.loads((SCENARIOS / "two_axis_terrain.toml").read_text())
+    for axis in ("azimuth", "elevation"):
+        a = m["axes"][axis]
+        rate = re.search(rf"  {axis}: rate_rms (\S+) mrad/s, isolation \S+ dB, control_rms (\S+) N m", table)
+        assert float(rate[1]) == pytest.approx(a["rate_rms"] * 1e3, rel=5e-3)
+        assert float(rate[2]) == pytest.approx(a["control_rms"], rel=5e-3)
+        true = doc[axis]["friction"]["coulomb"]  # N m, as the file gives it (335 and 80)
+        estimate = re.search(rf"obs2: estimate mean (\S+) N m \(true Coulomb level {true:g} N m\)", table)
+        assert estimate is not None, axis
+        assert float(estimate[1]) == pytest.approx(a["observers"]["obs2"]["estimate_mean"], rel=5e-3)
+    hull = re.search(r"hull: steering (\S+), pitch (\S+), roll (\S+) mrad/s rms", table)
+    assert float(hull[2]) == pytest.approx(m["hull"]["pitch_rate_rms"] * 1e3, rel=5e-3)
+    los = re.search(r"line of sight: (\S+) mrad 1-sigma", table)
+    assert float(los[1]) == pytest.approx(m["los"]["std_mrad"], rel=5e-3)  # already in mrad
+
+
+def test_compare_help_prints_95_percent_once():
+    proc = subprocess.run([sys.executable, "-m", "turret_stab", "compare", "--help"], capture_output=True, text=True)
+    assert proc.returncode == 0
+    text = " ".join(proc.stdout.split())
+    assert "95% interval per variant" in text and "%%" not in text
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "inf", "nan", "ten"])

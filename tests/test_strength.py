@@ -641,7 +641,8 @@ def test_precheck_message_of_one_axis_names_the_feedback_without_an_axis():
     report = closed_loop_poles(scenario("paper_fig5"))
     assert report.feedback == "observer:obs2"
     assert report.message().startswith(
-        "closed loop (plant 1/s, C(s) by Tustin at T = 0.0001 s, feedback observer:obs2, friction ignored) is stable"
+        "closed loop (plant 1/s, compensation from obs2 left out (s(v_r) = 0), C(s) by Tustin at T = 0.0001 s, "
+        "feedback observer:obs2, friction ignored) is stable"
     )
 
 
@@ -724,14 +725,17 @@ def test_controller_gain_scales_with_inertia_only_per_unit():
 
 @pytest.mark.parametrize("order", [1, 2, 3])
 def test_a_limited_controller_clamps_both_ways_and_its_state_follows_the_applied_output(order):
-    """y = b0 e + z[0] clamped to [low, high]; z[i] = z[i+1] + b[i+1] e - a[i+1] y_applied, by hand."""
+    """y = b0 e + z[0] clamped to [low, high]; z[i] = z[i+1] + b[i+1] e - a[i+1] y_applied + w[i+1] (y_applied
+    - y), by hand; these a have no root on the unit circle, so w = a (the linear controller runs on, clamped)."""
     b = [0.5, 0.3, -0.2, 0.1][: order + 1]
     a = [1.0, -0.9, 0.2, -0.05][: order + 1]
     c = DiscreteController(np.array(b), np.array(a))
     z = [0.0] * order
     for e, low, high in [(-10.0, -1.0, 1.0), (10.0, -1.0, 1.0), (0.4, -1.0, 1.0), (-3.0, -2.0, 0.5)]:
-        y = min(max(b[0] * e + z[0], low), high)
-        z = [(z[i + 1] if i + 1 < order else 0.0) + b[i + 1] * e - a[i + 1] * y for i in range(order)]
+        raw = b[0] * e + z[0]
+        y = min(max(raw, low), high)
+        z = [(z[i + 1] if i + 1 < order else 0.0) + b[i + 1] * e - a[i + 1] * y + a[i + 1] * (y - raw)
+             for i in range(order)]  # fmt: skip
         assert c.update_limited(e, low, high) == pytest.approx(y, rel=1e-15, abs=1e-15)
         np.testing.assert_allclose(c.state, z, rtol=1e-14, atol=1e-15)
     assert c.update_limited(-100.0, -1.0, 1.0) == -1.0
@@ -936,6 +940,7 @@ def test_a_hull_rate_peak_of_exactly_the_limit_is_accepted_and_beyond_it_refused
 # sets a time constant (gains, bandwidths, timesteps, stiffness, speeds).
 RANGES = {
     "ControllerSpec": {"torque_limit": "> 0.0"},
+    "ControllerBase": {"torque_limit": "> 0.0"},  # what a user controller derives from
     "Harmonics": {"frequency": ">= 0.0"},
     "Prescribed": {f"{axis}_frequency": ">= 0.0" for axis in ("yaw", "pitch", "roll", "bounce")},
     "Terrain": {"speed": "> 0.0", "waviness": "> 0.0", "road_seed": ">= 0", "ramp": ">= 0.0",

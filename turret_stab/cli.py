@@ -81,11 +81,20 @@ def _progress_printer(label: str, stream=None):
     return show
 
 
-def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
-    """The printed table of a two-axis run: line of sight, each axis, the hull."""
+def _true_level(friction: object) -> str:
+    """The true Coulomb level beside an estimate: ``true Coulomb level 0.05 N m``."""
+    level = 0.0 if friction is None else friction.coulomb_level  # None: an ideal bearing
+    return f"true Coulomb level {level:.3g} N m"
 
-    def num(x: float | None, fmt: str = ".4g") -> str:
-        return "n/a" if x is None else format(x, fmt)
+
+def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
+    """The printed table of a two-axis run: line of sight, each axis, the hull; in the display units of
+    :mod:`turret_stab.units` (angles mrad, rates mrad/s, torques N m), each Coulomb estimate beside the
+    axis's true level."""
+    from .units import shown
+
+    def num(x: float | None, key: str = "") -> str:
+        return shown(x, key)
 
     start, end = metrics["window_s"]
     los, hull = metrics["los"], metrics["hull"]
@@ -97,52 +106,55 @@ def format_vehicle_metrics(metrics: dict, scenario: Scenario) -> str:
              f"  from the bore at the window's start: rms {num(los['rms_mrad'])} mrad, peak "
              f"{num(los['peak_mrad'])} mrad"]  # fmt: skip
     for name, a in metrics["axes"].items():
-        lines.append(f"  {name}: rate_rms {num(a['rate_rms'])} rad/s, isolation {num(a['isolation_db'], '.1f')} dB, "
-                     f"control_rms {num(a['control_rms'])} N m")  # fmt: skip
+        iso = "n/a" if a["isolation_db"] is None else f"{a['isolation_db']:.1f}"
+        lines.append(f"  {name}: rate_rms {num(a['rate_rms'], 'rate_rms')} mrad/s, isolation {iso} dB, "
+                     f"control_rms {num(a['control_rms'], 'control_rms')} N m")  # fmt: skip
+        axis = scenario.axis(name)
         for obs, o in a["observers"].items():
-            lines.append(
-                f"    {obs}: estimate mean {num(o['estimate_mean'])}, error rms {num(o['estimate_error_rms'])} N m"
-            )
+            error = num(o["estimate_error_rms"], "estimate_error_rms")
+            if type(axis.observer(obs)).estimates == "disturbance":
+                lines.append(f"    {obs}: error rms {error} N m against the applied friction")
+                continue
+            lines.append(f"    {obs}: estimate mean {num(o['estimate_mean'], 'estimate_mean')} N m "
+                         f"({_true_level(axis.friction)}), std {num(o['estimate_std'], 'estimate_std')} N m, "
+                         f"error rms {error} N m")  # fmt: skip
     bounce, accel = num(hull["bounce_velocity_rms"]), num(hull["bounce_acceleration_rms"])
     lift_off = hull.get("lift_off_fraction")  # None: no suspension
-    lines.append(f"  hull: steering {num(hull['steering_rate_rms'])}, pitch {num(hull['pitch_rate_rms'])}, roll "
-                 f"{num(hull['roll_rate_rms'])} rad/s rms; bounce {bounce} m/s, {accel} m/s^2 rms"
+    lines.append(f"  hull: steering {num(hull['steering_rate_rms'], 'rate_rms')}, pitch "
+                 f"{num(hull['pitch_rate_rms'], 'rate_rms')}, roll {num(hull['roll_rate_rms'], 'rate_rms')} mrad/s "
+                 f"rms; bounce {bounce} m/s, {accel} m/s^2 rms"
                  + ("" if lift_off is None else f"; lift-off {100 * lift_off:.3g}% of station-samples"))  # fmt: skip
     return "\n".join(lines)
 
 
 def format_metrics(metrics: dict, scenario: Scenario | None = None) -> str:
-    """A short human-readable table of a run's metrics.
+    """A short human-readable table of a run's metrics, in the display units of :mod:`turret_stab.units`
+    (rates mrad/s, angles mrad, torques N m; metrics.json stays SI).
 
-    Coulomb observers show their estimate's mean and std against the true level; disturbance
+    Coulomb observers show their estimate's mean and std, the mean beside the true level; disturbance
     observers (DOB, ESO), whose estimate is a signed torque, show only its error against the
     applied friction.
     """
     if "axes" in metrics and scenario is not None:
         return format_vehicle_metrics(metrics, scenario)
+    from .units import metric_unit, shown
 
-    def num(x: float | None, fmt: str = ".4g") -> str:
-        return "n/a" if x is None else format(x, fmt)
+    def row(label: str, value: float | None, key: str, note: str = "") -> tuple[str, str, str]:
+        text = ("n/a" if value is None else f"{value:.1f}") if key == "isolation_db" else shown(value, key)
+        return label, text, metric_unit(key)[0] + note
 
-    rows = [
-        ("rate_rms", num(metrics["rate_rms"]), "rad/s"),
-        ("rate_peak", num(metrics["rate_peak"]), "rad/s"),
-        ("angle_rms", num(metrics["angle_rms"]), "rad"),
-        ("angle_peak", num(metrics["angle_peak"]), "rad"),
-        ("control_rms", num(metrics["control_rms"]), "N m"),
-        ("hull_tracking_error", num(metrics["hull_tracking_error"]), "rad/s"),
-        ("isolation_db", num(metrics["isolation_db"], ".1f"), "dB"),
-        ("gyro_noise_rms", num(metrics["gyro_noise_rms"]), "rad/s"),
-        ("gyro_noise_angle_rms", num(metrics["gyro_noise_angle_rms"]), "rad"),
-    ]
+    keys = ("rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms", "hull_tracking_error", "isolation_db",
+            "gyro_noise_rms", "gyro_noise_angle_rms")  # fmt: skip
+    rows = [row(k, metrics[k], k) for k in keys]
     for name, obs in metrics["observers"].items():
         spec = scenario.observer(name) if scenario is not None else None
         if spec is not None and type(spec).estimates == "disturbance":
-            rows.append((f"{name} error vs applied friction (rms)", num(obs["estimate_error_rms"]), "N m"))
+            rows.append(row(f"{name} error vs applied friction (rms)", obs["estimate_error_rms"], "estimate_error_rms"))
             continue
-        rows.append((f"{name} estimate mean", num(obs["estimate_mean"]), "N m"))
-        rows.append((f"{name} estimate std", num(obs["estimate_std"]), "N m"))
-        rows.append((f"{name} error vs Coulomb level (rms)", num(obs["estimate_error_rms"]), "N m"))
+        level = f"  ({_true_level(scenario.friction)})" if scenario is not None else ""
+        rows.append(row(f"{name} estimate mean", obs["estimate_mean"], "estimate_mean", level))
+        rows.append(row(f"{name} estimate std", obs["estimate_std"], "estimate_std"))
+        rows.append(row(f"{name} error vs Coulomb level (rms)", obs["estimate_error_rms"], "estimate_error_rms"))
     start, end = metrics["window_s"]
     lines = [f"scenario {safe_text(metrics['scenario'])}, metrics window {start:g}-{end:g} s"]
     width = max(len(r[0]) for r in rows)
@@ -176,16 +188,46 @@ def parse_set(items: list[str]) -> dict:
     return overrides
 
 
-def _scenario_from_args(args: argparse.Namespace) -> Scenario:
-    """The scenario of ``run``: the file (or shipped name), ``--set`` overrides, --seed, --duration."""
-    from .scenario import load_scenario
-
+def _overrides_from_args(args: argparse.Namespace) -> tuple[dict, dict[str, str]]:
+    """(the overrides of ``run``: ``--set``, --seed, --backend; the option each came from, for messages)."""
     overrides = parse_set(args.set or [])
+    labels = {item.partition("=")[0].strip(): f"--set {item.strip()}" for item in args.set or []}
     if args.seed is not None:
         overrides["seed"] = args.seed
+        labels["seed"] = f"--seed {args.seed}"
     if args.backend is not None:
         overrides["sim.backend"] = args.backend
-    return load_scenario(args.scenario, overrides or None, duration=args.duration)
+        labels["sim.backend"] = f"--backend {args.backend}"
+    if args.duration is not None:
+        labels["duration"] = f"--duration {args.duration:g}"
+    return overrides, labels
+
+
+def _scenario_from_args(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``run``: the file (or shipped name), ``--set`` overrides, --seed, --duration; a problem in
+    a key an option set names that option (``--set sensors.x=0: unknown key ...``)."""
+    from .scenario import load_scenario
+
+    overrides, labels = _overrides_from_args(args)
+    return load_scenario(args.scenario, overrides or None, duration=args.duration, labels=labels)
+
+
+def _plugin_specs(args: argparse.Namespace) -> tuple[str, ...]:
+    """``--plugin``'s modules and files (made absolute), nothing imported yet."""
+    from .plugins import normalize
+
+    return tuple(dict.fromkeys(normalize(p) for p in getattr(args, "plugin", None) or []))
+
+
+def _load_plugins(args: argparse.Namespace) -> tuple[str, ...]:
+    """Import ``--plugin``'s modules and files (a failure: one line naming it, exit 2)."""
+    from .plugins import load_all
+
+    return load_all(getattr(args, "plugin", None) or [], "--plugin", indexed=False)
+
+
+def _command_line(args: argparse.Namespace) -> list[str]:
+    return list(getattr(args, "command_line", None) or ["turret-stab", *sys.argv[1:]])
 
 
 def _precheck(scenario: Scenario, force: bool) -> None:
@@ -203,19 +245,28 @@ def _precheck(scenario: Scenario, force: bool) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from .provenance import plugin_files
     from .shipped import resolve
 
     path = resolve(args.scenario, "scenario")
-    check_target(args.out, args.force, [path])  # the package and its shipped data are always protected
+    given = [path, *plugin_files(_plugin_specs(args))]
+    check_target(args.out, args.force, given)  # the package and its shipped data are always protected
     from .outputs import run_to_dir
+    from .provenance import now_utc, write_run
     from .scenario import scenario_inputs
 
+    plugins = _load_plugins(args)
     scenario = _scenario_from_args(args)
-    inputs = [path, *(p for _, p in scenario_inputs(scenario))]  # the scenario, its MJCF and hull CSV
+    inputs = [*given, *(p for _, p in scenario_inputs(scenario))]  # the scenario, plugins, its MJCF and hull CSV
     check_target(args.out, args.force, inputs)
     _precheck(scenario, args.allow_unstable)
     out = Path(args.out)
-    start = time.perf_counter()
+    overrides, _ = _overrides_from_args(args)
+    if args.duration is not None:  # as load_scenario applied it
+        overrides.update(duration=args.duration, metrics_start=scenario.metrics_start)
+    options = {"set": parse_set(args.set or []), "seed": args.seed, "duration": args.duration,
+               "backend": args.backend, "plugin": list(plugins)}  # fmt: skip
+    started, start = now_utc(), time.perf_counter()
     with atomic_dir(out, force=args.force, protect=inputs) as tmp:
         result, written = run_to_dir(
             scenario,
@@ -225,6 +276,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             progress=_progress_printer(scenario.name),
             record_every=args.record_every,
         )
+        written += write_run(tmp, path, overrides, result, _command_line(args), options, started,
+                             time.perf_counter() - start, plugins)  # fmt: skip
     wall = time.perf_counter() - start
     if result.backend_note:
         print(f"turret-stab: note: {result.backend_note}", file=sys.stderr)
@@ -270,27 +323,38 @@ def _response_frequencies(args: argparse.Namespace, period: float) -> list[float
 
 
 def cmd_response(args: argparse.Namespace) -> int:
+    from .provenance import plugin_files
     from .shipped import resolve
 
     path = resolve(args.scenario, "scenario")
-    check_target(args.out, args.force, [path])
+    given = [path, *plugin_files(_plugin_specs(args))]
+    check_target(args.out, args.force, given)
+    from .provenance import now_utc, write_response
     from .response import format_table, measure, write_outputs
     from .scenario import scenario_inputs
 
+    plugins = _load_plugins(args)
     scenario = _scenario_from_args(args)
-    inputs = [path, *(p for _, p in scenario_inputs(scenario))]
+    inputs = [*given, *(p for _, p in scenario_inputs(scenario))]
     check_target(args.out, args.force, inputs)
     frequencies = _response_frequencies(args, scenario.sim.period)
     kinds = (args.only,) if args.only else ("plant", "isolation")
     if "isolation" in kinds:  # the plant's runs open the loop
         _precheck(scenario, args.allow_unstable)
     out = Path(args.out)
-    start = time.perf_counter()
+    overrides, _ = _overrides_from_args(args)
+    options = {"set": parse_set(args.set or []), "seed": args.seed, "backend": args.backend, "axis": args.axis,
+               "frequencies": args.frequencies, "from": args.low, "to": args.high, "points": args.points,
+               "amplitude": args.amplitude, "base_amplitude": args.base_amplitude, "only": args.only,
+               "plugin": list(plugins)}  # fmt: skip
+    started, start = now_utc(), time.perf_counter()
     report = _stderr_reporter()
     with atomic_dir(out, force=args.force, protect=inputs) as tmp:
         result = measure(scenario, args.axis, frequencies, kinds=kinds, amplitude=args.amplitude,
                          base_amplitude=args.base_amplitude, jobs=args.jobs or 1, report=report)  # fmt: skip
-        written = write_outputs(result, tmp, figures=not args.no_figures)
+        written = write_outputs(result, tmp, figures=not args.no_figures, title=scenario.title)
+        written += write_response(tmp, path, overrides, scenario, result, _command_line(args), options, started,
+                                  time.perf_counter() - start, plugins)  # fmt: skip
     print(format_table(result))
     print(f"  wall time {time.perf_counter() - start:.2f} s; wrote {', '.join(written)} in {out}")
     return 0
@@ -320,31 +384,56 @@ def _stderr_reporter():
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    check_target(args.out, args.force)  # its inputs are the shipped scenarios and MJCF, always protected
+    from .provenance import plugin_files
+
+    protect = plugin_files(_plugin_specs(args))
+    check_target(args.out, args.force, protect)  # its inputs are the shipped scenarios and MJCF, always protected
     from .reproduce import format_summary, reproduce
 
+    plugins = _load_plugins(args)
     out = Path(args.out)
     report = _stderr_reporter()
-    with atomic_dir(out, force=args.force) as tmp:
+    options = {"duration": args.duration, "backend": args.backend, "plugin": list(plugins)}
+    with atomic_dir(out, force=args.force, protect=protect) as tmp:
         summary = reproduce(
-            tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend
-        )
+            tmp, duration=args.duration, recording=not args.no_recording, report=report, backend=args.backend,
+            provenance=(_command_line(args), options, plugins),
+        )  # fmt: skip
     print(format_summary(summary))
-    print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run in {out}")
+    print(f"wrote fig3.png, fig4.png, fig5.png, comparison.png, summary.json and one folder per run (metrics.json, "
+          f"recording.rrd, summary.png, scenario.toml, provenance.json) in {out}")  # fmt: skip
     return 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    check_study_target(args.out, args.force, args.resume, _study_files(args.study))
+    from .provenance import plugin_files
+
+    given = plugin_files(_plugin_specs(args))
+    check_study_target(args.out, args.force, args.resume, [*_study_files(args.study), *given])
+    import dataclasses
+
     from .execution import ProgressLine, local_executor
     from .outputs import STUDY_JOURNAL, study_dir
+    from .plugins import merged
+    from .provenance import now_utc, write_study
     from .study import failed_runs, format_table, load_study, run_study, write_results
 
+    plugins = _load_plugins(args)
     study = load_study(args.study, allow_large=args.allow_large, seeds=args.seeds)
-    protect = [path for _, path in study.inputs]  # the study, its base, every MJCF and hull CSV its runs read
+    changed = dict(study.overrides)
+    for key, value in (("duration", args.duration), ("backend", args.backend)):
+        if value is not None and value != getattr(study, key):
+            changed[key] = value
+    study = dataclasses.replace(
+        study, plugins=tuple(merged(study.plugins, plugins)), overrides=changed,
+        inputs=(*study.inputs, *(("plugin", p) for p in given if ("plugin", p) not in study.inputs)),
+        duration=args.duration if args.duration is not None else study.duration,
+        backend=args.backend if args.backend is not None else study.backend,
+    )  # fmt: skip
+    protect = [*given, *(path for _, path in study.inputs)]  # the study, its base, plugins, every MJCF and hull CSV
     check_study_target(args.out, args.force, args.resume, protect)
     out = Path(args.out)
-    start = time.perf_counter()
+    started, start = now_utc(), time.perf_counter()
     report = _stderr_reporter()
     tls = (args.tls_ca_file, args.tls_cert, args.tls_key)
     if args.cluster:
@@ -370,14 +459,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
         try:
             try:
                 with progress.ticking():
-                    rows = run_study(study, duration=args.duration, progress=progress, executor=executor,
+                    rows = run_study(study, duration=study.duration, progress=progress, executor=executor,
                                      journal=folder / STUDY_JOURNAL, resume=args.resume,
-                                     allow_unstable=args.allow_unstable, backend=args.backend,
+                                     allow_unstable=args.allow_unstable, backend=study.backend,
                                      run_timeout=args.run_timeout)  # fmt: skip
             finally:
                 with interrupts.deferred():  # the workers are stopped whatever arrives meanwhile
                     executor.close()
-            written = write_results(study, rows, folder)
+            options = {"seeds": args.seeds, "duration": args.duration, "backend": args.backend,
+                       "plugin": list(plugins), "resume": args.resume}  # fmt: skip
+            where = f"dask cluster {args.cluster}" if args.cluster else f"{executor.workers} local worker(s)"
+            written = write_study(folder, study, rows, _command_line(args), options, started,
+                                  time.perf_counter() - start, where, plugins)  # fmt: skip
+            written += write_results(study, rows, folder)
         except ClusterError as exc:
             print(f"turret-stab: error: {safe_text(str(exc))}; stopped with {progress.done} of {progress.total} runs "
                   f"saved in {folder / STUDY_JOURNAL}; --resume finishes the study, on this or another cluster",
@@ -454,6 +548,17 @@ def _backend_option(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _plugin_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plugin",
+        action="append",
+        metavar="MODULE_OR_FILE",
+        help="import a module (by name) or a .py file that registers components (friction models, observers, "
+        "controllers, hull profiles) before the scenario is read, here and in every worker; repeatable. Installed "
+        "packages with an entry point in group turret_stab.components need none",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
 
@@ -495,6 +600,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p_run.add_argument("--no-figures", action="store_true", help="do not draw DIR/summary.png")
     _backend_option(p_run)
+    _plugin_option(p_run)
     p_run.set_defaults(func=cmd_run)
 
     p_rep = sub.add_parser(
@@ -506,13 +612,14 @@ def build_parser() -> argparse.ArgumentParser:
     _output_options(p_rep)
     p_rep.add_argument("--no-recording", action="store_true", help="do not write the runs' .rrd files")
     _backend_option(p_rep)
+    _plugin_option(p_rep)
     p_rep.set_defaults(func=cmd_reproduce)
 
     p_cmp = sub.add_parser(
         "compare",
         help="run a study: a base scenario and its variants, over noise seeds",
         description="Run every variant of a study over its noise seeds and write results.csv (mean, std, "
-        "95%% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
+        "95% interval per variant), runs.csv (one row per run), results.json and a chart per headline metric "
         "into DIR; print the table. Each run is saved to DIR/results.jsonl as it finishes: a run that diverges, "
         "raises or is refused by the stability pre-check is recorded with its status and the study goes on "
         "(exit code 4 at the end); an interrupted study is finished with --resume.",
@@ -526,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--allow-unstable", action="store_true", help="run the variants the stability pre-check "
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
     _backend_option(p_cmp)
+    _plugin_option(p_cmp)
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="batch: every run a "
@@ -535,7 +643,7 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
                        "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
-                       "runs code on its workers: see the README)")  # fmt: skip
+                       "runs code on its workers: see docs/studies.md)")  # fmt: skip
     p_cmp.add_argument("--tls-ca-file", metavar="PEM", help="with --cluster tls://: the CA certificate that signed "
                        "the scheduler's and workers' certificates")  # fmt: skip
     p_cmp.add_argument("--tls-cert", metavar="PEM", help="with --cluster tls://: this client's certificate (signed by "
@@ -561,7 +669,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Measure, one run per frequency, the axis's plant (motor torque to measured rate, loop open) "
         "and isolation (stabilized rate over base rate, loop closed, the base driven by a sine), and predict both "
         "with the linear model of the same loop (python-control); write DIR/response.csv, response.json, plant.png "
-        "and isolation.png (Bode plots) and print a table.",
+        "and isolation.png (Bode plots), scenario.toml and provenance.json (what was measured, as it ran), and print "
+        "a table.",
     )
     p_rsp.add_argument("scenario", help="scenario TOML file, or the name of a shipped one (turret-stab list)")
     p_rsp.add_argument("--axis", metavar="AXIS", help="azimuth or elevation (default: the scenario's first axis)")
@@ -588,6 +697,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "(default 1: in this process; worth it for long sweeps)")  # fmt: skip
     p_rsp.add_argument("--no-figures", action="store_true", help="do not draw plant.png and isolation.png")
     _backend_option(p_rsp)
+    _plugin_option(p_rsp)
     p_rsp.set_defaults(func=cmd_response, duration=None)
 
     p_list = sub.add_parser("list", help="list the shipped scenarios and studies", description="List the shipped "
@@ -627,6 +737,7 @@ def _command(argv: list[str] | None) -> int:
         # ask the library its version (a signal meanwhile left that process's BrokenPipeError traceback).
         os.environ.setdefault("MUJOCO_GL", "disable")
         args = build_parser().parse_args(argv)
+        args.command_line = ["turret-stab", *(sys.argv[1:] if argv is None else argv)]
         return args.func(args)
     except Exception as exc:
         if interrupts.stop_code() is not None:  # a signal's exception surfaced wrapped (e.g. in an ImportError)

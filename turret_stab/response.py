@@ -46,6 +46,7 @@ to ``(w T)^2 / 12`` for the base). Mass coupling of the base's motion (the gun's
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import signal
 from collections.abc import Callable, Sequence
@@ -56,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ScenarioError, SimulationError, short_repr
+from .units import MRAD, RATE, shown
 
 SETTLE_PERIODS = 3
 """Periods of the sine discarded before the window, at least."""
@@ -132,9 +134,8 @@ def open_loop(scenario: Any, axis: str) -> Any:
     from .controller import ControllerSpec
     from .scenario import CompensationSpec
 
-    spec = scenario.axis(axis)
-    controller = spec.controller or ControllerSpec()
-    opened = dataclasses.replace(controller, num=(0.0,), den=(1.0,), feedback="measured")
+    limit = getattr(scenario.axis(axis).controller, "torque_limit", None)  # of any controller kind
+    opened = ControllerSpec(num=(0.0,), den=(1.0,), feedback="measured", torque_limit=limit)
     return scenario.replace_axis(axis, controller=opened, compensation=CompensationSpec(), observers=())
 
 
@@ -250,12 +251,23 @@ def _plant_poles(linear: Linear) -> np.ndarray:
     return np.array(poles)
 
 
+def _linear_form(linear: Linear) -> None:
+    """A :class:`ScenarioError` if the axis's controller (a user's) has no linear form ``discrete(period,
+    inertia)``, which the closed loop's settling time and its prediction are taken from."""
+    controller = linear.spec.controller
+    if controller is not None and not hasattr(controller, "discrete"):
+        raise ScenarioError([f"isolation: the {linear.spec.name} axis's controller {type(controller).__name__} has "
+                             "no linear form (discrete(period, inertia)); measure the plant alone (--only plant) or "
+                             "give it one"])  # fmt: skip
+
+
 def _loop_poles(linear: Linear) -> np.ndarray:
     """The closed loop's poles (1/s), from the pre-check's matrix; the plant's for a passive axis."""
     from .stability import closed_loop_matrix
 
     if linear.spec.controller is None:
         return _plant_poles(linear)
+    _linear_form(linear)
     matrix, _, _ = closed_loop_matrix(linear.spec, linear.period, linear.inertia, linear.load_inertia, linear.viscous)
     z = np.linalg.eigvals(matrix)
     z = z[np.abs(z) > 0.0]
@@ -316,14 +328,11 @@ def _feedback(linear: Linear, z: np.ndarray, ctl) -> np.ndarray:
     with v_hat fed back, ``C O_v / (1 + C O_u)`` for the observer's rate dynamics ``v_hat = O_u u + O_v y_m``."""
     import inspect
 
-    from .controller import tustin
-
     controller, period = linear.spec.controller, linear.period
     if controller is None:
         return np.zeros_like(z)
-    b, a = tustin(controller.num, controller.den, period)
-    if controller.per_unit_inertia:
-        b = b * linear.inertia
+    _linear_form(linear)
+    b, a = (np.asarray(x, dtype=float) for x in controller.discrete(period, linear.inertia))  # Tustin for C(s)
     c = ctl.tf(list(b), list(a), dt=period)(z)
     name = controller.feedback_observer
     spec = linear.spec.observer(name) if name is not None else None
@@ -461,10 +470,16 @@ def _outcome(task: Task):
         return Outcome(task.key, "error", message=f"{type(exc).__name__}: {exc}")
 
 
-def _worker_main(conn: Any) -> None:
-    """A local worker of :func:`measure` (``LocalPool.worker_main``): a task in, its outcome out."""
+def _worker_main(conn: Any, plugins: Sequence[str] = ()) -> None:
+    """A local worker of :func:`measure` (``LocalPool.worker_main``): a task in, its outcome out. ``plugins``
+    (the parent's, :func:`~turret_stab.plugins.imported`) are imported first: a task's scenario may hold their
+    components (a plugin file's module exists in a process only once it is imported)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if plugins:
+        from .plugins import load_all
+
+        load_all(list(plugins), "plugin", indexed=False)
     while True:
         try:
             task = conn.recv()
@@ -621,9 +636,10 @@ def _execute(tasks: list[Task], jobs: int, report: Callable[[str], None] | None)
             done(_Done(task.key, metrics))
         return results
     from .execution import available_cores
+    from .plugins import imported
 
     pool = LocalPool(min(jobs, len(tasks), available_cores()))
-    pool.worker_main = _worker_main
+    pool.worker_main = functools.partial(_worker_main, plugins=imported())
     with pool:
         pool.execute(tasks, done)
     return results
@@ -716,8 +732,9 @@ def summary(result: Response) -> dict[str, Any]:
     }  # fmt: skip
 
 
-def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[str]:
-    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``; the names written."""
+def write_outputs(result: Response, folder: Path, figures: bool = True, title: str | None = None) -> list[str]:
+    """response.csv, response.json and (``figures``) plant.png and isolation.png in ``folder``, titled with
+    ``title`` (default the scenario's name; the CLI gives its name and overrides); the names written."""
     import csv
     import json
 
@@ -734,40 +751,57 @@ def write_outputs(result: Response, folder: Path, figures: bool = True) -> list[
 
         linear = result.linear
         markers = {f"drive resonance {linear.resonance_hz:.4g} Hz": linear.resonance_hz} if linear.resonance_hz else {}
-        shown = {k: v for k, v in markers.items() if result.frequencies.min() / 2 <= v <= result.frequencies.max() * 2}
+        visible = {
+            k: v for k, v in markers.items() if result.frequencies.min() / 2 <= v <= result.frequencies.max() * 2
+        }
         label = f"linear prediction (viscous bearing {linear.viscous:g} N m s/rad, no Coulomb friction)"
-        if result.plant is not None:
+        if result.plant is not None:  # in the display units: mrad/s per N m
             bode(folder / PLANT_FIGURE, result.frequencies, result.plant, result.line_frequencies, result.line_plant,
-                 f"{result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
-                 "rad/s per N m", shown, label)  # fmt: skip
+                 f"{title or result.scenario}, {result.axis}: plant, motor torque to measured rate (loop open)",
+                 PLANT_UNIT, visible, label, scale=MRAD)  # fmt: skip
             written.append(PLANT_FIGURE)
         if result.isolation is not None:
+            what = (f"{title or result.scenario}, {result.axis}: isolation, stabilized rate over base rate (loop "
+                    f"closed, base sine {_base(result)})")  # fmt: skip
             bode(folder / ISOLATION_FIGURE, result.frequencies, result.isolation, result.line_frequencies,
-                 result.line_isolation, f"{result.scenario}, {result.axis}: isolation, stabilized rate over base rate "
-                 f"(loop closed, base {result.base_amplitude:g} rad/s)", "rad/s per rad/s", shown, label)  # fmt: skip
+                 result.line_isolation, what, "", visible, label)  # fmt: skip
             written.append(ISOLATION_FIGURE)
     return written
 
 
+PLANT_UNIT = "mrad/s per N m"
+"""The plant's display unit (:mod:`turret_stab.units`: rates in mrad/s) in the table and plant.png; 60 dB above
+the rad/s per N m of response.csv and response.json."""
+
+
+def _base(result: Response) -> str:
+    """The base sine's rate amplitude in the display unit: ``50 mrad/s``."""
+    return f"{shown(result.base_amplitude, 'rate_rms')} {RATE}"
+
+
 def format_table(result: Response) -> str:
-    """The printed table: per frequency the plant and isolation in dB and degrees, measured and predicted."""
+    """The printed table: per frequency the plant (dB re 1 mrad/s per N m: :data:`PLANT_UNIT`) and the isolation
+    (dB of a ratio) in dB and degrees, measured and predicted."""
 
     def cell(value: float | None, fmt: str) -> str:
         return "n/a".rjust(int(fmt.split(".")[0])) if value is None else format(value, fmt)
 
-    def db(value: float | None) -> float | None:
-        return None if value is None or value <= 0 else 20 * math.log10(value)
+    def db(value: float | None, kind: str) -> float | None:
+        scale = MRAD if kind == "plant" else 1.0
+        return None if value is None or value <= 0 else 20 * math.log10(value * scale)
 
     lines = [f"scenario {result.scenario}, axis {result.axis}: {result.linear.description}; backend {result.backend}",
+             f"  plant dB re 1 {PLANT_UNIT} (response.csv: rad/s per N m); isolation dB of the stabilized rate over "
+             f"the base's (base sine {_base(result)})",
              f"  {'Hz':>9}  {'plant dB':>9} {'deg':>7} {'pred dB':>9} {'deg':>7} {'resid':>7}   "
              f"{'isol dB':>8} {'deg':>7} {'pred dB':>8} {'deg':>7} {'resid':>7}"]  # fmt: skip
     for r in rows(result):
         cells = [f"  {r['frequency_hz']:9.4g} "]
         for kind, width in (("plant", 9), ("isolation", 8)):
             cells += [
-                cell(db(r[f"{kind}_magnitude"]), f"{width}.2f"),
+                cell(db(r[f"{kind}_magnitude"], kind), f"{width}.2f"),
                 cell(r[f"{kind}_phase_deg"], "7.1f"),
-                cell(db(r[f"{kind}_predicted_magnitude"]), f"{width}.2f"),
+                cell(db(r[f"{kind}_predicted_magnitude"], kind), f"{width}.2f"),
                 cell(r[f"{kind}_predicted_phase_deg"], "7.1f"),
                 cell(r[f"{kind}_residual"], "7.2g") + "  ",
             ]

@@ -27,9 +27,11 @@ pre-check: the study layer adds nothing to the physics. Runs go through :mod:`tu
 
 ``seeds = N`` (default 1) runs every variant with N noise seeds, ``seed = s0, s0 + 1, ...`` from the
 variant's own seed s0; results give per variant and metric the mean, the sample std and a 95%
-t-interval (:mod:`turret_stab.stats`), and the paired ratio ``reference / variant`` of ``rate_rms``
-and ``angle_rms`` seed by seed. A variant with no noise on any channel is deterministic: it runs
-once and its statistics are exact.
+interval of the mean (:mod:`turret_stab.stats`: t for a signed metric, on the logs for a positive one,
+bootstrap where a sample of 8 or more is not near-normal), and the paired ratio ``reference / variant``
+of the headline metrics seed by seed (a positive quantity). Below :data:`~turret_stab.stats.MIN_SEEDS`
+seeds a study warns (the progress line, the table and the charts) that its intervals are unreliable.
+A variant with no noise on any channel is deterministic: it runs once and its statistics are exact.
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ from .errors import ScenarioError, name_problems, short_repr
 from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor, time_limit
 from .inputs import MAX_MJCF_BYTES, MAX_RECORDED_BYTES, MAX_TOML_BYTES, digest, study_base
 from .model import TurretModel
-from .params import is_finite_number
+from .params import KeyDoc, is_finite_number
+from .plugins import is_file, load_all
 from .scenario import (
     MAX_NAME_CHARS,
     Scenario,
@@ -67,17 +70,90 @@ from .scenario import (
     scenario_inputs,
 )
 from .shipped import other_kind, resolve
-from .stats import Summary, summarize
-from .sweep import SweepAxis, draw_sweep, draw_sweep_map, parse_sweep, sweep_variants
+from .stats import MIN_SEEDS, Summary, summarize
+from .sweep import SweepAxis, draw_sweep, draw_sweep_map, key_unit, parse_sweep, sweep_variants
 from .tune import TUNE_KEYS, TuneSettings, format_tune, parse_tune, run_tune, write_tune_results
 from .uncertainty import Uncertain, lookup, parse_uncertain
+from .units import is_positive, metric_unit
 
 STUDY_KEYS = (
     "name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain", "sweep", "metric",
-    *TUNE_KEYS,
+    *TUNE_KEYS, "duration", "backend", "plugins",
 )  # fmt: skip
+BACKENDS = ("auto", "python", "compiled")
 KINDS = ("grid", "monte_carlo", "sweep", "tune")
 MAX_SEEDS = 10_000
+STUDY_KEY_DOCS = {
+    "name": KeyDoc("string", "required", "the study's name", allowed="printable, at most 200 characters"),
+    "description": KeyDoc("string", '""', "free text"),
+    "kind": KeyDoc(
+        "string",
+        '"grid"',
+        "grid: the variants as given; monte_carlo: replicates, with [uncertain] draws; "
+        "sweep: the [[sweep]] values; tune: optuna's TPE over [space]",
+        allowed=", ".join(KINDS),
+    ),
+    "base": KeyDoc("string", "required", "the base scenario: a path relative to the study file, or a shipped name"),
+    "reference": KeyDoc(
+        "string",
+        '""',
+        "the variant (or level of the first factor) the others are compared with, seed by seed",
+        allowed="a variant or a level of the first factor",
+    ),
+    "seeds": KeyDoc(
+        "integer",
+        "1",
+        "noise seeds per variant, seed = s0 .. s0 + N - 1 from the variant's own; a "
+        "variant without noise runs once; --seeds replaces it",
+        allowed=f"1 to {MAX_SEEDS} (a Monte Carlo: at least 2)",
+    ),
+    "factors": KeyDoc(
+        "tables",
+        "",
+        "[factors.NAME]: level = {overrides}; the variants are the product of the levels, named level-level",
+        allowed="grid, monte_carlo",
+    ),
+    "variant": KeyDoc("array of tables", "", "[[variant]]: explicit variants (see below)", allowed="grid, monte_carlo"),
+    "uncertain": KeyDoc(
+        "tables", "", '[uncertain."KEY"]: scenario keys drawn per replicate (see below)', allowed="monte_carlo"
+    ),
+    "sweep": KeyDoc("array of tables", "", "[[sweep]]: the swept keys (see below)", allowed="sweep: 1 or 2 tables"),
+    "metric": KeyDoc(
+        "string",
+        "",
+        "the metric a sweep draws (absent: the first headline metric) or a tuning minimizes (required there)",
+        allowed="a metric of the run: rate_rms, los.std_mrad, ...",
+    ),
+    "duration": KeyDoc(
+        "float",
+        "",
+        "every run's duration, as --duration (which replaces it); absent: each run's own",
+        unit="s",
+        allowed="> 0",
+    ),
+    "backend": KeyDoc(
+        "string",
+        "",
+        "every run's sim.backend, as --backend (which replaces it); absent: each run's own",
+        allowed='"auto", "python", "compiled"',
+    ),
+    "plugins": KeyDoc(
+        "array of strings",
+        "[]",
+        "modules or .py files (relative to the study file) its runs import, "
+        "sent to every worker (see docs/extending.md)",
+    ),
+}
+"""The reference of each of :data:`STUDY_KEYS` but the tuning's (:data:`turret_stab.tune.TUNE_KEY_DOCS`)."""
+VARIANT_KEY_DOCS = {
+    "name": KeyDoc("string", "required", "the variant's name", allowed="printable, unique in the study"),
+    "overrides": KeyDoc(
+        "table",
+        "{}",
+        'dotted scenario keys and values: { "compensation.observer" = "obs2" }; a table value replaces the whole table',
+    ),
+}
+"""The keys of a ``[[variant]]`` table."""
 
 
 @dataclass(frozen=True)
@@ -112,6 +188,25 @@ class Study:
     """(role, absolute path) of every file the study reads: the study file ("study"), its base ("base
     scenario"), every MJCF ("MJCF") and recorded hull CSV ("hull CSV") a run may use. No output folder may
     hold them; a journal keeps their sha256 (:func:`input_digests`)."""
+    plugins: tuple[str, ...] = ()
+    """Plugins its runs import (:mod:`turret_stab.plugins`): its file's ``plugins`` (and ``--plugin``), module
+    names and absolute .py paths, sent to every worker in the runs' specs."""
+    duration: float | None = None
+    """s: every run's duration (the file's ``duration``, as ``--duration``, which replaces it); None: each its own."""
+    backend: str | None = None
+    """``sim.backend`` of every run (the file's ``backend``, as ``--backend``, which replaces it); None: each its
+    own."""
+    source: Path | None = None
+    """The study file."""
+    overrides: dict[str, Any] = field(default_factory=dict, compare=False)
+    """What the command changed of its file (``{"seeds": 32, "duration": 5.0}``): for the charts' titles."""
+
+    @property
+    def title(self) -> str:
+        """Its name and what the command changed of its file, in short: the charts' title."""
+        from .provenance import title
+
+        return title(self.name, self.overrides)
 
     def replicate_overrides(self, variant: Variant, seed: int) -> dict[str, Any]:
         """The overrides of replicate ``seed`` of ``variant``: its own, the seed and the drawn parameters."""
@@ -157,8 +252,12 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
     doc = parse_toml(read_text_file(path, "study"), str(path))
     if "duration" in doc and "base" not in doc:
         raise ScenarioError([f"{path}: this is a scenario, not a study: run it with turret-stab run {path}"])
+    changed = {"seeds": seeds} if seeds is not None and doc.get("seeds", 1) != seeds else {}
     if seeds is not None:
         doc["seeds"] = seeds
+    plugins: tuple[str, ...] = ()
+    if "plugins" in doc:  # first: the variants' kinds may be theirs
+        plugins = load_all(doc["plugins"], f"{path}: plugins", base=path.parent)
     problems = [
         f"{path}: {short_repr(key)}: unknown key (expected one of {', '.join(STUDY_KEYS)})"
         for key in list(doc)[:50]
@@ -177,6 +276,15 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         problems.append(
             f"{path}: seeds: out of range (got {short_repr(seeds)}, expected an integer from 1 to {MAX_SEEDS})"
         )
+    duration = doc.get("duration")
+    if duration is not None and not (is_finite_number(duration) and duration > 0):
+        problems.append(f"{path}: duration: out of range (got {short_repr(duration)}, expected a positive number of "
+                        "seconds, as --duration)")  # fmt: skip
+        duration = None
+    backend = doc.get("backend")
+    if backend is not None and backend not in BACKENDS:
+        problems.append(f"{path}: backend: unknown (got {short_repr(backend)}, expected one of {', '.join(BACKENDS)})")
+        backend = None
     kind = doc.get("kind", "grid")
     if kind not in KINDS:
         problems.append(f"{path}: kind: unknown (got {short_repr(kind)}, expected one of {', '.join(KINDS)})")
@@ -294,8 +402,10 @@ def load_study(path: str | Path, allow_large: bool = False, seeds: int | None = 
         raise ScenarioError([f"{path}: base: {line}" for line in exc.problems]) from None
     keys = list(factors) or [a.key for a in axes]
     study = Study(doc["name"], base, variants, keys, reference, doc.get("description", ""), seeds, kind, uncertain,
-                  axes, metric, settings)  # fmt: skip
+                  axes, metric, settings, plugins=plugins, duration=float(duration) if duration is not None else None,
+                  backend=backend, source=Path(os.path.abspath(path)), overrides=changed)  # fmt: skip
     files = {Path(os.path.abspath(path)): "study", base: "base scenario"}
+    files.update({Path(p): "plugin" for p in plugins if is_file(p)})
 
     def note(found: list[tuple[str, Path]]) -> None:
         for role, file in found:
@@ -438,6 +548,7 @@ def plan_runs(
             allow_unstable,
             backend=backend,
             time_limit=limit,
+            plugins=study.plugins,
         )
         for v, (seeds, _), limit in zip(study.variants, plan, limits, strict=True)
         for seed in seeds
@@ -469,7 +580,10 @@ def run_study(
     its runs and its inputs (:func:`input_digests`) are the same, and an ``ok`` record only if its metrics
     are a run's (:func:`metrics_problem`). A run on a worker that takes
     longer than its time limit (``run_timeout`` s, or :func:`run_time_limit`) is recorded ``timeout``.
+    ``duration`` and ``backend`` default to the study's own (its file's ``duration`` and ``backend``).
     """
+    duration = duration if duration is not None else study.duration
+    backend = backend if backend is not None else study.backend
     if executor is None:
         with_own = local_executor(jobs)
         try:
@@ -485,6 +599,9 @@ def run_study(
         with JournaledRuns(executor, journal, fingerprint([], about), resume, progress, **book) as runs:
             return run_tune(study, runs, duration, allow_unstable, backend, run_timeout)
     plan, specs = plan_runs(study, duration, allow_unstable, backend, run_timeout)
+    note = few_seeds_note(study.seeds, any(not exact for _, exact in plan))
+    if note and progress is not None:
+        progress.warn(note)
     with JournaledRuns(executor, journal, fingerprint(specs, about), resume, progress, **book) as runs:
         runs.begin(len(specs), sum(s.key in runs.outcomes for s in specs))
         outcomes = runs.run(specs)
@@ -562,15 +679,17 @@ def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
 
 
 def summaries(runs: list[dict[str, Any]], exact: bool = False) -> dict[str, Summary]:
-    """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant."""
+    """Per scalar metric, the :class:`~turret_stab.stats.Summary` over the runs (seeds) of a variant; a
+    positive metric (:func:`~turret_stab.units.is_positive`: an rms, a peak) has its interval on the logs."""
     flat = [scalar_metrics(r["metrics"]) for r in runs]
     if not flat:
         return {}
-    return {k: summarize((f[k] for f in flat), exact=exact) for k in flat[0]}
+    return {k: summarize((f[k] for f in flat), exact=exact, positive=is_positive(k)) for k in flat[0]}
 
 
 def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, Summary]:
-    """``reference / variant`` per seed (the same seeds, hence paired) for the :func:`headline_metrics`.
+    """``reference / variant`` per seed (the same seeds, hence paired) for the :func:`headline_metrics`,
+    summarized as a positive quantity (its interval computed on the logs, :mod:`turret_stab.stats`).
 
     A deterministic side is paired with every seed of the other; both deterministic gives an exact ratio.
     """
@@ -587,7 +706,7 @@ def paired_ratios(reference: dict[str, Any], row: dict[str, Any]) -> dict[str, S
         for s in seeds:
             a, b = scalar_metrics(ref[s]).get(key), scalar_metrics(own[s]).get(key)
             ratios.append(a / b if a is not None and b else None)
-        out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"])
+        out[key] = summarize(ratios, exact=reference["deterministic"] and row["deterministic"], positive=True)
     return out
 
 
@@ -625,23 +744,35 @@ def write_results(study: Study, rows: Any, out: Path) -> list[str]:
     written = ["results.csv", "runs.csv"]
     _write_csv(out / "results.csv", [flat_row(r, study.factors) for r in rows])
     _write_csv(out / "runs.csv", per_run)
-    charts = [(f"{m.replace('.', '_')}.png", draw_bar_chart, m) for m in headline_metrics(rows)]
-    for name, draw, metric in charts:
-        _save(draw(study, rows, metric), out / name)
+    units = sweep_units(study) if study.sweep else ()
+    key_units = dict(zip((a.key for a in study.sweep), units, strict=True))
+    for metric in headline_metrics(rows):
+        name = f"{metric.replace('.', '_')}.png"
+        _save(draw_bar_chart(study, rows, metric, key_units), out / name)
         written.append(name)
     if study.sweep:
         metric = study.metric or headline_metrics(rows)[0]
         unit, scale = chart_unit(metric)
         name = f"sweep_{metric.replace('.', '_')}"
-        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}.png")
+        _save(draw_sweep(study.sweep, rows, metric, unit, scale, study.title, units, _rows_note(study, rows)),
+              out / f"{name}.png")  # fmt: skip
         written.append(f"{name}.png")
         if len(study.sweep) == 2:
-            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.name), out / f"{name}_map.png")
+            _save(draw_sweep_map(study.sweep, rows, metric, unit, scale, study.title, units), out / f"{name}_map.png")
             written.append(f"{name}_map.png")
     doc = {"study": study.name, "base": str(study.base), "seeds": study.seeds, "window_s": study_windows(rows),
            "rows": rows}  # fmt: skip
     write_text(out / "results.json", json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return [*written, "results.json"]
+
+
+def sweep_units(study: Study) -> tuple[str, ...]:
+    """The unit of each swept key (:func:`~turret_stab.sweep.key_unit`, on the first variant's scenario)."""
+    try:
+        scenario = load_scenario(study.base, study.variants[0].overrides)
+    except ScenarioError:
+        return tuple("" for _ in study.sweep)
+    return tuple(key_unit(scenario, a.key) for a in study.sweep)
 
 
 @contextmanager
@@ -691,81 +822,143 @@ def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[s
 
 
 def chart_unit(metric: str) -> tuple[str, float]:
-    """(unit, scale from SI) a chart or table shows ``metric`` in."""
-    if metric.endswith("_mrad"):
-        return "mrad", 1.0
-    if metric.endswith("angle_rms"):
-        return "urad", 1e6
-    return "mrad/s", 1e3
+    """(unit, scale from the stored value) a chart or table shows ``metric`` in
+    (:func:`turret_stab.units.metric_unit`: mrad/s, mrad, N m, ...)."""
+    return metric_unit(metric)
 
 
-def draw_bar_chart(study: Study, rows: list[dict[str, Any]], metric: str) -> Figure:
-    """Grouped bars of the mean of ``metric`` over seeds (log scale) with 95% intervals, one group per
-    combination of the other factors; the reference level drawn as a dashed line across its group and
-    each bar labelled with its paired ratio to it (reference / bar: above 1 is better)."""
+def few_seeds_note(seeds: int, noisy: bool) -> str:
+    """The warning of a study with noisy variants and fewer than :data:`~turret_stab.stats.MIN_SEEDS` seeds
+    (its intervals rest on an assumption nothing can test), or ""."""
+    if not noisy or seeds >= MIN_SEEDS:
+        return ""
+    if seeds == 1:
+        return f"1 seed per noisy variant: no intervals (use at least {MIN_SEEDS} seeds: --seeds {MIN_SEEDS})"
+    return (f"{seeds} seeds per noisy variant: the 95% intervals are unreliable below {MIN_SEEDS} seeds "
+            f"(--seeds {MIN_SEEDS})")  # fmt: skip
+
+
+def _rows_note(study: Study, rows: list[dict[str, Any]]) -> str:
+    return few_seeds_note(study.seeds, any(not r["deterministic"] for r in rows))
+
+
+PANEL_COLUMNS = 4
+"""Panels per row of a bar chart, at most."""
+
+
+def draw_bar_chart(
+    study: Study, rows: list[dict[str, Any]], metric: str, key_units: dict[str, str] | None = None
+) -> Figure:
+    """Bars of the mean of ``metric`` over seeds with their 95% intervals, one panel per combination of the
+    other factors (its own linear y axis from zero: a bar's height is its value), one bar per level of the
+    first factor; the reference level's mean drawn as a dashed line across its panel and each other bar
+    labelled above its interval with its paired ratio to it (reference / bar: above 1 is better). The legend
+    is outside the panels, on the right; below :data:`~turret_stab.stats.MIN_SEEDS` seeds a note says the
+    intervals are unreliable. Each panel is titled ``factor = level`` for the other factors, the factors
+    labelled with their ``key_units`` (a sweep's keys: ``observer.obs2.k1 (1/s)``); an exact (noise-free)
+    bar has no interval drawn."""
     unit, scale = chart_unit(metric)
     bars, groups, table = _groups(study, rows)
-    fig = Figure(figsize=(max(8.0, 0.45 * len(groups) * max(1, len(bars)) + 3.0), 5.5), layout="constrained")
-    ax = fig.subplots()
-    width = 0.8 / max(1, len(bars))
-    x = np.arange(len(groups))
-    for i, bar in enumerate(bars):
-        cells = [table.get((bar, g)) for g in groups]
-        summary = [c["summary"].get(metric) if c else None for c in cells]
-        mean = np.array([s["mean"] * scale if s and s["mean"] is not None else np.nan for s in summary])
-        low = np.array([s["ci95_low"] * scale if s and s["ci95_low"] is not None else np.nan for s in summary])
-        high = np.array([s["ci95_high"] * scale if s and s["ci95_high"] is not None else np.nan for s in summary])
-        xs = x + (i - (len(bars) - 1) / 2) * width
-        ax.bar(xs, mean, width, label=bar, color=f"C{i}")
-        has = np.isfinite(low) & np.isfinite(high)
-        ax.errorbar(xs[has], mean[has], yerr=[mean[has] - low[has], high[has] - mean[has]], fmt="none", ecolor="k",
-                    elinewidth=0.8, capsize=2)  # fmt: skip
-        for xi, c, m in zip(xs, cells, mean, strict=True):
-            ratio = (c or {}).get("vs_reference") or {}
-            if metric in ratio and ratio[metric]["mean"] is not None and np.isfinite(m) and bar != study.reference:
-                ax.annotate(f"{ratio[metric]['mean']:.2g}x", (xi, m), xytext=(0, 3), textcoords="offset points",
-                            ha="center", va="bottom", fontsize=6, rotation=90)  # fmt: skip
-    if study.reference in bars:
-        for gi, g in enumerate(groups):
-            ref = table.get((study.reference, g))
-            if ref is not None and (ref["summary"].get(metric) or {}).get("mean") is not None:
-                ax.hlines(ref["summary"][metric]["mean"] * scale, gi - 0.45, gi + 0.45, colors="k", linestyles="--",
-                          linewidth=1.2)  # fmt: skip
-        ax.plot([], [], "k--", label=f"{study.reference} (reference)")
-    ax.set_yscale("log")
-    ax.set_xticks(x, groups, rotation=20, ha="right")
-    seeds = f"mean over {study.seeds} seeds, 95% interval; " if study.seeds > 1 else ""
-    ax.set_ylabel(f"{metric} ({unit}, log scale)")
-    ax.set_title(f"{study.name}: {metric} ({seeds}label: {study.reference or 'reference'} / bar)", fontsize=10)
-    ax.grid(axis="y", alpha=0.3, which="both")
-    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    first = study.factors[0] if study.factors else "variant"
+    units = key_units or {}
+
+    def named(key: str) -> str:  # a factor with its unit
+        return f"{key} ({units[key]})" if units.get(key) else key
+
+    titles = {}  # group -> "factor = level, ..." of the other factors
+    for r in rows:
+        titles.setdefault(_group_of(study, r), ", ".join(f"{k} = {v}" + (f" {units[k]}" if units.get(k) else "")
+                                                         for k, v in r["levels"].items() if k != first))  # fmt: skip
+    panel_width = max(2.8, 0.55 * len(bars) + 1.2)
+    columns = max(1, min(math.ceil(math.sqrt(len(groups))), PANEL_COLUMNS, int(18 // panel_width)))
+    lines = math.ceil(len(groups) / columns)
+    fig = Figure(figsize=(columns * panel_width + 2.8, 2.9 * lines + 1.2), layout="constrained")
+    grid = fig.subplots(lines, columns, squeeze=False, sharex=True)
+    for extra in grid.ravel()[len(groups) :]:
+        extra.remove()
+    x = np.arange(len(bars), dtype=float)
+    handles: dict[str, Any] = {}
+
+    def part(cell: dict[str, Any] | None, key: str) -> float:
+        value = ((cell or {}).get("summary", {}).get(metric) or {}).get(key)
+        return value * scale if value is not None else math.nan
+
+    for gi, (ax, group) in enumerate(zip(grid.ravel(), groups, strict=False)):
+        cells = [table.get((bar, group)) for bar in bars]
+        mean, low, high = (np.array([part(c, key) for c in cells]) for key in ("mean", "ci95_low", "ci95_high"))
+        for i, bar in enumerate(bars):
+            if np.isfinite(mean[i]):
+                handles[bar] = ax.bar(x[i], mean[i], 0.75, color=f"C{i % 10}", label=bar)
+        exact = np.array([bool(((c or {}).get("summary", {}).get(metric) or {}).get("exact")) for c in cells])
+        has = np.isfinite(low) & np.isfinite(high) & ~exact  # an exact value's interval is the value itself
+        if has.any():  # drawn from low to high: an interval need not be symmetric about the mean
+            ax.errorbar(x[has], (low[has] + high[has]) / 2, yerr=(high[has] - low[has]) / 2, fmt="none", ecolor="k",
+                        elinewidth=0.9, capsize=3)  # fmt: skip
+        tops = np.where(has, np.fmax(high, mean), mean)
+        for i, (cell, top) in enumerate(zip(cells, tops, strict=True)):
+            ratio = ((cell or {}).get("vs_reference") or {}).get(metric)
+            if ratio and ratio["mean"] is not None and np.isfinite(top) and bars[i] != study.reference:
+                ax.annotate(f"{ratio['mean']:.2g}x", (x[i], top), xytext=(0, 2), textcoords="offset points",
+                            ha="center", va="bottom", fontsize=8,
+                            bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 0.5})  # fmt: skip
+        ref = table.get((study.reference, group))
+        if ref is not None and np.isfinite(part(ref, "mean")):
+            handles[f"{study.reference} (reference)"] = ax.axhline(part(ref, "mean"), color="k", ls="--", lw=1.1)
+        top = float(np.nanmax(tops)) if np.isfinite(tops).any() else 1.0
+        ax.set_ylim(0.0, 1.2 * top if top > 0 else 1.0)  # room for the ratio labels
+        ax.set_xlim(-0.6, len(bars) - 0.4)
+        if titles.get(group):
+            ax.set_title(titles[group], fontsize=9)
+        if gi % columns == 0:
+            ax.set_ylabel(f"{metric} ({unit})")
+        ax.grid(axis="y", alpha=0.3)
+    for ax in grid.ravel()[: len(groups)]:
+        ax.set_xticks(x, bars, rotation=30, ha="right", fontsize=8)
+        ax.set_xlabel(named(first))
+        ax.tick_params(axis="x", labelbottom=True)
+    about = [f"mean over {study.seeds} seeds, 95% interval"] if study.seeds > 1 else []
+    if study.reference:
+        about.append(f"label: {study.reference} / bar, above 1 is better")
+    fig.suptitle(f"{study.title}: {metric}" + (f" ({'; '.join(about)})" if about else ""), fontsize=10)
+    # beside the panels, centred on them: clear of the title above
+    fig.legend(list(handles.values()), list(handles), loc="outside right center", fontsize=8, title=named(first))
+    note = _rows_note(study, rows)
+    if note:
+        fig.supxlabel(f"warning: {note}", fontsize=8, color="C3")
     return fig
 
 
 def format_table(study: Study, rows: Any) -> str:
     """The printed table: per variant its successful runs (and failed ones), the headline metrics (mean ± std
-    over seeds) and their paired ratios to the reference (reference / variant: mean and 95% interval)."""
+    over seeds, in the units of :mod:`turret_stab.units`) and, with a reference, their paired ratios to it
+    (reference / variant: mean and 95% interval); below :data:`~turret_stab.stats.MIN_SEEDS` seeds a last
+    line warns that the intervals are unreliable."""
     if study.kind == "tune":
         return format_tune(study, rows)
-    ref = study.reference or "reference"
     keys = headline_metrics(rows)
     windows = study_windows(rows)
     window = ("metrics window " + ", ".join(f"{a:g}-{b:g} s" for a, b in windows)) if windows else "no run finished"
     w = max(len("variant"), *(len(r["variant"]) for r in rows)) + 2
     heads = [f"{k} ({chart_unit(k)[0]})" for k in keys]
     cw = max(20, *(len(h) + 2 for h in heads))
-    lines = [f"  {window}",
-             f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + f"  {ref} / variant:",
-             f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys)]  # fmt: skip
+    ratios_head = f"  {study.reference} / variant:" if study.reference else ""
+    lines = [f"  {window}", f"  {'variant':<{w}}{'runs':>5}" + "".join(f"{h:>{cw}}" for h in heads) + ratios_head]
+    if study.reference:
+        lines.append(f"  {'':<{w + 5 + cw * len(keys)}}" + "".join(f"{k:<28}" for k in keys))
     for row in rows:
         values = [_summary(row["summary"][k]).format(chart_unit(k)[1]) if k in row["summary"] else "-" for k in keys]
-        is_ref = row["variant"] == study.reference or (
-            study.factors and row["levels"].get(study.factors[0]) == study.reference
-        )
-        ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
         runs = f"{len(row['runs'])}" + (f" ({len(row['failures'])} failed)" if row["failures"] else "")
-        line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values) + "  "
-        lines.append((line + "".join(f"{r:<28}" for r in ratios)).rstrip())
+        line = f"  {row['variant']:<{w}}{runs:>5}" + "".join(f"{v:>{cw}}" for v in values)
+        if study.reference:
+            is_ref = row["variant"] == study.reference or (
+                study.factors and row["levels"].get(study.factors[0]) == study.reference
+            )
+            ratios = ["(reference)"] if is_ref else [_ratio_text((row.get("vs_reference") or {}).get(k)) for k in keys]
+            line += "  " + "".join(f"{r:<28}" for r in ratios)
+        lines.append(line.rstrip())
+    note = _rows_note(study, rows)
+    if note:
+        lines.append(f"  warning: {note}")
     return "\n".join(lines)
 
 

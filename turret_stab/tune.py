@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ScenarioError, name_problems, short_repr
-from .params import is_finite_number, is_number
+from .params import KeyDoc, is_finite_number, is_number
+from .units import is_positive
 
 SPACE_TYPES = ("float", "int", "choice")
 TUNE_KEYS = ("space", "trials", "batch", "sampler_seed", "start", "validation_seeds")
@@ -44,6 +45,38 @@ MAX_TRIALS = 10_000
 MAX_BATCH = 64
 VALIDATION_SEED_OFFSET = 1_000_000
 """Validation replicates use seeds from the base seed plus this, apart from every tuning seed."""
+TUNE_KEY_DOCS = {
+    "space": KeyDoc("tables", "required", '[space."KEY"]: the searched scenario keys (see below)'),
+    "trials": KeyDoc("integer", "32", "trials TPE runs, each over the study's seeds", allowed=f"1 to {MAX_TRIALS}"),
+    "batch": KeyDoc(
+        "integer",
+        "2",
+        "trials asked together and run in parallel (the results do not depend on --jobs)",
+        allowed=f"1 to {MAX_BATCH}",
+    ),
+    "sampler_seed": KeyDoc("integer", "0", "the TPE sampler's seed", allowed="0 to 2^32 - 1"),
+    "start": KeyDoc(
+        "table",
+        "{}",
+        "[start]: the first trial (e.g. the paper's gains)",
+        allowed="searched keys, values inside the space",
+    ),
+    "validation_seeds": KeyDoc(
+        "integer",
+        "0",
+        "the best and the start trial re-run on this many fresh seeds, paired (needs [start])",
+        allowed="0 to 10000",
+    ),
+}
+"""The reference of each of :data:`TUNE_KEYS` (``kind = "tune"`` only)."""
+SPACE_KEY_DOCS = {
+    "type": KeyDoc("string", "required", "a number, an integer, or one of the choices", allowed=", ".join(SPACE_TYPES)),
+    "low": KeyDoc("number", "required", "float, int: lower end", allowed="finite (an integer for int)"),
+    "high": KeyDoc("number", "required", "float, int: upper end", allowed="above low"),
+    "log": KeyDoc("boolean", "false", "float, int: sample in log space", allowed="true needs low > 0"),
+    "choices": KeyDoc("array", "required", "choice: the values tried", allowed="2 or more distinct values"),
+}
+"""The keys of a ``[space."KEY"]`` table: float and int take type, low, high, log; choice takes type, choices."""
 
 
 @dataclass(frozen=True)
@@ -193,7 +226,7 @@ def _trial_record(number: int, params: dict[str, Any], outcomes: list[Any], seed
         state = "failed"
     else:
         state = "complete"
-    summary = summarize(values).as_dict()
+    summary = summarize(values, positive=is_positive(metric)).as_dict()
     value = summary["mean"] if state == "complete" else None
     return {"number": number, "params": params, "state": state, "value": value, "values": values,
             "summary": summary, "failures": failures}  # fmt: skip
@@ -233,7 +266,7 @@ def run_tune(
             except ScenarioError:  # the run itself reports it
                 limits[text] = run_timeout if run_timeout is not None else time_limit(0)
         return RunSpec(key, str(study.base), {**params, "seed": seed}, duration, allow_unstable, backend,
-                       limits[text])  # fmt: skip
+                       limits[text], plugins=getattr(study, "plugins", ()))  # fmt: skip
 
     trials: list[dict[str, Any]] = []
     for first in range(0, settings.trials, settings.batch):
@@ -265,12 +298,13 @@ def run_tune(
                     for sp in pairs[name]]  # fmt: skip
 
         b, s0 = metric_of("best"), metric_of("start")
+        positive = is_positive(study.metric)
         doc["validation"] = {
             "seeds": fresh,
-            "best": summarize(b).as_dict(),
-            "start": summarize(s0).as_dict(),
+            "best": summarize(b, positive=positive).as_dict(),
+            "start": summarize(s0, positive=positive).as_dict(),
             "start_over_best": summarize(
-                x / y if x is not None and y else None for x, y in zip(s0, b, strict=True)
+                (x / y if x is not None and y else None for x, y in zip(s0, b, strict=True)), positive=positive
             ).as_dict(),
         }
     return doc
@@ -291,16 +325,11 @@ def best_scenario_text(study: Any, best: dict[str, Any]) -> str:
     """The base scenario with the best trial's values, as a runnable TOML file (paths made absolute)."""
     from pathlib import Path
 
+    from .provenance import portable
     from .scenario import apply_overrides, parse_toml, read_text_file, to_toml
 
     doc = apply_overrides(parse_toml(read_text_file(study.base, "scenario"), str(study.base)), best["params"])
-    folder = Path(study.base).parent
-    sim, hull = doc.get("sim", {}), doc.get("hull", {})
-    model = sim.get("model")
-    if isinstance(model, str) and (model.endswith(".xml") or "/" in model) and not Path(model).is_absolute():
-        sim["model"] = str((folder / model).resolve())
-    if isinstance(hull.get("path"), str) and not Path(hull["path"]).is_absolute():
-        hull["path"] = str((folder / hull["path"]).resolve())
+    doc = portable(doc, Path(study.base).parent, getattr(study, "plugins", ()))
     doc["name"] = f"{doc.get('name', 'scenario')}-tuned"
     values = ", ".join(f"{k} = {v:.6g}" if isinstance(v, float) else f"{k} = {v!r}" for k, v in best["params"].items())
     header = f"# Best trial {best['number']} of tuning study {study.name!r}: {values}\n"
@@ -332,7 +361,7 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
         write_text(out / "best.toml", best_scenario_text(study, doc["best"]))
         written.append("best.toml")
     unit, scale = chart_unit(study.metric)
-    _save(draw_history(doc, unit, scale), out / "history.png")
+    _save(draw_history(doc, unit, scale, getattr(study, "title", study.name)), out / "history.png")
     written.append("history.png")
     if doc["importance"]:
         _save(draw_importance(doc["importance"], study.metric), out / "importance.png")
@@ -341,9 +370,9 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
     return [*written, "results.json"]
 
 
-def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:
+def draw_history(doc: dict[str, Any], unit: str, scale: float, title: str | None = None) -> Any:
     """Each complete trial's value (log scale), the best so far as a step line, infeasible and failed trials
-    marked along the top, the start trial circled."""
+    marked along the top, the start trial circled; ``title`` (default: the study's name) heads it."""
     import numpy as np
     from matplotlib.figure import Figure
 
@@ -362,12 +391,15 @@ def draw_history(doc: dict[str, Any], unit: str, scale: float) -> Any:
             ax.plot(xs, [top] * len(xs), marker, color=color, label=f"{state} ({len(xs)})")
     if doc["start"] is not None and doc["start"]["state"] == "complete":
         ax.plot([0], [doc["start"]["value"] * scale], "o", mfc="none", mec="k", ms=10, label="start")
-    ax.set_yscale("log")
-    ax.set_xlabel("trial")
-    ax.set_ylabel(f"{doc['metric']} ({unit})")
-    ax.set_title(f"{doc['study']}: optimization history ({len(doc['trials'])} trials)", fontsize=10)
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
+    ax.set_yscale("log")  # points, not bars: a log axis has no floor to mislead
+    if (y > 0).any():  # whole decades at both ends: at least two labelled decade lines
+        ax.set_ylim(10.0 ** np.floor(np.log10(np.min(y[y > 0]))), 10.0 ** np.ceil(np.log10(top * 1.01)))
+    ax.set_xlabel("trial number")
+    ax.set_ylabel(f"{doc['metric']} ({unit}, log scale)" if unit else f"{doc['metric']} (log scale)")
+    ax.set_title(f"{title or doc['study']}: optimization history ({len(doc['trials'])} trials)", fontsize=10)
+    ax.grid(alpha=0.5, which="major")  # the decades
+    ax.grid(alpha=0.15, which="minor")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig
 
 
@@ -379,7 +411,8 @@ def draw_importance(importance: dict[str, float], metric: str) -> Any:
     ax = fig.subplots()
     keys = list(importance)[::-1]
     ax.barh(keys, [importance[k] for k in keys], color="C0")
-    ax.set_xlabel(f"importance for {metric} (PED-ANOVA, sums to 1)")
+    ax.set_xlabel(f"importance for {metric} (PED-ANOVA, fraction: sums to 1)")
+    ax.set_ylabel("searched key")
     ax.set_xlim(0, 1)
     return fig
 
