@@ -206,6 +206,9 @@ def unbatchable(scenario, backend: str | None) -> str | None:
     requested = backend or scenario.sim.backend
     if requested == "python":
         return "a run is on the Python backend"
+    why = _mujoco_without_batch()
+    if why is not None:
+        return why
     if not numba_installed():
         return 'the compiled backend needs numba (pip install "turret-stab[fast]")'
     from .jitcache import CompileError, load
@@ -229,6 +232,17 @@ def _failure(spec: RunSpec, exc: Exception) -> Outcome:
     if isinstance(exc, ScenarioError):
         return Outcome(spec.key, "error", message="; ".join(exc.problems))
     return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+
+
+def _mujoco_without_batch() -> str | None:
+    """What this MuJoCo lacks that the batch needs (``mujoco.batch`` with per-simulation models), or None."""
+    try:
+        import mujoco.batch as mb
+    except ImportError:
+        return f"MuJoCo {mujoco.__version__} has no mujoco.batch"
+    if not all(hasattr(mb.Batch, a) for a in ("set_models", "reset", "bind")) or not hasattr(mujoco, "mju_warningText"):
+        return f"MuJoCo {mujoco.__version__}'s mujoco.batch lacks per-simulation models (set_models)"
+    return None
 
 
 @dataclasses.dataclass
