@@ -16,6 +16,8 @@ import math
 import re
 import tomllib
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -439,10 +441,10 @@ def document_inputs(doc: dict, source: str) -> list[tuple[str, Path]]:
     return files
 
 
-def load_model(scenario: Scenario) -> TurretModel:
+def load_model(scenario: Scenario, userdata: int = 0) -> TurretModel:
     """The scenario's compiled model: its MJCF with the vehicle's suspension, the gun's unbalance and the
-    axes' compliant drives."""
-    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes))
+    axes' compliant drives (``userdata``: more ``mjData.userdata`` values, :meth:`TurretModel.load`)."""
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes), userdata)
 
 
 def _drives(axes: Any) -> dict[str, DriveSpec]:
@@ -450,12 +452,40 @@ def _drives(axes: Any) -> dict[str, DriveSpec]:
     return {a.name: a.drive for a in axes if a is not None and a.drive is not None}
 
 
-def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None
-                ) -> TurretModel:  # fmt: skip
+_MEMO: list[dict[str, TurretModel]] = []
+"""The models compiled inside :func:`model_memo` (innermost last), by what they were compiled from."""
+MEMO_SIZE = 64
+
+
+@contextmanager
+def model_memo() -> Iterator[None]:
+    """Inside the block, a model compiled for validation or a pre-check from the same inputs (MJCF, timestep,
+    vehicle, gun, drives) is compiled once and shared (the batch executor parses many runs of one model). Only
+    for readers: a run that writes into its model (MuJoCo's own friction does) gets its own."""
+    _MEMO.append({})
+    try:
+        yield
+    finally:
+        _MEMO.pop()
+
+
+def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None,
+                userdata: int = 0) -> TurretModel:  # fmt: skip
     from .vehicle import model_edit
 
+    key = None
+    if _MEMO:
+        suspended = getattr(hull, "kind", "") == "terrain"
+        key = repr((str(sim.model), sim.timestep, suspended, vehicle, gun, sorted((drives or {}).items()), userdata))
+        if key in _MEMO[-1]:
+            return _MEMO[-1][key]
     edit, initial = model_edit(hull, vehicle, gun, drives or {})
-    return TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial)
+    tm = TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial, userdata=userdata)
+    if key is not None:
+        if len(_MEMO[-1]) >= MEMO_SIZE:
+            _MEMO[-1].clear()
+        _MEMO[-1][key] = tm
+    return tm
 
 
 def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:
