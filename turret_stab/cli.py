@@ -636,10 +636,10 @@ def build_parser() -> argparse.ArgumentParser:
     _plugin_option(p_cmp)
     p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
-    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="batch: every run a "
-                       "simulation of one mujoco.batch in this process, on --jobs threads (compiled backend; runs "
-                       "grouped by model layout); local: spawned worker processes; auto (default): batch when every "
-                       "run can, else local, saying why")  # fmt: skip
+    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="local", help="local (default): "
+                       "spawned worker processes; batch: every run a simulation of one mujoco.batch in this process, "
+                       "on --jobs threads (compiled backend; runs grouped by model layout; no per-run time limit); "
+                       "auto: batch when every run can, else local, saying why")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
                        "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
