@@ -508,13 +508,13 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
+def _positive_float(text: str, what: str = " of seconds") -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number of seconds (got {text})")
+        raise argparse.ArgumentTypeError(f"must be a positive finite number{what} (got {text})")
     return value
 
 
@@ -707,13 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _positive_hz(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive finite number (got {text})")
-    return value
+    return _positive_float(text, "")
 
 
 def _seed(text: str) -> int:

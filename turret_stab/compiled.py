@@ -67,8 +67,9 @@ from .sensors import CHANNELS
 from .vehicle import LIFTED_COLUMN, RECORDED_COLUMNS
 
 KERNEL_ORDER = (
-    "sign", "paper_friction", "lugre_friction", "tdf2_update", "compensation_sign", "compensation_torque",
-    "reduced_order_update", "state_update", "friedland_park_update", "dob_update", "eso_update", "observer_update",
+    "sign", "paper_friction", "lugre_friction", "tdf2_update", "shaft_torque", "compensation_sign",
+    "compensation_torque", "reduced_order_update", "state_update", "friedland_park_update", "dob_update",
+    "eso_update", "observer_update",
 )  # fmt: skip
 """The kernels compiled, callees before callers."""
 
@@ -96,6 +97,7 @@ _KERNELS = _compile_kernels()
 paper_friction = _KERNELS["paper_friction"]
 lugre_friction = _KERNELS["lugre_friction"]
 tdf2_update = _KERNELS["tdf2_update"]
+shaft_torque = _KERNELS["shaft_torque"]
 compensation_sign = _KERNELS["compensation_sign"]
 compensation_torque = _KERNELS["compensation_torque"]
 observer_update = _KERNELS["observer_update"]
@@ -337,12 +339,7 @@ def passive_kernel(data, iv, fv, sv):
             p = iv[a + A_SHAFT]
             stiffness, damping, half = fv[p], fv[p + 1], fv[p + 2]
             twist = qpos[iv[a + A_ROTOR_QPOS]] - qpos[iv[a + A_LOAD_QPOS]]
-            if twist > half:
-                t = stiffness * (twist - half) + damping * (qvel[rotor] - qvel[dof])
-            elif twist < -half:
-                t = stiffness * (twist + half) + damping * (qvel[rotor] - qvel[dof])
-            else:
-                t = 0.0
+            t = shaft_torque(twist, qvel[rotor] - qvel[dof], stiffness, damping, half)
             qfrc[rotor] = qfrc[rotor] - t
             qfrc[dof] = qfrc[dof] + t
     if iv[I_EQUILIBRATOR] >= 0:

@@ -90,6 +90,16 @@ def tdf2_update(c, b0: int, a0: int, x, z0: int, n: int, e: float, low: float, h
     return y_a
 
 
+def shaft_torque(twist: float, twist_rate: float, stiffness: float, damping: float, half_play: float) -> float:
+    """A compliant drive's shaft torque in N m (+ on the load, - on the rotor): spring and damper on the twist
+    q_rotor - q_load (rad) beyond the free play +-``half_play``, nothing inside it."""
+    if twist > half_play:
+        return stiffness * (twist - half_play) + damping * twist_rate
+    if twist < -half_play:
+        return stiffness * (twist + half_play) + damping * twist_rate
+    return 0.0
+
+
 def compensation_sign(mode: int, v_rm: float, width: float, v_dm: float) -> float:
     """s(v_r) for the compensation and observers: the measured relative rate's sign, ``tanh(v_rm / width)``,
     or the sign of the commanded relative rate ``-v_dm`` (``mode``: one of ``SIGN_*``)."""

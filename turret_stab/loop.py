@@ -41,7 +41,7 @@ import numpy as np
 from .controller import DiscreteController
 from .errors import ScenarioError, SimulationError
 from .interrupts import check, deferred
-from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque
+from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque, shaft_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .scenario import AxisSpec, Scenario, load_model
 from .sensors import CHANNELS, NoiseSource, gyro_filter_gain
@@ -270,13 +270,7 @@ class AxisLoop:
             stiffness, damping, half = drive.stiffness, drive.damping, 0.5 * drive.backlash
 
             def shaft() -> None:  # twist q_rotor - q_load through the play: -t on the rotor, +t on the load
-                twist = qpos[rotor_q] - qpos[load_q]
-                if twist > half:
-                    t = stiffness * (twist - half) + damping * (qvel[rotor] - qvel[dof])
-                elif twist < -half:
-                    t = stiffness * (twist + half) + damping * (qvel[rotor] - qvel[dof])
-                else:
-                    t = 0.0
+                t = shaft_torque(qpos[rotor_q] - qpos[load_q], qvel[rotor] - qvel[dof], stiffness, damping, half)
                 qfrc[rotor] = qfrc[rotor] - t
                 qfrc[dof] = qfrc[dof] + t
 
