@@ -66,23 +66,58 @@ def test_iso_8608_class_means_are_16e_6_times_4_to_the_class():
 
 @pytest.mark.parametrize("road_class", ["C", "E", "G"])
 def test_the_generated_road_has_the_class_psd_over_the_band(road_class):
-    """Welch over 3.3 km of road: the PSD's mean ratio to the class mean within 15% over the band, and the
-    profile's rms within 5% of the band's closed form."""
+    """Eight roads of 10 km (a Gaussian road's variance over one 3 km stretch varies by 5%): Welch's PSD averaged
+    over them within 5% of the class mean over the band, and their rms within 3% of the band's closed form (the
+    spread of that rms over such sets of eight was measured at 0.9%)."""
     spacing, band = 0.05, (0.011, 2.83)
-    heights = road.profile(road_class, 3000.0, spacing, band, 2.0, np.random.default_rng(5))
-    f, p = signal.welch(heights, fs=1 / spacing, nperseg=8192)
+    roads = [road.profile(road_class, 200_000, spacing, band, 2.0, seed=seed) for seed in range(8)]
+    f, p = signal.welch(np.array(roads), fs=1 / spacing, nperseg=8192, axis=-1)
     inside = (f > 0.05) & (f < 2.5)
-    assert np.mean(p[inside] / road.psd(f[inside], road_class)) == pytest.approx(1.0, abs=0.15)
-    assert np.std(heights) == pytest.approx(road.band_rms(road_class, band), rel=0.05)
+    assert np.mean(p.mean(axis=0)[inside] / road.psd(f[inside], road_class)) == pytest.approx(1.0, abs=0.05)
+    assert math.sqrt(np.mean(np.var(roads, axis=1))) == pytest.approx(road.band_rms(road_class, band), rel=0.03)
 
 
-def test_the_road_grid_is_a_power_of_two_that_covers_the_length():
-    """The grid ``spacing * arange(N)`` reaches ``length`` with the fewest power-of-two samples: at a
-    length of exactly 1023 and 1024 spacings, 1024 and 2048 samples."""
-    rng = np.random.default_rng(0)
-    for spacings, expected in ((1023, 1024), (1024, 2048), (5, 16)):
-        heights = road.profile("E", spacings * 0.25, 0.25, (0.011, 1.9), 2.0, rng)
-        assert len(heights) == expected, spacings
+@pytest.mark.parametrize("waviness", [1.0, 2.0, 3.0])
+def test_the_shaping_filter_carries_each_cells_psd_integral_and_the_bands_variance(waviness):
+    """The taps' DFT at line n_i = i / (K dx) is sqrt(integral of Gd over the cell [n_i -+ dn/2] within the band /
+    (2 dx dn)), by quadrature here (the lines at both band edges, a middle one, one outside); their sum of
+    squares is the band's variance (the closed form)."""
+    from scipy import integrate
+
+    spacing, band, k = 0.05, (0.011, 2.83), road.TAPS
+    taps = road.filter_taps("D", spacing, band, waviness)
+    response = np.fft.rfft(np.roll(taps, -k // 2)).real  # the zero-phase filter's response: real
+    dn = 1.0 / (k * spacing)
+    for i in (int(band[0] / dn), int(band[0] / dn) + 1, 1000, int(band[1] / dn), int(band[1] / dn) + 1, 3):
+        lo, hi = max((i - 0.5) * dn, band[0]), min((i + 0.5) * dn, band[1])
+        cell = integrate.quad(lambda n: road.psd(n, "D", waviness), lo, hi)[0] if hi > lo else 0.0
+        assert response[i] == pytest.approx(math.sqrt(cell / (2 * spacing * dn)), rel=1e-9, abs=1e-15), i
+    assert np.sum(taps**2) == pytest.approx(road.band_rms("D", band, waviness) ** 2, rel=1e-12)
+
+
+def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
+    """Points straddling the first and second chunk boundaries against the convolution written out:
+    h(m dx) = sum_j taps[j] w[m + K/2 - j] with w[i] the noise of block i // K (index i + K/2 ... as documented:
+    noise index m + K - j of the concatenated blocks)."""
+    k, seed, track = road.TAPS, 11, 1
+    args = ("E", 0.05, (0.011, 2.83), 2.0)
+    heights = road.profile(args[0], 3 * k, *args[1:], seed, track)
+    taps = road.filter_taps(*args)
+    noise = np.concatenate([road.noise_block(seed, track, b) for b in range(4)])
+    for m in (0, 1, k - 2, k - 1, k, k + 1, 2 * k - 1, 2 * k, 3 * k - 1):
+        direct = sum(taps[j] * noise[m + k - j] for j in range(k))
+        assert heights[m] == pytest.approx(direct, rel=1e-10, abs=1e-13), m
+    assert np.std(heights) > 0.5 * road.band_rms("E", args[2])  # a real road, not zeros
+
+
+def test_a_road_is_its_own_seeds_and_tracks():
+    """Seeds and tracks give roads that do not correlate (|r| < 0.1 over 800 m); the same seed and track the same
+    numbers, whatever the number of points asked for."""
+    args = ("E", 0.05, (0.011, 2.83), 2.0)
+    a = road.profile(args[0], road.TAPS, *args[1:], 3, 0)
+    assert np.array_equal(a[:100], road.profile(args[0], 100, *args[1:], 3, 0))
+    for other in (road.profile(args[0], road.TAPS, *args[1:], 4, 0), road.profile(args[0], road.TAPS, *args[1:], 3, 1)):
+        assert abs(np.corrcoef(np.diff(a), np.diff(other))[0, 1]) < 0.1
 
 
 def test_the_road_rate_is_the_derivative_of_the_road_height_each_station_sees():
@@ -167,7 +202,7 @@ def test_default_suspension_is_the_documented_one_hertz_pitch():
 def test_free_decay_matches_the_linear_modes_of_the_suspension(monkeypatch):
     """Flat road, the hull released pitched by 10 mrad: its pitch oscillation has the frequency and decay of
     the linear model's pitch mode (K, C from the stations; M from MuJoCo, turret and gun free), within 2%."""
-    monkeypatch.setattr(RoadInput, "at", lambda self, t: (np.zeros((len(t), 12)), np.zeros((len(t), 12))))
+    monkeypatch.setattr(road, "profile", lambda *args: np.zeros(args[1]))  # a flat road (args[1]: its points)
     s = two_axis('kind = "terrain"', duration=4.0)
     loop = ClosedLoop(s)
     tm, d = loop.turret, loop.data
@@ -217,10 +252,11 @@ def linear_hull_rms(vehicle: VehicleSpec, mass: np.ndarray, speed: float, road_c
 
 @functools.cache
 def class_e_hull(contact_length: float) -> tuple[np.ndarray, float, Any]:
-    """(bounce velocity, pitch and roll rate, bounce acceleration rms over two road seeds, 15 s each from 2 s;
-    the mean lift-off fraction; the scenario) on class E at 10 m/s."""
+    """(bounce velocity, pitch and roll rate, bounce acceleration rms over eight road seeds, 15 s each from 2 s;
+    the mean lift-off fraction; the scenario) on class E at 10 m/s. One seed's pitch rate rms over its 150 m
+    scatters by 10-15% (the road is Gaussian); eight make it 4-5%."""
     sims, lifted = [], []
-    for seed in (1, 2):
+    for seed in range(1, 9):
         s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=15.0, start=2.0, seed=seed,
                      extra=f"[vehicle]\ncontact_length = {contact_length}\n")  # fmt: skip
         h = run(s).metrics["hull"]
@@ -230,7 +266,7 @@ def class_e_hull(contact_length: float) -> tuple[np.ndarray, float, Any]:
 
 
 def test_hull_rates_on_a_class_e_road_match_the_linear_frequency_domain_prediction():
-    """Bounce velocity, pitch and roll rate rms over two road seeds (15 s each, from 2 s) against the linear
+    """Bounce velocity, pitch and roll rate rms over eight road seeds (15 s each, from 2 s) against the linear
     model excited by the class E PSD through every station's delay, independent tracks (within 12%; the
     wheels are off the road 2% of the time, which the linear model ignores)."""
     sim, lifted, s = class_e_hull(0.0)
@@ -962,3 +998,37 @@ def test_a_passive_turret_picks_up_the_roll_rate_in_proportion_to_the_mass_coupl
     tr = run(s).trace
     leak = -coupling / inertia * tr.vehicle["hull_roll_rate"]
     assert np.max(np.abs(tr.axes["azimuth"].rate - leak)) < 0.02 * np.max(np.abs(leak))
+
+
+@pytest.mark.parametrize("contact_length", [0.0, 1.0])
+def test_the_compiled_road_forces_are_the_numpy_ones_to_the_bit_and_the_interpolation_they_document(contact_length):
+    """A class E road, 1 s of steps: the compiled kernel's station forces equal RoadInput.at's to the bit (the
+    backends share a run's road), and both are k (u + L0) + c du with u np.interp's linear interpolation (the
+    moving average its trapezoids between the grid points, for a contact) and du its rate, within 1e-9 relative."""
+    pytest.importorskip("numba")
+    from turret_stab.jitcache import load
+
+    s = two_axis('kind = "terrain"\nroad_class = "E"\nspeed = 10.0', duration=3.0,
+                 extra=f"[vehicle]\ncontact_length = {contact_length}\n")  # fmt: skip
+    r = RoadInput(s, s.vehicle)
+    times = 0.5 + np.arange(10001) * 1e-4
+    width = len(r.stations)
+    preload = np.linspace(0.01, 0.02, width)
+    numpy_forces, compiled_forces = np.zeros(len(times) * width), np.full(len(times) * width, np.nan)
+    r.forces(times, 1e5, 5e3, preload, numpy_forces)
+    r.forces(times, 1e5, 5e3, preload, compiled_forces, load()[0].road_forces)
+    assert np.array_equal(numpy_forces, compiled_forces)
+    forces = numpy_forces.reshape(len(times), width)
+    for j, (name, x, _) in enumerate(r.stations[:3]):
+        h = r.heights[name[8]]
+        for i in (0, 3777, 10000):
+            st = r.speed * times[i] + x
+            if contact_length:
+                half = 0.5 * contact_length
+                z = np.concatenate([[st - half], r.grid[(r.grid > st - half) & (r.grid < st + half)], [st + half]])
+                u = np.trapezoid(np.interp(z, r.grid, h), z) / contact_length  # exact: the profile is linear between
+                du = r.speed * (np.interp(st + half, r.grid, h) - np.interp(st - half, r.grid, h)) / contact_length
+            else:
+                q = int((st - r.grid[0]) / r.SPACING)
+                u, du = np.interp(st, r.grid, h), r.speed * (h[q + 1] - h[q]) / (r.grid[q + 1] - r.grid[q])
+            assert forces[i, j] == pytest.approx(1e5 * (u + preload[j]) + 5e3 * du, rel=1e-9), (name, i)

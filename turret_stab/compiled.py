@@ -154,6 +154,10 @@ def _as_pointer(typingctx, address):
     return sig, codegen
 
 
+road_forces = njit(**JIT_OPTIONS)(kernels.road_forces)
+"""The road's station forces of a block (:func:`turret_stab.kernels.road_forces`), compiled."""
+
+
 @njit(**JIT_OPTIONS)
 def _doubles(address, n):
     return carray(_as_pointer(address), n, np.float64)

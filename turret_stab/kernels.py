@@ -194,3 +194,45 @@ def observer_update(kind: int, p, x, u_prev: float, v_meas: float, s: float) -> 
         dob_update(p, x, u_prev, v_meas, s)
     else:
         eso_update(p, x, u_prev, v_meas, s)
+
+
+def road_forces(
+    times, speed, station_x, station_side, grid, spacing, heights, slopes, integrals, contact, spring, damper,
+    preload, out,
+):  # fmt: skip
+    """Per block, not per step: the road's force on every station at ``times`` (s), written to ``out``
+    (row-major, a row per time, N): ``spring (u + preload) + damper du/dt`` with u the road under the station
+    (m; the moving average over ``contact`` m if it is > 0) and du/dt its rate (m/s), from the profile
+    ``heights[side]`` on ``grid`` (m, ``spacing`` apart) with segment ``slopes`` and running ``integrals``
+    (:class:`turret_stab.vehicle.RoadInput`, whose ``at`` is this arithmetic vectorized, to the bit)."""
+    width = len(station_x)
+    last = len(grid) - 2
+    g0 = grid[0]
+    half = 0.5 * contact
+    for i in range(len(times)):
+        t = times[i]
+        for j in range(width):
+            side = station_side[j]
+            s = speed * t + station_x[j]
+            if contact > 0.0:
+                a = s + half
+                q = int((a - g0) / spacing)
+                q = 0 if q < 0 else (last if q > last else q)
+                tau = a - grid[q]
+                h, slope = heights[side, q], slopes[side, q]
+                u_a, i_a = h + tau * slope, integrals[side, q] + tau * (h + 0.5 * tau * slope)
+                b = s - half
+                q = int((b - g0) / spacing)
+                q = 0 if q < 0 else (last if q > last else q)
+                tau = b - grid[q]
+                h, slope = heights[side, q], slopes[side, q]
+                u_b, i_b = h + tau * slope, integrals[side, q] + tau * (h + 0.5 * tau * slope)
+                u = (i_a - i_b) / contact
+                du = speed * (u_a - u_b) / contact
+            else:
+                q = int((s - g0) / spacing)
+                q = 0 if q < 0 else (last if q > last else q)
+                slope = slopes[side, q]
+                u = heights[side, q] + (s - grid[q]) * slope
+                du = speed * slope
+            out[i * width + j] = spring * (u + preload[j]) + damper * du

@@ -26,6 +26,7 @@ and roll (about 74,000 kg m^2) at 1.63 Hz.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -217,6 +218,10 @@ class VehicleLoop:
             self.station_y = np.array([s[2] for s in stations])
             self.preload = static_preload(tm, self.vehicle_spec)
             self._road = RoadInput(scenario, self.vehicle_spec)
+            compiled = sys.modules.get("turret_stab.compiled")  # loaded (by jitcache.load) in this process
+            self.road_kernel = None if compiled is None else compiled.road_forces
+            """:func:`turret_stab.kernels.road_forces` compiled if the compiled backend is loaded, or None: numpy
+            (the same numbers either way, to the bit)."""
             width = len(stations)
             self.road_first, self.road_width = first, width
             self.road_block = np.zeros(n * width)
@@ -302,8 +307,7 @@ class VehicleLoop:
         """The block's per-step commands at ``times`` (the block's steps and one more)."""
         if self.terrain:
             k, c = self.vehicle_spec.spring, self.vehicle_spec.damper
-            u, du = self._road.at(times)
-            self.road_block[:] = (k * (u + self.preload[None, :]) + c * du).ravel()
+            self._road.forces(times, k, c, self.preload, self.road_block, self.road_kernel)
         else:
             self.vehicle_block[:] = self.scenario.hull.vehicle_rates(times).ravel() if hasattr(
                 self.scenario.hull, "vehicle_rates") else 0.0  # fmt: skip
@@ -328,7 +332,7 @@ def static_preload(tm, vehicle: VehicleSpec) -> np.ndarray:
 
 
 ROAD_CACHE = 16
-"""Road profiles kept per process (their driven part; two 2^20-point inverse FFTs are most of a run's set-up)."""
+"""Road profiles kept per process (their driven part: a study's variants of one seed share it)."""
 _ROADS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
 
@@ -346,8 +350,9 @@ class RoadInput:
     SPACING = 0.05
     """m between the profile's grid points (the band's upper end must be below 1 / (2 spacing))."""
     SAMPLES = 1 << 20
-    """Grid points of every road, whatever the run's duration (52.4 km): a seed's road is one road, the
-    first metres of a long run and of a short one the same."""
+    """Grid points of the longest road a run may drive (52.4 km; :func:`turret_stab.road.profile` has no
+    end, this bounds a run's memory). A seed's road is one road: the first metres of a long run and of a short
+    one are the same numbers."""
     LENGTH = SAMPLES * SPACING
 
     def __init__(self, scenario, vehicle: VehicleSpec) -> None:
@@ -355,21 +360,21 @@ class RoadInput:
 
         terrain = scenario.hull
         seed = terrain.road_seed if terrain.road_seed is not None else scenario.seed
-        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 8608])))
         x = np.array(vehicle.station_x)
         self.contact_length = contact = float(vehicle.contact_length)
         half = 0.5 * contact
         self.behind = float(min(0.0, x.min())) - terrain.ramp  # the profile starts behind the rearmost station
         length = terrain.speed * scenario.duration + (x.max() - self.behind) + 1.0 + half
-        used = min(self.SAMPLES, int(np.ceil(length / self.SPACING)) + 1)  # the rest is never driven on
-        road = (terrain.road_class, self.LENGTH - self.SPACING, self.SPACING, tuple(terrain.band), terrain.waviness)
+        used = min(self.SAMPLES, int(np.ceil(length / self.SPACING)) + 1)  # the road beyond is never driven on
+        road = (terrain.road_class, self.SPACING, tuple(terrain.band), terrain.waviness)
         key = (profile, *road, seed, terrain.tracks)  # (profile: a test may replace the generator)
         cached = _ROADS.get(key)
         if cached is not None and len(cached[0]) >= used:  # the same seed's road: a study's variants share it
             left, right = cached[0][:used], cached[1][:used]
         else:
-            left = profile(*road, rng)[:used].copy()
-            right = left if terrain.tracks == "identical" else profile(*road, rng)[:used].copy()
+            args = (terrain.road_class, used, *road[1:], seed)
+            left = profile(*args, 0)[:used].copy()
+            right = left if terrain.tracks == "identical" else profile(*args, 1)[:used].copy()
             if len(_ROADS) >= ROAD_CACHE:
                 _ROADS.pop(next(iter(_ROADS)))
             _ROADS[key] = (left, right)
@@ -390,29 +395,54 @@ class RoadInput:
         )  # fmt: skip
         self.speed = terrain.speed
         self.stations = vehicle.stations()
+        # the same as rows (0 left, 1 right) for the compiled kernel
+        self.station_x = np.array([x for _, x, _ in self.stations])
+        self.station_side = np.array([0 if name[8] == "l" else 1 for name, _, _ in self.stations], dtype=np.int64)
+        tables = (("heights", self.heights), ("slopes", self.slopes), ("integrals", self.integrals))
+        self.rows = {name: np.stack([table["l"], table["r"]]) for name, table in tables if table}
+        self.rows.setdefault("integrals", np.zeros((2, 1)))
 
     def at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(u, du/dt), each (len(times), stations)."""
+        """(u, du/dt), each (len(times), stations): the arithmetic of :func:`turret_stab.kernels.road_forces`,
+        vectorized (the same operations in the same order: the same numbers to the bit)."""
         u = np.empty((len(times), len(self.stations)))
         du = np.empty_like(u)
         contact = self.contact_length
+        half = 0.5 * contact
         for j, (name, x, _) in enumerate(self.stations):
             side = name[8]
             s = self.speed * times + x
             if contact > 0:
-                ahead, behind = s + 0.5 * contact, s - 0.5 * contact
-                u[:, j] = (self._integral(side, ahead) - self._integral(side, behind)) / contact
-                grid, h = self.grid, self.heights[side]
-                du[:, j] = self.speed * (np.interp(ahead, grid, h) - np.interp(behind, grid, h)) / contact
+                u_a, i_a = self._interpolated(side, s + half)
+                u_b, i_b = self._interpolated(side, s - half)
+                u[:, j] = (i_a - i_b) / contact
+                du[:, j] = self.speed * (u_a - u_b) / contact
                 continue
-            u[:, j] = np.interp(s, self.grid, self.heights[side])
-            segment = np.clip(((s - self.grid[0]) / self.SPACING).astype(int), 0, len(self.grid) - 1)
-            du[:, j] = self.speed * self.slopes[side][segment]
+            q = self._segment(s)
+            slope = self.slopes[side][q]
+            u[:, j] = self.heights[side][q] + (s - self.grid[q]) * slope
+            du[:, j] = self.speed * slope
         return u, du
 
-    def _integral(self, side: str, s: np.ndarray) -> np.ndarray:
-        """m^2: the interpolated profile's integral from the grid's start to ``s`` (on the grid)."""
-        segment = np.clip(((s - self.grid[0]) / self.SPACING).astype(int), 0, len(self.grid) - 2)
-        tau = s - self.grid[segment]
-        h = self.heights[side]
-        return self.integrals[side][segment] + tau * (h[segment] + 0.5 * tau * self.slopes[side][segment])
+    def forces(self, times: np.ndarray, spring: float, damper: float, preload: np.ndarray, out: np.ndarray,
+               kernel=None) -> None:  # fmt: skip
+        """``out`` (len(times) x stations, row-major; N) = ``spring (u + preload) + damper du/dt``; ``kernel``:
+        :func:`turret_stab.kernels.road_forces` compiled, or None for :meth:`at` (the same numbers)."""
+        if kernel is None:
+            u, du = self.at(times)
+            out[:] = (spring * (u + preload[None, :]) + damper * du).ravel()
+            return
+        rows = self.rows
+        kernel(times, self.speed, self.station_x, self.station_side, self.grid, self.SPACING, rows["heights"],
+               rows["slopes"], rows["integrals"], self.contact_length, spring, damper, preload, out)  # fmt: skip
+
+    def _segment(self, s: np.ndarray) -> np.ndarray:
+        q = ((s - self.grid[0]) / self.SPACING).astype(np.int64)  # truncated toward zero, as int() is
+        return np.clip(q, 0, len(self.grid) - 2)
+
+    def _interpolated(self, side: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(the interpolated profile in m, its integral from the grid's start in m^2) at ``s`` (on the grid)."""
+        q = self._segment(s)
+        tau = s - self.grid[q]
+        h, slope = self.heights[side][q], self.slopes[side][q]
+        return h + tau * slope, self.integrals[side][q] + tau * (h + 0.5 * tau * slope)
