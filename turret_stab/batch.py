@@ -45,10 +45,10 @@ SLOTS_PER_THREAD = 8
 """Simulations in a batch per thread (a slot is refilled with the next run when its run ends)."""
 MODEL_CACHE = 8
 """Compiled models kept for the runs still to come (the most recently used)."""
-PHASES = ("prepare", "models", "runs", "blocks", "steps")
-"""Where a batch's wall time goes: parsing and pre-checking the runs, compiling their models, building each
-run's loop (noise sources, road, compiled tables), the per-block Python work of every run (noise, commands,
-checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
+PHASES = ("prepare", "runs", "blocks", "steps")
+"""Where a batch's wall time goes: parsing and pre-checking the runs (each validation model compiled), building
+each run's model and loop (noise sources, road, compiled tables), the per-block Python work of every run (noise,
+commands, checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
@@ -194,9 +194,12 @@ LAYOUT_SIZES = (
 """MjModel sizes that decide MjData's layout (with the timestep and integrator: a batch's runs share them)."""
 
 
-def layout_key(m: mujoco.MjModel) -> tuple:
-    """Models with the same key give MjData the same layout: the runs of one batch."""
-    return (*(getattr(m, s, None) for s in LAYOUT_SIZES), m.opt.timestep, int(m.opt.integrator))
+def layout_key(m: mujoco.MjModel, userdata: int = 0) -> tuple:
+    """Models with the same key give MjData the same layout: the runs of one batch (``userdata``: the key of
+    ``m`` compiled with that many more userdata values, as :func:`~turret_stab.scenario.load_model` adds)."""
+    sizes = [getattr(m, s, None) for s in LAYOUT_SIZES]
+    sizes[LAYOUT_SIZES.index("nuserdata")] += userdata
+    return (*sizes, m.opt.timestep, int(m.opt.integrator))
 
 
 def unbatchable(scenario, backend: str | None) -> str | None:
@@ -340,8 +343,10 @@ class BatchExecutor:
 
     def _prepare(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> tuple[list | None, list]:
         """(the runs to batch and their scenarios, the outcomes known already); (None, []) if they went local."""
+        from .scenario import load_model
+
         prepared = Prepared()
-        runs: list[tuple[RunSpec, Any]] = []
+        runs: list[tuple[RunSpec, Any, tuple]] = []
         known: list[Outcome] = []
         for spec in specs:
             scenario, outcome = prepared.scenario(spec)
@@ -358,23 +363,20 @@ class BatchExecutor:
                 self.fallback = local_executor(self.workers)
                 self.fallback.execute(specs, done)
                 return None, []
-            runs.append((spec, scenario))
+            runs.append((spec, scenario, layout_key(load_model(scenario).model, userdata=1)))  # (its validation's)
         return runs, known
 
 
 class _BatchRun:
     """One :meth:`BatchExecutor.execute`: the runs by model layout, each group one batch of refilled slots."""
 
-    def __init__(self, runs: list[tuple[RunSpec, Any]], workers: int, slots: int, done: Callable[[Outcome], None],
-                 timings: dict[str, float]) -> None:  # fmt: skip
+    def __init__(self, runs: list[tuple[RunSpec, Any, tuple]], workers: int, slots: int,
+                 done: Callable[[Outcome], None], timings: dict[str, float]) -> None:  # fmt: skip
         self.workers, self.slots, self.done, self.timings = workers, slots, done, timings
-        start = time.perf_counter()
         self.models: OrderedDict[str, Any] = OrderedDict()
         self.groups: dict[tuple, list[tuple[RunSpec, Any]]] = {}
-        for spec, scenario in runs:
-            tm = self.model(scenario)
-            self.groups.setdefault(layout_key(tm.model), []).append((spec, scenario))
-        timings["models"] += time.perf_counter() - start
+        for spec, scenario, layout in runs:
+            self.groups.setdefault(layout, []).append((spec, scenario))
 
     def model(self, scenario) -> Any:
         """The scenario's compiled model (with the identity's userdata), compiled once while it is in use."""

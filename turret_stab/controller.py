@@ -10,6 +10,7 @@ integrators moved to its own zeros (anti-windup, see :class:`DiscreteController`
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from functools import partial
@@ -152,6 +153,18 @@ def anti_windup_polynomial(b: list[float], a: list[float], tolerance: float = 1e
     """``w`` (powers of z^-1, ``w[0] = 1``) for :class:`DiscreteController`'s clamped output: ``a`` with each
     integrator (a root at z = 1, divided out exactly) and each other root of modulus >= 1 - ``tolerance``
     replaced by a real zero of ``b`` in (0, 1) (nearest 1 first), else by 0."""
+    return list(_anti_windup(tuple(b), tuple(a), tolerance))
+
+
+@functools.lru_cache(maxsize=256)
+def _anti_windup(b: tuple[float, ...], a: tuple[float, ...], tolerance: float) -> tuple[float, ...]:
+    """:func:`anti_windup_polynomial`, once per distinct controller (a study builds thousands of one)."""
+    if len(a) == 1:
+        return (1.0,)
+    return tuple(_moved_poles(list(b), list(a), tolerance))
+
+
+def _moved_poles(b: list[float], a: list[float], tolerance: float) -> list[float]:
     n = len(a) - 1
     if n == 0:
         return [1.0]

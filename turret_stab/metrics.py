@@ -29,16 +29,18 @@ class _Moments:
     def add(self, x: np.ndarray) -> None:
         if len(x) == 0:
             return
-        n_b = len(x)
         mean_b = float(np.mean(x))
-        m2_b = float(np.sum(np.square(x - mean_b)))
+        self.merge(len(x), mean_b, float(np.sum(np.square(x - mean_b))), float(np.min(x)), float(np.max(x)))
+
+    def merge(self, n_b: int, mean_b: float, m2_b: float, min_b: float, max_b: float) -> None:
+        """Merge a block's count, mean, M2, min and max (Chan et al.)."""
         n = self.n + n_b
         delta = mean_b - self.mean
         self.mean += delta * n_b / n
         self.m2 += m2_b + delta * delta * self.n * n_b / n
         self.n = n
-        self.minimum = min(self.minimum, float(np.min(x)))
-        self.maximum = max(self.maximum, float(np.max(x)))
+        self.minimum = min(self.minimum, min_b)
+        self.maximum = max(self.maximum, max_b)
 
     @property
     def std(self) -> float:
@@ -56,6 +58,21 @@ class _Moments:
     @property
     def peak_abs(self) -> float:
         return max(abs(self.maximum), abs(self.minimum)) if self.n else math.nan
+
+
+def _add_all(pairs: list[tuple[_Moments, np.ndarray]]) -> None:
+    """``moments.add(x)`` for every pair, the blocks (all of one length) reduced together: a handful of numpy
+    calls per block instead of five per column."""
+    if not pairs or len(pairs[0][1]) == 0:
+        return
+    x = np.stack([column for _, column in pairs])
+    means = x.mean(axis=1)
+    m2s = np.square(x - means[:, None]).sum(axis=1)
+    lows, highs = x.min(axis=1), x.max(axis=1)
+    n_b = x.shape[1]
+    for (moments, _), mean_b, m2_b, low, high in zip(pairs, means.tolist(), m2s.tolist(), lows.tolist(),
+                                                      highs.tolist(), strict=True):  # fmt: skip
+        moments.merge(n_b, mean_b, m2_b, low, high)
 
 
 class _Line:
@@ -123,20 +140,16 @@ class _AxisMetrics:
         self.noise_angle += self.period * float(np.sum(noise))
         if window.start >= len(noise):
             return
-        v = a.rate[window]
         hull = a.hull_rate[window]
         m = self.moments
-        m["rate"].add(v)
-        m["angle"].add(a.angle[window])
-        m["control"].add(a.control[window])
-        m["hull"].add(hull)
-        m["tracking"].add(hull - command[window])
-        m["noise"].add(noise[window])
-        m["noise_angle"].add(noise_angle[window])
+        pairs = [(m["rate"], a.rate[window]), (m["angle"], a.angle[window]), (m["control"], a.control[window]),
+                 (m["hull"], hull), (m["tracking"], hull - command[window]), (m["noise"], noise[window]),
+                 (m["noise_angle"], noise_angle[window])]  # fmt: skip
         for name, (estimate, error) in self.estimates.items():
             e = a.estimate[name][window]
-            estimate.add(e)
-            error.add(e - (a.friction[window] if name in self.against_friction else self.coulomb))
+            truth = a.friction[window] if name in self.against_friction else self.coulomb
+            pairs += [(estimate, e), (error, e - truth)]
+        _add_all(pairs)
 
     def result(self) -> dict[str, Any]:
         m = self.moments
@@ -204,22 +217,18 @@ class MetricsAccumulator:
             self.reference = bore[0].copy()
         los, traverse, elevation = line_of_sight(bore, self.reference)
         m = self.vehicle
-        m["los"].add(los)
-        m["traverse"].add(traverse)
-        m["elevation"].add(elevation)
         t = block.time[window] - self.scenario.metrics_start
         along, up = bore_angles(bore, self.reference)
         self.lines["traverse"].add(t, along)
         self.lines["elevation"].add(t, up)
         steering = v["hull_yaw_rate"][window]
-        m["steering"].add(steering)
-        m["yaw_gyro"].add(block.axes[self.scenario.axes[0].name].hull_rate[window])
-        m["tracking"].add(steering - block.hull_rate_command[window])
-        m["pitch"].add(v["hull_pitch_rate"][window])
-        m["roll"].add(v["hull_roll_rate"][window])
-        m["bounce"].add(v["hull_bounce_velocity"][window])
-        m["bounce_acc"].add(v["hull_bounce_acceleration"][window])
-        m["lifted"].add(v["stations_lifted"][window])
+        _add_all([
+            (m["los"], los), (m["traverse"], traverse), (m["elevation"], elevation), (m["steering"], steering),
+            (m["yaw_gyro"], block.axes[self.scenario.axes[0].name].hull_rate[window]),
+            (m["tracking"], steering - block.hull_rate_command[window]), (m["pitch"], v["hull_pitch_rate"][window]),
+            (m["roll"], v["hull_roll_rate"][window]), (m["bounce"], v["hull_bounce_velocity"][window]),
+            (m["bounce_acc"], v["hull_bounce_acceleration"][window]), (m["lifted"], v["stations_lifted"][window]),
+        ])  # fmt: skip
 
     def result(self) -> dict[str, Any]:
         """Metrics (see docs/running.md, "Metrics"); keys and units are part of the product."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import functools
 import math
 import types
 import typing
@@ -170,6 +171,12 @@ def _check_range(where: str, meta: dict, value: Any, problems: Problems) -> None
         problems.add(where, f"unknown value (got {short_repr(value)}, expected one of {', '.join(choices)}){hint}")
 
 
+@functools.cache
+def type_hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints(cls)``, once per class (a study's parse validates thousands of objects)."""
+    return typing.get_type_hints(cls)
+
+
 def build(
     cls: type, table: Any, where: str, problems: Problems, skip: tuple[str, ...] = (), also_known: tuple[str, ...] = ()
 ) -> Any:
@@ -182,7 +189,7 @@ def build(
     if not isinstance(table, dict):
         problems.add(where, f"must be a table (got {type(table).__name__}, expected a table)")
         return None
-    hints = typing.get_type_hints(cls)
+    hints = type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     before = len(problems.messages)
     unknown = [key for key in table if key not in skip and key not in fields]
@@ -219,7 +226,7 @@ def check(obj: Any, where: str, problems: Problems) -> None:
     ``check``): for objects made or changed in Python, not read from TOML."""
     if not dataclasses.is_dataclass(obj):
         return
-    hints = typing.get_type_hints(type(obj))
+    hints = type_hints(type(obj))
     for f in dataclasses.fields(obj):
         if "unit" not in f.metadata:
             continue

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import difflib
+import functools
 import math
 import re
 import tomllib
@@ -488,6 +489,20 @@ def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[st
     return tm
 
 
+def _layout_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any) -> TurretModel:
+    """A model of ``sim.model`` to read its axes from: inside :func:`model_memo`, the first one compiled of that
+    MJCF (and suspension), whatever its gun and vehicle (they change no axis); else this one."""
+    if not _MEMO:
+        return _load_model(sim, hull, vehicle, gun)
+    key = repr(("layout", str(sim.model), getattr(hull, "kind", "") == "terrain"))
+    if key not in _MEMO[-1]:
+        tm = _load_model(sim, hull, vehicle, gun)
+        if len(_MEMO[-1]) >= MEMO_SIZE:
+            _MEMO[-1].clear()
+        _MEMO[-1][key] = tm
+    return _MEMO[-1][key]
+
+
 def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:
     """A friction model with ``max_timestep(inertia)`` (explicit force coupling) bounds the timestep."""
     if not hasattr(friction, "max_timestep"):
@@ -745,9 +760,9 @@ def parse_scenario(
     if sim is not None:
         try:
             if tables_ok:
-                model = layout = _load_model(sim, hull, vehicle, gun)
+                model = layout = _layout_model(sim, hull, vehicle, gun)
             else:  # a refused [gun] or [vehicle]: the defaults in its place, for the axes' names only
-                layout = _load_model(sim, hull, vehicle or VehicleSpec(), gun or GunSpec())
+                layout = _layout_model(sim, hull, vehicle or VehicleSpec(), gun or GunSpec())
         except ModelError as exc:
             problems.add(at("sim.model"), str(exc))
     names = [a.name for a in layout.layout.axes] if layout is not None else ["azimuth"]
@@ -790,7 +805,7 @@ def parse_scenario(
             axes.append(axis)
     local = Problems()
     valid_axes = [a for a in axes if a is not None]
-    if model is not None and _drives(valid_axes):  # the motor bodies change the model
+    if model is not None and (_drives(valid_axes) or _MEMO):  # the motor bodies (or the gun) change the model
         try:
             model = _load_model(sim, hull, vehicle, gun, _drives(valid_axes))
         except ModelError as exc:
@@ -835,7 +850,17 @@ def nesting_depth(value: Any, limit: int = MAX_NESTING) -> int:
 
 def parse_toml(text: str, source: str) -> dict:
     """A TOML document from ``text``, or :class:`ScenarioError`: syntax errors with their line and
-    column, documents nested deeper than :data:`MAX_NESTING`."""
+    column, documents nested deeper than :data:`MAX_NESTING`. A new copy each call (the last
+    :data:`PARSED_CACHE` texts parsed are kept: a study parses its base once per run)."""
+    return copy.deepcopy(_parsed(text, source))
+
+
+PARSED_CACHE = 32
+"""TOML texts whose parsed documents :func:`parse_toml` keeps."""
+
+
+@functools.lru_cache(maxsize=PARSED_CACHE)
+def _parsed(text: str, source: str) -> dict:
     try:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -1027,8 +1052,17 @@ def resolved_overrides(
     ``duration`` and the ``metrics_start`` :func:`window_start` gives."""
     if duration is None:
         return dict(overrides or {})
-    full = scenario_from_text(*_scenario_text(path), overrides, labels)
-    start = window_start(full.metrics_start, full.duration, duration)
+    text, source = _scenario_text(path)
+    try:  # the two numbers straight from the document; anything else is for the full parse to explain
+        doc = apply_overrides(parse_toml(text, source), overrides or {})
+        numbers = [doc.get("metrics_start", 0.0), doc.get("duration")]  # (Scenario's default; duration required)
+    except (ScenarioError, AttributeError):
+        numbers = []
+    if not (numbers and all(type(x) in (int, float) and math.isfinite(x) for x in numbers)
+            and 0 <= numbers[0] < numbers[1]):  # fmt: skip
+        full = scenario_from_text(text, source, overrides, labels)
+        numbers = [full.metrics_start, full.duration]
+    start = window_start(numbers[0], numbers[1], duration)
     return {**(overrides or {}), "duration": duration, "metrics_start": start}
 
 
