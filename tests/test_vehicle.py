@@ -111,7 +111,7 @@ def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
 
 
 def test_a_road_is_its_own_seeds_and_tracks():
-    """Seeds and tracks give roads that do not correlate (|r| < 0.1 over 800 m); the same seed and track the same
+    """Seeds and tracks give roads that do not correlate (|r| < 0.1 over 400 m); the same seed and track the same
     numbers, whatever the number of points asked for."""
     args = ("E", 0.05, (0.011, 2.83), 2.0)
     a = road.profile(args[0], road.TAPS, *args[1:], 3, 0)

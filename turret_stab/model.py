@@ -362,10 +362,16 @@ class TurretModel:
         return d
 
     def mass_matrix(self) -> np.ndarray:
-        """Joint-space mass matrix M (nv x nv; kg m^2 for hinges, kg for slides) at the initial pose."""
-        full = np.zeros((self.model.nv, self.model.nv))
-        mujoco.mj_fullM(self.model, self.rest_data(), full)
-        return full
+        """Joint-space mass matrix M (nv x nv; kg m^2 for hinges, kg for slides) at the initial pose (computed
+        once per model and its bodies' masses and inertias: a copy each call)."""
+        m = self.model
+        key = (m.body_mass.tobytes(), m.body_inertia.tobytes(), m.body_ipos.tobytes(), m.dof_armature.tobytes())
+        cached = self.extra.get("_mass_matrix")
+        if cached is None or cached[0] != key:
+            full = np.zeros((m.nv, m.nv))
+            mujoco.mj_fullM(m, self.rest_data(), full)
+            cached = self.extra["_mass_matrix"] = (key, full)
+        return cached[1].copy()
 
     def turret_inertia(self) -> float:
         """The first axis's inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""

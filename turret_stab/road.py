@@ -12,7 +12,7 @@ of :data:`TAPS` taps whose response at its spectral lines ``n_i = i / (TAPS spac
 PSD's integral over each line's cell of the band, 0 outside (:func:`filter_taps`). The noise comes in
 blocks of :data:`TAPS` samples, each from its own seed ``(seed, 8608, track, block)``, and the profile is
 computed in chunks of :data:`TAPS` samples by FFTs of one fixed size: a road costs what is driven on
-(about a millisecond per 800 m), and its first metres are the same numbers however far a run goes.
+(about half a millisecond per 400 m), and its first metres are the same numbers however far a run goes.
 """
 
 from __future__ import annotations
@@ -36,9 +36,10 @@ def psd(n: np.ndarray, road_class: str, waviness: float = 2.0) -> np.ndarray:
     return class_psd(road_class) * (np.asarray(n) / N0) ** (-waviness)
 
 
-TAPS = 1 << 14
-"""Taps of the road's shaping filter, noise samples per block and profile samples per chunk (819.2 m at
-0.05 m): its spectral lines are 0.0012 cycles/m apart, a tenth of ISO's lowest band edge."""
+TAPS = 1 << 13
+"""Taps of the road's shaping filter, noise samples per block and profile samples per chunk (409.6 m at
+0.05 m): its spectral lines are 0.0024 cycles/m apart, a fifth of ISO's lowest band edge (the longest
+wavelength of the band, 91 m, is a quarter of the filter's span)."""
 
 
 @functools.cache
