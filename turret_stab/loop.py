@@ -618,5 +618,5 @@ class ClosedLoop:
         for sink in sinks:
             sink(view, self.block_start)
         self.block_start += rows
-        for _, array in self.block.columns():
-            array.fill(np.nan)
+        for axis in self.block.axes.values():  # every other column is written before it is read (rows < this)
+            axis.rate.fill(np.nan)  # NaN: not yet sampled (_written_in_block, _check_block)
