@@ -152,8 +152,9 @@ def test_summary_has_only_the_panels_the_run_needs():
 
 @pytest.fixture(scope="module")
 def two_axis_result():
-    """0.6 s of the shipped two-axis terrain run (its metrics window from 0.12 s)."""
-    return run(load_scenario(SCENARIOS / "two_axis_terrain.toml", duration=0.6))
+    """2 s of the shipped two-axis terrain run (its metrics window from 0.4 s; the road fully in after 1 s: a
+    shorter run sees only the ramp's first metres, whose motion depends on the seed's road)."""
+    return run(load_scenario(SCENARIOS / "two_axis_terrain.toml", duration=2.0))
 
 
 def _series(ax) -> list:
