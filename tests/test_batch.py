@@ -234,3 +234,73 @@ def test_a_simulation_mujoco_resets_is_diverged_with_the_serial_message_and_the_
     for s in (specs[0], specs[2]):
         assert _same(got[s.key], perform(s)), s.key
     assert list(tmp_path.iterdir()) == []
+
+
+def _slow_blocks(monkeypatch, seed: int, seconds: float) -> list[int]:
+    """Every block of the runs of ``seed`` takes ``seconds`` s more wall time on the batch's clock (a fake clock:
+    the real one plus what the slow blocks added), whatever the machine's speed; the blocks so slowed are counted."""
+    from turret_stab import batch
+    from turret_stab.loop import ClosedLoop
+
+    added = [0.0]
+    slowed: list[int] = []
+    real = batch._now
+    monkeypatch.setattr(batch, "_now", lambda: real() + added[0])
+    prepare = ClosedLoop.prepare_block
+
+    def slow(self, first_step: int = 0) -> None:
+        if self.scenario.seed == seed:
+            added[0] += seconds
+            slowed.append(first_step)
+        prepare(self, first_step)
+
+    monkeypatch.setattr(ClosedLoop, "prepare_block", slow)
+    return slowed
+
+
+def test_a_run_past_its_time_limit_is_timeout_between_blocks_and_the_others_equal_serial_runs(monkeypatch):
+    """One run (seed 2, three 1 s blocks) takes 60 s more per block on the batch's clock, against a limit of 100 s:
+    after its second block it is timeout (worded as a local worker's), its slot is refilled and the other runs,
+    one of which shared the batch with it for a block, give serial runs' outcomes to the byte. Without a limit
+    the same slow run finishes, as serial."""
+    slowed = _slow_blocks(monkeypatch, seed=2, seconds=60.0)
+    specs = [RunSpec("slow", FIG5, {"seed": 2}, 2.5, backend="compiled", time_limit=100.0)]
+    specs += [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.1, backend="compiled", time_limit=100.0) for s in (1, 3, 4)]
+    got = _batch(specs, workers=2, slots=2)
+    assert got["slow"].status == "timeout" and got["slow"].attempts == 1 and got["slow"].metrics is None
+    assert got["slow"].message == ("ran past its time limit of 100 s wall time; its simulation was stopped between "
+                                   "two blocks of its batch (--run-timeout sets the limit)")  # fmt: skip
+    assert slowed == [0, 10_000]  # two blocks (1 s of 1e-4 s steps each): the check follows every block
+    for s in specs[1:]:
+        assert _same(got[s.key], perform(s)), s.key
+    slowed.clear()
+    unlimited = RunSpec("slow", FIG5, {"seed": 2}, 2.5, backend="compiled")
+    alone = _batch([unlimited], workers=1)["slow"]
+    assert slowed == [0, 10_000, 20_000] and _same(alone, perform(unlimited))
+
+
+def test_run_study_gives_a_batch_the_time_limits_local_workers_get(monkeypatch, tmp_path):
+    """run_study's run_timeout (--run-timeout) and its default limit (120 s + 1 ms per step) reach the batch as they
+    reach local workers: a run whose blocks take 1,000 s each on the batch's clock is journaled timeout under the
+    default limit and under run_timeout=500, and is ok under run_timeout=5000 (the others ok every time)."""
+    from turret_stab.study import load_study, run_study
+
+    _slow_blocks(monkeypatch, seed=2, seconds=1000.0)
+    study = tmp_path / "study.toml"
+    study.write_text(f'name = "limits"\nkind = "monte_carlo"\nbase = "{FIG5}"\nseeds = 3\n\n[[variant]]\n'
+                     'name = "plain"\noverrides = {}\n\n[uncertain."friction.coulomb"]\ndistribution = "uniform"\n'
+                     "low = 0.04\nhigh = 0.06\n")  # fmt: skip
+    statuses = {}
+    for limit in (None, 500.0, 5000.0):
+        journal = tmp_path / f"{limit}.jsonl"
+        executor = BatchExecutor(1, "batch", slots=1)  # one run at a time: only seed 2's blocks are slow
+        try:
+            run_study(load_study(study), duration=1.5, executor=executor, journal=journal, backend="compiled",
+                      run_timeout=limit)  # fmt: skip
+        finally:
+            executor.close()
+        lines = [json.loads(x) for x in journal.read_text().splitlines()[1:]]
+        statuses[limit] = {x["key"]: x["status"] for x in lines}
+    ok = {"plain/seed=1": "ok", "plain/seed=3": "ok"}
+    assert statuses[None] == statuses[500.0] == {**ok, "plain/seed=2": "timeout"}
+    assert statuses[5000.0] == {**ok, "plain/seed=2": "ok"}

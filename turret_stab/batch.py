@@ -20,6 +20,11 @@ time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread)
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
 (compiled once per distinct model and shared by its runs), the same kernels and per-block code.
+A run's time limit (``RunSpec.time_limit``: ``--run-timeout``, or :func:`~turret_stab.execution.time_limit` of
+its steps, as on local workers) counts the wall time since its slot was filled, checked after every block
+(MuJoCo's steps and the compiled callbacks are bounded loops: there is no worker to kill, and none is needed):
+a run past it is recorded ``timeout``, its slot goes to the next run and the others go on. The runs in a batch share its
+wall time (every run's blocks in it count for each of them).
 MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation whose
 warning counters rose during that call (if several did, by the warning's own text, then in order).
 """
@@ -245,6 +250,16 @@ def _mujoco_without_batch() -> str | None:
     return None
 
 
+_now: Callable[[], float] = time.monotonic
+"""The clock of the runs' time limits (s; a test moves it)."""
+
+
+def timeout_message(limit: float) -> str:
+    """The message of a batch run that ran past its time limit (``limit`` s), worded as a local worker's."""
+    return (f"ran past its time limit of {limit:.0f} s wall time; its simulation was stopped between two blocks of "
+            "its batch (--run-timeout sets the limit)")  # fmt: skip
+
+
 @dataclasses.dataclass
 class _Run:
     """A run in a slot of the batch: its loop, metrics and progress (in MuJoCo steps)."""
@@ -255,6 +270,13 @@ class _Run:
     done: int = 0
     nstep: int = 0
     messages: list[str] = dataclasses.field(default_factory=list)
+    started: float = dataclasses.field(default_factory=lambda: _now())
+    """:data:`_now` when the run filled its slot: its time limit (``spec.time_limit``) counts from there."""
+
+    def overdue(self, now: float) -> bool:
+        """Whether the run has been in the batch longer than its time limit (wall time, s)."""
+        limit = self.spec.time_limit
+        return limit is not None and now - self.started > limit
 
 
 class Prepared:
@@ -563,6 +585,9 @@ class _BatchRun:
             self.done(Outcome(run.spec.key, "diverged", message=str(exc)))
             return True
         if run.done < loop.n_steps:
-            return False
+            if not run.overdue(_now()):
+                return False
+            self.done(Outcome(run.spec.key, "timeout", message=timeout_message(run.spec.time_limit)))
+            return True
         self.done(Outcome(run.spec.key, "ok", metrics={**run.metrics.result(), "backend": loop.backend}))
         return True

@@ -638,7 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
     p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="local", help="local (default): "
                        "spawned worker processes; batch: every run a simulation of one mujoco.batch in this process, "
-                       "on --jobs threads (compiled backend; runs grouped by model layout; no per-run time limit); "
+                       "on --jobs threads (compiled backend; runs grouped by model layout); "
                        "auto: batch when every run can, else local, saying why")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
@@ -651,8 +651,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--tls-key", metavar="PEM", help="with --cluster tls://: the private key of --tls-cert (not "
                        "needed when that file holds it)")  # fmt: skip
     p_cmp.add_argument("--run-timeout", type=_positive_float, metavar="S", help="wall-clock seconds a run may take "
-                       "on a worker before it is recorded as timeout and its worker replaced (default: 120 s plus 1 ms "
-                       "per MuJoCo step of the run; not enforced with --jobs 1)")  # fmt: skip
+                       "before it is recorded as timeout (its worker replaced; a batch simulation stopped between "
+                       "blocks) (default: 120 s plus 1 ms per MuJoCo step of the run; not enforced by --executor "
+                       "local --jobs 1)")  # fmt: skip
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
     )
