@@ -321,7 +321,7 @@ def test_a_study_on_two_compiled_workers_gives_the_results_of_the_python_backend
     for backend, jobs in (("python", "1"), ("compiled", "2")):
         out = tmp_path / backend
         args = ["compare", "paper_seeds", "--out", str(out), "--duration", "0.2", "--seeds", "4", "--jobs", jobs]
-        assert main([*args, "--backend", backend]) == 0
+        assert main([*args, "--backend", backend, "--executor", "local"]) == 0
         results[backend] = _without_backend(json.loads((out / "results.json").read_text()))
     assert results["python"][0] == results["compiled"][0] and results["compiled"][1] == {"compiled"}
 

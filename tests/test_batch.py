@@ -304,3 +304,28 @@ def test_run_study_gives_a_batch_the_time_limits_local_workers_get(monkeypatch, 
     ok = {"plain/seed=1": "ok", "plain/seed=3": "ok"}
     assert statuses[None] == statuses[500.0] == {**ok, "plain/seed=2": "timeout"}
     assert statuses[5000.0] == {**ok, "plain/seed=2": "ok"}
+
+
+def test_compare_runs_a_batch_by_default_when_every_run_can_and_says_why_in_one_line_when_not(tmp_path, monkeypatch,
+                                                                                              capsys):  # fmt: skip
+    """No --executor: the batch when every run can be a simulation of it (provenance says so, nothing on stderr
+    about it), results.csv and runs.csv those of --executor local byte for byte; with a run on the Python backend,
+    one line saying why and the local runs; --executor local forces local runs without a word."""
+    from turret_stab.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "study.toml").write_text(STUDY.format(base=FIG5))
+    args = ["compare", "study.toml", "--duration", str(SHORT), "--jobs", "1"]
+    said, where = {}, {}
+    for name, extra in (("auto", []), ("local", ["--executor", "local"]), ("python", ["--backend", "python"])):
+        assert main([*args, "--out", name, *extra]) == 4  # the unstable variant is refused
+        said[name] = [x for x in capsys.readouterr().err.splitlines() if "in a batch" in x]
+        where[name] = json.loads((tmp_path / name / "provenance.json").read_text())["executor"]
+    assert where == {"auto": "mujoco.batch on 1 thread(s) in this process", "local": "1 local worker(s)",
+                     "python": "1 local worker(s)"}  # fmt: skip
+    assert said["auto"] == said["local"] == []
+    assert len(said["python"]) == 1 and said["python"][0].startswith(
+        "turret-stab: runs not in a batch (a run is on the Python backend): on local workers instead"
+    )
+    for name in ("results.csv", "runs.csv"):
+        assert (tmp_path / "auto" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name

@@ -337,9 +337,10 @@ def test_refused_runs_are_rows_with_failures_and_the_rest_is_summarized(tmp_path
 
 
 def cli(*args: str, cwd: Path, **kwargs) -> subprocess.CompletedProcess:
-    """``turret-stab ARGS`` in a new process; a study on the Python backend: the execution mechanics do not
-    depend on it, and it spares every process numba's start-up (test_backends.py runs compiled workers)."""
-    backend = ["--backend", "python"] if args[:1] == ("compare",) else []
+    """``turret-stab ARGS`` in a new process; a study on the Python backend and local workers (these are their
+    mechanics; test_batch.py has the batch's): the mechanics do not depend on the backend, and it spares every
+    process numba's start-up (test_backends.py runs compiled workers)."""
+    backend = ["--backend", "python", "--executor", "local"] if args[:1] == ("compare",) else []
     return subprocess.run([sys.executable, "-m", "turret_stab", *args, *backend], cwd=cwd, capture_output=True,
                           text=True, timeout=300, **kwargs)  # fmt: skip
 
@@ -359,7 +360,8 @@ def test_a_study_with_failed_runs_writes_its_results_names_them_and_exits_4(tmp_
 def _interrupt_after(args: list[str], cwd: Path, journal: Path, lines: int, sig: int) -> tuple[int, str, float]:
     """Start ``turret-stab *args`` in a session of its own, send ``sig`` once ``journal`` has ``lines`` lines;
     (exit code, stderr, seconds from the signal to the exit)."""
-    proc = subprocess.Popen([sys.executable, "-m", "turret_stab", *args, "--backend", "python"], cwd=cwd,
+    proc = subprocess.Popen([sys.executable, "-m", "turret_stab", *args, "--backend", "python",
+                             "--executor", "local"], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)  # fmt: skip
     deadline = time.monotonic() + 120

@@ -378,7 +378,7 @@ def test_compare_on_spawned_workers_gets_the_entry_point_and_the_studys_plugin_f
     study = tmp_path / "study.toml"
     study.write_text(STUDY.format(base=SCENARIOS / "paper_fig3.toml", plugins='plugins = ["obs.py"]'))
     done = turret_stab("compare", str(study), "--out", "out", "--duration", str(DURATION), "--jobs", "2",
-                       cwd=tmp_path, site=installed)  # fmt: skip
+                       "--executor", "local", cwd=tmp_path, site=installed)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert "2 worker(s)" in done.stderr
     check_study(tmp_path / "out", tmp_path / "obs.py")

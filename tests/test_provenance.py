@@ -156,7 +156,7 @@ def test_a_study_records_study_and_base_and_they_run_again_to_the_same_results(t
     results = json.loads((tmp_path / "s" / "results.json").read_text())
     backends = {r["metrics"]["backend"] for row in results["rows"] for r in row["runs"]}
     assert (record["seeds"], record["duration_s"], record["window_s"]) == (2, 0.05, results["window_s"])
-    assert record["backend"] == sorted(backends) and record["executor"] == "1 local worker(s)"
+    assert record["backend"] == sorted(backends) and record["executor"] == "mujoco.batch on 1 thread(s) in this process"
     assert record["versions"] == versions() and record["study"] == "paper-seeds"
     assert titles[0].startswith("paper-seeds (seeds=2, duration=0.05): los") or titles[0].startswith(
         "paper-seeds (seeds=2, duration=0.05): rate_rms")  # fmt: skip

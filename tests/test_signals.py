@@ -238,7 +238,8 @@ def test_a_signal_during_a_study_on_workers_keeps_the_journal_and_leaves_no_proc
     out = tmp_path / "out"
     journal = out / "results.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "turret_stab", "compare", "paper_seeds", "--duration", "0.2",
-                             "--out", str(out), "--jobs", "2", "--backend", "python"], cwd=tmp_path,
+                             "--out", str(out), "--jobs", "2", "--backend", "python", "--executor", "local"],
+                            cwd=tmp_path,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=default_signals)  # fmt: skip
     wait_for(lambda: proc.poll() is None and journal.exists() and len(journal.read_text().splitlines()) >= 2,

@@ -340,6 +340,13 @@ class BatchExecutor:
         self.timings = dict.fromkeys(PHASES, 0.0)
         """Wall-clock s spent in each of :data:`PHASES` (what a benchmark reports)."""
 
+    @property
+    def where(self) -> str:
+        """Where the runs ran, for a study's provenance: the batch's threads, or the local workers it fell back to."""
+        if self.fallback is not None:
+            return f"{self.fallback.workers} local worker(s)"
+        return f"mujoco.batch on {self.workers} thread(s) in this process"
+
     def close(self) -> None:
         if self.fallback is not None:
             self.fallback.close()

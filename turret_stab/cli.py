@@ -468,7 +468,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
                     executor.close()
             options = {"seeds": args.seeds, "duration": args.duration, "backend": args.backend,
                        "plugin": list(plugins), "resume": args.resume}  # fmt: skip
-            where = f"dask cluster {args.cluster}" if args.cluster else f"{executor.workers} local worker(s)"
+            where = (
+                f"dask cluster {args.cluster}"
+                if args.cluster
+                else getattr(executor, "where", f"{executor.workers} local worker(s)")
+            )
             written = write_study(folder, study, rows, _command_line(args), options, started,
                                   time.perf_counter() - start, where, plugins)  # fmt: skip
             written += write_results(study, rows, folder)
@@ -634,12 +638,14 @@ def build_parser() -> argparse.ArgumentParser:
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
     _backend_option(p_cmp)
     _plugin_option(p_cmp)
-    p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
-                       "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
-    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="local", help="local (default): "
-                       "spawned worker processes; batch: every run a simulation of one mujoco.batch in this process, "
-                       "on --jobs threads (compiled backend; runs grouped by model layout); "
-                       "auto: batch when every run can, else local, saying why")  # fmt: skip
+    p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes, or the batch's "
+                       "threads (default: the available cores, and at most that many); 1 runs everything in this "
+                       "process")  # fmt: skip
+    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="auto (default): "
+                       "batch when every run can be a batch simulation (compiled backend, a compiled form of each "
+                       "friction model and observer), else local, saying why in one line; batch: every run a "
+                       "simulation of one mujoco.batch in this process, on --jobs threads (an error if a run cannot "
+                       "be); local: spawned worker processes, one run each (a crash costs one run)")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
                        "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
                        "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
