@@ -45,9 +45,10 @@ def local_cluster(workers: int = 1, threads: int = 1, **kwargs) -> distributed.L
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory) -> Path:
-    """The study run here, one run after the other (``--jobs 1``): what every cluster must give, byte for byte."""
+    """The study run here, one run after the other (``--executor local --jobs 1``): what every cluster must give,
+    byte for byte."""
     out = tmp_path_factory.mktemp("reference") / "here"
-    assert main([*STUDY, "--out", str(out), "--jobs", "1"]) == 0
+    assert main([*STUDY, "--out", str(out), "--jobs", "1", "--executor", "local"]) == 0
     return out
 
 
@@ -138,12 +139,34 @@ def test_the_cluster_limits_are_the_readmes_and_the_retries_dasks_default():
 
 
 def test_a_run_outside_a_one_thread_worker_of_this_version_is_not_run():
-    """_on_worker runs perform() only on a dask worker of one thread and this version; anywhere else it
-    answers with what it is and no outcome (here: not on a worker at all, so no thread count)."""
+    """_on_worker runs its chunk only on a dask worker of one thread and this version; anywhere else it
+    answers with what it is and no outcomes (here: not on a worker at all, so no thread count)."""
     spec = execution.RunSpec("x", "/nonexistent.toml", {})
     version = execution._package_version()
-    assert execution._on_worker(spec, version) == ("turret-stab", version, None, None)
-    assert execution._on_worker(spec, "0.0.0-other") == ("turret-stab", version, None, None)
+    for batch in (True, False):
+        assert execution._on_worker([spec], version, batch) == ("turret-stab", version, None, None, "")
+        assert execution._on_worker([spec], "0.0.0-other", batch) == ("turret-stab", version, None, None, "")
+
+
+def test_a_chunk_has_the_sum_of_its_runs_limits_and_only_its_own_runs_outcomes_are_merged():
+    """A chunk of runs of 5 s and 7 s: overdue after 12 s (the sum), not before, none without a limit; its timeout
+    message names the chunk, that of a chunk of one run is a lone run's. An answer is merged only if it holds one
+    outcome per run of the chunk, in its order."""
+    a, b = (execution.RunSpec(k, "/x.toml", {}, time_limit=t) for k, t in (("a", 5.0), ("b", 7.0)))
+    task = execution._Task((a, b), "tcp://w:1", 100.0)
+    assert task.time_limit == 12.0 and not task.overdue(111.9) and task.overdue(112.1)
+    assert execution._Task((a, execution.RunSpec("c", "/x.toml", {})), "tcp://w:1", 0.0).time_limit is None
+    assert DaskCluster._overdue(a, task) == ("ran past the time limit of its chunk of 2 runs, 12 s (the sum of "
+                                             "theirs; its own 5 s wall time on worker tcp://w:1, which gets no more "
+                                             "runs of this study) (--run-timeout sets the limits)")  # fmt: skip
+    assert DaskCluster._overdue(a, execution._Task((a,), "tcp://w:1", 0.0)) == (
+        "ran past its time limit of 5 s wall time on worker tcp://w:1, which gets no more runs of this study "
+        "(--run-timeout sets the limit)"
+    )
+    oa, ob = execution.Outcome("a", "ok", {}), execution.Outcome("b", "error", message="x")
+    assert execution._answers([oa, ob], [a, b])
+    for wrong in ([ob, oa], [oa], [oa, ob, ob], (oa, ob), [oa, "b"], None):
+        assert not execution._answers(wrong, [a, b]), wrong
 
 
 def test_a_study_without_a_usable_worker_waits_then_stops_resumable():
@@ -173,6 +196,43 @@ def test_a_study_on_a_local_cluster_writes_the_bytes_of_a_study_run_here(tmp_pat
 
 
 @pytest.mark.processes
+def test_a_worker_runs_its_chunks_of_runs_as_batches_and_the_journal_is_that_of_runs_made_here(tmp_path, monkeypatch):
+    """The 6 runs on one worker, through run_study: they go out in chunks (what was submitted; the first of two runs),
+    the worker runs each chunk as one batch (its answers say so: DaskCluster.ran), and results.jsonl holds the
+    header and the records of the same study run here one run after the other, byte for byte line by line (in
+    the order they arrived), and the rows are the same. With batch=False each run goes alone and runs one by
+    one, to the same records."""
+    from turret_stab.execution import InProcess
+    from turret_stab.study import load_study, run_study
+
+    study = load_study("paper_seeds", seeds=3)
+    here = tmp_path / "here.jsonl"
+    rows = run_study(study, duration=0.05, executor=InProcess(), journal=here)
+    submitted: list[int] = []
+    original = DaskCluster._submit
+
+    def submit(self, function, *args, worker):
+        if function is execution._on_worker:
+            submitted.append(len(args[0]))
+        return original(self, function, *args, worker=worker)
+
+    monkeypatch.setattr(DaskCluster, "_submit", submit)
+    with local_cluster(1) as lc:
+        # about 4 chunks per worker of the runs left: 6 / 4 -> a chunk of 2, then 4 / 4 -> chunks of 1
+        for batch, how, sizes in ((True, "batch", [2, 1, 1, 1, 1]), (False, "one by one", [1] * 6)):
+            submitted.clear()
+            cluster = DaskCluster(lc, batch=batch)
+            there = tmp_path / f"{how}.jsonl"
+            try:
+                assert run_study(study, duration=0.05, executor=cluster, journal=there) == rows
+            finally:
+                cluster.close()
+            assert submitted == sizes and cluster.ran == {how: 6}
+            mine, theirs = here.read_bytes().splitlines(), there.read_bytes().splitlines()
+            assert mine[0] == theirs[0] and sorted(mine[1:]) == sorted(theirs[1:]) and len(mine) == 7
+
+
+@pytest.mark.processes
 def test_a_cluster_with_threaded_workers_is_refused_before_anything_runs():
     from turret_stab.errors import ScenarioError
 
@@ -186,7 +246,7 @@ import signal
 
 import turret_stab.execution as ex
 
-ex.perform = lambda spec: os.kill(os.getpid(), signal.SIGKILL)
+ex.perform = ex.run_chunk = lambda *args: os.kill(os.getpid(), signal.SIGKILL)  # one by one or as a batch
 '''
 
 
@@ -202,7 +262,8 @@ def test_a_killed_worker_costs_a_retry_and_a_stopped_one_a_timeout(tmp_path, ref
         pids = client.run(os.getpid)
         [spec] = [s for s in execution_specs() if s.key == "fig5/seed=1"]
         for worker in pids:  # warm: MuJoCo loaded, callbacks compiled, so a healthy run takes milliseconds
-            assert client.submit(execution.perform, spec, workers=[worker], pure=False).result().ok
+            outcomes, how = client.submit(execution.run_chunk, [spec], workers=[worker], pure=False).result()
+            assert how == "batch" and outcomes[0].ok
         processes.append(dask_worker(lc.scheduler_address, "--nthreads", "1", "--preload", str(tmp_path / "crashes.py"),
                                      log=tmp_path / "crashes.log"))  # fmt: skip
         wait_for_workers(client, 3)
@@ -247,9 +308,10 @@ merged, they would change the results."""
 import turret_stab.execution as ex
 
 
-def _on_worker(spec, version):
-    o = ex.perform(spec)
-    return ("turret-stab", "0.0.0-other", 1, ex.Outcome(o.key, o.status, {"rate_rms": -1.0}, o.message))
+def _on_worker(specs, version, batch):
+    outcomes, how = ex.run_chunk(specs, 1, batch)
+    lies = [ex.Outcome(o.key, o.status, {"rate_rms": -1.0}, o.message) for o in outcomes]
+    return ("turret-stab", "0.0.0-other", 1, lies, how)
 
 
 ex._on_worker = _on_worker
@@ -322,9 +384,9 @@ def dask_scheduler(folder: Path, processes: list[subprocess.Popen]) -> str:
 def test_a_lost_scheduler_stops_the_study_resumable_and_resume_on_a_new_cluster_finishes_it(
     tmp_path, reference, monkeypatch, capfd, processes
 ):
-    """SIGKILL the scheduler right after the first run: the study stops with exit 5 and one line saying
-    --resume finishes it; the journal holds that run and nothing else (no pending run recorded ``killed``), no
-    results.json. ``--resume`` on a new cluster then gives the bytes of an uninterrupted study."""
+    """SIGKILL the scheduler right after the first chunk of runs came back: the study stops with exit 5 and one line
+    saying --resume finishes it; the journal holds that chunk's runs and nothing else (no pending run recorded
+    ``killed``), no results.json. ``--resume`` on a new cluster then gives the bytes of an uninterrupted study."""
     address = dask_scheduler(tmp_path, processes)
     processes.append(dask_worker(address, "--nthreads", "1", log=tmp_path / "worker.log"))
     with distributed.Client(address, set_as_default=False) as client:
@@ -340,12 +402,13 @@ def test_a_lost_scheduler_stops_the_study_resumable_and_resume_on_a_new_cluster_
     capfd.readouterr()
     assert main([*STUDY, "--out", str(out), "--cluster", address]) == 5
     err = capfd.readouterr().err
+    records = journal(out)
+    chunk = execution.chunk_size(6, 1)  # the first chunk of 6 runs on one worker
     assert errors(err) == [f"turret-stab: error: lost the dask scheduler at {address} (the connection to it broke); "
-                           f"stopped with 1 of 6 runs saved in {out / 'results.jsonl'}; --resume finishes the study, "
-                           "on this or another cluster"], err  # fmt: skip
+                           f"stopped with {chunk} of 6 runs saved in {out / 'results.jsonl'}; --resume finishes the "
+                           "study, on this or another cluster"], err  # fmt: skip
     assert "Traceback" not in err
-    [record] = journal(out)
-    assert record["status"] == "ok" and not (out / "results.json").exists()
+    assert [r["status"] for r in records] == ["ok"] * chunk and not (out / "results.json").exists()
     monkeypatch.undo()
     with local_cluster(1) as lc:
         assert main([*STUDY, "--out", str(out), "--resume", "--cluster", lc.scheduler_address]) == 0

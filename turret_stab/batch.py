@@ -42,7 +42,7 @@ import numpy as np
 
 from . import interrupts
 from .errors import ScenarioError, SimulationError
-from .execution import Outcome, RunSpec, local_executor
+from .execution import Outcome, RunSpec, local_executor, perform
 
 EXECUTORS = ("auto", "batch", "local")
 """``--executor`` values: batch when every run can (auto), batch or a ScenarioError, spawned processes."""
@@ -232,6 +232,18 @@ def unbatchable(scenario, backend: str | None) -> str | None:
     return None
 
 
+def _plugins_load(plugins: tuple[str, ...]) -> bool:
+    """Import a run's plugins as :func:`~turret_stab.execution.perform` does (once per process); False if they fail."""
+    from .plugins import load_all
+
+    try:
+        load_all(list(plugins), "plugin", indexed=False)
+    except Exception:  # as perform: the run's outcome (perform gives it) says why
+        interrupts.check()
+        return False
+    return True
+
+
 def _failure(spec: RunSpec, exc: Exception) -> Outcome:
     """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
     if isinstance(exc, ScenarioError):
@@ -372,7 +384,11 @@ class BatchExecutor:
         prepared = Prepared()
         runs: list[tuple[RunSpec, Any]] = []
         known: list[Outcome] = []
+        plugins: dict[tuple[str, ...], bool] = {}
         for spec in specs:
+            if spec.plugins and not plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
+                known.append(perform(spec))  # its plugins fail to load: perform's outcome says how
+                continue
             scenario, outcome = prepared.scenario(spec)
             if outcome is not None:
                 known.append(outcome)

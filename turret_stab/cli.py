@@ -440,9 +440,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from .execution import DaskCluster, cluster_security
 
         if args.executor == "batch":
-            raise ScenarioError(["--executor batch runs in this process: not with --cluster"])
+            raise ScenarioError(["--executor batch runs in this process: not with --cluster (there each worker runs "
+                                 "its runs as batches whenever they can be, --executor local one by one)"])  # fmt: skip
         security = cluster_security(*tls) if any(f is not None for f in tls) else None
-        executor = DaskCluster(args.cluster, security=security, warn=report)
+        executor = DaskCluster(args.cluster, security=security, warn=report, batch=args.executor == "auto")
     elif any(f is not None for f in tls):
         raise ScenarioError(["--tls-ca-file, --tls-cert and --tls-key are for --cluster tls://HOST:PORT"])
     elif args.executor == "local":
@@ -646,10 +647,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "friction model and observer), else local, saying why in one line; batch: every run a "
                        "simulation of one mujoco.batch in this process, on --jobs threads (an error if a run cannot "
                        "be); local: spawned worker processes, one run each (a crash costs one run)")  # fmt: skip
-    p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
-                       "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
-                       "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
-                       "runs code on its workers: see docs/studies.md)")  # fmt: skip
+    p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead (each "
+                       "worker runs its chunks of runs as batches unless --executor local): tls://HOST:PORT (with "
+                       "--tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip install 'turret-stab[cluster]'; "
+                       "workers need --nthreads 1; anyone who can reach a scheduler runs code on its workers: see "
+                       "docs/studies.md)")  # fmt: skip
     p_cmp.add_argument("--tls-ca-file", metavar="PEM", help="with --cluster tls://: the CA certificate that signed "
                        "the scheduler's and workers' certificates")  # fmt: skip
     p_cmp.add_argument("--tls-cert", metavar="PEM", help="with --cluster tls://: this client's certificate (signed by "

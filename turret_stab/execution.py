@@ -701,10 +701,13 @@ def _package_version() -> str:
     return __version__
 
 
-def _on_worker(spec: RunSpec, version: str) -> tuple[str, str, int | None, Outcome | None]:
-    """A run on a cluster worker that checks itself first: ``("turret-stab", its package version, its threads,
-    perform(spec))``, the outcome None when the worker must not run it (a version other than ``version``, or
-    more than one thread). The client checks the answer again: an answer it cannot trust is never merged."""
+def _on_worker(
+    specs: Sequence[RunSpec], version: str, batch: bool = True
+) -> tuple[str, str, int | None, list[Outcome] | None, str]:
+    """A chunk of runs on a cluster worker that checks itself first: ``("turret-stab", its package version, its
+    threads, the outcomes of ``specs`` (:func:`run_chunk`), how they ran)``, the outcomes None when the worker
+    must not run them (a version other than ``version``, or more than one thread). The client checks the answer
+    again: an answer it cannot trust is never merged."""
     from distributed import get_worker
 
     from . import __version__
@@ -714,8 +717,34 @@ def _on_worker(spec: RunSpec, version: str) -> tuple[str, str, int | None, Outco
     except Exception:  # not on a worker, or a distributed without .state: not one to trust
         threads = None
     if __version__ != version or threads != 1:
-        return ("turret-stab", __version__, threads, None)
-    return ("turret-stab", __version__, threads, perform(spec))
+        return ("turret-stab", __version__, threads, None, "")
+    outcomes, how = run_chunk(specs, threads, batch)
+    return ("turret-stab", __version__, threads, outcomes, how)
+
+
+def run_chunk(specs: Sequence[RunSpec], threads: int = 1, batch: bool = True) -> tuple[list[Outcome], str]:
+    """(the outcomes of ``specs``, how they ran): with ``batch`` as simulations of one batch on ``threads`` threads
+    (:class:`~turret_stab.batch.BatchExecutor`) when every run can be, ``"batch"``; otherwise one after the other
+    (:func:`perform`), ``"one by one"`` (with why, when the batch was asked for). A batch that fails leaves its
+    runs without an outcome to :func:`perform`, and says so."""
+    got: dict[str, Outcome] = {}
+    if not batch:
+        return [perform(s) for s in specs], "one by one"
+    from .batch import BatchExecutor, _mujoco_without_batch
+
+    why = _mujoco_without_batch()
+    if why is not None:
+        return [perform(s) for s in specs], f"one by one ({why})"
+    executor = BatchExecutor(threads, "auto")
+    try:
+        executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+        how = "batch" if executor.reason is None else f"one by one ({executor.reason})"
+    except Exception as exc:  # a failure of the batch itself: the runs it did not finish run one by one
+        interrupts.check()
+        how = f"one by one (the batch failed: {_why(exc)})"
+    finally:
+        executor.close()
+    return [got[s.key] if s.key in got else perform(s) for s in specs], how
 
 
 def _why(exc: BaseException) -> str:
@@ -853,25 +882,52 @@ def _connect(distributed: Any, address: Any, security: Any, shown: str) -> Any:
     raise ScenarioError([f"{shown}: cannot connect to the scheduler ({why})"])
 
 
+CHUNKS_PER_WORKER = 4
+"""A cluster study's runs go out in about this many chunks per worker (smaller chunks near the end of a study,
+so that a slow worker does not hold its tail)."""
+MAX_CHUNK = 4
+"""Runs in a chunk at most: its outcomes come back together, when the whole chunk is done."""
+
+
+def chunk_size(runs: int, workers: int) -> int:
+    """Runs per chunk for ``runs`` runs left on ``workers`` workers: about :data:`CHUNKS_PER_WORKER` chunks per
+    worker, from 1 to :data:`MAX_CHUNK` runs."""
+    return max(1, min(MAX_CHUNK, math.ceil(runs / (max(1, workers) * CHUNKS_PER_WORKER))))
+
+
 @dataclass
 class _Task:
-    spec: RunSpec
+    specs: tuple[RunSpec, ...]
+    """The chunk of runs of the task."""
     worker: str
-    """The address of the worker the run was given to (and only it may run it)."""
+    """The address of the worker the chunk was given to (and only it may run it)."""
     started: float
     """time.monotonic() when it was handed to that worker (which was idle)."""
 
+    @property
+    def time_limit(self) -> float | None:
+        """The wall-clock s the chunk may take: the sum of its runs' limits (a run's own, for one run; however the
+        worker runs them, one by one or as batches by model layout, within their limits it needs no more);
+        None if a run has none."""
+        limits = [s.time_limit for s in self.specs]
+        return None if any(limit is None for limit in limits) else sum(limits)  # type: ignore[arg-type]
+
     def overdue(self, now: float) -> bool:
-        limit = self.spec.time_limit
+        limit = self.time_limit
         return limit is not None and now - self.started > limit
 
 
 class DaskCluster:
     """Runs on a dask.distributed cluster (``--cluster tcp://host:8786`` or ``tls://``, or a ``LocalCluster``).
 
-    * Each run is given to one idle worker (a task pinned to it), so a worker holds at most one run
-      and the time a run started is known. A run past its time limit is recorded ``timeout``, its
-      task cancelled, and its worker (stopped, swapped out or stuck) gets no more runs of the study.
+    * Runs go out in chunks (:func:`chunk_size`: about :data:`CHUNKS_PER_WORKER` per worker, at most
+      :data:`MAX_CHUNK` runs), each given to one idle worker (a task pinned to it), so a worker holds at most
+      one chunk and the time it started is known. With ``batch`` the worker runs its chunk as simulations of
+      one batch (:func:`run_chunk`; one by one when a run cannot be a batch simulation), each run within its
+      time limit (a run past it is ``timeout``); without, one by one (a chunk of one run each). A chunk's
+      outcomes come back together when it is done. A chunk past its time limit (:attr:`_Task.time_limit`)
+      has its runs recorded ``timeout``, its task cancelled, and its worker (stopped, swapped out or stuck)
+      gets no more runs of the study. :attr:`ran` counts the runs by how they ran.
     * Workers are checked at the start (none at all, a package version other than this one, more than
       one thread, a worker that cannot import the package: a ScenarioError naming each) and again
       whenever one takes a run: a worker that joins later with another version, more than one thread
@@ -884,8 +940,13 @@ class DaskCluster:
       On an interruption the pending runs are cancelled; a run already on a worker finishes there.
     """
 
-    def __init__(self, address: Any, security: Any = None, warn: Callable[[str], None] | None = None) -> None:
+    def __init__(self, address: Any, security: Any = None, warn: Callable[[str], None] | None = None,
+                 batch: bool = True) -> None:  # fmt: skip
         distributed = _distributed()
+        self.batch = batch
+        self.ran: dict[str, int] = {}
+        """Runs whose outcome was merged, by how their worker ran them (:func:`run_chunk`: "batch", "one by
+        one", "one by one (why)")."""
         self.warn = warn if warn is not None else (lambda line: None)
         self.address = address if isinstance(address, str) else str(getattr(address, "scheduler_address", address))
         shown = f"--cluster {_cut(self.address)}"
@@ -1020,28 +1081,29 @@ class DaskCluster:
                     elif task.worker not in live:
                         del running[future]
                         future.cancel()
-                        self._retry(task.spec, attempts, queue, done, f"worker {task.worker} left the cluster")
+                        for spec in reversed(task.specs):
+                            self._retry(spec, attempts, queue, done, f"worker {task.worker} left the cluster")
                     elif task.overdue(now):  # its worker is stopped, swapped out or stuck
                         del running[future]
                         future.cancel()
                         self.excluded[task.worker] = "ran past a time limit"
                         self.checked.discard(task.worker)
-                        done(Outcome(task.spec.key, "timeout", message=f"ran past its time limit of "
-                                     f"{task.spec.time_limit:.0f} s wall time on worker {task.worker}, which gets no "
-                                     "more runs of this study (--run-timeout sets the limit)",
-                                     attempts=attempts[task.spec.key]))  # fmt: skip
+                        for spec in task.specs:
+                            done(Outcome(spec.key, "timeout", message=self._overdue(spec, task),
+                                         attempts=attempts[spec.key]))  # fmt: skip
                 self._settle_checks()
                 busy = {t.worker for t in running.values()}
                 usable = [a for a, w in live.items() if a in self.checked and w.get("status") == "running"]
+                size = chunk_size(len(queue), len(usable)) if self.batch else 1
                 for address in usable:
                     if not queue:
                         break
                     if address not in busy:
-                        spec = queue.popleft()
-                        attempts[spec.key] = attempts.get(spec.key, 0) + 1
-                        running[self._submit(_on_worker, spec, self.version, worker=address)] = _Task(
-                            spec, address, time.monotonic()
-                        )
+                        chunk = tuple(queue.popleft() for _ in range(min(size, len(queue))))
+                        for spec in chunk:
+                            attempts[spec.key] = attempts.get(spec.key, 0) + 1
+                        future = self._submit(_on_worker, list(chunk), self.version, self.batch, worker=address)
+                        running[future] = _Task(chunk, address, time.monotonic())
                 if running or self._asked:
                     self._idle_since = None
                 elif queue:
@@ -1056,6 +1118,15 @@ class DaskCluster:
         finally:
             if running and self.client.status == "running":
                 self.client.cancel(list(running))
+
+    @staticmethod
+    def _overdue(spec: RunSpec, task: _Task) -> str:
+        """The message of a run whose chunk ran past its time limit."""
+        limit = f"{spec.time_limit:.0f} s wall time on worker {task.worker}, which gets no more runs of this study"
+        if len(task.specs) == 1:
+            return f"ran past its time limit of {limit} (--run-timeout sets the limit)"
+        return (f"ran past the time limit of its chunk of {len(task.specs)} runs, {task.time_limit:.0f} s (the sum of "
+                f"theirs; its own {limit}) (--run-timeout sets the limits)")  # fmt: skip
 
     def _no_worker(self, live: int) -> None:
         """Runs are left and no worker can take them: wait :data:`NO_WORKER_WAIT` s for one, then stop."""
@@ -1079,33 +1150,50 @@ class DaskCluster:
     def _settle(
         self, future: Any, task: _Task, attempts: dict[str, int], queue: deque[RunSpec], done: Callable[[Outcome], None]
     ) -> None:
-        """A finished task: its outcome to ``done`` if the answer is one to trust, else the run to another worker."""
+        """A finished task: its outcomes to ``done`` if the answer is one to trust, else its runs to another worker."""
         from distributed import KilledWorker
 
-        spec, worker = task.spec, task.worker
+        specs, worker = task.specs, task.worker
         if future.status == "cancelled":  # the scheduler lost, or restarted
             if self.client.status != "running":
                 raise self._lost("its runs were cancelled")
-            self._retry(spec, attempts, queue, done, "its task was cancelled")
+            for spec in reversed(specs):
+                self._retry(spec, attempts, queue, done, "its task was cancelled")
             return
         try:
             answer = future.result()
         except KilledWorker as exc:  # dask saw its workers die with it more than its allowed-failures
-            done(Outcome(spec.key, "killed", message=_why(exc), attempts=attempts[spec.key]))
+            for spec in specs:
+                done(Outcome(spec.key, "killed", message=_why(exc), attempts=attempts[spec.key]))
             return
         except Exception as exc:  # the worker could not take the task: no package, another version's code
             if self.client.status != "running":
                 raise self._lost(_why(exc)) from None
-            attempts[spec.key] -= 1
-            queue.appendleft(spec)
+            self._give_back(specs, attempts, queue)
             self._exclude(worker, f"cannot run turret-stab ({_why(exc)}; install turret-stab {self.version})")
             return
-        version, threads, outcome = answer[1:] if isinstance(answer, tuple) and len(answer) == 4 else ("?", None, None)
+        version, threads, outcomes, how = answer[1:] if isinstance(answer, tuple) and len(answer) == 5 else (
+            "?", None, None, "")  # fmt: skip
         problems = check_workers({worker: str(version)}, {worker: threads}, self.version)  # type: ignore[dict-item]
-        if not problems and isinstance(outcome, Outcome) and outcome.key == spec.key:
-            done(Outcome(**{**asdict(outcome), "attempts": attempts[spec.key]}))
+        if not problems and _answers(outcomes, specs) and isinstance(how, str):
+            for outcome in outcomes:
+                done(Outcome(**{**asdict(outcome), "attempts": attempts[outcome.key]}))
+            self.ran[how] = self.ran.get(how, 0) + len(specs)
             return
-        attempts[spec.key] -= 1
-        queue.appendleft(spec)
+        self._give_back(specs, attempts, queue)
         self._exclude(worker, problems[0].removeprefix(f"worker {worker} ") if problems else "gave an answer that is "
-                      "not a run's outcome")  # fmt: skip
+                      "not its runs' outcomes")  # fmt: skip
+
+    @staticmethod
+    def _give_back(specs: Sequence[RunSpec], attempts: dict[str, int], queue: deque[RunSpec]) -> None:
+        """Runs a worker did not run (or whose answer is not merged) go back to the front of the queue."""
+        for spec in reversed(specs):
+            attempts[spec.key] -= 1
+            queue.appendleft(spec)
+
+
+def _answers(outcomes: Any, specs: Sequence[RunSpec]) -> bool:
+    """Whether ``outcomes`` is a list of one :class:`Outcome` per spec, in their order."""
+    if not isinstance(outcomes, list) or len(outcomes) != len(specs):
+        return False
+    return all(isinstance(o, Outcome) and o.key == s.key for o, s in zip(outcomes, specs, strict=True))
