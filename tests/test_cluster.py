@@ -287,6 +287,56 @@ def test_a_killed_worker_costs_a_retry_and_a_stopped_one_a_timeout(tmp_path, ref
     assert f"run {timeouts[0]['key']} timeout: ran past its time limit" in err
 
 
+SLOW_SEED_2 = '''"""A worker on which each run of seed 2 has been in its batch 1,000 s longer than it has, after its
+first block: as if that block had taken 1,000 s, for that run alone."""
+import turret_stab.batch as b
+
+after_block = getattr(b, "_unslowed", b._BatchRun._after_block)  # dask may import a preload twice
+b._unslowed = after_block
+
+
+def slow(self, slot, run, *args):
+    if run.loop.scenario.seed == 2 and not getattr(run, "slowed", False):
+        run.started -= 1000.0
+        run.slowed = True
+    return after_block(self, slot, run, *args)
+
+
+b._BatchRun._after_block = slow
+'''
+
+
+@pytest.mark.processes
+def test_a_run_past_its_limit_in_a_workers_batch_is_timeout_and_the_worker_keeps_getting_runs(tmp_path, capsys,
+                                                                                             processes):  # fmt: skip
+    """On a worker whose runs of seed 2 take 1,000 s more (a preload moves their start), --run-timeout 500 with runs
+    of two blocks: those runs are timeout with the batch's message, stopped between their blocks by the worker's
+    batch (no chunk is overdue, the worker is not excluded), and every other run is the run made here."""
+    from turret_stab.batch import timeout_message
+
+    (tmp_path / "slow.py").write_text(SLOW_SEED_2)
+    study = ["compare", "paper_seeds", "--seeds", "3", "--duration", "1.5"]
+    assert main([*study, "--out", str(tmp_path / "here"), "--jobs", "1", "--executor", "local"]) == 0
+    with local_cluster(0) as lc, distributed.Client(lc) as client:
+        processes.append(dask_worker(lc.scheduler_address, "--nthreads", "1", "--preload", str(tmp_path / "slow.py"),
+                                     log=tmp_path / "slow.log"))  # fmt: skip
+        wait_for_workers(client, 1)
+        capsys.readouterr()
+        code = main([*study, "--out", str(tmp_path / "out"), "--cluster", lc.scheduler_address, "--run-timeout", "500"])
+    assert code == 4
+    records = {r["key"]: r for r in journal(tmp_path / "out")}
+    expected = {r["key"]: r for r in journal(tmp_path / "here")}
+    slow = {"feedback_alone/seed=2", "fig5/seed=2"}
+    assert set(records) == set(expected) and {k for k, r in records.items() if r["status"] == "timeout"} == slow
+    for key, record in records.items():
+        if key in slow:
+            assert record == {"key": key, "status": "timeout", "metrics": None, "message": timeout_message(500.0),
+                              "attempts": 1}  # fmt: skip
+        else:
+            assert record == expected[key], key
+    assert "gets no runs of this study" not in capsys.readouterr().err
+
+
 def execution_specs() -> list[execution.RunSpec]:
     from turret_stab.study import load_study, plan_runs
 
