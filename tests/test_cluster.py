@@ -201,7 +201,7 @@ def test_a_worker_runs_its_chunks_of_runs_as_batches_and_the_journal_is_that_of_
     the worker runs each chunk as one batch (its answers say so: DaskCluster.ran), and results.jsonl holds the
     header and the records of the same study run here one run after the other, byte for byte line by line (in
     the order they arrived), and the rows are the same. With batch=False each run goes alone and runs one by
-    one, to the same records."""
+    one, to the same records. Runs on the Python backend run one by one, said in one line."""
     from turret_stab.execution import InProcess
     from turret_stab.study import load_study, run_study
 
@@ -230,6 +230,16 @@ def test_a_worker_runs_its_chunks_of_runs_as_batches_and_the_journal_is_that_of_
             assert submitted == sizes and cluster.ran == {how: 6}
             mine, theirs = here.read_bytes().splitlines(), there.read_bytes().splitlines()
             assert mine[0] == theirs[0] and sorted(mine[1:]) == sorted(theirs[1:]) and len(mine) == 7
+        said: list[str] = []
+        cluster = DaskCluster(lc, warn=said.append)
+        try:  # runs that cannot be batch simulations: one by one on the worker, said once
+            run_study(study, duration=0.05, executor=cluster, backend="python")
+        finally:
+            cluster.close()
+        assert cluster.ran == {"one by one (a run is on the Python backend)": 6}
+        [line] = said
+        assert line.startswith("runs not in a batch on worker tcp://127.0.0.1:")
+        assert line.endswith(" (a run is on the Python backend): one by one instead")
 
 
 @pytest.mark.processes

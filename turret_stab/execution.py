@@ -946,7 +946,7 @@ class DaskCluster:
         self.batch = batch
         self.ran: dict[str, int] = {}
         """Runs whose outcome was merged, by how their worker ran them (:func:`run_chunk`: "batch", "one by
-        one", "one by one (why)")."""
+        one", "one by one (why)"); with ``batch``, each why is said once (``warn``)."""
         self.warn = warn if warn is not None else (lambda line: None)
         self.address = address if isinstance(address, str) else str(getattr(address, "scheduler_address", address))
         shown = f"--cluster {_cut(self.address)}"
@@ -1178,6 +1178,9 @@ class DaskCluster:
         if not problems and _answers(outcomes, specs) and isinstance(how, str):
             for outcome in outcomes:
                 done(Outcome(**{**asdict(outcome), "attempts": attempts[outcome.key]}))
+            if self.batch and how != "batch" and how not in self.ran:
+                why = how.removeprefix("one by one ")
+                self.warn(f"runs not in a batch on worker {worker} {why}: one by one instead")
             self.ran[how] = self.ran.get(how, 0) + len(specs)
             return
         self._give_back(specs, attempts, queue)
