@@ -94,6 +94,55 @@ def test_auto_falls_back_to_local_runs_with_one_line_and_batch_refuses():
         _batch(specs, mode="batch")
 
 
+def test_a_run_that_cannot_be_a_batch_simulation_late_in_the_study_sends_it_and_the_rest_to_local_workers():
+    """Runs are prepared as slots come free: two compiled runs, then one on the Python backend, then a compiled
+    one. auto: the first two in the batch, the third and the fourth on local workers, one line; every outcome
+    the serial run's. --executor batch: a ScenarioError naming the run and saying the two before it are kept."""
+    specs = [RunSpec(f"s{s}", FIG5, {"seed": s}, SHORT, backend="python" if s == 3 else "compiled")
+             for s in (1, 2, 3, 4)]  # fmt: skip
+    said: list[str] = []
+    executor = BatchExecutor(1, "auto", warn=said.append, slots=2)
+    got: dict = {}
+    try:
+        executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+        assert executor.fallback is not None and executor.reason == "a run is on the Python backend"
+    finally:
+        executor.close()
+    assert said == ["runs not in a batch (a run is on the Python backend): on local workers instead"]
+    assert sorted(got) == ["s1", "s2", "s3", "s4"]
+    for s in specs:
+        assert _same(got[s.key], perform(s)), s.key
+    kept: list[str] = []
+    with pytest.raises(ScenarioError, match=r"--executor batch: run s3 cannot be a batch simulation: a run is on "
+                       r"the Python backend \(the 2 runs before it ran and are kept\)"):  # fmt: skip
+        BatchExecutor(1, "batch", slots=2).execute(specs, lambda o: kept.append(o.key))
+    assert sorted(kept) == ["s1", "s2"]
+
+
+def test_each_distinct_model_is_compiled_once_its_validation_is_its_runs(monkeypatch):
+    """A Monte Carlo of four drawn unbalances, two seeds each (eight runs, four models): MuJoCo compiles the four
+    models once each (the runs' validation models, with the batch's userdata, are the runs' own) and one more,
+    the first run's without its drives, whose axes' names the parser reads for every run of that MJCF: five, not
+    three per run; and the outcomes are the serial runs'."""
+    from turret_stab.model import TurretModel
+
+    compiled: list[str] = []
+    original = TurretModel.load.__func__
+
+    def load(cls, *args, **kwargs):
+        compiled.append(repr(args[:2]))
+        return original(cls, *args, **kwargs)
+
+    specs = [RunSpec(f"u{u}-s{seed}", TWO_AXIS, {"seed": seed, "gun.unbalance": 0.02 * u}, 0.05, backend="compiled")
+             for u in range(4) for seed in (1, 2)]  # fmt: skip
+    monkeypatch.setattr(TurretModel, "load", classmethod(load))
+    got = _batch(specs, workers=1, slots=3)
+    assert len(compiled) == 5
+    monkeypatch.undo()
+    for s in specs:
+        assert _same(got[s.key], perform(s)), s.key
+
+
 STUDY = """name = "batch-check"
 kind = "monte_carlo"
 base = "{base}"
@@ -210,16 +259,16 @@ def test_a_simulation_mujoco_resets_is_diverged_with_the_serial_message_and_the_
     monkeypatch.chdir(tmp_path)
 
     def stiff(scenario):
-        tm = load_model(scenario, userdata=1)
+        tm = load_model(scenario, userdata=1, shared=False)  # (the seeds' shared model left alone)
         tm.model.jnt_stiffness[mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_JOINT, "hull_yaw")] = 1e14
         return tm
 
     original = batch._BatchRun.model
     unstable: dict[int, object] = {}
 
-    def model(self, scenario):
+    def model(self, scenario, validated):
         if scenario.seed != 2:
-            return original(self, scenario)
+            return original(self, scenario, validated)
         return unstable.setdefault(id(self), stiff(scenario))
 
     monkeypatch.setattr(batch._BatchRun, "model", model)

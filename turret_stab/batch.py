@@ -1,8 +1,13 @@
 """The batch executor: a study's runs as simulations of ``mujoco.batch`` in this process.
 
 ``turret-stab compare STUDY --executor batch`` (and ``auto``, the default, whenever every run can): the runs
-are grouped by model layout (the same MJCF, timestep and vehicle: the same MjData sizes), and each group
-steps as the simulations of one :class:`mujoco.batch.Batch` on ``--jobs`` threads that release the GIL.
+step as the simulations of one :class:`mujoco.batch.Batch` on ``--jobs`` threads that release the GIL, each
+run prepared (parsed, pre-checked, its model compiled: the validation's model, with the identity's userdata,
+is the run's) when a slot comes free, in the study's order (:class:`_Feed`), so the first runs start at once
+and nothing is held for runs to come. A run of another model layout (MJCF, timestep, vehicle: MjData's
+sizes) ends the batch and starts the next; the first run that cannot be a batch simulation sends itself and
+the runs after it to local workers (``auto``, one line saying why) or is a ScenarioError (``batch``), the
+runs before it kept.
 
 How the compiled callbacks serve every simulation. MuJoCo's callbacks are process-global and are not told
 which simulation they serve, so each simulation carries its identity in the last ``mjData.userdata`` value
@@ -19,7 +24,8 @@ time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread)
 
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
-(compiled once per distinct model and shared by its runs), the same kernels and per-block code.
+(compiled once per distinct model and shared by its runs; a run that writes into its model, MuJoCo's own
+friction, gets its own), the same kernels and per-block code.
 A run's time limit (``RunSpec.time_limit``: ``--run-timeout``, or :func:`~turret_stab.execution.time_limit` of
 its steps, as on local workers) counts the wall time since its slot was filled, checked after every block
 (MuJoCo's steps and the compiled callbacks are bounded loops: there is no worker to kill, and none is needed):
@@ -33,7 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -338,8 +344,9 @@ class Prepared:
 class BatchExecutor:
     """Runs specs as simulations of ``mujoco.batch`` on ``workers`` threads (:mod:`turret_stab.batch`).
 
-    ``mode`` "auto": if a run cannot be a batch simulation, ``warn`` gets one line saying why and every run
-    goes to :func:`~turret_stab.execution.local_executor` instead; "batch": that is a ScenarioError.
+    ``mode`` "auto": at the first run that cannot be a batch simulation, ``warn`` gets one line saying why and
+    it and every run after it go to :func:`~turret_stab.execution.local_executor` instead; "batch": that is a
+    ScenarioError (the runs before it have their outcomes).
     """
 
     def __init__(self, workers: int, mode: str = "auto", warn: Callable[[str], None] | None = None,
@@ -372,65 +379,109 @@ class BatchExecutor:
             return
         from .scenario import model_memo
 
-        start = time.perf_counter()
-        with model_memo():
-            runs, known = self._prepare(specs, done)
-        self.timings["prepare"] += time.perf_counter() - start
-        if runs is None:
-            return
-        for outcome in known:
-            done(outcome)
-        _BatchRun(runs, self.workers, self.slots, done, self.timings).run()
+        with model_memo(userdata=1):  # a run's validation model is its model (with the identity's userdata)
+            feed = _Feed(specs, done, self.timings)
+            while feed.more():
+                _BatchRun(feed, self.workers, self.slots, done, self.timings).run()
+            if feed.unbatchable is None:
+                return
+        spec, why = feed.unbatchable
+        if self.mode == "batch":
+            ran = f" (the {feed.started} runs before it ran and are kept)" if feed.started else ""
+            raise ScenarioError([f"--executor batch: run {spec.key} cannot be a batch simulation: {why}{ran}"])
+        self.reason = why
+        if self.warn is not None:
+            self.warn(f"runs not in a batch ({why}): on local workers instead")
+        self.fallback = local_executor(self.workers)
+        self.fallback.execute(feed.rest(), done)
 
-    def _prepare(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None]) -> tuple[list | None, list]:
-        """(the runs to batch and their scenarios, the outcomes known already); (None, []) if they went local."""
+
+class _Feed:
+    """A study's runs prepared one at a time, in order, as slots come free: each run parsed, pre-checked and its
+    model compiled when it is about to start (inside the executor's model memo, so the validation's model is
+    the run's), the outcomes known without running (plugins that fail, refused, error) given to ``done`` on the
+    way. A run of another model layout than the batch's ends the batch (it starts the next); the first run that
+    cannot be a batch simulation ends the feed (:attr:`unbatchable`; :meth:`rest` is it and the runs after)."""
+
+    def __init__(self, specs: Sequence[RunSpec], done: Callable[[Outcome], None], timings: dict[str, float]) -> None:
+        self.pending = deque(specs)
+        self.done, self.timings = done, timings
+        self.prepared = Prepared()
+        self.plugins: dict[tuple[str, ...], bool] = {}
+        self.carry: tuple[RunSpec, Any, Any] | None = None
+        """A prepared run waiting for the next batch (its layout differs from the last one's)."""
+        self.unbatchable: tuple[RunSpec, str] | None = None
+        """(the first run that cannot be a batch simulation, why), or None."""
+        self.started = 0
+        """Runs handed to a batch so far."""
+
+    def more(self) -> bool:
+        """Whether a batch can start: a prepared run is waiting, or one can be prepared."""
+        if self.carry is None and self.unbatchable is None:
+            self.carry = self._prepare_next()
+        return self.carry is not None
+
+    def next(self, layout: tuple | None) -> tuple[RunSpec, Any, Any] | None:
+        """The next run (spec, scenario, its model) of model layout ``layout`` (None: any), or None: none left, or
+        the next one is for another batch (kept for it)."""
+        start = time.perf_counter()
+        try:
+            if self.carry is None and self.unbatchable is None:
+                self.carry = self._prepare_next()
+            run = self.carry
+            if run is None or (layout is not None and layout_key(run[2].model) != layout):
+                return None
+            self.carry = None
+            self.started += 1
+            return run
+        finally:
+            self.timings["prepare"] += time.perf_counter() - start
+
+    def rest(self) -> list[RunSpec]:
+        """The runs not started: the one that could not be a batch simulation and those after it."""
+        first = [self.unbatchable[0]] if self.unbatchable is not None else []
+        return [*first, *self.pending]
+
+    def _prepare_next(self) -> tuple[RunSpec, Any, Any] | None:
         from .scenario import load_model
 
-        prepared = Prepared()
-        runs: list[tuple[RunSpec, Any, tuple]] = []
-        known: list[Outcome] = []
-        plugins: dict[tuple[str, ...], bool] = {}
-        for spec in specs:
-            if spec.plugins and not plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
-                known.append(perform(spec))  # its plugins fail to load: perform's outcome says how
+        while self.pending:
+            spec = self.pending.popleft()
+            if spec.plugins and not self.plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
+                self.done(perform(spec))  # its plugins fail to load: perform's outcome says how
                 continue
-            scenario, outcome = prepared.scenario(spec)
+            scenario, outcome = self.prepared.scenario(spec)
             if outcome is not None:
-                known.append(outcome)
+                self.done(outcome)
                 continue
             why = unbatchable(scenario, spec.backend)
             if why is not None:
-                if self.mode == "batch":
-                    raise ScenarioError([f"--executor batch: run {spec.key} cannot be a batch simulation: {why}"])
-                self.reason = why
-                if self.warn is not None:
-                    self.warn(f"runs not in a batch ({why}): on local workers instead")
-                self.fallback = local_executor(self.workers)
-                self.fallback.execute(specs, done)
-                return None, []
-            runs.append((spec, scenario, layout_key(load_model(scenario).model, userdata=1)))  # (its validation's)
-        return runs, known
+                self.unbatchable = (spec, why)
+                return None
+            return spec, scenario, load_model(scenario, userdata=1)
+        return None
 
 
 class _BatchRun:
-    """One :meth:`BatchExecutor.execute`: the runs by model layout, each group one batch of refilled slots."""
+    """One batch: the feed's runs of one model layout in slots refilled as runs end."""
 
-    def __init__(self, runs: list[tuple[RunSpec, Any, tuple]], workers: int, slots: int,
-                 done: Callable[[Outcome], None], timings: dict[str, float]) -> None:  # fmt: skip
-        self.workers, self.slots, self.done, self.timings = workers, slots, done, timings
+    def __init__(self, feed: _Feed, workers: int, slots: int, done: Callable[[Outcome], None],
+                 timings: dict[str, float]) -> None:  # fmt: skip
+        self.feed, self.workers, self.slots, self.done, self.timings = feed, workers, slots, done, timings
         self.models: OrderedDict[str, Any] = OrderedDict()
-        self.groups: dict[tuple, list[tuple[RunSpec, Any]]] = {}
-        for spec, scenario, layout in runs:
-            self.groups.setdefault(layout, []).append((spec, scenario))
 
-    def model(self, scenario) -> Any:
-        """The scenario's compiled model (with the identity's userdata), compiled once while it is in use."""
+    def model(self, scenario, validated: Any) -> Any:
+        """The run's compiled model: ``validated`` (its validation's, with the identity's userdata), or, for a run
+        that writes into its model (MuJoCo's own friction), one of its own, compiled once while it is in use."""
+        from .friction import MujocoFrictionloss
         from .scenario import load_model
 
+        if not any(isinstance(a.friction, MujocoFrictionloss) for a in scenario.axes):
+            return validated
         key = model_key(scenario)
         tm = self.models.get(key)
         if tm is None:
-            tm = self.models[key] = load_model(scenario, userdata=1)
+            tm = self.models[key] = load_model(scenario, userdata=1, shared=False)
             while len(self.models) > MODEL_CACHE:
                 self.models.popitem(last=False)
         else:
@@ -438,10 +489,11 @@ class _BatchRun:
         return tm
 
     def run(self) -> None:
-        for group in self.groups.values():
-            self._run_group(group)
+        first = self.feed.next(None)
+        if first is not None:
+            self._run_group(first)
 
-    def _run_group(self, group: list[tuple[RunSpec, Any]]) -> None:
+    def _run_group(self, first_run: tuple[RunSpec, Any, Any]) -> None:
         import mujoco.batch as mb
 
         from .jitcache import load
@@ -450,9 +502,11 @@ class _BatchRun:
         from .model import installed_callbacks
 
         compiled = load()[0]
-        queue = list(reversed(group))
-        nsim = min(self.slots, len(group))
-        first = self.model(group[0][1]).model
+        waiting: list[tuple[RunSpec, Any, Any]] = [first_run]
+        nsim = min(self.slots, 1 + len(self.feed.pending))  # at most the runs left
+        first = first_run[2].model
+        layout = layout_key(first)
+        more = True
         batch = mb.Batch(first, nsim, nthread=self.workers, persistent=True)
         models: list[mujoco.MjModel] = [first] * nsim
         rows = np.zeros(nsim * ROW, dtype=np.int64)
@@ -467,10 +521,15 @@ class _BatchRun:
             while True:
                 refilled = False
                 clock = time.perf_counter()
+                prepared_before = self.timings["prepare"]
                 for slot in range(nsim):
-                    if slots[slot] is None and queue:
-                        spec, scenario = queue.pop()
-                        tm = self.model(scenario)
+                    if slots[slot] is None and more and not waiting:
+                        got = self.feed.next(layout)
+                        more = got is not None
+                        waiting += [got] if more else []
+                    if slots[slot] is None and waiting:
+                        spec, scenario, validated = waiting.pop()
+                        tm = self.model(scenario, validated)
                         try:
                             loop = ClosedLoop(scenario, turret=tm)
                         except Exception as exc:  # as perform: any failure of one run is its outcome
@@ -490,6 +549,7 @@ class _BatchRun:
                         slots[slot] = _Run(spec, loop, MetricsAccumulator(scenario))
                         refilled = True
                 clock = self._lap("runs", clock)
+                self.timings["runs"] -= self.timings["prepare"] - prepared_before  # (the feed's time is its own)
                 if not any(slots):
                     return
                 if refilled:

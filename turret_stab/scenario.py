@@ -442,10 +442,20 @@ def document_inputs(doc: dict, source: str) -> list[tuple[str, Path]]:
     return files
 
 
-def load_model(scenario: Scenario, userdata: int = 0) -> TurretModel:
+def load_model(scenario: Scenario, userdata: int = 0, shared: bool = True) -> TurretModel:
     """The scenario's compiled model: its MJCF with the vehicle's suspension, the gun's unbalance and the
-    axes' compliant drives (``userdata``: more ``mjData.userdata`` values, :meth:`TurretModel.load`)."""
-    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes), userdata)
+    axes' compliant drives (``userdata``: more ``mjData.userdata`` values, :meth:`TurretModel.load`).
+    ``shared=False``: a model of its own even inside :func:`model_memo` (for a run that writes into it)."""
+    drives = _drives(scenario.axes)
+    if not shared and _MEMO:
+        _MEMO.append({})
+        _MEMO_USERDATA.append(_MEMO_USERDATA[-1])
+        try:
+            return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, drives, userdata)
+        finally:
+            _MEMO.pop()
+            _MEMO_USERDATA.pop()
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, drives, userdata)
 
 
 def _drives(axes: Any) -> dict[str, DriveSpec]:
@@ -455,19 +465,25 @@ def _drives(axes: Any) -> dict[str, DriveSpec]:
 
 _MEMO: list[dict[str, TurretModel]] = []
 """The models compiled inside :func:`model_memo` (innermost last), by what they were compiled from."""
+_MEMO_USERDATA: list[int] = []
+"""The userdata values every model of the memo (innermost last) has at least."""
 MEMO_SIZE = 64
 
 
 @contextmanager
-def model_memo() -> Iterator[None]:
+def model_memo(userdata: int = 0) -> Iterator[None]:
     """Inside the block, a model compiled for validation or a pre-check from the same inputs (MJCF, timestep,
     vehicle, gun, drives) is compiled once and shared (the batch executor parses many runs of one model). Only
-    for readers: a run that writes into its model (MuJoCo's own friction does) gets its own."""
+    for readers: a run that writes into its model (MuJoCo's own friction does) gets its own
+    (``load_model(..., shared=False)``). ``userdata``: every model compiled in the block has at least that many
+    more userdata values (the batch's identity slot: a run's validation model is then its model)."""
     _MEMO.append({})
+    _MEMO_USERDATA.append(userdata)
     try:
         yield
     finally:
         _MEMO.pop()
+        _MEMO_USERDATA.pop()
 
 
 def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None,
@@ -476,6 +492,7 @@ def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[st
 
     key = None
     if _MEMO:
+        userdata = max(userdata, _MEMO_USERDATA[-1])
         suspended = getattr(hull, "kind", "") == "terrain"
         key = repr((str(sim.model), sim.timestep, suspended, vehicle, gun, sorted((drives or {}).items()), userdata))
         if key in _MEMO[-1]:
