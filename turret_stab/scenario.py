@@ -869,7 +869,17 @@ def parse_toml(text: str, source: str) -> dict:
     """A TOML document from ``text``, or :class:`ScenarioError`: syntax errors with their line and
     column, documents nested deeper than :data:`MAX_NESTING`. A new copy each call (the last
     :data:`PARSED_CACHE` texts parsed are kept: a study parses its base once per run)."""
-    return copy.deepcopy(_parsed(text, source))
+    return copy_document(_parsed(text, source))
+
+
+def copy_document(value: Any) -> Any:
+    """A copy of a TOML document (or value): new dicts and lists all the way down, the scalars shared (strings,
+    numbers, booleans and dates are immutable). ``copy.deepcopy`` without its memo: four times as fast."""
+    if isinstance(value, dict):
+        return {k: copy_document(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [copy_document(v) for v in value]
+    return value
 
 
 PARSED_CACHE = 32
@@ -897,7 +907,7 @@ def apply_overrides(doc: dict, overrides: dict[str, Any]) -> dict:
     """
     if not isinstance(overrides, dict):
         raise ScenarioError([f"overrides: expected a table of dotted keys (got {short_repr(overrides)})"])
-    out = copy.deepcopy(doc)
+    out = copy_document(doc)
     for dotted, value in overrides.items():
         if not isinstance(dotted, str) or not dotted or any(not part for part in dotted.split(".")):
             raise ScenarioError([f'override {short_repr(dotted)}: expected a dotted key such as "sim.timestep"'])
