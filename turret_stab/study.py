@@ -37,15 +37,12 @@ A variant with no noise on any channel is deterministic: it runs once and its st
 from __future__ import annotations
 
 import contextlib
-import csv
 import dataclasses
 import difflib
 import itertools
 import json
 import math
 import os
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -54,7 +51,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from .errors import ScenarioError, name_problems, short_repr
-from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor, time_limit
+from .execution import Executor, JournaledRuns, ProgressLine, RunSpec, fingerprint, local_executor
 from .inputs import MAX_MJCF_BYTES, MAX_RECORDED_BYTES, MAX_TOML_BYTES, digest, study_base
 from .model import TurretModel
 from .params import KeyDoc, is_finite_number
@@ -71,10 +68,13 @@ from .scenario import (
 )
 from .shipped import other_kind, resolve
 from .stats import MIN_SEEDS, Summary, summarize
+from .studyio import chart_unit, run_time_limit, scalar_metrics, write_text
+from .studyio import save_figure as _save
+from .studyio import write_csv as _write_csv
 from .sweep import SweepAxis, draw_sweep, draw_sweep_map, key_unit, parse_sweep, sweep_variants
 from .tune import TUNE_KEYS, TuneSettings, format_tune, parse_tune, run_tune, write_tune_results
 from .uncertainty import Uncertain, lookup, parse_uncertain
-from .units import is_positive, metric_unit
+from .units import is_positive
 
 STUDY_KEYS = (
     "name", "description", "kind", "base", "reference", "seeds", "factors", "variant", "uncertain", "sweep", "metric",
@@ -518,16 +518,6 @@ def run_key(variant: Variant, seed: int) -> str:
     return f"{variant.name}/seed={seed}"
 
 
-def run_time_limit(base: Path, overrides: dict[str, Any], duration: float | None, run_timeout: float | None) -> float:
-    """The wall-clock limit (s) of a run of ``base`` with ``overrides``: ``run_timeout`` (``--run-timeout``) or
-    :func:`~turret_stab.execution.time_limit` of its MuJoCo steps."""
-    if run_timeout is not None:
-        return run_timeout
-    scenario = load_scenario(base, overrides)
-    steps = math.ceil((duration or scenario.duration) / scenario.sim.timestep)
-    return time_limit(steps)
-
-
 def plan_runs(
     study: Study,
     duration: float | None = None,
@@ -641,31 +631,6 @@ def failed_runs(rows: Any) -> list[str]:
     return [f"{r['variant']} seed {x['seed']}: {x['status']}: {x['message']}" for r in rows for x in r["failures"]]
 
 
-METRIC_COLUMNS = (
-    "rate_rms", "rate_peak", "angle_rms", "angle_peak", "control_rms", "hull_tracking_error", "isolation_db",
-    "gyro_noise_rms", "gyro_noise_angle_rms",
-)  # fmt: skip
-
-
-def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
-    """Every scalar metric of a run: the top-level ones and ``<observer>.<metric>``; for a two-axis run
-    ``los.<metric>``, ``hull.<metric>``, ``<axis>.<metric>`` and ``<axis>.<observer>.<metric>``."""
-    if "axes" not in metrics:
-        out: dict[str, float | None] = {k: metrics[k] for k in METRIC_COLUMNS}
-        for name, obs in metrics["observers"].items():
-            out.update({f"{name}.{k}": v for k, v in obs.items()})
-        return out
-    out = {f"{section}.{k}": v for section in ("los", "hull") for k, v in metrics[section].items()}
-    for axis, values in metrics["axes"].items():
-        for key, value in values.items():
-            if key == "observers":
-                for name, obs in value.items():
-                    out.update({f"{axis}.{name}.{k}": v for k, v in obs.items()})
-            else:
-                out[f"{axis}.{key}"] = value
-    return out
-
-
 def headline_metrics(rows: list[dict[str, Any]]) -> tuple[str, ...]:
     """The metrics a study's table, charts and paired ratios show: the paper's rate_rms and angle_rms, or
     a two-axis run's line-of-sight accuracy (1-sigma, both axes) and each axis's rate_rms."""
@@ -775,37 +740,6 @@ def sweep_units(study: Study) -> tuple[str, ...]:
     return tuple(key_unit(scenario, a.key) for a in study.sweep)
 
 
-@contextmanager
-def _beside(path: Path) -> Iterator[Path]:
-    """A hidden ``.NAME.partial`` beside ``path`` to write, renamed to ``path`` when the block succeeds and
-    removed if it fails or is interrupted: a reader never sees half a file, and nothing is left behind."""
-    partial = path.with_name(f".{path.name}.partial")
-    try:
-        yield partial
-        partial.replace(path)
-    finally:
-        partial.unlink(missing_ok=True)
-
-
-def write_text(path: Path, text: str) -> None:
-    """``text`` written beside ``path`` and renamed into place (UTF-8, see :func:`_beside`)."""
-    with _beside(path) as partial:
-        partial.write_text(text, encoding="utf-8")
-
-
-def _save(fig: Figure, path: Path) -> None:
-    with _beside(path) as partial:
-        fig.savefig(partial, dpi=110, format="png")
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    columns = list(dict.fromkeys(k for r in rows for k in r))
-    with _beside(path) as partial, partial.open("w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def _group_of(study: Study, row: dict[str, Any]) -> str:
     """The row's levels of every factor but the first, joined: its group in tables and charts."""
     first = study.factors[0] if study.factors else None
@@ -819,12 +753,6 @@ def _groups(study: Study, rows: list[dict[str, Any]]) -> tuple[list[str], list[s
     bars = list(dict.fromkeys(bar for bar, _ in table))
     groups = list(dict.fromkeys(group for _, group in table))
     return bars, groups, table
-
-
-def chart_unit(metric: str) -> tuple[str, float]:
-    """(unit, scale from the stored value) a chart or table shows ``metric`` in
-    (:func:`turret_stab.units.metric_unit`: mrad/s, mrad, N m, ...)."""
-    return metric_unit(metric)
 
 
 def few_seeds_note(seeds: int, noisy: bool) -> str:

@@ -38,6 +38,8 @@ from typing import Any
 
 from .errors import ScenarioError, name_problems, short_repr
 from .params import KeyDoc, is_finite_number, is_number
+from .studyio import chart_unit, run_time_limit, scalar_metrics, write_csv, write_text
+from .studyio import save_figure as _save
 from .units import is_positive
 
 SPACE_TYPES = ("float", "int", "choice")
@@ -219,7 +221,6 @@ def sampler_study(settings: TuneSettings) -> Any:
 def _trial_record(number: int, params: dict[str, Any], outcomes: list[Any], seeds: list[int], metric: str) -> dict:
     """A trial as results.json keeps it: state, the metric per seed, its summary and any failures."""
     from .stats import summarize
-    from .study import scalar_metrics
 
     failures = [{"seed": s, "status": o.status, "message": o.message} for s, o in zip(seeds, outcomes, strict=True)
                 if not o.ok]  # fmt: skip
@@ -251,7 +252,6 @@ def run_tune(
     from .execution import RunSpec, time_limit
     from .scenario import load_scenario
     from .stats import summarize
-    from .study import run_time_limit, scalar_metrics
 
     settings: TuneSettings = study.tune
     sampler = sampler_study(settings)
@@ -355,13 +355,11 @@ def write_tune_results(study: Any, doc: dict[str, Any], out: Any) -> list[str]:
     complete trials) and results.json in ``out``; returns the names written, in that order."""
     import json
 
-    from .study import _save, _write_csv, chart_unit, write_text
-
     keys = [d.key for d in study.tune.space]
     rows = [{"number": t["number"], "state": t["state"], **{k: t["params"].get(k) for k in keys}, "value": t["value"],
              "std": t["summary"]["std"], "message": "; ".join(f["message"] for f in t["failures"][:1])}
             for t in doc["trials"]]  # fmt: skip
-    _write_csv(out / "trials.csv", rows)
+    write_csv(out / "trials.csv", rows)
     written = ["trials.csv"]
     if doc["best"] is not None:
         write_text(out / "best.toml", best_scenario_text(study, doc["best"]))
@@ -425,7 +423,6 @@ def draw_importance(importance: dict[str, float], metric: str) -> Any:
 
 def format_tune(study: Any, doc: dict[str, Any]) -> str:
     """The printed summary: trials by state, the best trial against the start, and the validation."""
-    from .study import chart_unit
 
     unit, scale = chart_unit(study.metric)
     states = {s: sum(t["state"] == s for t in doc["trials"]) for s in ("complete", "infeasible", "failed")}
