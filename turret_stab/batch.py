@@ -7,12 +7,13 @@ steps as the simulations of one :class:`mujoco.batch.Batch` on ``--jobs`` thread
 How the compiled callbacks serve every simulation. MuJoCo's callbacks are process-global and are not told
 which simulation they serve, so each simulation carries its identity in the last ``mjData.userdata`` value
 (slot + 1; the model is compiled with one more userdata value, which the engine never reads). The two
-``cfunc`` s here (:func:`batch_callbacks`) read it, look up that slot's row of :data:`TABLE` (the
-addresses of the run's ``ints``, ``floats`` and ``state`` arrays built by
-:class:`turret_stab.compiled.CompiledCallbacks`, exactly as for a single run), write the addresses of the
-MjData arrays MuJoCo called them with into the run's ``ints`` (the batch's thread or simulation MjData, not
-the run's own), and call the same cached kernels. A slot of 0 (a simulation MuJoCo reset after an
-instability, which clears userdata) or an empty row makes the callbacks do nothing. Nothing per run runs
+``cfunc`` s here (:func:`batch_callbacks`) read it, look up that slot's run in :data:`TABLE` (the address
+of the run's :data:`~turret_stab.plan.RUN` record, the plan built by
+:class:`turret_stab.compiled.CompiledCallbacks` exactly as for a single run), write the addresses of the
+MjData arrays MuJoCo called them with into the record's fields of the same names
+(:data:`~turret_stab.plan.BOUND`: the batch's thread or simulation MjData, not the run's own), and call the
+same cached kernels. A slot of 0 (a simulation MuJoCo reset after an instability, which clears userdata) or
+an empty row makes the callbacks do nothing. Nothing per run runs
 in Python inside a block of steps; between blocks each run does what :meth:`ClosedLoop.run` does (its
 noise and commands for the next block, its checks, its metrics), one block (1 s of samples) per run at a
 time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread).
@@ -38,6 +39,7 @@ import numpy as np
 from . import interrupts
 from .errors import ScenarioError, SimulationError
 from .execution import Outcome, RunSpec, local_executor
+from .plan import BOUND, STATUS_OK, _reset_error, raise_status
 
 EXECUTORS = ("auto", "batch", "local")
 """``--executor`` values: batch when every run can (auto), batch or a ScenarioError, spawned processes."""
@@ -52,22 +54,17 @@ commands, checks, metrics), and MuJoCo's batch steps with the compiled callbacks
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
-# TABLE: header, then (ints slot, byte offset in mjData) pairs of the MjData arrays bound at each call.
-B_ROWS, B_NSIM, B_USERDATA, B_USERDATA_INDEX, B_TEN_LENGTH, B_TEN_VELOCITY, B_NBOUND, B_FOREIGN, B_HEADER = range(9)
-ROW = 6
-"""Per slot (in the rows array at TABLE[B_ROWS]): ints address, n ints, floats address, n, state address, n."""
-BOUND = ("qvel", "qpos", "ctrl", "qfrc_passive", "sensordata", "qfrc_constraint", "qfrc_damper", "qacc",
-         "qfrc_bias", "xmat")  # fmt: skip
-"""MjData arrays the kernels address through ``ints`` (their slots are :data:`BOUND_SLOTS`)."""
-TABLE = np.zeros(B_HEADER + 2 * len(BOUND), dtype=np.int64)
+BATCH = np.dtype(
+    [("rows", np.int64), ("nsim", np.int64), ("userdata", np.int64), ("userdata_index", np.int64),
+     ("foreign", np.int64)] + [(name, np.int64) for name in BOUND],
+    align=True,
+)  # fmt: skip
+"""The batch's table: the address of the slots' rows (one RUN record address per slot, 0: empty) and their
+number, where the identity is (mjData.userdata's byte offset in mjData, the value's index), the calls for a
+slot outside the batch, and the byte offset in mjData of each :data:`~turret_stab.plan.BOUND` array pointer."""
+TABLE = np.zeros(1, BATCH)
 """The process's batch table (allocated once: the callbacks are compiled around its address)."""
 _rows_kept: list[np.ndarray] = []
-
-
-def _bound_slots(compiled) -> tuple[int, ...]:
-    c = compiled
-    return (c.I_QVEL, c.I_QPOS, c.I_CTRL, c.I_QFRC, c.I_SENSOR, c.I_CONSTRAINT, c.I_DAMPER, c.I_QACC, c.I_BIAS,
-            c.I_XMAT)  # fmt: skip
 
 
 _OFFSETS: dict[str, int] = {}
@@ -100,7 +97,7 @@ def data_offsets(d: mujoco.MjData) -> dict[str, int]:
         if qpos_word > 1 << 22:
             raise RuntimeError("mjData.qpos not found in mjData")
     found = {}
-    for name in (*BOUND, "ten_length", "ten_velocity", "userdata"):
+    for name in (*BOUND, "userdata"):
         index = names.index(name)
         if any(names[i] == "signature" for i in range(first, index)):
             raise RuntimeError(f"mjData.{name} is not among the struct's array pointers")
@@ -124,16 +121,16 @@ _CALLBACKS: list[Any] = []
 
 
 def _compile_callbacks() -> tuple[Any, Any]:
+    import numba
     import numpy as np
     from numba import carray, cfunc, njit, types
 
     from .jitcache import load
 
     compiled = load()[0]
-    as_pointer, doubles = compiled._as_pointer, compiled._doubles
-    vehicle_at, terrain = compiled.I_VEHICLE_AT, compiled.VEHICLE_TERRAIN
-    i_vehicle, v_length, v_velocity = compiled.I_VEHICLE, compiled.V_TEN_LENGTH, compiled.V_TEN_VELOCITY
-    table, n_table = TABLE.ctypes.data, TABLE.size
+    as_pointer, doubles, records = compiled._as_pointer, compiled._doubles, compiled._records
+    batch_t, run_t = numba.from_dtype(BATCH), compiled.RUN_T
+    table = TABLE.ctypes.data
 
     @njit(nogil=True, error_model="numpy")
     def word(address):
@@ -144,26 +141,23 @@ def _compile_callbacks() -> tuple[Any, Any]:
 
         @cfunc(types.void(types.intp, types.intp), nogil=True, error_model="numpy")
         def callback(model, data):
-            t = carray(as_pointer(table), n_table, np.int64)
-            slot = int(doubles(word(data + t[B_USERDATA]), t[B_USERDATA_INDEX] + 1)[t[B_USERDATA_INDEX]]) - 1
+            t = carray(records(table, batch_t), 1)[0]
+            slot = int(doubles(word(data + t.userdata), t.userdata_index + 1)[t.userdata_index]) - 1
             if slot < 0:  # a simulation MuJoCo reset (userdata cleared): its run is over
                 return
-            if slot >= t[B_NSIM]:
-                t[B_FOREIGN] += 1
+            if slot >= t.nsim:
+                t.foreign += 1
                 return
-            rows = carray(as_pointer(t[B_ROWS]), t[B_NSIM] * ROW, np.int64)
-            r = slot * ROW
-            ints = rows[r]
-            if ints == 0:
+            address = carray(as_pointer(t.rows), t.nsim, np.int64)[slot]
+            if address == 0:
                 return
-            iv = carray(as_pointer(ints), rows[r + 1], np.int64)
-            for q in range(t[B_NBOUND]):
-                iv[t[B_HEADER + 2 * q]] = word(data + t[B_HEADER + 2 * q + 1])
-            if iv[i_vehicle] == terrain:
-                at = iv[vehicle_at]
-                iv[at + v_length] = word(data + t[B_TEN_LENGTH])
-                iv[at + v_velocity] = word(data + t[B_TEN_VELOCITY])
-            call(data, ints, rows[r + 1], rows[r + 2], rows[r + 3], rows[r + 4], rows[r + 5])
+            run = carray(records(address, run_t), 1)[0]  # the MjData arrays of this call (plan.BOUND)
+            run.qvel, run.qpos, run.ctrl = word(data + t.qvel), word(data + t.qpos), word(data + t.ctrl)
+            run.qfrc_passive, run.sensordata = word(data + t.qfrc_passive), word(data + t.sensordata)
+            run.qfrc_constraint, run.qfrc_damper = word(data + t.qfrc_constraint), word(data + t.qfrc_damper)
+            run.qacc, run.qfrc_bias, run.xmat = word(data + t.qacc), word(data + t.qfrc_bias), word(data + t.xmat)
+            run.ten_length, run.ten_velocity = word(data + t.ten_length), word(data + t.ten_velocity)
+            call(data, address)
 
         return callback
 
@@ -399,24 +393,22 @@ class _BatchRun:
     def _run_group(self, group: list[tuple[RunSpec, Any]]) -> None:
         import mujoco.batch as mb
 
-        from .jitcache import load
         from .loop import ClosedLoop
         from .metrics import MetricsAccumulator
         from .model import installed_callbacks
 
-        compiled = load()[0]
         queue = list(reversed(group))
         nsim = min(self.slots, len(group))
         first = self.model(group[0][1]).model
         batch = mb.Batch(first, nsim, nthread=self.workers, persistent=True)
         models: list[mujoco.MjModel] = [first] * nsim
-        rows = np.zeros(nsim * ROW, dtype=np.int64)
+        rows = np.zeros(nsim, dtype=np.int64)  # each slot's RUN record address (0: empty)
         _rows_kept[:] = [rows]
         slots: list[_Run | None] = [None] * nsim
         userdata = batch.bind("userdata")
         ud_index = first.nuserdata - 1
         passive, control = batch_callbacks()
-        bound = _bound_slots(compiled)
+        table = TABLE[0]
         TABLE[:] = 0
         try:
             while True:
@@ -439,9 +431,7 @@ class _BatchRun:
                                            mujoco.mjtState.mjSTATE_INTEGRATION)  # fmt: skip
                         userdata[slot, ud_index] = slot + 1
                         models[slot] = tm.model
-                        rows[slot * ROW : (slot + 1) * ROW] = (native.ints.ctypes.data, native.ints.size,
-                                                               native.floats.ctypes.data, native.floats.size,
-                                                               native.state.ctypes.data, native.state.size)  # fmt: skip
+                        rows[slot] = native.plan.address
                         slots[slot] = _Run(spec, loop, MetricsAccumulator(scenario))
                         refilled = True
                 clock = self._lap("runs", clock)
@@ -449,12 +439,10 @@ class _BatchRun:
                     return
                 if refilled:
                     batch.set_models(models)
-                    TABLE[B_ROWS], TABLE[B_NSIM] = rows.ctypes.data, nsim
-                    TABLE[B_USERDATA], TABLE[B_USERDATA_INDEX] = offsets["userdata"], ud_index
-                    TABLE[B_TEN_LENGTH], TABLE[B_TEN_VELOCITY] = offsets["ten_length"], offsets["ten_velocity"]
-                    TABLE[B_NBOUND] = len(BOUND)
-                    for q, (slot_index, name) in enumerate(zip(bound, BOUND, strict=True)):
-                        TABLE[B_HEADER + 2 * q], TABLE[B_HEADER + 2 * q + 1] = slot_index, offsets[name]
+                    table["rows"], table["nsim"] = rows.ctypes.data, nsim
+                    table["userdata"], table["userdata_index"] = offsets["userdata"], ud_index
+                    for name in BOUND:
+                        table[name] = offsets[name]
                 by_nstep: dict[int, list[int]] = {}
                 for slot, run in enumerate(slots):
                     if run is None:
@@ -465,7 +453,7 @@ class _BatchRun:
                     except Exception as exc:  # as perform: any failure of one run is its outcome
                         interrupts.check()
                         self.done(_failure(run.spec, exc))
-                        rows[slot * ROW] = 0
+                        rows[slot] = 0
                         slots[slot] = None
                         continue
                     run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control, loop.n_steps - run.done)
@@ -483,25 +471,25 @@ class _BatchRun:
                     if messages:
                         self._attribute(batch, ids, before, messages, slots)
                 clock = self._lap("steps", clock)
-                if TABLE[B_FOREIGN]:
-                    raise RuntimeError(f"the batch callbacks were called {int(TABLE[B_FOREIGN])} times with a "
+                if table["foreign"]:
+                    raise RuntimeError(f"the batch callbacks were called {int(table['foreign'])} times with a "
                                        "simulation outside the batch")  # fmt: skip
                 for slot, run in enumerate(slots):
                     if run is None:
                         continue
                     try:
-                        over = self._after_block(slot, run, batch, failed.get(slot), compiled)
+                        over = self._after_block(slot, run, batch, failed.get(slot))
                     except Exception as exc:  # as perform: any failure of one run is its outcome
                         interrupts.check()
                         self.done(_failure(run.spec, exc))
                         over = True
                     if over:
-                        rows[slot * ROW] = 0
+                        rows[slot] = 0
                         slots[slot] = None
                 self._lap("blocks", clock)
                 interrupts.check()
         finally:
-            TABLE[B_ROWS] = TABLE[B_NSIM] = 0
+            table["rows"] = table["nsim"] = 0
             del batch
 
     def _lap(self, phase: str, since: float) -> float:
@@ -523,22 +511,22 @@ class _BatchRun:
             owner = next((i for i in rose if any(message.startswith(t) for t in texts[i])), rose[0])
             slots[owner].messages.append(message)
 
-    def _after_block(self, slot: int, run: _Run, batch, error: str | None, compiled) -> bool:
+    def _after_block(self, slot: int, run: _Run, batch, error: str | None) -> bool:
         """What :meth:`ClosedLoop.run` does after a block, for the run in ``slot``; True if the run is over."""
         loop = run.loop
         sim = loop.scenario.sim
         if error is not None:
             self.done(Outcome(run.spec.key, "error", message=f"MuJoCo: {error}"))
             return True
-        state = loop.native.state
+        plan = loop.native.plan
         try:
             try:
-                if state[compiled.X_STATUS] != compiled.STATUS_OK:
-                    compiled._raise_status(state, loop)
+                if plan.status() != STATUS_OK:
+                    raise_status(plan.run[0], loop)
                 counts = batch.warning[slot]
-                last = state[compiled.X_LAST_SAMPLE]
+                last = plan.last_sample()
                 if last > 0 and any(counts[int(k), 1] > 0 for k in INSTABILITY):  # the loop's reset check
-                    raise compiled._reset_error(last * sim.period)
+                    raise _reset_error(last * sim.period)
                 time = float(batch.bind("time")[slot])
                 for kind in INSTABILITY:
                     number, info = int(counts[int(kind), 1]), int(counts[int(kind), 0])

@@ -60,7 +60,7 @@ class CompileError(RuntimeError):
 
 def cache_dir() -> Path:
     """The folder of numba's on-disk cache for the compiled backend, named by a digest of
-    ``compiled.py``'s and the kernels' source and of numba's version.
+    ``compiled.py``'s, the plan's (its record types) and the kernels' source and of numba's version.
 
     numba's own cache checks only the source file of the function it caches, but the callbacks inline
     the kernels of another file: a cache keyed by both cannot serve callbacks built on older kernels.
@@ -70,7 +70,7 @@ def cache_dir() -> Path:
 
     here = Path(__file__).parent
     digest = hashlib.sha256(numba.__version__.encode())
-    for source in (here / "kernels.py", here / "compiled.py"):
+    for source in (here / "kernels.py", here / "plan.py", here / "compiled.py"):
         digest.update(source.read_bytes())
     base = os.environ.get("NUMBA_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
     return Path(base) / "turret_stab" / f"compiled-{digest.hexdigest()[:16]}"

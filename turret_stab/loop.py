@@ -43,6 +43,16 @@ from .errors import ScenarioError, SimulationError
 from .interrupts import check, deferred
 from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque, shaft_torque
 from .model import AxisModel, TurretModel, installed_callbacks
+from .plan import (  # what the loop shares with the compiled backend (which never imports the loop)
+    RATE_LIMIT,
+    SAMPLED_COLUMNS,
+    SECANT_LIMIT,
+    SECANT_MIN_COS,
+    STEP_ROUNDING,
+    TORQUE_LIMIT,
+    _divergence,
+    _reset_error,
+)
 from .scenario import AxisSpec, Scenario, load_model
 from .sensors import CHANNELS, NoiseSource, gyro_filter_gain
 from .trace import AxisTrace, Trace
@@ -60,21 +70,8 @@ MAX_BLOCK_STEPS = 100_000
 """... but at most this many MuJoCo steps per block, so a block's arrays stay small (a few MB)
 whatever the timestep."""
 
-STEP_ROUNDING = 0.25
-"""The step index is ``floor(d.time / timestep + 0.25)``: MuJoCo accumulates ``d.time`` by repeated
-addition, which drifts from n * timestep (by 2e-3 steps after 1e7 steps at 1e-4 s; an offset of
-1e-6 steps failed after 2.86e6 steps), while RK4's half-step stages still map to their own step."""
-
-RATE_LIMIT = 1e3
-"""rad/s: a turret rate beyond this (or not finite) stops the run as diverged."""
-TORQUE_LIMIT = 1e6
-"""N m: a motor torque beyond this (or not finite) stops the run as diverged."""
 ESTIMATE_LIMIT = 1e6
 """N m or rad/s: an observer estimate beyond this (or not finite) stops the run as diverged."""
-SECANT_LIMIT = 1.0
-"""rad: the elevation up to which the gun-referenced azimuth loop applies its secant ``1 / cos(el)`` (1.85 at
-the limit); beyond it the run stops (a traverse drive cannot turn the bore near the zenith)."""
-SECANT_MIN_COS = math.cos(SECANT_LIMIT)
 
 
 def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
@@ -94,31 +91,11 @@ def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
             )
 
 
-SAMPLED_COLUMNS = (
-    "rate", "hull_rate", "relative_rate", "angle", "control_feedback", "control_compensation", "friction",
-)  # fmt: skip
-"""Axis columns the control callback writes per sample; the rest are derived per block (``complete_block``)."""
-
-
 def hull_rates(profile, times: np.ndarray) -> np.ndarray:
     """Hull yaw rate command v_d in rad/s at ``times``: the profile's vectorized ``rates`` if it has one."""
     if hasattr(profile, "rates"):
         return np.asarray(profile.rates(times), dtype=float)
     return np.array([profile.rate(float(t)) for t in times])
-
-
-def _divergence(time: float, signal: str, value: float, limit: float, unit: str) -> SimulationError:
-    return SimulationError(
-        f"diverged at t = {time:.6g} s: {signal} = {value:.6g} {unit} (limit {limit:g})", time=time, signal=signal
-    )
-
-
-def _reset_error(time: float) -> SimulationError:
-    return SimulationError(
-        f"MuJoCo reset the simulation after t = {time:.6g} s: the state became unstable",
-        time=time,
-        signal="mujoco reset",
-    )
 
 
 def _clamped(update):
@@ -336,7 +313,7 @@ class AxisLoop:
             if not (-TORQUE_LIMIT <= u <= TORQUE_LIMIT):
                 raise _divergence(k * period, f"{label}control/u", u, TORQUE_LIMIT, "N m")
 
-        # What the compiled backend reads (turret_stab.compiled): the same components and settings.
+        # What the compiled backend's plan reads (turret_stab.plan.RunPlan): the same components and settings.
         self.friction_application, self.friction_torque = application, friction_torque
         self.compensated, self.fed_back, self.compensation_signed = comp, fb, comp_signed
         self.sign_mode, self.sign_width, self.torque_limits = sign_mode, sign_width, (low, high)
