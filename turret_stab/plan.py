@@ -10,7 +10,7 @@ reads their fields by name: ``run.qvel``, ``axis.dof``, ``obs.kind``):
   filter and delay, the addresses of its block columns and noise, and its held torque.
 * :data:`OBSERVER` (one per observer, an axis's consecutive), :data:`VEHICLE` (at most one),
   :data:`DRIVE` (the prescribed hull's three drives) and :data:`RECORDED` (the vehicle's recorded columns,
-  :data:`turret_stab.vehicle.RECORDED_COLUMNS` in order).
+  made from :data:`turret_stab.vehicle.RECORDED`, the one description the Python loop reads too).
 * two float64 pools, ``params`` (read only) and ``state`` (changed by the kernels), for the components'
   variable-length lists (observers' ``p`` and ``x``, the controller's coefficients and ``z``, LuGre's
   ``p`` and ``x``, the gyro filter and delay line); a record names where its lists start.
@@ -40,7 +40,7 @@ from .observers import (
     StateObserver,
 )
 from .sensors import CHANNELS
-from .vehicle import LIFTED_COLUMN, RECORDED_COLUMNS
+from .vehicle import LIFTED_COLUMN
 
 STEP_ROUNDING = 0.25
 """The step index is ``floor(d.time / timestep + 0.25)``: MuJoCo accumulates ``d.time`` by repeated
@@ -433,7 +433,7 @@ class RunPlan:
         v["lifted"] = vehicle.lifted[0]
         v["col_lifted"] = arrays.address(block[LIFTED_COLUMN], n)
         recorded = np.zeros(len(vehicle.recorded), RECORDED)
-        for r, (source, index), name in zip(recorded, vehicle.recorded, RECORDED_COLUMNS, strict=True):
+        for r, (name, source, index) in zip(recorded, vehicle.recorded, strict=True):
             r["source"] = SOURCES.index(source)
             r["index"] = arrays.index(index, getattr(d, source).size, source)
             r["column"] = arrays.address(block[name], n)

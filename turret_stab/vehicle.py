@@ -46,13 +46,29 @@ contact (and its difference of the road's running integral would lose digits); a
 bridges bumps up to about the road-wheel pitch (0.9 m by default, 0.7-1 m on tracked vehicles), and beyond
 twice that a station would average road its neighbours ride on."""
 
-RECORDED_COLUMNS = (
-    "hull_bounce_velocity", "hull_pitch_rate", "hull_roll_rate", "hull_bounce_acceleration", "bore_x", "bore_y",
-    "bore_z", "trunnion_accel_z", "hull_bounce", "hull_pitch", "hull_roll", "azimuth_joint", "elevation_joint",
-    "hull_yaw_rate",
-)  # fmt: skip
-"""The vehicle columns :meth:`VehicleLoop.record` copies from MjData per sample, in its order (``hull_yaw_rate``:
-the steering, the rate of the ``hull_yaw`` joint, i.e. the hull's world yaw rate about the vertical)."""
+RECORDED = (
+    ("hull_bounce_velocity", "qvel", lambda tm: tm.vehicle_dofs[0]),
+    ("hull_pitch_rate", "qvel", lambda tm: tm.vehicle_dofs[1]),
+    ("hull_roll_rate", "qvel", lambda tm: tm.vehicle_dofs[2]),
+    ("hull_bounce_acceleration", "qacc", lambda tm: tm.vehicle_dofs[0]),  # of the step before the sample
+    ("bore_x", "xmat", lambda tm: 9 * tm.extra["gun_body"]),  # the gun body's xmat row: its x axis
+    ("bore_y", "xmat", lambda tm: 9 * tm.extra["gun_body"] + 3),
+    ("bore_z", "xmat", lambda tm: 9 * tm.extra["gun_body"] + 6),
+    # one step old: MuJoCo's accelerometer is computed after the callback
+    ("trunnion_accel_z", "sensordata", lambda tm: tm.extra["trunnion_accel"] + 2),
+    ("hull_bounce", "qpos", lambda tm: tm.vehicle_qpos[0]),
+    ("hull_pitch", "qpos", lambda tm: tm.vehicle_qpos[1]),
+    ("hull_roll", "qpos", lambda tm: tm.vehicle_qpos[2]),
+    ("azimuth_joint", "qpos", lambda tm: tm.axis("azimuth").qpos),
+    ("elevation_joint", "qpos", lambda tm: tm.axis("elevation").qpos),
+    ("hull_yaw_rate", "qvel", lambda tm: tm.hull_dof),
+)
+"""The vehicle columns copied from MjData per sample, the one description both backends read: (column, MjData
+array, its index in the compiled model ``tm``). :meth:`VehicleLoop.record` copies them (Python backend);
+:class:`turret_stab.plan.RunPlan` makes them its RECORDED records (compiled). ``hull_yaw_rate``: the steering,
+the rate of the ``hull_yaw`` joint, i.e. the hull's world yaw rate about the vertical."""
+RECORDED_COLUMNS = tuple(name for name, _, _ in RECORDED)
+"""The names of :data:`RECORDED`, in its order."""
 LIFTED_COLUMN = "stations_lifted"
 """The vehicle column :meth:`VehicleLoop.record` writes from the drive: how many stations' spring-damper
 would pull the hull toward the road at the sample's step (off the road with ``lift_off``; 0 off terrain)."""
@@ -197,8 +213,7 @@ class VehicleLoop:
         self.terrain = getattr(scenario.hull, "kind", "") == "terrain"
         self.vehicle_spec = scenario.vehicle or VehicleSpec()
         qvel, ctrl, qfrc_bias = memoryview(d.qvel), memoryview(d.ctrl), memoryview(d.qfrc_bias)
-        qpos, qacc, qfrc = memoryview(d.qpos), memoryview(d.qacc), memoryview(d.qfrc_passive)
-        sensors, xmat = memoryview(d.sensordata), memoryview(d.xmat.reshape(-1))
+        qpos, qfrc = memoryview(d.qpos), memoryview(d.qfrc_passive)
         dofs = tm.vehicle_dofs
         n = steps_per_block + 1
         self.passives = []
@@ -268,37 +283,15 @@ class VehicleLoop:
 
             self.passives.append(equilibrator)
         v = block.vehicle
-        cols = [memoryview(v[name]) for name in RECORDED_COLUMNS]
-        bounce_c, pitch_c, roll_c, acc_c, bx_c, by_c, bz_c, tz_c, qb_c, qp_c, qr_c, qa_c, qe_c, yaw_c = cols
-        d_yaw = tm.hull_dof
-        self.gun_row = gun_row = 9 * tm.extra["gun_body"]  # the gun body's xmat row in d.xmat
-        self.accel_z = accel_z = tm.extra["trunnion_accel"] + 2
-        d_bounce, d_pitch, d_roll = dofs
-        p_bounce, p_pitch, p_roll = tm.vehicle_qpos
-        p_az, p_el = tm.axis("azimuth").qpos, el.qpos
+        self.recorded = tuple((name, source, index(tm)) for name, source, index in RECORDED)
+        """(column, MjData array, index) of each of :data:`RECORDED`: what :meth:`record` copies per sample."""
+        rows = tuple((memoryview(v[name]), memoryview(getattr(d, source).reshape(-1)), index)
+                     for name, source, index in self.recorded)  # fmt: skip
         lifted_c = memoryview(v[LIFTED_COLUMN])
-        self.recorded = (
-            ("qvel", d_bounce), ("qvel", d_pitch), ("qvel", d_roll), ("qacc", d_bounce), ("xmat", gun_row),
-            ("xmat", gun_row + 3), ("xmat", gun_row + 6), ("sensordata", accel_z), ("qpos", p_bounce),
-            ("qpos", p_pitch), ("qpos", p_roll), ("qpos", p_az), ("qpos", p_el), ("qvel", d_yaw),
-        )  # fmt: skip
-        """(MjData array, index) that :meth:`record` copies into each of :data:`RECORDED_COLUMNS`."""
 
         def record(j: int) -> None:
-            bounce_c[j] = qvel[d_bounce]
-            pitch_c[j] = qvel[d_pitch]
-            roll_c[j] = qvel[d_roll]
-            acc_c[j] = qacc[d_bounce]  # of the step before the sample
-            bx_c[j] = xmat[gun_row]
-            by_c[j] = xmat[gun_row + 3]
-            bz_c[j] = xmat[gun_row + 6]
-            tz_c[j] = sensors[accel_z]  # one step old: MuJoCo's accelerometer is computed after the callback
-            qb_c[j] = qpos[p_bounce]
-            qp_c[j] = qpos[p_pitch]
-            qr_c[j] = qpos[p_roll]
-            qa_c[j] = qpos[p_az]
-            qe_c[j] = qpos[p_el]
-            yaw_c[j] = qvel[d_yaw]
+            for column, source, index in rows:
+                column[j] = source[index]
             lifted_c[j] = lifted[0]
 
         self.record = record
