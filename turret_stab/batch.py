@@ -214,9 +214,14 @@ def unbatchable(scenario, backend: str | None) -> str | None:
         compiled = load()[0]
     except CompileError as exc:
         return f"the compiled backend is not possible: {exc}"
-    for axis in scenario.axes:
+    from .controller import DiscreteController
+
+    for axis in scenario.axes:  # as plan.unsupported decides it for a built loop (the classes built decide)
         if type(axis.friction) not in compiled.FRICTION_KINDS:
             return f"the {axis.name} axis's friction model {type(axis.friction).__name__} has no compiled form"
+        built = axis.controller.build(scenario.sim.period, 1.0) if axis.controller is not None else None
+        if built is not None and type(built) is not DiscreteController:
+            return f"the {axis.name} axis's controller {type(axis.controller).__name__} has no compiled form"
         for spec in axis.observers:
             obs = build_observer(spec, scenario.sim.period, 1.0)
             if type(obs) not in compiled.OBSERVER_KINDS:

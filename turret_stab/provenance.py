@@ -285,7 +285,7 @@ def study_record(study: Any, rows: Any, command: Sequence[str], options: dict[st
         backends: list[str] = []
     else:
         backends = sorted({r["metrics"].get("backend", "?") for r in runs})
-    from .study import study_windows
+    from .studyio import study_windows
 
     return {
         "command": list(command),

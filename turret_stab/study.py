@@ -68,7 +68,7 @@ from .scenario import (
 )
 from .shipped import other_kind, resolve
 from .stats import MIN_SEEDS, Summary, summarize
-from .studyio import chart_unit, run_time_limit, scalar_metrics, write_text
+from .studyio import chart_unit, run_time_limit, scalar_metrics, study_windows, write_text
 from .studyio import save_figure as _save
 from .studyio import write_csv as _write_csv
 from .sweep import SweepAxis, draw_sweep, draw_sweep_map, key_unit, parse_sweep, sweep_variants
@@ -888,12 +888,6 @@ def format_table(study: Study, rows: Any) -> str:
     if note:
         lines.append(f"  warning: {note}")
     return "\n".join(lines)
-
-
-def study_windows(rows: list[dict[str, Any]]) -> list[list[float]]:
-    """The distinct metrics windows ``[start, end]`` (s) of a study's finished runs, sorted (one for most
-    studies; a variant that changes ``duration`` or ``metrics_start`` adds its own)."""
-    return [list(w) for w in sorted({tuple(run_["metrics"]["window_s"]) for r in rows for run_ in r["runs"]})]
 
 
 def _ratio_text(ratio: dict[str, Any] | None) -> str:

@@ -45,6 +45,12 @@ def scalar_metrics(metrics: dict[str, Any]) -> dict[str, float | None]:
     return out
 
 
+def study_windows(rows: list[dict[str, Any]]) -> list[list[float]]:
+    """The distinct metrics windows ``[start, end]`` (s) of a study's finished runs, sorted (one for most
+    studies; a variant that changes ``duration`` or ``metrics_start`` adds its own)."""
+    return [list(w) for w in sorted({tuple(run_["metrics"]["window_s"]) for r in rows for run_ in r["runs"]})]
+
+
 def run_time_limit(base: Path, overrides: dict[str, Any], duration: float | None, run_timeout: float | None) -> float:
     """The wall-clock limit (s) of a run of ``base`` with ``overrides``: ``run_timeout`` (``--run-timeout``) or
     :func:`~turret_stab.execution.time_limit` of its MuJoCo steps."""
