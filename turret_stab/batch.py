@@ -21,6 +21,11 @@ time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread)
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
 (compiled once per distinct model and shared by its runs), the same kernels and per-block code.
+A run's time limit (``RunSpec.time_limit``: ``--run-timeout``, or :func:`~turret_stab.execution.time_limit` of
+its steps, as on local workers) counts the wall time since its slot was filled, checked after every block
+(MuJoCo's steps and the compiled callbacks are bounded loops: there is no worker to kill, and none is needed):
+a run past it is recorded ``timeout``, its slot goes to the next run and the others go on. The runs in a batch share its
+wall time (every run's blocks in it count for each of them).
 MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation whose
 warning counters rose during that call (if several did, by the warning's own text, then in order).
 """
@@ -38,7 +43,7 @@ import numpy as np
 
 from . import interrupts
 from .errors import ScenarioError, SimulationError
-from .execution import Outcome, RunSpec, local_executor
+from .execution import Outcome, RunSpec, local_executor, perform
 from .plan import BOUND, STATUS_OK, _reset_error, raise_status
 
 EXECUTORS = ("auto", "batch", "local")
@@ -229,6 +234,18 @@ def unbatchable(scenario, backend: str | None) -> str | None:
     return None
 
 
+def _plugins_load(plugins: tuple[str, ...]) -> bool:
+    """Import a run's plugins as :func:`~turret_stab.execution.perform` does (once per process); False if they fail."""
+    from .plugins import load_all
+
+    try:
+        load_all(list(plugins), "plugin", indexed=False)
+    except Exception:  # as perform: the run's outcome (perform gives it) says why
+        interrupts.check()
+        return False
+    return True
+
+
 def _failure(spec: RunSpec, exc: Exception) -> Outcome:
     """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
     if isinstance(exc, ScenarioError):
@@ -247,6 +264,16 @@ def _mujoco_without_batch() -> str | None:
     return None
 
 
+_now: Callable[[], float] = time.monotonic
+"""The clock of the runs' time limits (s; a test moves it)."""
+
+
+def timeout_message(limit: float) -> str:
+    """The message of a batch run that ran past its time limit (``limit`` s), worded as a local worker's."""
+    return (f"ran past its time limit of {limit:.0f} s wall time; its simulation was stopped between two blocks of "
+            "its batch (--run-timeout sets the limit)")  # fmt: skip
+
+
 @dataclasses.dataclass
 class _Run:
     """A run in a slot of the batch: its loop, metrics and progress (in MuJoCo steps)."""
@@ -257,6 +284,13 @@ class _Run:
     done: int = 0
     nstep: int = 0
     messages: list[str] = dataclasses.field(default_factory=list)
+    started: float = dataclasses.field(default_factory=lambda: _now())
+    """:data:`_now` when the run filled its slot: its time limit (``spec.time_limit``) counts from there."""
+
+    def overdue(self, now: float) -> bool:
+        """Whether the run has been in the batch longer than its time limit (wall time, s)."""
+        limit = self.spec.time_limit
+        return limit is not None and now - self.started > limit
 
 
 class Prepared:
@@ -320,6 +354,13 @@ class BatchExecutor:
         self.timings = dict.fromkeys(PHASES, 0.0)
         """Wall-clock s spent in each of :data:`PHASES` (what a benchmark reports)."""
 
+    @property
+    def where(self) -> str:
+        """Where the runs ran, for a study's provenance: the batch's threads, or the local workers it fell back to."""
+        if self.fallback is not None:
+            return f"{self.fallback.workers} local worker(s)"
+        return f"mujoco.batch on {self.workers} thread(s) in this process"
+
     def close(self) -> None:
         if self.fallback is not None:
             self.fallback.close()
@@ -347,7 +388,11 @@ class BatchExecutor:
         prepared = Prepared()
         runs: list[tuple[RunSpec, Any, tuple]] = []
         known: list[Outcome] = []
+        plugins: dict[tuple[str, ...], bool] = {}
         for spec in specs:
+            if spec.plugins and not plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
+                known.append(perform(spec))  # its plugins fail to load: perform's outcome says how
+                continue
             scenario, outcome = prepared.scenario(spec)
             if outcome is not None:
                 known.append(outcome)
@@ -558,6 +603,9 @@ class _BatchRun:
             self.done(Outcome(run.spec.key, "diverged", message=str(exc)))
             return True
         if run.done < loop.n_steps:
-            return False
+            if not run.overdue(_now()):
+                return False
+            self.done(Outcome(run.spec.key, "timeout", message=timeout_message(run.spec.time_limit)))
+            return True
         self.done(Outcome(run.spec.key, "ok", metrics={**run.metrics.result(), "backend": loop.backend}))
         return True

@@ -440,9 +440,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
         from .execution import DaskCluster, cluster_security
 
         if args.executor == "batch":
-            raise ScenarioError(["--executor batch runs in this process: not with --cluster"])
+            raise ScenarioError(["--executor batch runs in this process: not with --cluster (there each worker runs "
+                                 "its runs as batches whenever they can be, --executor local one by one)"])  # fmt: skip
         security = cluster_security(*tls) if any(f is not None for f in tls) else None
-        executor = DaskCluster(args.cluster, security=security, warn=report)
+        executor = DaskCluster(args.cluster, security=security, warn=report, batch=args.executor == "auto")
     elif any(f is not None for f in tls):
         raise ScenarioError(["--tls-ca-file, --tls-cert and --tls-key are for --cluster tls://HOST:PORT"])
     elif args.executor == "local":
@@ -468,7 +469,11 @@ def cmd_compare(args: argparse.Namespace) -> int:
                     executor.close()
             options = {"seeds": args.seeds, "duration": args.duration, "backend": args.backend,
                        "plugin": list(plugins), "resume": args.resume}  # fmt: skip
-            where = f"dask cluster {args.cluster}" if args.cluster else f"{executor.workers} local worker(s)"
+            where = (
+                f"dask cluster {args.cluster}"
+                if args.cluster
+                else getattr(executor, "where", f"{executor.workers} local worker(s)")
+            )
             written = write_study(folder, study, rows, _command_line(args), options, started,
                                   time.perf_counter() - start, where, plugins)  # fmt: skip
             written += write_results(study, rows, folder)
@@ -634,16 +639,19 @@ def build_parser() -> argparse.ArgumentParser:
                        "finds unstable (otherwise their runs are recorded as refused)")  # fmt: skip
     _backend_option(p_cmp)
     _plugin_option(p_cmp)
-    p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes (default: the available "
-                       "cores, and at most that many); 1 runs everything in this process")  # fmt: skip
-    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="local", help="local (default): "
-                       "spawned worker processes; batch: every run a simulation of one mujoco.batch in this process, "
-                       "on --jobs threads (compiled backend; runs grouped by model layout; no per-run time limit); "
-                       "auto: batch when every run can, else local, saying why")  # fmt: skip
-    p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead of local "
-                       "workers: tls://HOST:PORT (with --tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip "
-                       "install 'turret-stab[cluster]'; workers need --nthreads 1; anyone who can reach a scheduler "
-                       "runs code on its workers: see docs/studies.md)")  # fmt: skip
+    p_cmp.add_argument("--jobs", type=_positive_int, metavar="N", help="worker processes, or the batch's "
+                       "threads (default: the available cores, and at most that many); 1 runs everything in this "
+                       "process")  # fmt: skip
+    p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="auto (default): "
+                       "batch when every run can be a batch simulation (compiled backend, a compiled form of each "
+                       "friction model and observer), else local, saying why in one line; batch: every run a "
+                       "simulation of one mujoco.batch in this process, on --jobs threads (an error if a run cannot "
+                       "be); local: spawned worker processes, one run each (a crash costs one run)")  # fmt: skip
+    p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead (each "
+                       "worker runs its chunks of runs as batches unless --executor local): tls://HOST:PORT (with "
+                       "--tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip install 'turret-stab[cluster]'; "
+                       "workers need --nthreads 1; anyone who can reach a scheduler runs code on its workers: see "
+                       "docs/studies.md)")  # fmt: skip
     p_cmp.add_argument("--tls-ca-file", metavar="PEM", help="with --cluster tls://: the CA certificate that signed "
                        "the scheduler's and workers' certificates")  # fmt: skip
     p_cmp.add_argument("--tls-cert", metavar="PEM", help="with --cluster tls://: this client's certificate (signed by "
@@ -651,8 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--tls-key", metavar="PEM", help="with --cluster tls://: the private key of --tls-cert (not "
                        "needed when that file holds it)")  # fmt: skip
     p_cmp.add_argument("--run-timeout", type=_positive_float, metavar="S", help="wall-clock seconds a run may take "
-                       "on a worker before it is recorded as timeout and its worker replaced (default: 120 s plus 1 ms "
-                       "per MuJoCo step of the run; not enforced with --jobs 1)")  # fmt: skip
+                       "before it is recorded as timeout (its worker replaced; a batch simulation stopped between "
+                       "blocks) (default: 120 s plus 1 ms per MuJoCo step of the run; not enforced by --executor "
+                       "local --jobs 1)")  # fmt: skip
     p_cmp.add_argument(
         "--seeds", type=_positive_int, metavar="N", help="noise seeds per noisy variant (default: the study's seeds)"
     )
