@@ -123,3 +123,17 @@ def test_callbacks_are_removed_after_a_run_and_after_an_exception_inside_it():
     with pytest.raises(ZeroDivisionError, match="injected failure"):
         run(s.replace_axis(friction=_FailingFriction(100)))
     assert mujoco.get_mjcb_passive() is None and mujoco.get_mjcb_control() is None
+
+
+def test_the_mass_matrix_is_kept_per_model_and_follows_its_bodies():
+    """mass_matrix() is computed once per model (a copy each call, which a caller may change) and again when a
+    body's mass or inertia changes: doubling the turret body's Izz adds it to M[az, az] (the paper's model:
+    J = 1 kg m^2 from the body's Izz alone)."""
+    tm = TurretModel.load("turret_azimuth", 1e-4)
+    first = tm.mass_matrix()
+    first[0, 0] = 1e9
+    assert tm.mass_matrix()[tm.turret_dof, tm.turret_dof] == pytest.approx(1.0, rel=1e-12)
+    body = tm.model.jnt_bodyid[tm.axes[0].joint]
+    izz = float(tm.model.body_inertia[body][2])
+    tm.model.body_inertia[body][2] = 2 * izz
+    assert tm.mass_matrix()[tm.turret_dof, tm.turret_dof] == pytest.approx(1.0 + izz, rel=1e-9)
