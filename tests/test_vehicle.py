@@ -4,6 +4,7 @@ and the paper's one-axis results unchanged by the per-axis loop."""
 from __future__ import annotations
 
 import functools
+import itertools
 import json
 import math
 from typing import Any
@@ -77,22 +78,53 @@ def test_the_generated_road_has_the_class_psd_over_the_band(road_class):
     assert math.sqrt(np.mean(np.var(roads, axis=1))) == pytest.approx(road.band_rms(road_class, band), rel=0.03)
 
 
-@pytest.mark.parametrize("waviness", [1.0, 2.0, 3.0])
-def test_the_shaping_filter_carries_each_cells_psd_integral_and_the_bands_variance(waviness):
-    """The taps' DFT at line n_i = i / (K dx) is sqrt(integral of Gd over the cell [n_i -+ dn/2] within the band /
-    (2 dx dn)), by quadrature here (the lines at both band edges, a middle one, one outside); their sum of
-    squares is the band's variance (the closed form)."""
+@pytest.mark.parametrize("waviness", [1.0, 2.0, 3.0, 3.5])
+@pytest.mark.parametrize("band", [(0.011, 2.83), (0.008, 2.83), (0.05, 9.9)])
+def test_the_shaping_filter_has_the_iso_psd_over_the_band_and_nothing_outside(waviness, band):
+    """The filter's PSD, 2 dx |H(n)|^2 from its taps zero-padded to 2^20 points (between its lines too), against
+    ISO's Gd(n): within 2.5% averaged over the band's lowest and highest octave and 0.5% over those between;
+    outside the band, past the few lines its taper rounds, below 1e-4 of ISO's extrapolation (8 lines out) and
+    2e-9 (40 lines out), below the band as above it (a filter cut off sharply leaked 1/n^2: 1.56x the PSD at
+    2-2.83 cycles/m for w = 3, 9x for w = 3.5, 1.2x above the band); its sum of squares the band's variance
+    (the closed form) within 0.3% on ISO's band, 1.5% on one from 0.008 cycles/m."""
+    spacing, k = 0.05, road.TAPS
+    taps = road.filter_taps("D", spacing, band, waviness)
+    n = np.fft.rfftfreq(1 << 20, spacing)
+    psd = 2 * spacing * np.abs(np.fft.rfft(taps, 1 << 20)) ** 2
+    iso = road.psd(np.maximum(n, 1e-9), "D", waviness)
+    octaves = [band[0] * 2.0**i for i in range(int(np.log2(band[1] / band[0])))] + [band[1]]  # the last one longer
+    for i, (lo, hi) in enumerate(itertools.pairwise(octaves)):
+        inside = (n >= lo) & (n < hi)
+        edge = i in (0, len(octaves) - 2)  # the taper rounds the band's edges over a few lines
+        assert np.mean(psd[inside] / iso[inside]) == pytest.approx(1.0, abs=0.025 if edge else 0.005), (lo, hi)
+    line = 1.0 / (k * spacing)
+    for lines, limit in ((8, 1e-4), (40, 2e-9)):  # past the edge the taper rounds
+        above, below = n > band[1] + lines * line, n < band[0] - lines * line
+        assert np.max(psd[above] / iso[above]) < limit, lines
+        assert not below.any() or np.max(psd[below] / iso[below]) < limit, lines
+    variance = road.band_rms("D", band, waviness) ** 2  # the rounded lowest octave's share: more at a lower edge
+    assert np.sum(taps**2) == pytest.approx(variance, rel=0.003 if band[0] >= 0.011 else 0.015)
+
+
+def test_the_filters_lines_carry_each_cells_psd_integral_before_the_taper():
+    """Its design, by quadrature: the untapered taps' DFT at line n_i = i / (K dx) is sqrt(integral of Gd over
+    the cell [n_i -+ dn/2] within the band / (2 dx dn)) (the lines at both band edges, a middle one, one outside),
+    and the taper is a Tukey window of 25% (scipy's, to 1e-12)."""
     from scipy import integrate
+    from scipy.signal.windows import tukey
 
     spacing, band, k = 0.05, (0.011, 2.83), road.TAPS
-    taps = road.filter_taps("D", spacing, band, waviness)
-    response = np.fft.rfft(np.roll(taps, -k // 2)).real  # the zero-phase filter's response: real
+    window = road.tukey(k, road.TAPER)
+    np.testing.assert_allclose(window, tukey(k, 0.25), atol=1e-12)
+    np.testing.assert_array_equal(road.filter_taps("D", spacing, band, 2.0), road.cell_response_taps(
+        "D", spacing, band, 2.0) * window)  # fmt: skip
+    taps = road.cell_response_taps("D", spacing, band, 2.0)
+    response = np.fft.rfft(np.roll(taps, -k // 2)).real
     dn = 1.0 / (k * spacing)
     for i in (int(band[0] / dn), int(band[0] / dn) + 1, 1000, int(band[1] / dn), int(band[1] / dn) + 1, 3):
         lo, hi = max((i - 0.5) * dn, band[0]), min((i + 0.5) * dn, band[1])
-        cell = integrate.quad(lambda n: road.psd(n, "D", waviness), lo, hi)[0] if hi > lo else 0.0
-        assert response[i] == pytest.approx(math.sqrt(cell / (2 * spacing * dn)), rel=1e-9, abs=1e-15), i
-    assert np.sum(taps**2) == pytest.approx(road.band_rms("D", band, waviness) ** 2, rel=1e-12)
+        cell = integrate.quad(lambda x: road.psd(x, "D", 2.0), lo, hi)[0] if hi > lo else 0.0
+        assert response[i] == pytest.approx(math.sqrt(cell / (2 * spacing * dn)), rel=1e-6, abs=1e-12), i
 
 
 def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
@@ -666,11 +698,13 @@ HULL_BAD = [
      "hull.bounce_frequency: above the Nyquist frequency of the timestep (got 5000 Hz, expected < 5000 Hz)"),
     ('kind = "terrain"\nyaw_amplitude = [0.1]\nyaw_frequency = [1.0, 2.0]',
      "hull.yaw_frequency: length differs from yaw_amplitude (got 2 values, expected 1)"),
-    ('kind = "terrain"\nband = [0.0, 2.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
-    ('kind = "terrain"\nband = [0.1, 2.0, 3.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
-    ('kind = "terrain"\nband = [2.0, 0.1]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
-    ('kind = "terrain"\nband = [2.0, 2.0]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
-    ('kind = "terrain"\nband = [0.1, 10.5]', "hull.band: expected [low, high] with 0 < low < high <= 10"),
+    ('kind = "terrain"\nband = [0.0, 2.0]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [0.1, 2.0, 3.0]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [2.0, 0.1]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [2.0, 2.0]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [0.1, 10.5]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [0.011, 10.0]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
+    ('kind = "terrain"\nband = [0.002, 2.83]', "hull.band: expected [low, high] with 0.008 <= low < high < 10"),
     ('kind = "terrain"\nspeed = 40.5', "hull.speed: out of range (got 40.5, expected <= 40 m/s)"),
 ]  # fmt: skip
 
@@ -683,11 +717,13 @@ def test_vehicle_hull_cross_checks_name_the_field(hull, words):
 
 
 def test_vehicle_hull_limits_are_inclusive_where_documented():
-    """Just under Nyquist, a band reaching 10 cycles/m, 40 m/s and harmonics peaking at exactly 10 rad/s are
-    accepted."""
+    """Just under Nyquist, a band from the lowest edge the road's filter carries to just under its grid's Nyquist
+    frequency (10 cycles/m: a band up to 10 was accepted and then failed in the generator), 40 m/s and harmonics
+    peaking at exactly 10 rad/s are accepted, and such a road is generated."""
     two_axis('kind = "prescribed"\nbounce_amplitude = [0.01]\nbounce_frequency = [4999.0]')
     two_axis('kind = "prescribed"\npitch_amplitude = [6.0, 4.0]\npitch_frequency = [1.0, 2.0]')
-    two_axis('kind = "terrain"\nband = [0.011, 10.0]\nspeed = 40.0')
+    s = two_axis('kind = "terrain"\nband = [0.008, 9.999]\nspeed = 40.0', duration=0.5)
+    assert np.std(RoadInput(s, VehicleSpec()).heights["l"]) > 0.0
 
 
 def test_prescribed_vehicle_motion_needs_the_two_axis_model():

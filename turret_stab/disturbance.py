@@ -287,8 +287,10 @@ class Terrain:
 
     def check(self, where: str, problems: Problems) -> None:
         _check_harmonics(self, "yaw_", where, problems)
-        if len(self.band) != 2 or not 0.0 < self.band[0] < self.band[1] <= 10.0:
-            problems.add(f"{where}.band", f"expected [low, high] with 0 < low < high <= 10 (got {list(self.band)})")
+        if len(self.band) != 2 or not 0.008 <= self.band[0] < self.band[1] < 10.0:  # road.MIN_BAND; its grid
+            problems.add(f"{where}.band", f"expected [low, high] with 0.008 <= low < high < 10 (got {list(self.band)}: "
+                         "the road's filter carries wavelengths up to 125 m, its 0.05 m grid frequencies below 10 "
+                         "cycles/m)")  # fmt: skip
         if self.speed > 40.0:
             problems.add(f"{where}.speed", f"out of range (got {self.speed}, expected <= 40 m/s)")
 

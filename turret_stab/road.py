@@ -9,10 +9,10 @@ means, which doubles the PSD (+41% in elevation).
 A road is an endless stationary Gaussian profile with that PSD over the band (ISO's 0.011-2.83
 cycles/m by default): unit white noise on a grid of ``spacing`` m, filtered by the symmetric FIR filter
 of :data:`TAPS` taps whose response at its spectral lines ``n_i = i / (TAPS spacing)`` carries the
-PSD's integral over each line's cell of the band, 0 outside (:func:`filter_taps`). The noise comes in
+PSD's integral over each line's cell of the band, 0 outside, its ends tapered (:func:`filter_taps`). The noise comes in
 blocks of :data:`TAPS` samples, each from its own seed ``(seed, 8608, track, block)``, and the profile is
 computed in chunks of :data:`TAPS` samples by FFTs of one fixed size: a road costs what is driven on
-(about half a millisecond per 400 m), and its first metres are the same numbers however far a run goes.
+(about a millisecond per 800 m), and its first metres are the same numbers however far a run goes.
 """
 
 from __future__ import annotations
@@ -36,20 +36,36 @@ def psd(n: np.ndarray, road_class: str, waviness: float = 2.0) -> np.ndarray:
     return class_psd(road_class) * (np.asarray(n) / N0) ** (-waviness)
 
 
-TAPS = 1 << 13
-"""Taps of the road's shaping filter, noise samples per block and profile samples per chunk (409.6 m at
-0.05 m): its spectral lines are 0.0024 cycles/m apart, a fifth of ISO's lowest band edge (the longest
-wavelength of the band, 91 m, is a quarter of the filter's span)."""
+TAPS = 1 << 14
+"""Taps of the road's shaping filter, noise samples per block and profile samples per chunk (819.2 m at
+0.05 m): its spectral lines are 0.0012 cycles/m apart, a ninth of ISO's lowest band edge."""
+TAPER = 0.25
+"""The fraction of the taps under the cosine taper (Tukey window) at their two ends: a filter cut off sharply
+leaks the band's low edge as ~1/n^2 power, over ISO's n^-w at high n for w > 2 (1.56x at 2-2.83 cycles/m for
+w = 3, 9x for w = 3.5, without it); with it the leak is below 2e-9 of the PSD 40 lines past the band's edges
+and the band's PSD within 2.5%."""
+MIN_BAND = 0.008
+"""cycles/m: the lowest band edge the filter carries within 2.5% over the band's lowest octave (wavelengths up
+to 125 m; its lines are 0.0012 cycles/m apart, and the taper rounds the edge over a few)."""
 
 
 @functools.cache
 def filter_taps(road_class: str, spacing: float, band: tuple[float, float], waviness: float) -> np.ndarray:
     """The shaping filter's :data:`TAPS` taps (m per unit of noise), zero-phase and centred: tap ``k`` weighs the
-    noise ``k - TAPS / 2`` samples behind. Its response at line ``n_i`` is ``sqrt(G_i / (2 spacing))`` with
-    ``G_i`` the mean of ``Gd`` over the line's cell within ``band`` (0 outside), so unit white noise through it
-    has the one-sided PSD ``Gd`` on the band, cell by cell, and exactly the band's variance (Parseval: the taps'
-    sum of squares is ``band_rms ** 2``). The band's upper end must lie below the Nyquist frequency
-    ``1 / (2 spacing)``."""
+    noise ``k - TAPS / 2`` samples behind. Designed with the response ``sqrt(G_i / (2 spacing))`` at line ``n_i``,
+    ``G_i`` the mean of ``Gd`` over the line's cell within ``band`` (0 outside: the taps' sum of squares would be
+    the band's variance exactly), then tapered (:data:`TAPER`): unit white noise through it has the one-sided
+    PSD ``Gd`` over the band within 2.5% (its lowest and highest octave; 0.5% between), nothing outside it, and
+    the band's variance within 0.3% (ISO's band; 1.5% from :data:`MIN_BAND`). The band must lie in
+    [:data:`MIN_BAND`, ``1 / (2 spacing)``)."""
+    taps = cell_response_taps(road_class, spacing, band, waviness) * tukey(TAPS, TAPER)
+    taps.flags.writeable = False
+    return taps
+
+
+def cell_response_taps(road_class: str, spacing: float, band: tuple[float, float], waviness: float) -> np.ndarray:
+    """:func:`filter_taps` before the taper: the centred taps whose DFT at line ``n_i`` is ``sqrt(G_i / (2
+    spacing))`` (:func:`filter_taps`)."""
     lines = np.arange(TAPS // 2 + 1) / (TAPS * spacing)  # cycles/m
     if band[1] >= lines[-1]:
         raise ValueError(f"band up to {band[1]} cycles/m needs a grid finer than {spacing} m")
@@ -58,9 +74,7 @@ def filter_taps(road_class: str, spacing: float, band: tuple[float, float], wavi
     edges = np.clip(np.append(lines - 0.5 * step, lines[-1] + 0.5 * step), band[0], band[1])
     power = np.diff(_psd_integral(edges, road_class, waviness))
     response = np.sqrt(np.maximum(power, 0.0) / (2.0 * spacing * step))
-    taps = np.roll(np.fft.irfft(response, TAPS), TAPS // 2)  # centred: tap TAPS/2 is the noise at the point itself
-    taps.flags.writeable = False
-    return taps
+    return np.roll(np.fft.irfft(response, TAPS), TAPS // 2)  # centred: tap TAPS/2 is the noise at the point itself
 
 
 @functools.cache
@@ -68,6 +82,18 @@ def _filter_spectrum(road_class: str, spacing: float, band: tuple[float, float],
     spectrum = np.fft.rfft(filter_taps(road_class, spacing, band, waviness), 2 * TAPS)
     spectrum.flags.writeable = False
     return spectrum
+
+
+def tukey(n: int, fraction: float) -> np.ndarray:
+    """The Tukey window of ``n`` points: 1 in the middle, a half cosine over ``fraction / 2`` of them at each end
+    (``scipy.signal.windows.tukey``, without importing scipy.signal)."""
+    x = np.arange(n) / (n - 1)
+    edge = fraction / 2.0
+    window = np.ones(n)
+    low, high = x < edge, x > 1.0 - edge
+    window[low] = 0.5 * (1.0 - np.cos(np.pi * x[low] / edge))
+    window[high] = 0.5 * (1.0 - np.cos(np.pi * (1.0 - x[high]) / edge))
+    return window
 
 
 def noise_block(seed: int, track: int, block: int) -> np.ndarray:
