@@ -379,7 +379,7 @@ def _interrupt_after(args: list[str], cwd: Path, journal: Path, lines: int, sig:
 def test_an_interrupted_study_stops_its_workers_fast_and_resumes_to_the_uninterrupted_result(tmp_path):
     """Ctrl-C, then SIGTERM during the resumed study, then a last resume: the files equal those of a study
     run in one go in this process (--jobs 1), byte for byte."""
-    study = write_study(tmp_path, seeds=4)
+    study = write_study(tmp_path, seeds=8)  # 24 runs: 21 left when the signal goes (a busy machine's latency)
     args = ["compare", str(study), "--duration", "0.3"]
     whole = cli(*args, "--out", "whole", "--jobs", "1", cwd=tmp_path)
     assert whole.returncode == 4, whole.stderr
@@ -388,18 +388,18 @@ def test_an_interrupted_study_stops_its_workers_fast_and_resumes_to_the_uninterr
     assert code == 130 and stopped < STOP_TIMEOUT + 1.0, err  # workers terminated, not waited for
     assert "--resume finishes the study" in err
     first = len(journal.read_text().splitlines()) - 1
-    assert 2 <= first < 12 and not (tmp_path / "part" / "results.json").exists()
+    assert 2 <= first < 24 and not (tmp_path / "part" / "results.json").exists()
     refused = cli(*args, "--out", "part", cwd=tmp_path)
     assert refused.returncode == 2 and "holds a partial study: --resume finishes it" in refused.stderr
     resume = [*args, "--out", "part", "--jobs", "2", "--resume"]
-    if first < 10:
+    if first < 20:
         code, err, stopped = _interrupt_after(resume, tmp_path, journal, first + 3, signal.SIGTERM)
         assert code == 143 and stopped < STOP_TIMEOUT + 1.0, err
-        assert f"[{first + 1}/12]" in err  # the runs resumed from the journal count as done
+        assert f"[{first + 1}/24]" in err  # the runs resumed from the journal count as done
     done = cli(*resume, cwd=tmp_path)
     assert done.returncode == 4, done.stderr
     lines = journal.read_text().splitlines()
-    assert len(lines) == 1 + 12 and len({json.loads(x)["key"] for x in lines[1:]}) == 12  # each run once
+    assert len(lines) == 1 + 24 and len({json.loads(x)["key"] for x in lines[1:]}) == 24  # each run once
     for name in ("results.json", "results.csv", "runs.csv"):
         assert (tmp_path / "part" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
 

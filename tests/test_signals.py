@@ -396,18 +396,24 @@ def test_the_cache_check_finds_every_change_to_a_file_the_manifest_lists(tmp_pat
 def test_a_deferred_signal_is_raised_when_the_section_ends_and_replaces_an_error_raised_in_it():
     """In-process, without the CLI's handlers: Ctrl-C inside a deferred section (as in a block or a
     compilation) is a KeyboardInterrupt as the section ends, not where it landed."""
+    import time
+
     from turret_stab import interrupts
 
     reached = []
     with pytest.raises(KeyboardInterrupt), interrupts.deferred():
         os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(1000):
+        deadline = time.monotonic() + 60  # until Python has run the handler (later on a busy machine), not a count
+        while not interrupts.pending() and time.monotonic() < deadline:
             pass
         reached.append("after the signal")
     assert reached == ["after the signal"]
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the section gave SIGINT back
     with pytest.raises(KeyboardInterrupt) as exc, interrupts.deferred():
         os.kill(os.getpid(), signal.SIGINT)
+        deadline = time.monotonic() + 60
+        while not interrupts.pending() and time.monotonic() < deadline:
+            pass
         raise ValueError("a failure of the block")
     assert isinstance(exc.value.__context__, ValueError)
 
