@@ -136,6 +136,9 @@ def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
     heights = road.profile(args[0], 3 * k, *args[1:], seed, track)
     taps = road.filter_taps(*args)
     noise = np.concatenate([road.noise_block(seed, track, b) for b in range(4)])
+    for b in range(4):  # the documented seeding: block b of a track from (seed, 8608, track, b), unit normals
+        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 8608, track, b])))
+        np.testing.assert_array_equal(noise[b * k : (b + 1) * k], rng.standard_normal(k))
     for m in (0, 1, k - 2, k - 1, k, k + 1, 2 * k - 1, 2 * k, 3 * k - 1):
         direct = sum(taps[j] * noise[m + k - j] for j in range(k))
         assert heights[m] == pytest.approx(direct, rel=1e-10, abs=1e-13), m
