@@ -643,10 +643,11 @@ def build_parser() -> argparse.ArgumentParser:
                        "threads (default: the available cores, and at most that many); 1 runs everything in this "
                        "process")  # fmt: skip
     p_cmp.add_argument("--executor", choices=("auto", "batch", "local"), default="auto", help="auto (default): "
-                       "batch when every run can be a batch simulation (compiled backend, a compiled form of each "
-                       "friction model and observer), else local, saying why in one line; batch: every run a "
-                       "simulation of one mujoco.batch in this process, on --jobs threads (an error if a run cannot "
-                       "be); local: spawned worker processes, one run each (a crash costs one run)")  # fmt: skip
+                       "the runs as simulations of one mujoco.batch in this process, on --jobs threads, each prepared "
+                       "when a slot comes free; the first run that cannot be one (the Python backend, a component "
+                       "without a compiled form) and the runs after it go to local workers, with one line saying "
+                       "why; batch: that run is an error instead (the runs before it kept); local: spawned worker "
+                       "processes, one run each (a crash costs one run)")  # fmt: skip
     p_cmp.add_argument("--cluster", metavar="ADDRESS", help="run on a dask.distributed cluster instead (each "
                        "worker runs its chunks of runs as batches unless --executor local): tls://HOST:PORT (with "
                        "--tls-ca-file, --tls-cert, --tls-key) or tcp://HOST:PORT (pip install 'turret-stab[cluster]'; "
