@@ -362,6 +362,11 @@ def test_an_unusable_cache_location_compiles_in_memory_and_leaves_no_cache_besid
     assert (sorted(pycache.glob("*.nb?")) if pycache.is_dir() else []) == before
 
 
+def _flip_first_byte(path) -> None:
+    data = path.read_bytes()
+    path.write_bytes(bytes([data[0] ^ 0xFF]) + data[1:])
+
+
 def test_the_cache_check_finds_every_change_to_a_file_the_manifest_lists(tmp_path):
     """In-process: a changed byte, a missing, an extra or a half-written file, or a broken manifest."""
     from turret_stab.jitcache import _intact, _write_manifest
@@ -374,7 +379,7 @@ def test_the_cache_check_finds_every_change_to_a_file_the_manifest_lists(tmp_pat
     _write_manifest(folder)
     assert _intact(folder)
     edits = {
-        "a byte changed": lambda: (folder / "a.1.nbc").write_bytes(b"x" + (folder / "a.1.nbc").read_bytes()[1:]),
+        "a byte changed": lambda: _flip_first_byte(folder / "a.1.nbc"),  # (b"x" in its place was 1 in 256 no change)
         "a file removed": lambda: (folder / "sub" / "b.nbc").unlink(),
         "a file added": lambda: (folder / "c.nbi").write_bytes(b""),
         "a temporary file left": lambda: (folder / "a.nbi.tmp.0123").write_bytes(b"half"),
