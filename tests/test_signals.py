@@ -450,3 +450,20 @@ def test_a_signal_that_lands_in_a_finalizer_is_delivered_again_after_it_not_drop
             time.sleep(0.001)
     assert exc.value.code == 128 + signal.SIGTERM and unraisable == []
     assert signal.getsignal(signal.SIGTERM) == before  # the handlers were given back
+
+
+def test_two_installations_of_the_same_sources_have_caches_of_their_own(tmp_path):
+    """numba's index names a function by its file's path: a second copy of the package (a venv beside a checkout)
+    sharing the first's folder found its entries unlisted and compiled again, each in turn (seen in CI beside a
+    checkout's runs). The copy's folder differs from this one's; the same copy's is the same from two processes."""
+    import turret_stab
+    from turret_stab import jitcache
+
+    copy = tmp_path / "site"
+    shutil.copytree(Path(turret_stab.__file__).parent, copy / "turret_stab")
+    code = "from turret_stab.jitcache import cache_dir; print(cache_dir())"
+    env = {**os.environ, "PYTHONPATH": str(copy)}
+    theirs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True,
+                             cwd=tmp_path).stdout.strip() for _ in range(2)]  # fmt: skip
+    assert theirs[0] == theirs[1] and Path(theirs[0]).parent == jitcache.cache_dir().parent
+    assert Path(theirs[0]) != jitcache.cache_dir()

@@ -60,16 +60,21 @@ class CompileError(RuntimeError):
 
 def cache_dir() -> Path:
     """The folder of numba's on-disk cache for the compiled backend, named by a digest of
-    ``compiled.py``'s, the plan's (its record types) and the kernels' source and of numba's version.
+    ``compiled.py``'s, the plan's (its record types) and the kernels' source, of numba's version and of
+    where the package is installed.
 
     numba's own cache checks only the source file of the function it caches, but the callbacks inline
     the kernels of another file: a cache keyed by both cannot serve callbacks built on older kernels.
+    numba's index names each function by its source file's path, so two installations of the same
+    sources (a checkout and a venv) sharing one folder would each find the other's entries unlisted in the
+    manifest and compile again, in turn: each installation has its own folder.
     Under ``$NUMBA_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/turret_stab`` (``~/.cache``).
     """
     import numba
 
     here = Path(__file__).parent
     digest = hashlib.sha256(numba.__version__.encode())
+    digest.update(str(here.resolve()).encode())
     for source in (here / "kernels.py", here / "plan.py", here / "compiled.py"):
         digest.update(source.read_bytes())
     base = os.environ.get("NUMBA_CACHE_DIR") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
