@@ -259,11 +259,13 @@ def test_a_signal_during_a_study_on_workers_keeps_the_journal_and_leaves_no_proc
 
 @pytest.fixture
 def warm_cache(tmp_path) -> Path:
-    """``tmp_path / "nc"``: a NUMBA_CACHE_DIR holding a copy of this process's own filled, checked cache."""
-    from turret_stab import jitcache
-
-    jitcache.load()
-    folder = jitcache.cache_dir()
+    """``tmp_path / "nc"``: a NUMBA_CACHE_DIR holding a copy of the filled, checked cache of the package the CLI
+    runs from (a subprocess started as the tests start the CLI: in CI that is the installed package, while this
+    process may import the checkout, whose cache folder is its own)."""
+    code = "from turret_stab import jitcache; jitcache.load(); print(jitcache.cache_dir())"
+    found = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert found.returncode == 0, found.stderr
+    folder = Path(found.stdout.strip().splitlines()[-1])
     cache = tmp_path / "nc"
     shutil.copytree(folder, cache / "turret_stab" / folder.name)
     return cache
