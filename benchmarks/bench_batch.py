@@ -20,7 +20,6 @@ pre-checks, models, building the runs' loops, per-block Python work, the batch's
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -32,6 +31,7 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import mujoco  # noqa: E402
+from _results import print_phases, write  # noqa: E402
 
 from turret_stab.batch import BatchExecutor  # noqa: E402
 from turret_stab.execution import LocalPool  # noqa: E402
@@ -154,15 +154,12 @@ def main() -> int:
               f"{rate / bare_threads:.2f} of (a2)  ({1e3 * wall / args.runs:.0f} ms per run)")  # fmt: skip
     phases = {k: v / args.runs for k, v in executor.timings.items()}
     result["batch_phases_s_per_run"] = phases
-    shown = ", ".join(f"{k} {1e3 * v:.0f} ms" for k, v in phases.items())
-    print(f"  batch wall per run by phase (last repeat): {shown}")
+    print_phases(phases, 0)
     if walls["c_local"]:
         ratio = statistics.median(walls["c_local"]) / statistics.median(walls["b_batch"])
         result["batch_speedup_over_local"] = ratio
         print(f"  batch is {ratio:.2f}x the local executor's throughput")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2, default=float))
-    print(f"  results in {args.out}")
+    write(result, args.out)
     return 0
 
 

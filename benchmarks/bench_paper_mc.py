@@ -18,7 +18,6 @@ elsewhere). It asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -29,6 +28,7 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import mujoco  # noqa: E402
+from _results import print_phases, write  # noqa: E402
 
 from turret_stab.batch import BatchExecutor  # noqa: E402
 from turret_stab.execution import LocalPool  # noqa: E402
@@ -116,11 +116,8 @@ def main() -> int:
               f"{rate:>10,.0f} steps/s  efficiency {efficiency:.2f}  ({1e3 * wall / runs:.1f} ms per run)")  # fmt: skip
     if phases:
         result["batch_phases_s_per_run"] = phases
-        shown = ", ".join(f"{k} {1e3 * v:.1f} ms" for k, v in phases.items())
-        print(f"  batch wall per run by phase (last repeat): {shown}")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2, default=float))
-    print(f"  results in {args.out}")
+        print_phases(phases, 1)
+    write(result, args.out)
     return 0
 
 

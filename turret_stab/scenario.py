@@ -446,16 +446,8 @@ def load_model(scenario: Scenario, userdata: int = 0, shared: bool = True) -> Tu
     """The scenario's compiled model: its MJCF with the vehicle's suspension, the gun's unbalance and the
     axes' compliant drives (``userdata``: more ``mjData.userdata`` values, :meth:`TurretModel.load`).
     ``shared=False``: a model of its own even inside :func:`model_memo` (for a run that writes into it)."""
-    drives = _drives(scenario.axes)
-    if not shared and _MEMO:
-        _MEMO.append({})
-        _MEMO_USERDATA.append(_MEMO_USERDATA[-1])
-        try:
-            return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, drives, userdata)
-        finally:
-            _MEMO.pop()
-            _MEMO_USERDATA.pop()
-    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, drives, userdata)
+    return _load_model(scenario.sim, scenario.hull, scenario.vehicle, scenario.gun, _drives(scenario.axes), userdata,
+                       shared)  # fmt: skip
 
 
 def _drives(axes: Any) -> dict[str, DriveSpec]:
@@ -487,7 +479,7 @@ def model_memo(userdata: int = 0) -> Iterator[None]:
 
 
 def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[str, DriveSpec] | None = None,
-                userdata: int = 0) -> TurretModel:  # fmt: skip
+                userdata: int = 0, shared: bool = True) -> TurretModel:  # fmt: skip
     from .vehicle import model_edit
 
     key = None
@@ -495,15 +487,20 @@ def _load_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any, drives: dict[st
         userdata = max(userdata, _MEMO_USERDATA[-1])
         suspended = getattr(hull, "kind", "") == "terrain"
         key = repr((str(sim.model), sim.timestep, suspended, vehicle, gun, sorted((drives or {}).items()), userdata))
-        if key in _MEMO[-1]:
+        if shared and key in _MEMO[-1]:
             return _MEMO[-1][key]
     edit, initial = model_edit(hull, vehicle, gun, drives or {})
     tm = TurretModel.load(sim.model, sim.timestep, edit=edit, initial=initial, userdata=userdata)
-    if key is not None:
-        if len(_MEMO[-1]) >= MEMO_SIZE:
-            _MEMO[-1].clear()
-        _MEMO[-1][key] = tm
+    if key is not None and shared:
+        _memo_put(key, tm)
     return tm
+
+
+def _memo_put(key: str, tm: TurretModel) -> None:
+    """Keep ``tm`` in the innermost memo (emptied when it holds :data:`MEMO_SIZE`)."""
+    if len(_MEMO[-1]) >= MEMO_SIZE:
+        _MEMO[-1].clear()
+    _MEMO[-1][key] = tm
 
 
 def _layout_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any) -> TurretModel:
@@ -512,12 +509,11 @@ def _layout_model(sim: SimSpec, hull: Any, vehicle: Any, gun: Any) -> TurretMode
     if not _MEMO:
         return _load_model(sim, hull, vehicle, gun)
     key = repr(("layout", str(sim.model), getattr(hull, "kind", "") == "terrain"))
-    if key not in _MEMO[-1]:
+    tm = _MEMO[-1].get(key)
+    if tm is None:
         tm = _load_model(sim, hull, vehicle, gun)
-        if len(_MEMO[-1]) >= MEMO_SIZE:
-            _MEMO[-1].clear()
-        _MEMO[-1][key] = tm
-    return _MEMO[-1][key]
+        _memo_put(key, tm)
+    return tm
 
 
 def _check_friction_timestep(friction: Any, sim: SimSpec, inertia: float, where: str, problems: Problems) -> None:

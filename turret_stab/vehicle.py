@@ -378,22 +378,22 @@ class RoadInput:
         fade = fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the road begins
         self.grid = s
         flat = np.zeros(before)
-        self.heights = {"l": np.concatenate([flat, left]) * fade, "r": np.concatenate([flat, right]) * fade}
+        # per side (row 0 left, 1 right, as the compiled kernel reads them; heights etc. are views of the rows)
+        heights = np.stack([np.concatenate([flat, left]), np.concatenate([flat, right])]) * fade
         # the exact derivative of the linear interpolation: each grid segment's slope
-        self.slopes = {side: np.append(np.diff(h), 0.0) / self.SPACING for side, h in self.heights.items()}
+        slopes = np.concatenate([np.diff(heights, axis=1), np.zeros((2, 1))], axis=1) / self.SPACING
         # the interpolated profile's running integral at the grid points (m^2): trapezoids, exact for it
-        self.integrals = (
-            {side: np.concatenate([[0.0], np.cumsum(0.5 * self.SPACING * (h[:-1] + h[1:]))])
-             for side, h in self.heights.items()} if contact > 0 else {}
-        )  # fmt: skip
+        integrals = (np.concatenate([np.zeros((2, 1)), np.cumsum(0.5 * self.SPACING * (heights[:, :-1]
+                     + heights[:, 1:]), axis=1)], axis=1) if contact > 0 else np.zeros((2, 1)))  # fmt: skip
+        self.rows = {"heights": heights, "slopes": slopes, "integrals": integrals}
+        self.heights = {"l": heights[0], "r": heights[1]}
+        self.slopes = {"l": slopes[0], "r": slopes[1]}
+        self.integrals = {"l": integrals[0], "r": integrals[1]} if contact > 0 else {}
         self.speed = terrain.speed
         self.stations = vehicle.stations()
-        # the same as rows (0 left, 1 right) for the compiled kernel
+        # the stations as the compiled kernel reads them (side: row 0 left, 1 right)
         self.station_x = np.array([x for _, x, _ in self.stations])
         self.station_side = np.array([0 if name[8] == "l" else 1 for name, _, _ in self.stations], dtype=np.int64)
-        tables = (("heights", self.heights), ("slopes", self.slopes), ("integrals", self.integrals))
-        self.rows = {name: np.stack([table["l"], table["r"]]) for name, table in tables if table}
-        self.rows.setdefault("integrals", np.zeros((2, 1)))
 
     def at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u, du/dt), each (len(times), stations): the arithmetic of :func:`turret_stab.kernels.road_forces`,
