@@ -67,12 +67,15 @@ INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVE
 # --- the compiled side -----------------------------------------------------------------------------------
 BATCH = np.dtype(
     [("rows", np.int64), ("nsim", np.int64), ("userdata", np.int64), ("userdata_index", np.int64),
-     ("foreign", np.int64)] + [(name, np.int64) for name in BOUND],
+     ("nuserdata_at", np.int64), ("nuserdata", np.int64), ("foreign", np.int64)]
+    + [(name, np.int64) for name in BOUND],
     align=True,
 )  # fmt: skip
 """The batch's table: the address of the slots' rows (one RUN record address per slot, 0: empty) and their
-number, where the identity is (mjData.userdata's byte offset in mjData, the value's index), the calls for a
-slot outside the batch, and the byte offset in mjData of each :data:`~turret_stab.plan.BOUND` array pointer."""
+number, where the identity is (mjData.userdata's byte offset in mjData, the value's index), where mjModel
+holds nuserdata (byte offset) and the batch models' value (a call with a model of another value is not the
+batch's: it does nothing), the calls for a slot outside the batch, and the byte offset in mjData of each
+:data:`~turret_stab.plan.BOUND` array pointer."""
 TABLE = np.zeros(1, BATCH)
 """The process's batch table (allocated once: the callbacks are compiled around its address)."""
 _rows_kept: list[np.ndarray] = []
@@ -121,6 +124,24 @@ def data_offsets(d: mujoco.MjData) -> dict[str, int]:
     return _OFFSETS
 
 
+def nuserdata_offset(m: mujoco.MjModel) -> int:
+    """Byte offset of ``nuserdata`` in the mjModel struct: the sizes before it are 8-byte ``mjtSize`` words in
+    the order of :mod:`mujoco.introspect`'s mjModel (checked against ``m``'s ``nq`` and ``nuserdata``)."""
+    import ctypes
+
+    from mujoco.introspect import structs
+
+    fields = structs.STRUCTS["mjModel"].fields
+    names = [f.name for f in fields]
+    at = names.index("nuserdata")
+    if any(f.type.name != "mjtSize" for f in fields[: at + 1]) or ctypes.sizeof(ctypes.c_int64) != 8:
+        raise RuntimeError("mjModel's sizes before nuserdata are not all mjtSize words")
+    for name in ("nq", "nuserdata"):
+        if ctypes.c_int64.from_address(m._address + 8 * names.index(name)).value != getattr(m, name):
+            raise RuntimeError(f"mjModel.{name} is not where mujoco.introspect puts it")
+    return 8 * at
+
+
 def batch_callbacks() -> tuple[Any, Any]:
     """The process's batch (passive, control) ``cfunc`` s around :data:`TABLE` (compiled at the first call)."""
     if not _CALLBACKS:
@@ -153,6 +174,8 @@ def _compile_callbacks() -> tuple[Any, Any]:
         @cfunc(types.void(types.intp, types.intp), nogil=True, error_model="numpy")
         def callback(model, data):
             t = carray(records(table, batch_t), 1)[0]
+            if t.nsim == 0 or word(model + t.nuserdata_at) != t.nuserdata:
+                return  # no batch, or a model (and MjData) that is not the batch's
             slot = int(doubles(word(data + t.userdata), t.userdata_index + 1)[t.userdata_index]) - 1
             if slot < 0:  # a simulation MuJoCo reset (userdata cleared): its run is over
                 return
@@ -461,6 +484,26 @@ class _Feed:
         return None
 
 
+@dataclasses.dataclass
+class _Half:
+    """Half of a batch's slots, a ``mujoco.batch.Batch`` of its own: stepped while the other half's Python runs."""
+
+    batch: Any
+    first: int
+    """The batch-wide slot of its first simulation (the identity in userdata is slot + 1)."""
+    models: list[mujoco.MjModel]
+    slots: list[_Run | None] = dataclasses.field(default_factory=list)
+    by_nstep: dict[int, list[int]] = dataclasses.field(default_factory=dict)
+    """Its simulations (indices in the half) by the steps of their next block."""
+    failed: dict[int, str] = dataclasses.field(default_factory=dict)
+    """MuJoCo's error by simulation of its last steps."""
+    stepped: bool = False
+    """Its blocks stepped and not yet ended (:meth:`_BatchRun._service`)."""
+
+    def __post_init__(self) -> None:
+        self.slots = [None] * len(self.models)
+
+
 class _BatchRun:
     """One batch: the feed's runs of one model layout in slots refilled as runs end."""
 
@@ -493,114 +536,173 @@ class _BatchRun:
             self._run_group(first)
 
     def _run_group(self, first_run: tuple[RunSpec, Any, Any]) -> None:
+        """The batch's runs in two halves (one when a single simulation fits): while one half steps on the
+        threads (MuJoCo releases the GIL), this thread does the other half's Python work (its blocks' ends,
+        the runs that fill its free slots, its next blocks), so the two overlap."""
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
         import mujoco.batch as mb
 
-        from .loop import ClosedLoop
-        from .metrics import MetricsAccumulator
         from .model import installed_callbacks
 
-        waiting: list[tuple[RunSpec, Any, Any]] = [first_run]
+        self.waiting = [first_run]
+        self.more = True
         nsim = min(self.slots, 1 + len(self.feed.pending))  # at most the runs left
         first = first_run[2].model
-        layout = layout_key(first)
-        more = True
-        batch = mb.Batch(first, nsim, nthread=self.workers, persistent=True)
-        models: list[mujoco.MjModel] = [first] * nsim
-        rows = np.zeros(nsim, dtype=np.int64)  # each slot's RUN record address (0: empty)
+        self.layout = layout_key(first)
+        self.rows = rows = np.zeros(nsim, dtype=np.int64)  # each slot's RUN record address (0: empty)
         _rows_kept[:] = [rows]
-        slots: list[_Run | None] = [None] * nsim
-        userdata = batch.bind("userdata")
-        ud_index = first.nuserdata - 1
+        sizes = [nsim - nsim // 2, nsim // 2] if nsim > 1 else [1]
+        halves = [_Half(mb.Batch(first, n, nthread=self.workers, persistent=True), sum(sizes[:h]), [first] * n)
+                  for h, n in enumerate(sizes)]  # fmt: skip
         passive, control = batch_callbacks()
+        offsets = data_offsets(mujoco.MjData(first))
         table = TABLE[0]
         TABLE[:] = 0
+        table["rows"], table["nsim"] = rows.ctypes.data, nsim
+        table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
+        table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(first), first.nuserdata
+        for name in BOUND:
+            table[name] = offsets[name]
+        main = threading.get_ident()
+        self.messages: list[str] = []
+
+        def warned(text: str) -> None:  # the batch's threads' warnings (this thread's are its set-ups')
+            if threading.get_ident() != main:
+                self.messages.append(text)
+
+        stepping: _Half | None = None
+        future = None
+        pool = ThreadPoolExecutor(1, thread_name_prefix="turret-stab-batch")
         try:
-            while True:
-                refilled = False
-                clock = time.perf_counter()
-                prepared_before = self.timings["prepare"]
-                for slot in range(nsim):
-                    if slots[slot] is None and more and not waiting:
-                        got = self.feed.next(layout)
-                        more = got is not None
-                        waiting += [got] if more else []
-                    if slots[slot] is None and waiting:
-                        spec, scenario, validated = waiting.pop()
-                        tm = self.model(scenario, validated)
-                        try:
-                            loop = ClosedLoop(scenario, turret=tm)
-                        except Exception as exc:  # as perform: any failure of one run is its outcome
-                            interrupts.check()
-                            self.done(_failure(spec, exc))
-                            continue
-                        offsets = data_offsets(loop.data)
-                        native = loop.native
-                        batch.reset(ids=[slot], stage=mujoco.mjtStage.mjSTAGE_NONE)
-                        mujoco.mj_getState(tm.model, loop.data, batch.state[slot],
-                                           mujoco.mjtState.mjSTATE_INTEGRATION)  # fmt: skip
-                        userdata[slot, ud_index] = slot + 1
-                        models[slot] = tm.model
-                        rows[slot] = native.plan.address
-                        slots[slot] = _Run(spec, loop, MetricsAccumulator(scenario))
-                        refilled = True
-                clock = self._lap("runs", clock)
-                self.timings["runs"] -= self.timings["prepare"] - prepared_before  # (the feed's time is its own)
-                if not any(slots):
-                    return
-                if refilled:
-                    batch.set_models(models)
-                    table["rows"], table["nsim"] = rows.ctypes.data, nsim
-                    table["userdata"], table["userdata_index"] = offsets["userdata"], ud_index
-                    for name in BOUND:
-                        table[name] = offsets[name]
-                by_nstep: dict[int, list[int]] = {}
-                for slot, run in enumerate(slots):
-                    if run is None:
-                        continue
-                    loop = run.loop
-                    try:
-                        loop.prepare_block(run.done)
-                    except Exception as exc:  # as perform: any failure of one run is its outcome
-                        interrupts.check()
-                        self.done(_failure(run.spec, exc))
-                        rows[slot] = 0
-                        slots[slot] = None
-                        continue
-                    run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control, loop.n_steps - run.done)
-                    by_nstep.setdefault(run.nstep, []).append(slot)
-                clock = self._lap("blocks", clock)
-                failed: dict[int, str] = {}
-                for nstep, ids in by_nstep.items():
-                    before = batch.warning[ids, :, 1].sum(axis=1)
-                    messages: list[str] = []
-                    with installed_callbacks(passive.ctypes, control.ctypes, messages), interrupts.deferred():
-                        try:
-                            batch.step(ids=ids, nstep=nstep)
-                        except mb.SimulationError as exc:
-                            failed.update({i: batch.error(i) for i in exc.ids})
-                    if messages:
-                        self._attribute(batch, ids, before, messages, slots)
-                clock = self._lap("steps", clock)
-                if table["foreign"]:
-                    raise RuntimeError(f"the batch callbacks were called {int(table['foreign'])} times with a "
-                                       "simulation outside the batch")  # fmt: skip
-                for slot, run in enumerate(slots):
-                    if run is None:
-                        continue
-                    try:
-                        over = self._after_block(slot, run, batch, failed.get(slot))
-                    except Exception as exc:  # as perform: any failure of one run is its outcome
-                        interrupts.check()
-                        self.done(_failure(run.spec, exc))
-                        over = True
-                    if over:
-                        rows[slot] = 0
-                        slots[slot] = None
-                self._lap("blocks", clock)
-                interrupts.check()
+            with installed_callbacks(passive.ctypes, control.ctypes, warned, inert_elsewhere=True):
+                turn = 0
+                while True:
+                    half = halves[turn % len(halves)]
+                    turn += 1
+                    if half is stepping:  # one half: its step ends first
+                        self._finish(stepping, future)
+                        stepping = future = None
+                    ready = self._service(half)
+                    if stepping is not None:
+                        self._finish(stepping, future)
+                        stepping = future = None
+                    if ready:
+                        stepping, future = half, pool.submit(self._step, half)
+                    elif not any(h.stepped or any(h.slots) for h in halves):
+                        return
+                    interrupts.check()
         finally:
+            if future is not None:
+                future.exception()  # (its steps end before the batch goes)
+            pool.shutdown()
             table["rows"] = table["nsim"] = 0
-            del batch
+            for half in halves:
+                del half.batch
+
+    def _step(self, half: _Half) -> None:
+        """The half's next blocks of steps (on the pool's thread: the batch's threads include it)."""
+        import mujoco.batch as mb
+
+        batch = half.batch
+        half.failed = {}
+        for nstep, ids in half.by_nstep.items():
+            before = batch.warning[ids, :, 1].sum(axis=1)
+            said = len(self.messages)
+            try:
+                batch.step(ids=ids, nstep=nstep)
+            except mb.SimulationError as exc:
+                half.failed.update({i: batch.error(i) for i in exc.ids})
+            if len(self.messages) > said:
+                self._attribute(batch, ids, before, self.messages[said:], half.slots)
+
+    def _finish(self, half: _Half, future) -> None:
+        """Wait for ``half``'s steps (signals wait for them as for a block of steps); its blocks are then over."""
+        clock = time.perf_counter()
+        with interrupts.deferred():
+            future.result()
+        self._lap("steps", clock)
+        half.stepped = True
+        if TABLE[0]["foreign"]:
+            raise RuntimeError(f"the batch callbacks were called {int(TABLE[0]['foreign'])} times with a "
+                               "simulation outside the batch")  # fmt: skip
+
+    def _service(self, half: _Half) -> bool:
+        """This thread's work on ``half`` while the other steps: the ends of its last blocks, new runs in its free
+        slots, its next blocks prepared. True if it has blocks to step."""
+        clock = time.perf_counter()
+        slots, batch = half.slots, half.batch
+        if half.stepped:
+            half.stepped = False
+            for i, run in enumerate(slots):
+                if run is None:
+                    continue
+                try:
+                    over = self._after_block(i, run, batch, half.failed.get(i))
+                except Exception as exc:  # as perform: any failure of one run is its outcome
+                    interrupts.check()
+                    self.done(_failure(run.spec, exc))
+                    over = True
+                if over:
+                    self.rows[half.first + i] = 0
+                    slots[i] = None
+        clock = self._lap("blocks", clock)
+        if self._refill(half):
+            batch.set_models(half.models)
+        clock = self._lap("runs", clock)
+        half.by_nstep = {}
+        for i, run in enumerate(slots):
+            if run is None:
+                continue
+            loop = run.loop
+            try:
+                loop.prepare_block(run.done)
+            except Exception as exc:  # as perform: any failure of one run is its outcome
+                interrupts.check()
+                self.done(_failure(run.spec, exc))
+                self.rows[half.first + i] = 0
+                slots[i] = None
+                continue
+            run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control, loop.n_steps - run.done)
+            half.by_nstep.setdefault(run.nstep, []).append(i)
+        self._lap("blocks", clock)
+        return bool(half.by_nstep)
+
+    def _refill(self, half: _Half) -> bool:
+        """Start the feed's next runs in ``half``'s free slots; True if any started."""
+        from .loop import ClosedLoop
+        from .metrics import MetricsAccumulator
+
+        prepared_before = self.timings["prepare"]
+        refilled = False
+        batch, ud_index = half.batch, half.models[0].nuserdata - 1
+        userdata = batch.bind("userdata")
+        for i in range(len(half.slots)):
+            if half.slots[i] is None and self.more and not self.waiting:
+                got = self.feed.next(self.layout)
+                self.more = got is not None
+                self.waiting += [got] if self.more else []
+            if half.slots[i] is not None or not self.waiting:
+                continue
+            spec, scenario, validated = self.waiting.pop()
+            tm = self.model(scenario, validated)
+            try:
+                loop = ClosedLoop(scenario, turret=tm)
+            except Exception as exc:  # as perform: any failure of one run is its outcome
+                interrupts.check()
+                self.done(_failure(spec, exc))
+                continue
+            batch.reset(ids=[i], stage=mujoco.mjtStage.mjSTAGE_NONE)
+            mujoco.mj_getState(tm.model, loop.data, batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+            slot = half.first + i
+            userdata[i, ud_index] = slot + 1
+            half.models[i] = tm.model
+            self.rows[slot] = loop.native.plan.address
+            half.slots[i] = _Run(spec, loop, MetricsAccumulator(scenario))
+            refilled = True
+        self.timings["runs"] -= self.timings["prepare"] - prepared_before  # (the feed's time is its own)
+        return refilled
 
     def _lap(self, phase: str, since: float) -> float:
         now = time.perf_counter()

@@ -111,22 +111,36 @@ MUJOCO_LOCK_TIMEOUT = 2.0
 
 _mujoco_lock = threading.Lock()
 _holder: list[str] = []  # name of the thread holding the lock, for the message
+_inert_elsewhere: list[int] = []  # the holder's thread ident while its callbacks ignore every other MjData
 
 
 @contextmanager
 def installed_callbacks(
-    passive: Callable | None, control: Callable | None, warnings: list[str] | None = None
+    passive: Callable | None,
+    control: Callable | None,
+    warnings: Callable[[str], None] | list[str] | None = None,
+    inert_elsewhere: bool = False,
 ) -> Iterator[None]:
     """Install MuJoCo's process-global passive and control callbacks; restore the previous ones.
 
     ``None`` lifts a callback for the block (model compilation fails with Python callbacks installed).
-    MuJoCo's warnings go to ``warnings`` (a list that collects their text) instead of MuJoCo's default
-    handler, which writes ``MUJOCO_LOG.TXT`` into the working directory.
+    MuJoCo's warnings go to ``warnings`` (a list that collects their text, or a function given each)
+    instead of MuJoCo's default handler, which writes ``MUJOCO_LOG.TXT`` into the working directory.
 
     The callbacks are one per process, so the block holds a process-wide lock: a second thread that
     wants MuJoCo's callbacks (a run, or a model compilation) while one holds them waits
     :data:`MUJOCO_LOCK_TIMEOUT` s, then gets a :class:`~turret_stab.errors.ConcurrentRunError`.
+
+    ``inert_elsewhere``: the callbacks do nothing when MuJoCo calls them with an MjData that is not theirs (the
+    batch executor's, :func:`turret_stab.batch.batch_callbacks`). Inside the block, this thread's own
+    ``installed_callbacks(None, None)`` (a model compilation, an ``mj_forward`` of another MjData) then leaves
+    them installed instead of waiting for the lock it holds, and its warnings go to the block's handler.
     """
+    if _inert_elsewhere and _inert_elsewhere[0] == threading.get_ident():
+        if passive is not None or control is not None:
+            raise RuntimeError("callbacks cannot be installed inside a batch's callbacks (one set per process)")
+        yield
+        return
     if not _mujoco_lock.acquire(timeout=MUJOCO_LOCK_TIMEOUT):
         holder = _holder[0] if _holder else "another thread"
         raise ConcurrentRunError(
@@ -136,12 +150,16 @@ def installed_callbacks(
         )
     _holder[:] = [f"thread {threading.current_thread().name!r}"]
     previous = (mujoco.get_mjcb_passive(), mujoco.get_mjcb_control(), mujoco.get_mju_user_warning())
+    handler = warnings.append if isinstance(warnings, list) else warnings
     try:
         mujoco.set_mjcb_passive(passive)
         mujoco.set_mjcb_control(control)
-        mujoco.set_mju_user_warning(warnings.append if warnings is not None else previous[2])
+        mujoco.set_mju_user_warning(handler if handler is not None else previous[2])
+        if inert_elsewhere:
+            _inert_elsewhere[:] = [threading.get_ident()]
         yield
     finally:
+        _inert_elsewhere.clear()
         mujoco.set_mjcb_passive(previous[0])
         mujoco.set_mjcb_control(previous[1])
         mujoco.set_mju_user_warning(previous[2])
