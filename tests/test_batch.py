@@ -378,3 +378,102 @@ def test_compare_runs_a_batch_by_default_when_every_run_can_and_says_why_in_one_
     )
     for name in ("results.csv", "runs.csv"):
         assert (tmp_path / "auto" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
+
+
+def _slot_zero_table(loop):
+    """The batch table as a batch of one simulation would set it, with ``loop``'s run in slot 0."""
+    import numpy as np
+
+    from turret_stab import batch
+
+    m = loop.model
+    rows = np.array([loop.native.plan.address], dtype=np.int64)
+    offsets = batch.data_offsets(loop.data)
+    t = batch.TABLE[0]
+    batch.TABLE[:] = 0
+    t["rows"], t["nsim"] = rows.ctypes.data, 1
+    t["userdata"], t["userdata_index"] = offsets["userdata"], m.nuserdata - 1
+    t["nuserdata_at"], t["nuserdata"] = batch.nuserdata_offset(m), m.nuserdata
+    for name in batch.BOUND:
+        t[name] = offsets[name]
+    return rows
+
+
+@pytest.mark.parametrize("extra", [0, 1])
+def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_runs_untouched(extra):
+    """While a batch's callbacks are installed, this thread compiles models and calls mj_forward (a run's set-up):
+    a model of another nuserdata whose userdata holds slot 0's identity where the batch keeps it (``extra`` 1),
+    and a fresh MjData of the batch's own layout (``extra`` 0, identity 0), reach neither slot 0's run record nor
+    its kernels; the batch's own simulation does (the callbacks are live)."""
+    import mujoco
+
+    from turret_stab import batch
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.model import installed_callbacks
+    from turret_stab.scenario import load_model, load_scenario
+
+    s = load_scenario(TWO_AXIS, {"sim.backend": "compiled"}, duration=0.01)
+    tm = load_model(s, userdata=1)
+    loop = ClosedLoop(s, turret=tm)
+    loop.prepare_block(0)
+    rows = _slot_zero_table(loop)
+    record = loop.native.plan.run
+    before = record.tobytes()
+    spec = mujoco.MjSpec.from_file(str(tm.path))
+    spec.nuserdata = tm.model.nuserdata + extra
+    passive, control = batch.batch_callbacks()
+    try:
+        with installed_callbacks(passive.ctypes, control.ctypes, [], inert_elsewhere=True):
+            other = spec.compile()
+            d = mujoco.MjData(other)
+            if extra:
+                d.userdata[tm.model.nuserdata - 1] = 1.0  # slot 0's identity, at the batch's index
+            with installed_callbacks(None, None, warnings=[]):  # a set-up's call: the batch's callbacks stay
+                mujoco.mj_forward(other, d)
+            assert record.tobytes() == before and int(batch.TABLE[0]["foreign"]) == 0
+            own = mujoco.MjData(tm.model)
+            own.qpos[:] = loop.data.qpos
+            own.userdata[-1] = 1.0  # a batch simulation of slot 0
+            mujoco.mj_forward(tm.model, own)
+            assert record.tobytes() != before  # the kernels ran for it (its arrays bound into the record)
+            assert int(record[0]["qpos"]) == own.qpos.ctypes.data
+    finally:
+        batch.TABLE[:] = 0
+    del rows
+
+
+def test_inside_inert_callbacks_this_threads_unset_requests_pass_and_others_still_wait_and_are_refused(monkeypatch):
+    """installed_callbacks(inert_elsewhere=True): in the holder's thread installed_callbacks(None, None) leaves the
+    callbacks in place at once (it does not wait for the lock the thread holds) and a request for other callbacks
+    is an error; another thread still waits and gets a ConcurrentRunError; afterwards the previous ones are back."""
+    import threading
+
+    import mujoco
+
+    from turret_stab import ConcurrentRunError, batch, model
+
+    monkeypatch.setattr(model, "MUJOCO_LOCK_TIMEOUT", 0.05)
+    passive, control = batch.batch_callbacks()
+    previous = mujoco.get_mjcb_passive()
+    errors: list[BaseException] = []
+
+    def other_thread() -> None:
+        try:
+            with model.installed_callbacks(None, None):
+                pass
+        except BaseException as exc:
+            errors.append(exc)
+
+    with model.installed_callbacks(passive.ctypes, control.ctypes, [], inert_elsewhere=True):
+        installed = mujoco.get_mjcb_passive()
+        with model.installed_callbacks(None, None, warnings=[]):
+            assert mujoco.get_mjcb_passive() == installed
+        with pytest.raises(RuntimeError, match="inside a batch"), model.installed_callbacks(lambda m, d: None, None):
+            pass
+        t = threading.Thread(target=other_thread)
+        t.start()
+        t.join()
+        assert len(errors) == 1 and isinstance(errors[0], ConcurrentRunError)
+    assert mujoco.get_mjcb_passive() == previous and not model._inert_elsewhere
+    with model.installed_callbacks(None, None):  # the lock is free again
+        pass
