@@ -400,6 +400,7 @@ class ClosedLoop:
         self.steps_per_block = steps_per_block = block_samples * sim.steps_per_control
         # Hull yaw rate command v_d at every step of the block (and one more), filled per block.
         self.command_block = np.zeros(steps_per_block + 1)
+        self._commands_from: int | None = None  # the first step of the block the commands are for
         self.block = block = Trace.empty(
             block_samples, {a.name: [o.name for o in a.observers] for a in scenario.axes}, vehicle=two_axis
         )
@@ -541,10 +542,15 @@ class ClosedLoop:
                 axis.excitation[:] = axis.spec.excitation.torques(times)
 
     def _fill_commands(self, first_step: int) -> None:
+        """The hull's (and vehicle's) commands of the block from step ``first_step``: functions of time only, so
+        the first block's, computed for the initial state, are not computed again for its steps."""
+        if first_step == self._commands_from:
+            return
         times = (first_step + np.arange(self.steps_per_block + 1)) * self.scenario.sim.timestep
         self.command_block[:] = hull_rates(self.scenario.hull, times)
         if self.vehicle is not None:
             self.vehicle.fill(times)
+        self._commands_from = first_step
 
     def _written_in_block(self) -> int:
         """Rows of the current block written so far (the rate column is NaN after them)."""
