@@ -6,7 +6,8 @@ flipped), each written into a copy of the repository and run against the tests t
 fastest first, stopping at the first failure. Which tests execute which line comes from one coverage
 run of the suite (``-m "not processes"``), kept in ``.mutation/`` until the sources or tests change.
 A line that only runs at import is run against the whole suite. Everything runs on the Python
-backend but the mutants of ``compiled.py``, which run against the backend tests with numba.
+backend but the mutants of ``compiled.py`` and ``batch.py``, which run with numba against the backend tests
+and the batch tests (``tests/test_batch.py``; it skips without numba).
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
 credited by coverage), then with numba against the tests that start processes (they see the mutant:
 the copy is first on their ``PYTHONPATH``) and the backend tests (what only the compiled backend
@@ -46,6 +47,7 @@ CACHE = ROOT / ".mutation"
 EXCLUDED_MODULES = {"figures.py", "__main__.py"}
 EXCLUDED_FUNCTIONS = ("format", "draw_", "_progress_printer", "_stderr_reporter")  # text and figures: name prefixes
 COMPILED, COMPILED_TESTS = "turret_stab/compiled.py", ["tests/test_backends.py", "tests/test_kernels.py"]
+NUMBA = {COMPILED: COMPILED_TESTS, "turret_stab/batch.py": ["tests/test_batch.py"]}  # modules that run only with numba
 HYPOTHESIS_FILES = ["tests/test_backends.py", "tests/test_fuzz_scenarios.py"]  # coverage credits hypothesis
 PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider"]
 IN_PROCESS, PROCESSES = ["-m", "not processes"], ["-m", "processes"]  # the second: tests that start processes
@@ -169,7 +171,7 @@ def mutants(modules: list[str], lines: dict) -> list[dict]:
             line = getattr(node, "lineno", 0)
             if line in excluded or mutation(node) is None:
                 continue
-            if module != COMPILED and str(line) not in lines.get(module, {}):  # never executed: skipped, as mutmut does
+            if module not in NUMBA and str(line) not in lines.get(module, {}):  # never run: skipped, as mutmut does
                 continue
             found.append({"module": module, "index": index, "line": line, "col": node.col_offset,
                           "mutation": mutation(node)})  # fmt: skip
@@ -249,7 +251,8 @@ def main() -> int:
             if _run(work, numba_env, [failed], durations, PROCESSES, PROCESSES_TIMEOUT)[0] == "survived":
                 status = "survived"
         if status == "survived":
-            status, more = _run(work, numba_env, COMPILED_TESTS, durations, timeout=PROCESSES_TIMEOUT)
+            status, more = _run(work, numba_env, sorted({t for v in NUMBA.values() for t in v}), durations,
+                                timeout=PROCESSES_TIMEOUT)  # fmt: skip
             ran += more
         return status, ran
 
@@ -265,9 +268,9 @@ def main() -> int:
         original = path.read_text()
         try:
             path.write_text(ast.unparse(mutate(ast.parse(original), mutant["index"])))
-            compiled = mutant["module"] == COMPILED
+            compiled = mutant["module"] in NUMBA  # under the map's Python backend their tests skip
             run_env = numba_env if compiled else env
-            covering = COMPILED_TESTS if compiled else mapping["lines"][mutant["module"]][str(mutant["line"])]
+            covering = NUMBA[mutant["module"]] if compiled else mapping["lines"][mutant["module"]][str(mutant["line"])]
             covering = sorted({t for c in covering for t in ([c] if c.startswith("tests/test_") else HYPOTHESIS_FILES)})
             tests = sorted(covering or whole, key=lambda t: durations.get(t, 1.0))
             status, ran = _run(work, run_env, tests, durations)
