@@ -9,6 +9,7 @@ import importlib.metadata
 import json
 import platform
 import shutil
+import sys
 import tomllib
 
 import mujoco
@@ -24,6 +25,8 @@ FAST = ["--no-recording"]
 
 
 def numba_version() -> str | None:
+    if "numba" in sys.modules and sys.modules["numba"] is None:  # switched off (conftest, under a mutation run)
+        return None
     try:
         return importlib.metadata.version("numba")
     except importlib.metadata.PackageNotFoundError:
@@ -156,7 +159,8 @@ def test_a_study_records_study_and_base_and_they_run_again_to_the_same_results(t
     results = json.loads((tmp_path / "s" / "results.json").read_text())
     backends = {r["metrics"]["backend"] for row in results["rows"] for r in row["runs"]}
     assert (record["seeds"], record["duration_s"], record["window_s"]) == (2, 0.05, results["window_s"])
-    assert record["backend"] == sorted(backends) and record["executor"] == "mujoco.batch on 1 thread(s) in this process"
+    batch = "mujoco.batch on 1 thread(s) in this process" if numba_version() else "1 local worker(s)"  # auto: no numba
+    assert record["backend"] == sorted(backends) and record["executor"] == batch
     assert record["versions"] == versions() and record["study"] == "paper-seeds"
     assert titles[0].startswith("paper-seeds (seeds=2, duration=0.05): los") or titles[0].startswith(
         "paper-seeds (seeds=2, duration=0.05): rate_rms")  # fmt: skip
