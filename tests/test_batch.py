@@ -69,12 +69,36 @@ def test_batch_outcomes_equal_serial_runs_byte_for_byte_with_every_kind_of_outco
     assert got["seed1/c0.05"].metrics != got["seed2/c0.05"].metrics  # the seed reached the run
 
 
-def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_runs():
+def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_runs(monkeypatch):
     """A drawn gun unbalance gives each run its own model (set_models, the same layout): one batch, slots refilled;
-    the outcomes equal serial runs' to the byte."""
+    the outcomes equal serial runs' to the byte. The executor's timings (wall-clock s per phase) add up to no more
+    than the wall time of execute(), the "runs" phase to no less than the time its runs' ClosedLoop() took."""
+    from turret_stab import batch
+    from turret_stab.loop import ClosedLoop
+
+    groups: list[int] = []
+    group = batch._BatchRun._run_group
+    monkeypatch.setattr(batch._BatchRun, "_run_group", lambda self, first: (groups.append(1), group(self, first))[1])
+    built = [0.0]  # s in ClosedLoop(): a part of the "runs" phase
+    init = ClosedLoop.__init__
+
+    def timed(self, *args, **kwargs) -> None:
+        clock = time.perf_counter()
+        init(self, *args, **kwargs)
+        built[0] += time.perf_counter() - clock
+
+    monkeypatch.setattr(ClosedLoop, "__init__", timed)
     specs = [RunSpec(f"s{s}/u{u}", TWO_AXIS, {"seed": s, "gun.unbalance": u}, 0.15, backend="compiled")
              for s, u in ((1, 0.0), (2, 0.0), (2, 0.07), (3, 0.12))]  # fmt: skip
-    got = _batch(specs, slots=2)
+    got: dict = {}
+    executor = BatchExecutor(2, "batch", slots=2)
+    start = time.perf_counter()
+    executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+    wall = time.perf_counter() - start
+    executor.close()
+    assert len(groups) == 1 and sorted(got) == sorted(s.key for s in specs)  # one batch for the four runs
+    assert executor.timings["runs"] >= built[0] > 0.0 and sum(executor.timings.values()) <= wall
+    monkeypatch.undo()
     for s in specs:
         serial = perform(s)
         assert serial.ok and _same(got[s.key], serial), s.key
