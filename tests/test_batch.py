@@ -309,6 +309,41 @@ def test_a_simulation_mujoco_resets_is_diverged_with_the_serial_message_and_the_
     assert list(tmp_path.iterdir()) == []
 
 
+def test_two_simulations_that_warn_in_the_same_steps_each_get_their_own_mujoco_text(monkeypatch, tmp_path):
+    """Two runs of one half of the batch (slots 0 and 1 of 3) go unstable in the same block of steps, on different
+    stiff joints (the turret's: MuJoCo's text names DOF 1; the hull's: DOF 0): each run's message quotes its own
+    warning text, as the serial run on its model does (by the warning's text, not the order of the calls)."""
+    import mujoco
+
+    from turret_stab import batch
+    from turret_stab.errors import SimulationError
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+    from turret_stab.scenario import load_model, load_scenario
+
+    monkeypatch.chdir(tmp_path)
+    stiffness = {2: ("turret_yaw", 1e14), 3: ("hull_yaw", 1e22)}
+
+    def stiff(scenario):
+        tm = load_model(scenario, userdata=1, shared=False)
+        joint, k = stiffness[scenario.seed]
+        tm.model.jnt_stiffness[mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_JOINT, joint)] = k
+        return tm
+
+    original = batch._BatchRun.model
+    monkeypatch.setattr(batch._BatchRun, "model", lambda self, scenario, validated: (
+        stiff(scenario) if scenario.seed in stiffness else original(self, scenario, validated)))  # fmt: skip
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in (2, 3, 1)]
+    got = _batch(specs, slots=3)
+    for seed, words in ((2, "in QACC at DOF 1."), (3, "in QACC at DOF 0.")):
+        scenario = load_scenario(FIG5, {"seed": seed, "sim.backend": "compiled"}, duration=SHORT)
+        with pytest.raises(SimulationError) as serial:
+            ClosedLoop(scenario, turret=stiff(scenario)).run(sinks=[MetricsAccumulator(scenario).add])
+        assert words in str(serial.value)  # the two texts differ
+        assert got[f"seed{seed}"].status == "diverged" and got[f"seed{seed}"].message == str(serial.value), seed
+    assert _same(got["seed1"], perform(specs[2]))
+
+
 def _slow_blocks(monkeypatch, seed: int, seconds: float) -> list[int]:
     """Every block of the runs of ``seed`` takes ``seconds`` s more wall time on the batch's clock (a fake clock:
     the real one plus what the slow blocks added), whatever the machine's speed; the blocks so slowed are counted."""
