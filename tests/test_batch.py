@@ -463,7 +463,8 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     """While a batch's callbacks are installed, this thread compiles models and calls mj_forward (a run's set-up):
     a model of another nuserdata whose userdata holds slot 0's identity where the batch keeps it (``extra`` 1),
     and a fresh MjData of the batch's own layout (``extra`` 0, identity 0), reach neither slot 0's run record nor
-    its kernels; the batch's own simulation does (the callbacks are live)."""
+    its kernels; the batch's own simulation does (the callbacks are live); a simulation of slot 1 (outside a batch of
+    one) is counted in the table's ``foreign`` and runs nothing."""
     import mujoco
 
     from turret_stab import batch
@@ -496,6 +497,11 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
             mujoco.mj_forward(tm.model, own)
             assert record.tobytes() != before  # the kernels ran for it (its arrays bound into the record)
             assert int(record[0]["qpos"]) == own.qpos.ctypes.data
+            after = record.tobytes()
+            outside = mujoco.MjData(tm.model)
+            outside.userdata[-1] = 2.0  # slot 1 of a batch of one simulation: counted, nothing run
+            mujoco.mj_forward(tm.model, outside)
+            assert record.tobytes() == after and int(batch.TABLE[0]["foreign"]) == 2  # its passive and control calls
     finally:
         batch.TABLE[:] = 0
     del rows
