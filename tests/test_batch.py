@@ -344,6 +344,51 @@ def test_two_simulations_that_warn_in_the_same_steps_each_get_their_own_mujoco_t
     assert _same(got["seed1"], perform(specs[2]))
 
 
+def test_a_run_whose_plugin_fails_to_import_is_the_serial_error_and_the_others_run(tmp_path):
+    """A run naming a plugin file that is not there is not run: its outcome is perform()'s error naming the file,
+    to the byte, and the runs around it (no plugins) give serial runs' outcomes."""
+    missing = str(tmp_path / "missing_plugin.py")
+    specs = [RunSpec("s1", FIG5, {"seed": 1}, SHORT, backend="compiled"),
+             RunSpec("plugin", FIG5, {"seed": 2}, SHORT, backend="compiled", plugins=(missing,)),
+             RunSpec("s3", FIG5, {"seed": 3}, SHORT, backend="compiled")]  # fmt: skip
+    got = _batch(specs, slots=2)
+    assert got["plugin"].status == "error" and missing in got["plugin"].message and got["plugin"].metrics is None
+    for s in specs:
+        assert _same(got[s.key], perform(s)), s.key
+
+
+def test_a_mujoco_error_in_a_simulations_steps_ends_its_run_once_as_an_error_and_the_others_finish(monkeypatch):
+    """MuJoCo reports an error for one simulation of a block's steps (injected: the steps' failures as
+    ``mujoco.batch.SimulationError`` leaves them): that run's outcome is given once, status error, message
+    "MuJoCo: " and MuJoCo's text, its slot refilled; the others give serial runs' outcomes."""
+    from turret_stab import batch
+
+    step = batch._BatchRun._step
+    failed: list[int] = []
+
+    def failing(self, half) -> None:
+        step(self, half)
+        for i, run in enumerate(half.slots):
+            if run is not None and run.spec.key == "broken" and not failed:
+                half.failed[i] = "injected failure"
+                failed.append(i)
+
+    monkeypatch.setattr(batch._BatchRun, "_step", failing)
+    specs = [RunSpec("broken", FIG5, {"seed": 2}, 0.15, backend="compiled")]
+    specs += [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.15, backend="compiled") for s in (1, 3, 4)]
+    outcomes: list = []
+    executor = BatchExecutor(1, "batch", slots=2)
+    try:
+        executor.execute(specs, outcomes.append)
+    finally:
+        executor.close()
+    assert sorted(o.key for o in outcomes) == sorted(s.key for s in specs) and failed  # each outcome once
+    got = {o.key: o for o in outcomes}
+    assert (got["broken"].status, got["broken"].message) == ("error", "MuJoCo: injected failure")
+    for s in specs[1:]:
+        assert _same(got[s.key], perform(s)), s.key
+
+
 def _slow_blocks(monkeypatch, seed: int, seconds: float) -> list[int]:
     """Every block of the runs of ``seed`` takes ``seconds`` s more wall time on the batch's clock (a fake clock:
     the real one plus what the slow blocks added), whatever the machine's speed; the blocks so slowed are counted."""
