@@ -389,6 +389,38 @@ def test_a_mujoco_error_in_a_simulations_steps_ends_its_run_once_as_an_error_and
         assert _same(got[s.key], perform(s)), s.key
 
 
+def test_a_run_whose_block_end_raises_ends_once_as_perform_words_it_and_the_others_finish(monkeypatch):
+    """Any exception at the end of a run's block (injected once into ClosedLoop.complete_block for seed 2) is that
+    run's outcome, given once: status error, message "RuntimeError: injected" as perform() words an exception;
+    its slot is refilled and the other runs give serial runs' outcomes."""
+    from turret_stab.loop import ClosedLoop
+
+    complete = ClosedLoop.complete_block
+    raised: list[int] = []
+
+    def failing(self, rows: int) -> None:
+        if self.scenario.seed == 2 and not raised:
+            raised.append(rows)
+            raise RuntimeError("injected")
+        complete(self, rows)
+
+    monkeypatch.setattr(ClosedLoop, "complete_block", failing)
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.15, backend="compiled") for s in (2, 1, 3)]
+    outcomes: list = []
+    executor = BatchExecutor(1, "batch", slots=2)
+    try:
+        executor.execute(specs, outcomes.append)
+    finally:
+        executor.close()
+    assert sorted(o.key for o in outcomes) == ["seed1", "seed2", "seed3"] and raised  # each outcome once
+    got = {o.key: o for o in outcomes}
+    broken = got["seed2"]
+    assert (broken.status, broken.message, broken.metrics) == ("error", "RuntimeError: injected", None)
+    monkeypatch.undo()
+    for s in specs[1:]:
+        assert _same(got[s.key], perform(s)), s.key
+
+
 def _slow_blocks(monkeypatch, seed: int, seconds: float) -> list[int]:
     """Every block of the runs of ``seed`` takes ``seconds`` s more wall time on the batch's clock (a fake clock:
     the real one plus what the slow blocks added), whatever the machine's speed; the blocks so slowed are counted."""
@@ -509,7 +541,7 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     a model of another nuserdata whose userdata holds slot 0's identity where the batch keeps it (``extra`` 1),
     and a fresh MjData of the batch's own layout (``extra`` 0, identity 0), reach neither slot 0's run record nor
     its kernels; the batch's own simulation does (the callbacks are live); a simulation of slot 1 (outside a batch of
-    one) is counted in the table's ``foreign`` and runs nothing."""
+    one) is counted in the table's ``foreign`` and runs nothing, and so does slot 0's once its row is emptied."""
     import mujoco
 
     from turret_stab import batch
@@ -547,6 +579,9 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
             outside.userdata[-1] = 2.0  # slot 1 of a batch of one simulation: counted, nothing run
             mujoco.mj_forward(tm.model, outside)
             assert record.tobytes() == after and int(batch.TABLE[0]["foreign"]) == 2  # its passive and control calls
+            rows[0] = 0  # slot 0 emptied (its run ended): its simulation runs nothing
+            mujoco.mj_forward(tm.model, own)
+            assert record.tobytes() == after and int(batch.TABLE[0]["foreign"]) == 2
     finally:
         batch.TABLE[:] = 0
     del rows
