@@ -70,9 +70,9 @@ def test_batch_outcomes_equal_serial_runs_byte_for_byte_with_every_kind_of_outco
 
 
 def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_runs(monkeypatch):
-    """A drawn gun unbalance gives each run its own model (set_models, the same layout): one batch, slots refilled;
-    the outcomes equal serial runs' to the byte. The executor's timings (wall-clock s per phase) add up to no more
-    than the wall time of execute(), the "runs" phase to no less than the time its runs' ClosedLoop() took."""
+    """A drawn gun unbalance gives each run its own model (set_models, the same layout): one batch, slots refilled,
+    its two slots two halves; the outcomes equal serial runs' to the byte. The executor's timings (wall-clock s per
+    phase) add up to no more than execute()'s wall time, the "runs" phase to no less than its ClosedLoop() builds."""
     from turret_stab import batch
     from turret_stab.loop import ClosedLoop
 
@@ -88,6 +88,9 @@ def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_ru
         built[0] += time.perf_counter() - clock
 
     monkeypatch.setattr(ClosedLoop, "__init__", timed)
+    halves: set[int] = set()
+    step = batch._BatchRun._step
+    monkeypatch.setattr(batch._BatchRun, "_step", lambda self, half: (halves.add(half.first), step(self, half))[1])
     specs = [RunSpec(f"s{s}/u{u}", TWO_AXIS, {"seed": s, "gun.unbalance": u}, 0.15, backend="compiled")
              for s, u in ((1, 0.0), (2, 0.0), (2, 0.07), (3, 0.12))]  # fmt: skip
     got: dict = {}
@@ -97,6 +100,7 @@ def test_two_axis_runs_with_drawn_unbalances_share_one_batch_and_equal_serial_ru
     wall = time.perf_counter() - start
     executor.close()
     assert len(groups) == 1 and sorted(got) == sorted(s.key for s in specs)  # one batch for the four runs
+    assert halves == {0, 1}  # two slots: two halves of one simulation each, stepped in turn
     assert executor.timings["runs"] >= built[0] > 0.0 and sum(executor.timings.values()) <= wall
     monkeypatch.undo()
     for s in specs:
