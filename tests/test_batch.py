@@ -425,6 +425,56 @@ def test_a_run_whose_block_end_raises_ends_once_as_perform_words_it_and_the_othe
         assert _same(got[s.key], perform(s)), s.key
 
 
+@pytest.mark.parametrize(
+    "order",
+    [(2, 1, 3), pytest.param((2, 3, 1), marks=pytest.mark.xfail(strict=True, reason="two simulations of one half "
+     "warn with the same text in one call: _attribute gives both texts to the first, the second run's message lacks "
+     "MuJoCo's text"))],
+)  # fmt: skip
+def test_runs_mujoco_resets_in_their_first_step_are_diverged_with_the_serial_runs_warning(monkeypatch, tmp_path,
+                                                                                          order):  # fmt: skip
+    """MuJoCo finds a huge acceleration in a run's first step and resets it before its first control sample ends: a
+    hull damping of 1e30 N m s/rad (seed 2), a hull spring of 1e30 N m/rad stretched by 1 rad at the start (seed 3).
+    No reset is seen by the loop (no later sample): each is diverged with MuJoCo's BADQACC warning (its DOF, its
+    text), the serial run's message on that model to the byte; the third run is the serial one. The two broken runs
+    in two halves, then in one half (the same warning text from both in one call: a known gap, xfail)."""
+    import mujoco
+
+    from turret_stab import batch
+    from turret_stab.errors import SimulationError
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+    from turret_stab.scenario import load_model, load_scenario
+
+    monkeypatch.chdir(tmp_path)
+
+    def broken(scenario):
+        tm = load_model(scenario, userdata=1, shared=False)
+        m = tm.model
+        joint = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "hull_yaw")
+        if scenario.seed == 2:
+            m.dof_damping[m.jnt_dofadr[joint]] = 1e30
+        else:
+            m.jnt_stiffness[joint] = 1e30
+            m.qpos_spring[m.jnt_qposadr[joint]] += 1.0
+        return tm
+
+    original = batch._BatchRun.model
+    monkeypatch.setattr(batch._BatchRun, "model", lambda self, scenario, validated: (
+        broken(scenario) if scenario.seed in (2, 3) else original(self, scenario, validated)))  # fmt: skip
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in order]
+    got = _batch(specs, slots=3)  # two halves: slots 0 and 1, slot 2
+    for seed in (2, 3):
+        scenario = load_scenario(FIG5, {"seed": seed, "sim.backend": "compiled"}, duration=SHORT)
+        with pytest.raises(SimulationError) as serial:
+            ClosedLoop(scenario, turret=broken(scenario)).run(sinks=[MetricsAccumulator(scenario).add])
+        assert str(serial.value).startswith("MuJoCo warning mjWARN_BADQACC at t = ")
+        assert "(DOF/element 0): the simulation became unstable (MuJoCo: Nan, Inf or huge value in QACC at DOF 0." in (
+            str(serial.value))  # fmt: skip
+        assert got[f"seed{seed}"].status == "diverged" and got[f"seed{seed}"].message == str(serial.value), seed
+    assert _same(got["seed1"], perform(RunSpec("seed1", FIG5, {"seed": 1}, SHORT, backend="compiled")))
+
+
 def _slow_blocks(monkeypatch, seed: int, seconds: float) -> list[int]:
     """Every block of the runs of ``seed`` takes ``seconds`` s more wall time on the batch's clock (a fake clock:
     the real one plus what the slow blocks added), whatever the machine's speed; the blocks so slowed are counted."""
