@@ -729,6 +729,27 @@ def test_vehicle_hull_limits_are_inclusive_where_documented():
     assert np.std(RoadInput(s, VehicleSpec()).heights["l"]) > 0.0
 
 
+def test_the_lowest_band_edge_a_scenario_accepts_is_the_one_the_road_filter_documents():
+    """road.MIN_BAND is the lowest band edge the filter carries: a terrain band from it is accepted (and its filter
+    built), one from 1% below it is refused naming hull.band."""
+    two_axis(f'kind = "terrain"\nband = [{road.MIN_BAND}, 2.83]', duration=0.5)
+    with pytest.raises(ScenarioError, match=r"hull\.band: expected"):
+        two_axis(f'kind = "terrain"\nband = [{0.99 * road.MIN_BAND}, 2.83]', duration=0.5)
+
+
+def test_a_band_up_to_the_grids_nyquist_frequency_is_refused_and_the_cached_filters_are_read_only():
+    """The band must end below 1 / (2 spacing) (the filter's last line): at 0.5 m spacing a band up to 1 cycle/m is
+    a ValueError naming both, one up to 0.99 builds. The cached taps and spectrum cannot be written (a caller's
+    change would reach every later road)."""
+    with pytest.raises(ValueError, match=r"band up to 1\.0 cycles/m needs a grid finer than 0\.5 m"):
+        road.cell_response_taps("D", 0.5, (0.011, 1.0), 2.0)
+    assert road.cell_response_taps("D", 0.5, (0.011, 0.99), 2.0).shape == (road.TAPS,)
+    args = ("D", 0.05, (0.011, 2.83), 2.0)
+    for cached in (road.filter_taps(*args), road._filter_spectrum(*args)):
+        with pytest.raises(ValueError, match="read-only"):
+            cached[0] = 1.0
+
+
 def test_prescribed_vehicle_motion_needs_the_two_axis_model():
     base = (SCENARIOS / "paper_fig3.toml").read_text().split("[hull]")[0]
     with pytest.raises(ScenarioError) as exc:
