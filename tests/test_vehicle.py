@@ -127,6 +127,26 @@ def test_the_filters_lines_carry_each_cells_psd_integral_before_the_taper():
         assert response[i] == pytest.approx(math.sqrt(cell / (2 * spacing * dn)), rel=1e-6, abs=1e-12), i
 
 
+def test_a_band_ending_in_the_last_lines_cell_gives_that_line_its_part_and_the_taper_is_tukeys_at_any_fraction():
+    """A band ending a quarter line below the grid's Nyquist frequency (the last line, 10 cycles/m at 0.05 m): the
+    last line carries Gd's integral from its cell's lower edge to the band's end, the line before it its whole cell
+    (quadrature, as the lines above). road.tukey is scipy's Tukey window for fractions whose half is no divisor
+    of 1 too (0.3, 0.7), to 1e-12."""
+    from scipy import integrate
+    from scipy.signal.windows import tukey
+
+    spacing, k = 0.05, road.TAPS
+    dn = 1.0 / (k * spacing)
+    top = (k // 2) * dn
+    band = (0.011, top - 0.25 * dn)
+    response = np.fft.rfft(np.roll(road.cell_response_taps("D", spacing, band, 2.0), -k // 2)).real
+    for i, (lo, hi) in ((k // 2, (top - 0.5 * dn, band[1])), (k // 2 - 1, (top - 1.5 * dn, top - 0.5 * dn))):
+        cell = integrate.quad(lambda x: road.psd(x, "D", 2.0), lo, hi)[0]
+        assert response[i] == pytest.approx(math.sqrt(cell / (2 * spacing * dn)), rel=1e-6), i
+    for fraction in (0.3, 0.7):
+        np.testing.assert_allclose(road.tukey(1001, fraction), tukey(1001, fraction), atol=1e-12)
+
+
 def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
     """Points straddling the first and second chunk boundaries against the convolution written out:
     h(m dx) = sum_j taps[j] w[m + K/2 - j] with w[i] the noise of block i // K (index i + K/2 ... as documented:
@@ -147,10 +167,12 @@ def test_the_road_is_the_noise_through_the_filter_across_chunk_boundaries():
 
 def test_a_road_is_its_own_seeds_and_tracks():
     """Seeds and tracks give roads that do not correlate (|r| < 0.1 over 400 m); the same seed and track the same
-    numbers, whatever the number of points asked for."""
+    numbers, whatever the number of points asked for (none for 0); the default track is 0."""
     args = ("E", 0.05, (0.011, 2.83), 2.0)
     a = road.profile(args[0], road.TAPS, *args[1:], 3, 0)
     assert np.array_equal(a[:100], road.profile(args[0], 100, *args[1:], 3, 0))
+    assert np.array_equal(a[:100], road.profile(args[0], 100, *args[1:], 3))  # the track defaults to 0 (left)
+    assert road.profile(args[0], 0, *args[1:], 3).shape == (0,)  # no points asked for: none
     for other in (road.profile(args[0], road.TAPS, *args[1:], 4, 0), road.profile(args[0], road.TAPS, *args[1:], 3, 1)):
         assert abs(np.corrcoef(np.diff(a), np.diff(other))[0, 1]) < 0.1
 
