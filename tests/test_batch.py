@@ -477,3 +477,41 @@ def test_inside_inert_callbacks_this_threads_unset_requests_pass_and_others_stil
     assert mujoco.get_mjcb_passive() == previous and not model._inert_elsewhere
     with model.installed_callbacks(None, None):  # the lock is free again
         pass
+
+
+def test_a_run_whose_controller_build_raises_is_its_error_outcome_and_the_study_goes_on():
+    """A controller kind of one's own that builds the compiled DiscreteController (so its runs are batch
+    simulations) but raises in ``build`` for one run's value (--allow-unstable: no pre-check builds it first). That
+    run's outcome is perform()'s (error, the exception's type and text), the others finish in the batch as serial
+    runs; with auto nothing falls back to local workers."""
+    from dataclasses import dataclass
+
+    from turret_stab import controller
+    from turret_stab.params import param
+
+    @dataclass(frozen=True, slots=True, kw_only=True)
+    class Picky(controller.ControllerBase):
+        gain: float = param(1.0, unit="1", doc="accepted up to 5", gt=0.0)
+
+        def build(self, period, inertia=1.0):
+            if self.gain > 5.0:
+                raise ValueError(f"gain {self.gain} is too high for a period of {period} s")
+            return controller.ControllerSpec().build(period, inertia)
+
+    controller.register("batch_picky")(Picky)
+    try:
+        specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in (1, 2)]
+        specs.insert(1, RunSpec("picky", FIG5, {"controller": {"kind": "batch_picky", "gain": 10.0}}, SHORT,
+                                allow_unstable=True, backend="compiled"))  # fmt: skip
+        specs.append(RunSpec("fine", FIG5, {"controller": {"kind": "batch_picky"}}, SHORT, allow_unstable=True,
+                             backend="compiled"))  # fmt: skip
+        serial = {s.key: perform(s) for s in specs}
+        assert serial["picky"].status == "error" and "ValueError: gain 10.0 is too high" in serial["picky"].message
+        said: list[str] = []
+        for mode in ("batch", "auto"):
+            got = _batch(specs, workers=1, slots=2, mode=mode, warn=said.append)
+            for s in specs:
+                assert _same(got[s.key], serial[s.key]), (mode, s.key)
+        assert said == []
+    finally:
+        controller.CONTROLLERS.pop("batch_picky")

@@ -476,7 +476,11 @@ class _Feed:
             if outcome is not None:
                 self.done(outcome)
                 continue
-            why = unbatchable(scenario, spec.backend)
+            try:
+                why = unbatchable(scenario, spec.backend)
+            except Exception:  # a component's build raised: so does the run's loop in its slot, its outcome (perform's)
+                interrupts.check()
+                why = None
             if why is not None:
                 self.unbatchable = (spec, why)
                 return None
