@@ -515,3 +515,53 @@ def test_a_run_whose_controller_build_raises_is_its_error_outcome_and_the_study_
         assert said == []
     finally:
         controller.CONTROLLERS.pop("batch_picky")
+
+
+def test_an_interruption_in_set_up_keeps_the_callbacks_until_the_other_halfs_steps_end(monkeypatch):
+    """Ctrl-C lands while this thread sets up a run (its loop's construction) and the other half of the batch steps
+    on the pool's thread: the KeyboardInterrupt reaches the caller only after those steps, and until they end the
+    batch's callbacks, its warning handler and MuJoCo's callback lock stay in place (else the steps would run with
+    the callbacks lifted, their warnings in MUJOCO_LOG.TXT, and another thread could install its own for them)."""
+    import threading
+
+    from turret_stab import batch, loop, model
+
+    hang = 120.0  # s: only a hang waits that long
+    raised = threading.Event()
+    seen: list[tuple[bool, bool]] = []
+    built = [0]
+    init = loop.ClosedLoop.__init__
+
+    def construct(self, *args, **kwargs):
+        built[0] += 1
+        if built[0] == 3:  # slots 2: run 3 fills half 0's slot while half 1 steps
+            raised.set()
+            raise KeyboardInterrupt
+        init(self, *args, **kwargs)
+
+    def main_waits() -> bool:  # the main thread waits for the steps (a future's wait, a thread's join)
+        frame = sys._current_frames().get(threading.main_thread().ident)
+        while frame is not None:
+            if frame.f_code.co_filename == threading.__file__:
+                return True
+            frame = frame.f_back
+        return False
+
+    step = batch._BatchRun._step
+
+    def stepping(self, half):
+        if half.first == 1 and not seen:
+            assert raised.wait(hang)
+            deadline = time.monotonic() + hang
+            while not main_waits() and time.monotonic() < deadline:
+                time.sleep(0.001)
+            seen.append((bool(model._inert_elsewhere), model._mujoco_lock.locked()))
+        step(self, half)
+
+    monkeypatch.setattr(loop.ClosedLoop, "__init__", construct)
+    monkeypatch.setattr(batch._BatchRun, "_step", stepping)
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.3 if s == 2 else SHORT, backend="compiled") for s in (1, 2, 3)]
+    with pytest.raises(KeyboardInterrupt):
+        BatchExecutor(1, "batch", slots=2).execute(specs, lambda o: None)
+    assert seen == [(True, True)]
+    assert not model._inert_elsewhere and not model._mujoco_lock.locked() and int(batch.TABLE[0]["nsim"]) == 0

@@ -581,25 +581,27 @@ class _BatchRun:
         pool = ThreadPoolExecutor(1, thread_name_prefix="turret-stab-batch")
         try:
             with installed_callbacks(passive.ctypes, control.ctypes, warned, inert_elsewhere=True):
-                turn = 0
-                while True:
-                    half = halves[turn % len(halves)]
-                    turn += 1
-                    if half is stepping:  # one half: its step ends first
-                        self._finish(stepping, future)
-                        stepping = future = None
-                    ready = self._service(half)
-                    if stepping is not None:
-                        self._finish(stepping, future)
-                        stepping = future = None
-                    if ready:
-                        stepping, future = half, pool.submit(self._step, half)
-                    elif not any(h.stepped or any(h.slots) for h in halves):
-                        return
-                    interrupts.check()
+                try:
+                    turn = 0
+                    while True:
+                        half = halves[turn % len(halves)]
+                        turn += 1
+                        if half is stepping:  # one half: its step ends first
+                            self._finish(stepping, future)
+                            stepping = future = None
+                        ready = self._service(half)
+                        if stepping is not None:
+                            self._finish(stepping, future)
+                            stepping = future = None
+                        if ready:
+                            stepping, future = half, pool.submit(self._step, half)
+                        elif not any(h.stepped or any(h.slots) for h in halves):
+                            return
+                        interrupts.check()
+                finally:  # (an exception here while a half steps): its steps end before the callbacks and lock go
+                    with interrupts.deferred():
+                        pool.shutdown()
         finally:
-            if future is not None:
-                future.exception()  # (its steps end before the batch goes)
             pool.shutdown()
             table["rows"] = table["nsim"] = 0
             for half in halves:
