@@ -565,3 +565,31 @@ def test_an_interruption_in_set_up_keeps_the_callbacks_until_the_other_halfs_ste
         BatchExecutor(1, "batch", slots=2).execute(specs, lambda o: None)
     assert seen == [(True, True)]
     assert not model._inert_elsewhere and not model._mujoco_lock.locked() and int(batch.TABLE[0]["nsim"]) == 0
+
+
+def test_a_plugin_that_registers_a_kind_then_fails_to_import_is_each_runs_first_import_error(tmp_path):
+    """A plugin file registers a friction kind, then raises (a name it lacks). perform() in a fresh process (a local
+    worker's first run) says the plugin's own error; the batch imports it once for the study, so its runs say that
+    error too, not what a second import of the half-run module says (the kind "already registered")."""
+    from turret_stab.friction import FRICTION_MODELS
+
+    plugin = tmp_path / "halfway.py"
+    plugin.write_text('from dataclasses import dataclass\n\nfrom turret_stab.friction import register\n\n\n'
+                      '@register("batch_halfway")\n@dataclass(frozen=True)\nclass Halfway:\n'
+                      "    level: float = 0.05\n\n\nsgn(1.0)\n")  # fmt: skip
+    broken = [RunSpec(f"broken{s}", FIG5, {"seed": s}, SHORT, backend="compiled", plugins=(str(plugin),))
+              for s in (1, 2)]  # fmt: skip
+    specs = [RunSpec("seed3", FIG5, {"seed": 3}, SHORT, backend="compiled"), *broken]
+    try:
+        fresh = {}
+        for s in specs:
+            FRICTION_MODELS.pop("batch_halfway", None)  # as in a process that never imported it
+            fresh[s.key] = perform(s)
+        assert fresh["broken1"].message == (f"plugin {plugin}: cannot import it (NameError: name 'sgn' is not defined "
+                                            "at halfway.py:12)")  # fmt: skip
+        FRICTION_MODELS.pop("batch_halfway", None)
+        got = _batch(specs, workers=1, slots=2)
+        for s in specs:
+            assert _same(got[s.key], fresh[s.key]), s.key
+    finally:
+        FRICTION_MODELS.pop("batch_halfway", None)

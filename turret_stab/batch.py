@@ -49,7 +49,7 @@ import numpy as np
 
 from . import interrupts
 from .errors import ScenarioError, SimulationError
-from .execution import Outcome, RunSpec, local_executor, perform
+from .execution import Outcome, RunSpec, local_executor
 from .plan import BOUND, STATUS_OK, _reset_error, raise_status
 
 EXECUTORS = ("auto", "batch", "local")
@@ -263,16 +263,18 @@ def unbatchable(scenario, backend: str | None) -> str | None:
     return None
 
 
-def _plugins_load(plugins: tuple[str, ...]) -> bool:
-    """Import a run's plugins as :func:`~turret_stab.execution.perform` does (once per process); False if they fail."""
+def _plugins_load(plugins: tuple[str, ...]) -> Exception | None:
+    """Import a run's plugins as :func:`~turret_stab.execution.perform` does; what they raised, or None. Once per
+    study: a second import of a plugin that failed half-way would raise something else (a kind it had registered
+    is "already registered"), not what the plugin raises in a fresh process, as on a local worker's first run."""
     from .plugins import load_all
 
     try:
         load_all(list(plugins), "plugin", indexed=False)
-    except Exception:  # as perform: the run's outcome (perform gives it) says why
+    except Exception as exc:  # as perform: the runs' outcome (_failure) says why
         interrupts.check()
-        return False
-    return True
+        return exc
+    return None
 
 
 def _failure(spec: RunSpec, exc: Exception) -> Outcome:
@@ -429,7 +431,7 @@ class _Feed:
         self.pending = deque(specs)
         self.done, self.timings = done, timings
         self.prepared = Prepared()
-        self.plugins: dict[tuple[str, ...], bool] = {}
+        self.plugins: dict[tuple[str, ...], Exception | None] = {}
         self.carry: tuple[RunSpec, Any, Any] | None = None
         """A prepared run waiting for the next batch (its layout differs from the last one's)."""
         self.unbatchable: tuple[RunSpec, str] | None = None
@@ -469,9 +471,13 @@ class _Feed:
 
         while self.pending:
             spec = self.pending.popleft()
-            if spec.plugins and not self.plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
-                self.done(perform(spec))  # its plugins fail to load: perform's outcome says how
-                continue
+            if spec.plugins:
+                if spec.plugins not in self.plugins:
+                    self.plugins[spec.plugins] = _plugins_load(spec.plugins)
+                failed = self.plugins[spec.plugins]
+                if failed is not None:  # its plugins fail to load: perform's outcome says how
+                    self.done(_failure(spec, failed))
+                    continue
             scenario, outcome = self.prepared.scenario(spec)
             if outcome is not None:
                 self.done(outcome)
