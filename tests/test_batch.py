@@ -593,3 +593,29 @@ def test_a_plugin_that_registers_a_kind_then_fails_to_import_is_each_runs_first_
             assert _same(got[s.key], fresh[s.key]), s.key
     finally:
         FRICTION_MODELS.pop("batch_halfway", None)
+
+
+def test_warnings_of_two_simulations_in_one_call_leave_each_diverged_run_its_own_mujoco_text(tmp_path):
+    """Two MJCF copies of the paper's turret with a hull spring too stiff for the timestep: at 1e14 N m/rad MuJoCo
+    warns of a huge control, then resets the simulation (which clears its warning counters); at 3e13 it only warns of
+    a huge control and the run finishes. With both in one half of the batch (one stepping call), the diverged run's
+    message quotes its own first MuJoCo warning, as the serial run's does, not the other's; every outcome is the
+    serial run's."""
+    xml = (Path(__file__).resolve().parents[1] / "mjcf" / "turret_azimuth.xml").read_text()
+    joint = '<joint name="hull_yaw" type="hinge"/>'
+    assert xml.count(joint) == 1
+    models = {}
+    for stiffness in ("1e14", "3e13"):
+        models[stiffness] = tmp_path / f"stiff{stiffness}.xml"
+        stiff = f'<joint name="hull_yaw" type="hinge" stiffness="{stiffness}"/>'
+        models[stiffness].write_text(xml.replace(joint, stiff))
+    specs = [RunSpec("resets", FIG5, {"seed": 1, "sim.model": str(models["1e14"])}, 0.3, backend="compiled"),
+             RunSpec("warns", FIG5, {"seed": 2, "sim.model": str(models["3e13"])}, 0.3, backend="compiled"),
+             RunSpec("plain", FIG5, {"seed": 3}, SHORT, backend="compiled")]  # fmt: skip
+    serial = {s.key: perform(s) for s in specs}
+    assert serial["resets"].status == "diverged" and serial["warns"].ok and serial["plain"].ok
+    assert "(MuJoCo: Nan, Inf or huge value in CTRL at ACTUATOR 0." in serial["resets"].message
+    for workers in (1, 2):
+        got = _batch(specs, workers=workers, slots=4)  # halves of 2: "resets" and "warns" step in one call
+        for s in specs:
+            assert _same(got[s.key], serial[s.key]), (workers, s.key)

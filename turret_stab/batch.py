@@ -32,8 +32,10 @@ its steps, as on local workers) counts the wall time since its slot was filled, 
 (MuJoCo's steps and the compiled callbacks are bounded loops: there is no worker to kill, and none is needed):
 a run past it is recorded ``timeout``, its slot goes to the next run and the others go on. The runs in a batch share its
 wall time (every run's blocks in it count for each of them).
-MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation whose
-warning counters rose during that call (if several did, by the warning's own text, then in order).
+MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation that could have
+said it in that call (MuJoCo says a warning when its counter leaves 0, and a reset clears the counters); if several
+could, by the warning's own text, then in order, and a run among them that had no text yet and ends on MuJoCo's
+warning (the one its message quotes might be another's) is run again alone (:func:`perform`) after the batch.
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ import numpy as np
 
 from . import interrupts
 from .errors import ScenarioError, SimulationError
-from .execution import Outcome, RunSpec, local_executor
+from .execution import Outcome, RunSpec, local_executor, perform
 from .plan import BOUND, STATUS_OK, _reset_error, raise_status
 
 EXECUTORS = ("auto", "batch", "local")
@@ -317,6 +319,8 @@ class _Run:
     messages: list[str] = dataclasses.field(default_factory=list)
     started: float = dataclasses.field(default_factory=lambda: _now())
     """:data:`_now` when the run filled its slot: its time limit (``spec.time_limit``) counts from there."""
+    ambiguous: bool = False
+    """Its first warning text came in a call where another simulation could have said it too."""
 
     def overdue(self, now: float) -> bool:
         """Whether the run has been in the batch longer than its time limit (wall time, s)."""
@@ -521,6 +525,8 @@ class _BatchRun:
                  timings: dict[str, float]) -> None:  # fmt: skip
         self.feed, self.workers, self.slots, self.done, self.timings = feed, workers, slots, done, timings
         self.models: OrderedDict[str, Any] = OrderedDict()
+        self.again: list[RunSpec] = []
+        """Runs that ended on a MuJoCo warning whose text might be another's: run alone after the batch."""
 
     def model(self, scenario, validated: Any) -> Any:
         """The run's compiled model: ``validated`` (its validation's, with the identity's userdata), or, for a run
@@ -544,6 +550,8 @@ class _BatchRun:
         first = self.feed.next(None)
         if first is not None:
             self._run_group(first)
+        for spec in self.again:  # (the batch's callbacks lifted: perform installs the run's own)
+            self.done(perform(spec))
 
     def _run_group(self, first_run: tuple[RunSpec, Any, Any]) -> None:
         """The batch's runs in two halves (one when a single simulation fits): while one half steps on the
@@ -620,7 +628,7 @@ class _BatchRun:
         batch = half.batch
         half.failed = {}
         for nstep, ids in half.by_nstep.items():
-            before = batch.warning[ids, :, 1].sum(axis=1)
+            before = batch.warning[ids, :, 1].copy()
             said = len(self.messages)
             try:
                 batch.step(ids=ids, nstep=nstep)
@@ -723,16 +731,21 @@ class _BatchRun:
 
     @staticmethod
     def _attribute(batch, ids: list[int], before: np.ndarray, messages: list[str], slots: list[_Run | None]) -> None:
-        """Give MuJoCo's warning texts of a call to the simulations whose counters rose in it."""
-        rose = [i for i, b in zip(ids, before, strict=True) if batch.warning[i, :, 1].sum() > b]
-        if not rose:
+        """Give MuJoCo's warning texts of a call to the simulations that could have said them: a counter that left 0
+        (MuJoCo says a warning then) or fell (a reset clears them). ``before``: the counters of ``ids`` before it."""
+        after = batch.warning[ids, :, 1]
+        said = [i for i, b, a in zip(ids, before, after, strict=True) if ((b == 0) & (a > 0)).any() or (a < b).any()]
+        if not said:
             return
+        if len(said) > 1:  # whose text is whose cannot be told for sure: a run whose first text it is may be wrong
+            for i in said:
+                slots[i].ambiguous = slots[i].ambiguous or not slots[i].messages
         texts = {}
-        for i in rose:
+        for i in said:
             kinds = np.flatnonzero(batch.warning[i, :, 1])
             texts[i] = [mujoco.mju_warningText(int(k), int(batch.warning[i, k, 0])) for k in kinds]
         for message in messages:
-            owner = next((i for i in rose if any(message.startswith(t) for t in texts[i])), rose[0])
+            owner = next((i for i in said if any(message.startswith(t) for t in texts[i])), said[0])
             slots[owner].messages.append(message)
 
     def _after_block(self, slot: int, run: _Run, batch, error: str | None) -> bool:
@@ -763,6 +776,9 @@ class _BatchRun:
                             signal=kind.name,
                         )
             except SimulationError as exc:
+                if run.ambiguous:  # the MuJoCo text its message would quote might be another run's
+                    self.again.append(run.spec)
+                    return True
                 if run.messages and "(MuJoCo: " not in str(exc):
                     exc.args = (f"{exc.args[0]} (MuJoCo: {run.messages[0]})",)
                 raise
