@@ -619,3 +619,37 @@ def test_warnings_of_two_simulations_in_one_call_leave_each_diverged_run_its_own
         got = _batch(specs, workers=workers, slots=4)  # halves of 2: "resets" and "warns" step in one call
         for s in specs:
             assert _same(got[s.key], serial[s.key]), (workers, s.key)
+
+
+def test_a_simulation_error_raised_in_a_runs_set_up_or_between_its_blocks_is_diverged_as_serial():
+    """A hull profile of one's own (Python, called per block, so its runs are batch simulations) raises
+    SimulationError past a time: at t = 0 (the loop's construction, as the slot is filled) or at 1.2 s (the second
+    block's commands, between blocks). Each outcome is perform()'s: diverged with its message, not an error."""
+    import math
+    from dataclasses import dataclass
+
+    from turret_stab.disturbance import HULL_PROFILES, register
+    from turret_stab.errors import SimulationError
+    from turret_stab.params import param
+
+    @dataclass(frozen=True, slots=True, kw_only=True)
+    class Cutoff:
+        until: float = param(1.0, unit="s", doc="the last time with a rate", ge=0.0)
+
+        def rate(self, time: float) -> float:
+            if time > self.until:
+                raise SimulationError(f"the hull's rate is not known after {self.until} s", time=time, signal="hull")
+            return 0.01 * math.sin(2.0 * math.pi * 3.0 * time)
+
+    register("batch_cutoff")(Cutoff)
+    try:
+        specs = [RunSpec(f"until{u}", FIG5, {"hull": {"kind": "batch_cutoff", "until": u}}, 1.5, backend="compiled")
+                 for u in (0.0, 1.2)]  # fmt: skip
+        specs.append(RunSpec("plain", FIG5, {"seed": 3}, SHORT, backend="compiled"))
+        serial = {s.key: perform(s) for s in specs}
+        assert [serial[k].status for k in ("until0.0", "until1.2", "plain")] == ["diverged", "diverged", "ok"]
+        got = _batch(specs, workers=1, slots=2)
+        for s in specs:
+            assert _same(got[s.key], serial[s.key]), s.key
+    finally:
+        HULL_PROFILES.pop("batch_cutoff")

@@ -281,6 +281,8 @@ def _plugins_load(plugins: tuple[str, ...]) -> Exception | None:
 
 def _failure(spec: RunSpec, exc: Exception) -> Outcome:
     """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
+    if isinstance(exc, SimulationError):  # (a component's own, in the loop's construction or between blocks)
+        return Outcome(spec.key, "diverged", message=str(exc))
     if isinstance(exc, ScenarioError):
         return Outcome(spec.key, "error", message="; ".join(exc.problems))
     return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
