@@ -18,10 +18,20 @@ of the run's :data:`~turret_stab.plan.RUN` record, the plan built by
 MjData arrays MuJoCo called them with into the record's fields of the same names
 (:data:`~turret_stab.plan.BOUND`: the batch's thread or simulation MjData, not the run's own), and call the
 same cached kernels. A slot of 0 (a simulation MuJoCo reset after an instability, which clears userdata) or
-an empty row makes the callbacks do nothing. Nothing per run runs
-in Python inside a block of steps; between blocks each run does what :meth:`ClosedLoop.run` does (its
-noise and commands for the next block, its checks, its metrics), one block (1 s of samples) per run at a
-time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread).
+an empty row makes the callbacks do nothing, and so does a model whose ``nuserdata`` is not the batch's (read
+from the mjModel struct, :func:`nuserdata_offset`): MuJoCo calls made for anything else than the batch's
+simulations (a run's set-up compiles its model and calls ``mj_forward``) reach no run, and the callbacks stay
+installed for the whole batch (:func:`~turret_stab.model.installed_callbacks` with ``inert_elsewhere``).
+Nothing per run runs in Python inside a block of steps; between blocks each run does what
+:meth:`ClosedLoop.run` does (its noise and commands for the next block, its checks, its metrics), one block
+(1 s of samples) per run at a time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per
+thread).
+
+The slots are two halves (:class:`_Half`), each its own ``mujoco.batch.Batch`` on the same threads, in a
+pipeline: while one half steps on a pool thread (MuJoCo releases the GIL; the batch's threads include it),
+this thread ends the other half's blocks, fills its free slots with new runs and prepares its next blocks,
+then waits for the first (a signal waits for those steps as for any block of steps). The Python work and the
+steps overlap; each simulation's arithmetic is what it was, so the outcomes are unchanged.
 
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
