@@ -71,7 +71,8 @@ MODEL_CACHE = 8
 PHASES = ("prepare", "runs", "blocks", "steps")
 """Where a batch's wall time goes: parsing and pre-checking the runs (each validation model compiled), building
 each run's model and loop (noise sources, road, compiled tables), the per-block Python work of every run (noise,
-commands, checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
+commands, checks, metrics), all on this thread while the other half steps, and the wait for a half's steps (MuJoCo's
+batch with the compiled callbacks, on the threads) that the rest did not fill."""
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
