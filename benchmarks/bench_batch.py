@@ -8,7 +8,9 @@ The study: ``two_axis_terrain`` (its model, compiled backend) as a Monte Carlo o
 gun's unbalance drawn uniform in [0, 0.1] m per replicate (each run its own model: the batch's set_models).
 Cases, interleaved in each repeat: (a) bare ``mj_step`` of the same model (its suspension held by
 constant road forces, no callbacks) for one run's steps on one thread, and (a2) the same as a bare
-``mujoco.batch`` on N threads (what a busy machine gives N threads); (b) the study with
+``mujoco.batch`` on N threads (what a busy machine gives N threads); (a3) the study's own simulations (built as
+the batch executor builds them) with their compiled callbacks, a block of steps each and no Python between
+blocks (the ceiling of the executor: the physics with the callbacks); (b) the study with
 ``--executor batch --jobs N`` (``BatchExecutor``); (c) the same with ``--executor local --jobs N``
 (``LocalPool``: spawned workers, started in the timing). Throughput is the study's MuJoCo steps per
 wall-clock second; its ratio to (a)'s steps/s times N is the efficiency (1.0: the physics alone on N
@@ -90,6 +92,52 @@ def bare_batch(duration: float, jobs: int, nsim: int) -> tuple[float, int]:
     return time.perf_counter() - start, steps * nsim
 
 
+def callbacks_batch(jobs: int, nsim: int) -> tuple[float, int]:
+    """(wall s, steps) of ``nsim`` of the study's simulations (two-axis runs with drawn unbalances, as the batch
+    executor sets them up) stepping one block each on ``jobs`` threads with the compiled callbacks."""
+    import mujoco.batch as mb
+    import numpy as np
+
+    from turret_stab import batch as executor
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.model import installed_callbacks
+
+    loops = []
+    for i in range(nsim):
+        s = load_scenario(BASE, {"sim.backend": "compiled", "seed": i + 1, "gun.unbalance": 0.1 * i / nsim},
+                          duration=1.0)  # fmt: skip
+        loops.append(ClosedLoop(s, turret=load_model(s, userdata=1)))
+    first = loops[0].model
+    b = mb.Batch(first, nsim, nthread=jobs, persistent=True)
+    rows = np.array([loop.native.plan.address for loop in loops], dtype=np.int64)
+    offsets = executor.data_offsets(loops[0].data)
+    table = executor.TABLE[0]
+    executor.TABLE[:] = 0
+    table["rows"], table["nsim"] = rows.ctypes.data, nsim
+    table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
+    table["nuserdata_at"], table["nuserdata"] = executor.nuserdata_offset(first), first.nuserdata
+    for name in executor.BOUND:
+        table[name] = offsets[name]
+    userdata = b.bind("userdata")
+    for i, loop in enumerate(loops):
+        loop.prepare_block(0)
+        mujoco.mj_getState(loop.model, loop.data, b.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
+        userdata[i, -1] = i + 1
+    b.set_models([loop.model for loop in loops])
+    passive, control = executor.batch_callbacks()
+    steps = loops[0].steps_per_block
+    try:
+        with installed_callbacks(passive.ctypes, control.ctypes, []):
+            start = time.perf_counter()
+            b.step(nstep=steps)
+            wall = time.perf_counter() - start
+    finally:
+        executor.TABLE[:] = 0
+    if any(loop.native.plan.status() for loop in loops):
+        raise SystemExit("benchmark (a3): a simulation diverged")
+    return wall, steps * nsim
+
+
 def study_wall(study, duration: float, executor) -> float:
     start = time.perf_counter()
     try:
@@ -122,26 +170,33 @@ def main() -> int:
     total_steps = steps_per_run * args.runs
     # warm-up: numba in this process, the batch callbacks
     study_wall(load_study(folder / "study.toml", allow_large=True, seeds=2), 0.05, BatchExecutor(args.jobs, "batch"))
-    walls: dict[str, list[float]] = {"a_bare_per_step": [], "a2_bare_batch_per_step": [], "b_batch": [], "c_local": []}
+    walls: dict[str, list[float]] = {"a_bare_per_step": [], "a2_bare_batch_per_step": [],
+                                     "a3_callbacks_batch_per_step": [], "b_batch": [], "c_local": []}  # fmt: skip
     for _ in range(args.repeats):
         wall, steps = bare(args.duration)
         walls["a_bare_per_step"].append(wall / steps)
         wall, steps = bare_batch(args.duration, args.jobs, 4 * args.jobs)
         walls["a2_bare_batch_per_step"].append(wall / steps)
+        wall, steps = callbacks_batch(args.jobs, 4 * args.jobs)
+        walls["a3_callbacks_batch_per_step"].append(wall / steps)
         executor = BatchExecutor(args.jobs, "batch")
         walls["b_batch"].append(study_wall(study, args.duration, executor))
         if not args.skip_local:
             walls["c_local"].append(study_wall(study, args.duration, LocalPool(args.jobs)))
     bare_rate = 1.0 / statistics.median(walls["a_bare_per_step"])
     bare_threads = 1.0 / statistics.median(walls["a2_bare_batch_per_step"])
+    callbacks_threads = 1.0 / statistics.median(walls["a3_callbacks_batch_per_step"])
     machine = {"platform": platform.platform(), "cores": len(os.sched_getaffinity(0)), "load_avg": os.getloadavg()}
     result = {"machine": machine, "runs": args.runs, "duration_s": args.duration, "jobs": args.jobs}
-    result.update(repeats=args.repeats, bare_steps_per_s_one_thread=bare_rate, bare_batch_steps_per_s=bare_threads)
+    result.update(repeats=args.repeats, bare_steps_per_s_one_thread=bare_rate, bare_batch_steps_per_s=bare_threads,
+                  callbacks_batch_steps_per_s=callbacks_threads)  # fmt: skip
     print(f"two-axis Monte Carlo, {args.runs} runs of {args.duration:g} s ({total_steps:.3g} steps), "
           f"--jobs {args.jobs}; load average {os.getloadavg()[0]:.2f}")  # fmt: skip
     print(f"  (a) bare mj_step, one thread: {bare_rate:,.0f} steps/s; x {args.jobs} = {bare_rate * args.jobs:,.0f}")
     print(f"  (a2) bare mujoco.batch, {args.jobs} threads: {bare_threads:,.0f} steps/s "
           f"({bare_threads / (bare_rate * args.jobs):.2f} of (a) x {args.jobs}: what the machine gives)")  # fmt: skip
+    print(f"  (a3) the study's simulations with their callbacks, no Python between blocks: {callbacks_threads:,.0f} "
+          f"steps/s ({callbacks_threads / (bare_rate * args.jobs):.2f} of (a) x {args.jobs}: the executor's ceiling)")  # fmt: skip
     for key, label in (("b_batch", "(b) --executor batch"), ("c_local", "(c) --executor local")):
         if not walls[key]:
             continue
