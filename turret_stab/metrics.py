@@ -215,10 +215,11 @@ class MetricsAccumulator:
         bore = np.column_stack([v["bore_x"][window], v["bore_y"][window], v["bore_z"][window]])
         if self.reference is None:
             self.reference = bore[0].copy()
-        los, traverse, elevation = line_of_sight(bore, self.reference)
+        angles = _azimuth_elevation(bore)  # (shared by both)
+        los, traverse, elevation = line_of_sight(bore, self.reference, angles)
         m = self.vehicle
         t = block.time[window] - self.scenario.metrics_start
-        along, up = bore_angles(bore, self.reference)
+        along, up = bore_angles(bore, self.reference, angles)
         self.lines["traverse"].add(t, along)
         self.lines["elevation"].add(t, up)
         steering = v["hull_yaw_rate"][window]
@@ -280,23 +281,33 @@ def _stations(scenario: Scenario) -> int:
     return len((scenario.vehicle or VehicleSpec()).stations())
 
 
-def bore_angles(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _azimuth_elevation(bore: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(world azimuth, elevation above the horizontal) in rad of the unit bore vectors ``bore`` (n, 3)."""
+    return np.arctan2(bore[:, 1], bore[:, 0]), np.arcsin(np.clip(bore[:, 2], -1.0, 1.0))
+
+
+def bore_angles(
+    bore: np.ndarray, reference: np.ndarray, angles: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(traverse, elevation) in rad of the unit bore vectors ``bore`` (n, 3) from ``reference``, as the field
     measures stabilization accuracy: the change of the bore's world azimuth times the cosine of its
-    elevation (an angle across the line of sight), and the change of its elevation above the horizontal."""
-    elevation = np.arcsin(np.clip(bore[:, 2], -1.0, 1.0))
-    azimuth = np.arctan2(bore[:, 1], bore[:, 0])
+    elevation (an angle across the line of sight), and the change of its elevation above the horizontal.
+    ``angles``: the bore's :func:`_azimuth_elevation` when the caller has them."""
+    azimuth, elevation = angles if angles is not None else _azimuth_elevation(bore)
     change = (azimuth - math.atan2(reference[1], reference[0]) + math.pi) % (2 * math.pi) - math.pi
     return change * np.cos(elevation), elevation - math.asin(max(-1.0, min(1.0, float(reference[2]))))
 
 
-def line_of_sight(bore: np.ndarray, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def line_of_sight(
+    bore: np.ndarray, reference: np.ndarray, angles: tuple[np.ndarray, np.ndarray] | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(angle, traverse, elevation) in rad of the unit bore vectors ``bore`` (n, 3) against ``reference``:
     the angle between them (a target at infinity), the difference of their azimuths in the horizontal
-    plane, and the difference of their elevations above it."""
+    plane, and the difference of their elevations above it. ``angles``: the bore's :func:`_azimuth_elevation`
+    when the caller has them."""
     cross = np.cross(bore, reference)
     angle = np.arctan2(np.linalg.norm(cross, axis=1), bore @ reference)
-    azimuth = np.arctan2(bore[:, 1], bore[:, 0])
+    azimuth, bore_elevation = angles if angles is not None else _azimuth_elevation(bore)
     traverse = (azimuth - math.atan2(reference[1], reference[0]) + math.pi) % (2 * math.pi) - math.pi
-    elevation = np.arcsin(np.clip(bore[:, 2], -1, 1)) - math.asin(max(-1.0, min(1.0, float(reference[2]))))
+    elevation = bore_elevation - math.asin(max(-1.0, min(1.0, float(reference[2]))))
     return angle, traverse, elevation

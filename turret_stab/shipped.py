@@ -8,13 +8,16 @@ always wins.
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from importlib import resources
 from pathlib import Path
 
 
+@functools.cache
 def shipped_dir(name: str) -> Path:
-    """Path of the shipped folder ``name`` (``"mjcf"`` or ``"scenarios"``)."""
+    """Path of the shipped folder ``name`` (``"mjcf"`` or ``"scenarios"``; found once per process: every model
+    compilation asks)."""
     packaged = resources.files("turret_stab") / name
     if packaged.is_dir():
         return Path(str(packaged))
