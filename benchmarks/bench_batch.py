@@ -110,14 +110,7 @@ def callbacks_batch(jobs: int, nsim: int) -> tuple[float, int]:
     first = loops[0].model
     b = mb.Batch(first, nsim, nthread=jobs, persistent=True)
     rows = np.array([loop.native.plan.address for loop in loops], dtype=np.int64)
-    offsets = executor.data_offsets(loops[0].data)
-    table = executor.TABLE[0]
-    executor.TABLE[:] = 0
-    table["rows"], table["nsim"] = rows.ctypes.data, nsim
-    table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
-    table["nuserdata_at"], table["nuserdata"] = executor.nuserdata_offset(first), first.nuserdata
-    for name in executor.BOUND:
-        table[name] = offsets[name]
+    executor.point_table(rows, first)
     userdata = b.bind("userdata")
     for i, loop in enumerate(loops):
         loop.prepare_block(0)
@@ -195,8 +188,9 @@ def main() -> int:
     print(f"  (a) bare mj_step, one thread: {bare_rate:,.0f} steps/s; x {args.jobs} = {bare_rate * args.jobs:,.0f}")
     print(f"  (a2) bare mujoco.batch, {args.jobs} threads: {bare_threads:,.0f} steps/s "
           f"({bare_threads / (bare_rate * args.jobs):.2f} of (a) x {args.jobs}: what the machine gives)")  # fmt: skip
+    ceiling = callbacks_threads / (bare_rate * args.jobs)
     print(f"  (a3) the study's simulations with their callbacks, no Python between blocks: {callbacks_threads:,.0f} "
-          f"steps/s ({callbacks_threads / (bare_rate * args.jobs):.2f} of (a) x {args.jobs}: the executor's ceiling)")  # fmt: skip
+          f"steps/s ({ceiling:.2f} of (a) x {args.jobs}: the executor's ceiling)")  # fmt: skip
     for key, label in (("b_batch", "(b) --executor batch"), ("c_local", "(c) --executor local")):
         if not walls[key]:
             continue

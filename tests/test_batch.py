@@ -380,25 +380,6 @@ def test_compare_runs_a_batch_by_default_when_every_run_can_and_says_why_in_one_
         assert (tmp_path / "auto" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
 
 
-def _slot_zero_table(loop):
-    """The batch table as a batch of one simulation would set it, with ``loop``'s run in slot 0."""
-    import numpy as np
-
-    from turret_stab import batch
-
-    m = loop.model
-    rows = np.array([loop.native.plan.address], dtype=np.int64)
-    offsets = batch.data_offsets(loop.data)
-    t = batch.TABLE[0]
-    batch.TABLE[:] = 0
-    t["rows"], t["nsim"] = rows.ctypes.data, 1
-    t["userdata"], t["userdata_index"] = offsets["userdata"], m.nuserdata - 1
-    t["nuserdata_at"], t["nuserdata"] = batch.nuserdata_offset(m), m.nuserdata
-    for name in batch.BOUND:
-        t[name] = offsets[name]
-    return rows
-
-
 @pytest.mark.parametrize("extra", [0, 1])
 def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_runs_untouched(extra):
     """While a batch's callbacks are installed, this thread compiles models and calls mj_forward (a run's set-up):
@@ -406,6 +387,7 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     and a fresh MjData of the batch's own layout (``extra`` 0, identity 0), reach neither slot 0's run record nor
     its kernels; the batch's own simulation does (the callbacks are live)."""
     import mujoco
+    import numpy as np
 
     from turret_stab import batch
     from turret_stab.loop import ClosedLoop
@@ -416,7 +398,8 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     tm = load_model(s, userdata=1)
     loop = ClosedLoop(s, turret=tm)
     loop.prepare_block(0)
-    rows = _slot_zero_table(loop)
+    rows = np.array([loop.native.plan.address], dtype=np.int64)  # slot 0: this run
+    batch.point_table(rows, tm.model)
     record = loop.native.plan.run
     before = record.tobytes()
     spec = mujoco.MjSpec.from_file(str(tm.path))

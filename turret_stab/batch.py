@@ -153,6 +153,19 @@ def nuserdata_offset(m: mujoco.MjModel) -> int:
     return 8 * at
 
 
+def point_table(rows: np.ndarray, m: mujoco.MjModel) -> None:
+    """Point :data:`TABLE` at ``rows`` (int64, a RUN record address per slot, 0: empty; kept alive by the caller)
+    for simulations of models of ``m``'s layout, the identity in their last userdata value (slot + 1)."""
+    offsets = data_offsets(mujoco.MjData(m))
+    table = TABLE[0]
+    TABLE[:] = 0
+    table["rows"], table["nsim"] = rows.ctypes.data, len(rows)
+    table["userdata"], table["userdata_index"] = offsets["userdata"], m.nuserdata - 1
+    table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(m), m.nuserdata
+    for name in BOUND:
+        table[name] = offsets[name]
+
+
 def batch_callbacks() -> tuple[Any, Any]:
     """The process's batch (passive, control) ``cfunc`` s around :data:`TABLE` (compiled at the first call)."""
     if not _CALLBACKS:
@@ -568,14 +581,8 @@ class _BatchRun:
         halves = [_Half(mb.Batch(first, n, nthread=self.workers, persistent=True), sum(sizes[:h]), [first] * n)
                   for h, n in enumerate(sizes)]  # fmt: skip
         passive, control = batch_callbacks()
-        offsets = data_offsets(mujoco.MjData(first))
+        point_table(rows, first)
         table = TABLE[0]
-        TABLE[:] = 0
-        table["rows"], table["nsim"] = rows.ctypes.data, nsim
-        table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
-        table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(first), first.nuserdata
-        for name in BOUND:
-            table[name] = offsets[name]
         main = threading.get_ident()
         self.messages: list[str] = []
 
