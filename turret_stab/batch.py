@@ -18,10 +18,20 @@ of the run's :data:`~turret_stab.plan.RUN` record, the plan built by
 MjData arrays MuJoCo called them with into the record's fields of the same names
 (:data:`~turret_stab.plan.BOUND`: the batch's thread or simulation MjData, not the run's own), and call the
 same cached kernels. A slot of 0 (a simulation MuJoCo reset after an instability, which clears userdata) or
-an empty row makes the callbacks do nothing. Nothing per run runs
-in Python inside a block of steps; between blocks each run does what :meth:`ClosedLoop.run` does (its
-noise and commands for the next block, its checks, its metrics), one block (1 s of samples) per run at a
-time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread).
+an empty row makes the callbacks do nothing, and so does a model whose ``nuserdata`` is not the batch's (read
+from the mjModel struct, :func:`nuserdata_offset`): MuJoCo calls made for anything else than the batch's
+simulations (a run's set-up compiles its model and calls ``mj_forward``) reach no run, and the callbacks stay
+installed for the whole batch (:func:`~turret_stab.model.installed_callbacks` with ``inert_elsewhere``).
+Nothing per run runs in Python inside a block of steps; between blocks each run does what
+:meth:`ClosedLoop.run` does (its noise and commands for the next block, its checks, its metrics), one block
+(1 s of samples) per run at a time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per
+thread).
+
+The slots are two halves (:class:`_Half`), each its own ``mujoco.batch.Batch`` on the same threads, in a
+pipeline: while one half steps on a pool thread (MuJoCo releases the GIL; the batch's threads include it),
+this thread ends the other half's blocks, fills its free slots with new runs and prepares its next blocks,
+then waits for the first (a signal waits for those steps as for any block of steps). The Python work and the
+steps overlap; each simulation's arithmetic is what it was, so the outcomes are unchanged.
 
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
@@ -63,7 +73,8 @@ MODEL_CACHE = 8
 PHASES = ("prepare", "runs", "blocks", "steps")
 """Where a batch's wall time goes: parsing and pre-checking the runs (each validation model compiled), building
 each run's model and loop (noise sources, road, compiled tables), the per-block Python work of every run (noise,
-commands, checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
+commands, checks, metrics), all on this thread while the other half steps, and the wait for a half's steps (MuJoCo's
+batch with the compiled callbacks, on the threads) that the rest did not fill."""
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
@@ -142,6 +153,19 @@ def nuserdata_offset(m: mujoco.MjModel) -> int:
         if ctypes.c_int64.from_address(m._address + 8 * names.index(name)).value != getattr(m, name):
             raise RuntimeError(f"mjModel.{name} is not where mujoco.introspect puts it")
     return 8 * at
+
+
+def point_table(rows: np.ndarray, m: mujoco.MjModel) -> None:
+    """Point :data:`TABLE` at ``rows`` (int64, a RUN record address per slot, 0: empty; kept alive by the caller)
+    for simulations of models of ``m``'s layout, the identity in their last userdata value (slot + 1)."""
+    offsets = data_offsets(mujoco.MjData(m))
+    table = TABLE[0]
+    TABLE[:] = 0
+    table["rows"], table["nsim"] = rows.ctypes.data, len(rows)
+    table["userdata"], table["userdata_index"] = offsets["userdata"], m.nuserdata - 1
+    table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(m), m.nuserdata
+    for name in BOUND:
+        table[name] = offsets[name]
 
 
 def batch_callbacks() -> tuple[Any, Any]:
@@ -577,14 +601,8 @@ class _BatchRun:
         halves = [_Half(mb.Batch(first, n, nthread=self.workers, persistent=True), sum(sizes[:h]), [first] * n)
                   for h, n in enumerate(sizes)]  # fmt: skip
         passive, control = batch_callbacks()
-        offsets = data_offsets(mujoco.MjData(first))
+        point_table(rows, first)
         table = TABLE[0]
-        TABLE[:] = 0
-        table["rows"], table["nsim"] = rows.ctypes.data, nsim
-        table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
-        table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(first), first.nuserdata
-        for name in BOUND:
-            table[name] = offsets[name]
         main = threading.get_ident()
         self.messages: list[str] = []
 
