@@ -576,8 +576,11 @@ class _BatchRun:
         first = self.feed.next(None)
         if first is not None:
             self._run_group(first)
+        from .scenario import model_memo
+
         for spec in self.again:  # (the batch's callbacks lifted: perform installs the run's own)
-            self.done(perform(spec))
+            with model_memo():  # its models its own, as in a serial run (MuJoCo's friction writes into its model)
+                self.done(perform(spec))
 
     def _run_group(self, first_run: tuple[RunSpec, Any, Any]) -> None:
         """The batch's runs in two halves (one when a single simulation fits): while one half steps on the
