@@ -570,25 +570,6 @@ def test_compare_runs_a_batch_by_default_when_every_run_can_and_says_why_in_one_
         assert (tmp_path / "auto" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
 
 
-def _slot_zero_table(loop):
-    """The batch table as a batch of one simulation would set it, with ``loop``'s run in slot 0."""
-    import numpy as np
-
-    from turret_stab import batch
-
-    m = loop.model
-    rows = np.array([loop.native.plan.address], dtype=np.int64)
-    offsets = batch.data_offsets(loop.data)
-    t = batch.TABLE[0]
-    batch.TABLE[:] = 0
-    t["rows"], t["nsim"] = rows.ctypes.data, 1
-    t["userdata"], t["userdata_index"] = offsets["userdata"], m.nuserdata - 1
-    t["nuserdata_at"], t["nuserdata"] = batch.nuserdata_offset(m), m.nuserdata
-    for name in batch.BOUND:
-        t[name] = offsets[name]
-    return rows
-
-
 @pytest.mark.parametrize("extra", [0, 1])
 def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_runs_untouched(extra):
     """While a batch's callbacks are installed, this thread compiles models and calls mj_forward (a run's set-up):
@@ -597,6 +578,7 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     its kernels; the batch's own simulation does (the callbacks are live); a simulation of slot 1 (outside a batch of
     one) is counted in the table's ``foreign`` and runs nothing, and so does slot 0's once its row is emptied."""
     import mujoco
+    import numpy as np
 
     from turret_stab import batch
     from turret_stab.loop import ClosedLoop
@@ -607,7 +589,8 @@ def test_mujoco_calls_on_other_data_under_the_batch_callbacks_leave_the_batchs_r
     tm = load_model(s, userdata=1)
     loop = ClosedLoop(s, turret=tm)
     loop.prepare_block(0)
-    rows = _slot_zero_table(loop)
+    rows = np.array([loop.native.plan.address], dtype=np.int64)  # slot 0: this run
+    batch.point_table(rows, tm.model)
     record = loop.native.plan.run
     before = record.tobytes()
     spec = mujoco.MjSpec.from_file(str(tm.path))
@@ -676,3 +659,179 @@ def test_inside_inert_callbacks_this_threads_unset_requests_pass_and_others_stil
     assert mujoco.get_mjcb_passive() == previous and not model._inert_elsewhere
     with model.installed_callbacks(None, None):  # the lock is free again
         pass
+
+
+def test_a_run_whose_controller_build_raises_is_its_error_outcome_and_the_study_goes_on():
+    """A controller kind of one's own that builds the compiled DiscreteController (so its runs are batch
+    simulations) but raises in ``build`` for one run's value (--allow-unstable: no pre-check builds it first). That
+    run's outcome is perform()'s (error, the exception's type and text), the others finish in the batch as serial
+    runs; with auto nothing falls back to local workers."""
+    from dataclasses import dataclass
+
+    from turret_stab import controller
+    from turret_stab.params import param
+
+    @dataclass(frozen=True, slots=True, kw_only=True)
+    class Picky(controller.ControllerBase):
+        gain: float = param(1.0, unit="1", doc="accepted up to 5", gt=0.0)
+
+        def build(self, period, inertia=1.0):
+            if self.gain > 5.0:
+                raise ValueError(f"gain {self.gain} is too high for a period of {period} s")
+            return controller.ControllerSpec().build(period, inertia)
+
+    controller.register("batch_picky")(Picky)
+    try:
+        specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in (1, 2)]
+        specs.insert(1, RunSpec("picky", FIG5, {"controller": {"kind": "batch_picky", "gain": 10.0}}, SHORT,
+                                allow_unstable=True, backend="compiled"))  # fmt: skip
+        specs.append(RunSpec("fine", FIG5, {"controller": {"kind": "batch_picky"}}, SHORT, allow_unstable=True,
+                             backend="compiled"))  # fmt: skip
+        serial = {s.key: perform(s) for s in specs}
+        assert serial["picky"].status == "error" and "ValueError: gain 10.0 is too high" in serial["picky"].message
+        said: list[str] = []
+        for mode in ("batch", "auto"):
+            got = _batch(specs, workers=1, slots=2, mode=mode, warn=said.append)
+            for s in specs:
+                assert _same(got[s.key], serial[s.key]), (mode, s.key)
+        assert said == []
+    finally:
+        controller.CONTROLLERS.pop("batch_picky")
+
+
+def test_an_interruption_in_set_up_keeps_the_callbacks_until_the_other_halfs_steps_end(monkeypatch):
+    """Ctrl-C lands while this thread sets up a run (its loop's construction) and the other half of the batch steps
+    on the pool's thread: the KeyboardInterrupt reaches the caller only after those steps, and until they end the
+    batch's callbacks, its warning handler and MuJoCo's callback lock stay in place (else the steps would run with
+    the callbacks lifted, their warnings in MUJOCO_LOG.TXT, and another thread could install its own for them)."""
+    import threading
+
+    from turret_stab import batch, loop, model
+
+    hang = 120.0  # s: only a hang waits that long
+    raised = threading.Event()
+    seen: list[tuple[bool, bool]] = []
+    built = [0]
+    init = loop.ClosedLoop.__init__
+
+    def construct(self, *args, **kwargs):
+        built[0] += 1
+        if built[0] == 3:  # slots 2: run 3 fills half 0's slot while half 1 steps
+            raised.set()
+            raise KeyboardInterrupt
+        init(self, *args, **kwargs)
+
+    def main_waits() -> bool:  # the main thread waits for the steps (a future's wait, a thread's join)
+        frame = sys._current_frames().get(threading.main_thread().ident)
+        while frame is not None:
+            if frame.f_code.co_filename == threading.__file__:
+                return True
+            frame = frame.f_back
+        return False
+
+    step = batch._BatchRun._step
+
+    def stepping(self, half):
+        if half.first == 1 and not seen:
+            assert raised.wait(hang)
+            deadline = time.monotonic() + hang
+            while not main_waits() and time.monotonic() < deadline:
+                time.sleep(0.001)
+            seen.append((bool(model._inert_elsewhere), model._mujoco_lock.locked()))
+        step(self, half)
+
+    monkeypatch.setattr(loop.ClosedLoop, "__init__", construct)
+    monkeypatch.setattr(batch._BatchRun, "_step", stepping)
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.3 if s == 2 else SHORT, backend="compiled") for s in (1, 2, 3)]
+    with pytest.raises(KeyboardInterrupt):
+        BatchExecutor(1, "batch", slots=2).execute(specs, lambda o: None)
+    assert seen == [(True, True)]
+    assert not model._inert_elsewhere and not model._mujoco_lock.locked() and int(batch.TABLE[0]["nsim"]) == 0
+
+
+def test_a_plugin_that_registers_a_kind_then_fails_to_import_is_each_runs_first_import_error(tmp_path):
+    """A plugin file registers a friction kind, then raises (a name it lacks). perform() in a fresh process (a local
+    worker's first run) says the plugin's own error; the batch imports it once for the study, so its runs say that
+    error too, not what a second import of the half-run module says (the kind "already registered")."""
+    from turret_stab.friction import FRICTION_MODELS
+
+    plugin = tmp_path / "halfway.py"
+    plugin.write_text('from dataclasses import dataclass\n\nfrom turret_stab.friction import register\n\n\n'
+                      '@register("batch_halfway")\n@dataclass(frozen=True)\nclass Halfway:\n'
+                      "    level: float = 0.05\n\n\nsgn(1.0)\n")  # fmt: skip
+    broken = [RunSpec(f"broken{s}", FIG5, {"seed": s}, SHORT, backend="compiled", plugins=(str(plugin),))
+              for s in (1, 2)]  # fmt: skip
+    specs = [RunSpec("seed3", FIG5, {"seed": 3}, SHORT, backend="compiled"), *broken]
+    try:
+        fresh = {}
+        for s in specs:
+            FRICTION_MODELS.pop("batch_halfway", None)  # as in a process that never imported it
+            fresh[s.key] = perform(s)
+        assert fresh["broken1"].message == (f"plugin {plugin}: cannot import it (NameError: name 'sgn' is not defined "
+                                            "at halfway.py:12)")  # fmt: skip
+        FRICTION_MODELS.pop("batch_halfway", None)
+        got = _batch(specs, workers=1, slots=2)
+        for s in specs:
+            assert _same(got[s.key], fresh[s.key]), s.key
+    finally:
+        FRICTION_MODELS.pop("batch_halfway", None)
+
+
+def test_warnings_of_two_simulations_in_one_call_leave_each_diverged_run_its_own_mujoco_text(tmp_path):
+    """Two MJCF copies of the paper's turret with a hull spring too stiff for the timestep: at 1e14 N m/rad MuJoCo
+    warns of a huge control, then resets the simulation (which clears its warning counters); at 3e13 it only warns of
+    a huge control and the run finishes. With both in one half of the batch (one stepping call), the diverged run's
+    message quotes its own first MuJoCo warning, as the serial run's does, not the other's; every outcome is the
+    serial run's."""
+    xml = (Path(__file__).resolve().parents[1] / "mjcf" / "turret_azimuth.xml").read_text()
+    joint = '<joint name="hull_yaw" type="hinge"/>'
+    assert xml.count(joint) == 1
+    models = {}
+    for stiffness in ("1e14", "3e13"):
+        models[stiffness] = tmp_path / f"stiff{stiffness}.xml"
+        stiff = f'<joint name="hull_yaw" type="hinge" stiffness="{stiffness}"/>'
+        models[stiffness].write_text(xml.replace(joint, stiff))
+    specs = [RunSpec("resets", FIG5, {"seed": 1, "sim.model": str(models["1e14"])}, 0.3, backend="compiled"),
+             RunSpec("warns", FIG5, {"seed": 2, "sim.model": str(models["3e13"])}, 0.3, backend="compiled"),
+             RunSpec("plain", FIG5, {"seed": 3}, SHORT, backend="compiled")]  # fmt: skip
+    serial = {s.key: perform(s) for s in specs}
+    assert serial["resets"].status == "diverged" and serial["warns"].ok and serial["plain"].ok
+    assert "(MuJoCo: Nan, Inf or huge value in CTRL at ACTUATOR 0." in serial["resets"].message
+    for workers in (1, 2):
+        got = _batch(specs, workers=workers, slots=4)  # halves of 2: "resets" and "warns" step in one call
+        for s in specs:
+            assert _same(got[s.key], serial[s.key]), (workers, s.key)
+
+
+def test_a_simulation_error_raised_in_a_runs_set_up_or_between_its_blocks_is_diverged_as_serial():
+    """A hull profile of one's own (Python, called per block, so its runs are batch simulations) raises
+    SimulationError past a time: at t = 0 (the loop's construction, as the slot is filled) or at 1.2 s (the second
+    block's commands, between blocks). Each outcome is perform()'s: diverged with its message, not an error."""
+    import math
+    from dataclasses import dataclass
+
+    from turret_stab.disturbance import HULL_PROFILES, register
+    from turret_stab.errors import SimulationError
+    from turret_stab.params import param
+
+    @dataclass(frozen=True, slots=True, kw_only=True)
+    class Cutoff:
+        until: float = param(1.0, unit="s", doc="the last time with a rate", ge=0.0)
+
+        def rate(self, time: float) -> float:
+            if time > self.until:
+                raise SimulationError(f"the hull's rate is not known after {self.until} s", time=time, signal="hull")
+            return 0.01 * math.sin(2.0 * math.pi * 3.0 * time)
+
+    register("batch_cutoff")(Cutoff)
+    try:
+        specs = [RunSpec(f"until{u}", FIG5, {"hull": {"kind": "batch_cutoff", "until": u}}, 1.5, backend="compiled")
+                 for u in (0.0, 1.2)]  # fmt: skip
+        specs.append(RunSpec("plain", FIG5, {"seed": 3}, SHORT, backend="compiled"))
+        serial = {s.key: perform(s) for s in specs}
+        assert [serial[k].status for k in ("until0.0", "until1.2", "plain")] == ["diverged", "diverged", "ok"]
+        got = _batch(specs, workers=1, slots=2)
+        for s in specs:
+            assert _same(got[s.key], serial[s.key]), s.key
+    finally:
+        HULL_PROFILES.pop("batch_cutoff")

@@ -18,10 +18,20 @@ of the run's :data:`~turret_stab.plan.RUN` record, the plan built by
 MjData arrays MuJoCo called them with into the record's fields of the same names
 (:data:`~turret_stab.plan.BOUND`: the batch's thread or simulation MjData, not the run's own), and call the
 same cached kernels. A slot of 0 (a simulation MuJoCo reset after an instability, which clears userdata) or
-an empty row makes the callbacks do nothing. Nothing per run runs
-in Python inside a block of steps; between blocks each run does what :meth:`ClosedLoop.run` does (its
-noise and commands for the next block, its checks, its metrics), one block (1 s of samples) per run at a
-time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per thread).
+an empty row makes the callbacks do nothing, and so does a model whose ``nuserdata`` is not the batch's (read
+from the mjModel struct, :func:`nuserdata_offset`): MuJoCo calls made for anything else than the batch's
+simulations (a run's set-up compiles its model and calls ``mj_forward``) reach no run, and the callbacks stay
+installed for the whole batch (:func:`~turret_stab.model.installed_callbacks` with ``inert_elsewhere``).
+Nothing per run runs in Python inside a block of steps; between blocks each run does what
+:meth:`ClosedLoop.run` does (its noise and commands for the next block, its checks, its metrics), one block
+(1 s of samples) per run at a time, so memory stays bounded by the slots (:data:`SLOTS_PER_THREAD` per
+thread).
+
+The slots are two halves (:class:`_Half`), each its own ``mujoco.batch.Batch`` on the same threads, in a
+pipeline: while one half steps on a pool thread (MuJoCo releases the GIL; the batch's threads include it),
+this thread ends the other half's blocks, fills its free slots with new runs and prepares its next blocks,
+then waits for the first (a signal waits for those steps as for any block of steps). The Python work and the
+steps overlap; each simulation's arithmetic is what it was, so the outcomes are unchanged.
 
 Outcomes are those of :func:`turret_stab.execution.perform` to the byte: the same scenario, the same
 pre-check (once per distinct scenario: runs that differ only by their seed share it), the same model
@@ -32,8 +42,10 @@ its steps, as on local workers) counts the wall time since its slot was filled, 
 (MuJoCo's steps and the compiled callbacks are bounded loops: there is no worker to kill, and none is needed):
 a run past it is recorded ``timeout``, its slot goes to the next run and the others go on. The runs in a batch share its
 wall time (every run's blocks in it count for each of them).
-MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation whose
-warning counters rose during that call (if several did, by the warning's own text, then in order).
+MuJoCo's warning texts reach one handler for all the simulations; a text is given to the simulation that could have
+said it in that call (MuJoCo says a warning when its counter leaves 0, and a reset clears the counters); if several
+could, by the warning's own text, then in order, and a run among them that had no text yet and ends on MuJoCo's
+warning (the one its message quotes might be another's) is run again alone (:func:`perform`) after the batch.
 """
 
 from __future__ import annotations
@@ -61,7 +73,8 @@ MODEL_CACHE = 8
 PHASES = ("prepare", "runs", "blocks", "steps")
 """Where a batch's wall time goes: parsing and pre-checking the runs (each validation model compiled), building
 each run's model and loop (noise sources, road, compiled tables), the per-block Python work of every run (noise,
-commands, checks, metrics), and MuJoCo's batch steps with the compiled callbacks (threads)."""
+commands, checks, metrics), all on this thread while the other half steps, and the wait for a half's steps (MuJoCo's
+batch with the compiled callbacks, on the threads) that the rest did not fill."""
 INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
@@ -140,6 +153,19 @@ def nuserdata_offset(m: mujoco.MjModel) -> int:
         if ctypes.c_int64.from_address(m._address + 8 * names.index(name)).value != getattr(m, name):
             raise RuntimeError(f"mjModel.{name} is not where mujoco.introspect puts it")
     return 8 * at
+
+
+def point_table(rows: np.ndarray, m: mujoco.MjModel) -> None:
+    """Point :data:`TABLE` at ``rows`` (int64, a RUN record address per slot, 0: empty; kept alive by the caller)
+    for simulations of models of ``m``'s layout, the identity in their last userdata value (slot + 1)."""
+    offsets = data_offsets(mujoco.MjData(m))
+    table = TABLE[0]
+    TABLE[:] = 0
+    table["rows"], table["nsim"] = rows.ctypes.data, len(rows)
+    table["userdata"], table["userdata_index"] = offsets["userdata"], m.nuserdata - 1
+    table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(m), m.nuserdata
+    for name in BOUND:
+        table[name] = offsets[name]
 
 
 def batch_callbacks() -> tuple[Any, Any]:
@@ -263,20 +289,24 @@ def unbatchable(scenario, backend: str | None) -> str | None:
     return None
 
 
-def _plugins_load(plugins: tuple[str, ...]) -> bool:
-    """Import a run's plugins as :func:`~turret_stab.execution.perform` does (once per process); False if they fail."""
+def _plugins_load(plugins: tuple[str, ...]) -> Exception | None:
+    """Import a run's plugins as :func:`~turret_stab.execution.perform` does; what they raised, or None. Once per
+    study: a second import of a plugin that failed half-way would raise something else (a kind it had registered
+    is "already registered"), not what the plugin raises in a fresh process, as on a local worker's first run."""
     from .plugins import load_all
 
     try:
         load_all(list(plugins), "plugin", indexed=False)
-    except Exception:  # as perform: the run's outcome (perform gives it) says why
+    except Exception as exc:  # as perform: the runs' outcome (_failure) says why
         interrupts.check()
-        return False
-    return True
+        return exc
+    return None
 
 
 def _failure(spec: RunSpec, exc: Exception) -> Outcome:
     """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
+    if isinstance(exc, SimulationError):  # (a component's own, in the loop's construction or between blocks)
+        return Outcome(spec.key, "diverged", message=str(exc))
     if isinstance(exc, ScenarioError):
         return Outcome(spec.key, "error", message="; ".join(exc.problems))
     return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
@@ -315,6 +345,8 @@ class _Run:
     messages: list[str] = dataclasses.field(default_factory=list)
     started: float = dataclasses.field(default_factory=lambda: _now())
     """:data:`_now` when the run filled its slot: its time limit (``spec.time_limit``) counts from there."""
+    ambiguous: bool = False
+    """Its first warning text came in a call where another simulation could have said it too."""
 
     def overdue(self, now: float) -> bool:
         """Whether the run has been in the batch longer than its time limit (wall time, s)."""
@@ -429,7 +461,7 @@ class _Feed:
         self.pending = deque(specs)
         self.done, self.timings = done, timings
         self.prepared = Prepared()
-        self.plugins: dict[tuple[str, ...], bool] = {}
+        self.plugins: dict[tuple[str, ...], Exception | None] = {}
         self.carry: tuple[RunSpec, Any, Any] | None = None
         """A prepared run waiting for the next batch (its layout differs from the last one's)."""
         self.unbatchable: tuple[RunSpec, str] | None = None
@@ -469,14 +501,22 @@ class _Feed:
 
         while self.pending:
             spec = self.pending.popleft()
-            if spec.plugins and not self.plugins.setdefault(spec.plugins, _plugins_load(spec.plugins)):
-                self.done(perform(spec))  # its plugins fail to load: perform's outcome says how
-                continue
+            if spec.plugins:
+                if spec.plugins not in self.plugins:
+                    self.plugins[spec.plugins] = _plugins_load(spec.plugins)
+                failed = self.plugins[spec.plugins]
+                if failed is not None:  # its plugins fail to load: perform's outcome says how
+                    self.done(_failure(spec, failed))
+                    continue
             scenario, outcome = self.prepared.scenario(spec)
             if outcome is not None:
                 self.done(outcome)
                 continue
-            why = unbatchable(scenario, spec.backend)
+            try:
+                why = unbatchable(scenario, spec.backend)
+            except Exception:  # a component's build raised: so does the run's loop in its slot, its outcome (perform's)
+                interrupts.check()
+                why = None
             if why is not None:
                 self.unbatchable = (spec, why)
                 return None
@@ -511,6 +551,8 @@ class _BatchRun:
                  timings: dict[str, float]) -> None:  # fmt: skip
         self.feed, self.workers, self.slots, self.done, self.timings = feed, workers, slots, done, timings
         self.models: OrderedDict[str, Any] = OrderedDict()
+        self.again: list[RunSpec] = []
+        """Runs that ended on a MuJoCo warning whose text might be another's: run alone after the batch."""
 
     def model(self, scenario, validated: Any) -> Any:
         """The run's compiled model: ``validated`` (its validation's, with the identity's userdata), or, for a run
@@ -534,6 +576,11 @@ class _BatchRun:
         first = self.feed.next(None)
         if first is not None:
             self._run_group(first)
+        from .scenario import model_memo
+
+        for spec in self.again:  # (the batch's callbacks lifted: perform installs the run's own)
+            with model_memo():  # its models its own, as in a serial run (MuJoCo's friction writes into its model)
+                self.done(perform(spec))
 
     def _run_group(self, first_run: tuple[RunSpec, Any, Any]) -> None:
         """The batch's runs in two halves (one when a single simulation fits): while one half steps on the
@@ -557,14 +604,8 @@ class _BatchRun:
         halves = [_Half(mb.Batch(first, n, nthread=self.workers, persistent=True), sum(sizes[:h]), [first] * n)
                   for h, n in enumerate(sizes)]  # fmt: skip
         passive, control = batch_callbacks()
-        offsets = data_offsets(mujoco.MjData(first))
+        point_table(rows, first)
         table = TABLE[0]
-        TABLE[:] = 0
-        table["rows"], table["nsim"] = rows.ctypes.data, nsim
-        table["userdata"], table["userdata_index"] = offsets["userdata"], first.nuserdata - 1
-        table["nuserdata_at"], table["nuserdata"] = nuserdata_offset(first), first.nuserdata
-        for name in BOUND:
-            table[name] = offsets[name]
         main = threading.get_ident()
         self.messages: list[str] = []
 
@@ -577,25 +618,27 @@ class _BatchRun:
         pool = ThreadPoolExecutor(1, thread_name_prefix="turret-stab-batch")
         try:
             with installed_callbacks(passive.ctypes, control.ctypes, warned, inert_elsewhere=True):
-                turn = 0
-                while True:
-                    half = halves[turn % len(halves)]
-                    turn += 1
-                    if half is stepping:  # one half: its step ends first
-                        self._finish(stepping, future)
-                        stepping = future = None
-                    ready = self._service(half)
-                    if stepping is not None:
-                        self._finish(stepping, future)
-                        stepping = future = None
-                    if ready:
-                        stepping, future = half, pool.submit(self._step, half)
-                    elif not any(h.stepped or any(h.slots) for h in halves):
-                        return
-                    interrupts.check()
+                try:
+                    turn = 0
+                    while True:
+                        half = halves[turn % len(halves)]
+                        turn += 1
+                        if half is stepping:  # one half: its step ends first
+                            self._finish(stepping, future)
+                            stepping = future = None
+                        ready = self._service(half)
+                        if stepping is not None:
+                            self._finish(stepping, future)
+                            stepping = future = None
+                        if ready:
+                            stepping, future = half, pool.submit(self._step, half)
+                        elif not any(h.stepped or any(h.slots) for h in halves):
+                            return
+                        interrupts.check()
+                finally:  # (an exception here while a half steps): its steps end before the callbacks and lock go
+                    with interrupts.deferred():
+                        pool.shutdown()
         finally:
-            if future is not None:
-                future.exception()  # (its steps end before the batch goes)
             pool.shutdown()
             table["rows"] = table["nsim"] = 0
             for half in halves:
@@ -608,7 +651,7 @@ class _BatchRun:
         batch = half.batch
         half.failed = {}
         for nstep, ids in half.by_nstep.items():
-            before = batch.warning[ids, :, 1].sum(axis=1)
+            before = batch.warning[ids, :, 1].copy()
             said = len(self.messages)
             try:
                 batch.step(ids=ids, nstep=nstep)
@@ -711,16 +754,21 @@ class _BatchRun:
 
     @staticmethod
     def _attribute(batch, ids: list[int], before: np.ndarray, messages: list[str], slots: list[_Run | None]) -> None:
-        """Give MuJoCo's warning texts of a call to the simulations whose counters rose in it."""
-        rose = [i for i, b in zip(ids, before, strict=True) if batch.warning[i, :, 1].sum() > b]
-        if not rose:
+        """Give MuJoCo's warning texts of a call to the simulations that could have said them: a counter that left 0
+        (MuJoCo says a warning then) or fell (a reset clears them). ``before``: the counters of ``ids`` before it."""
+        after = batch.warning[ids, :, 1]
+        said = [i for i, b, a in zip(ids, before, after, strict=True) if ((b == 0) & (a > 0)).any() or (a < b).any()]
+        if not said:
             return
+        if len(said) > 1:  # whose text is whose cannot be told for sure: a run whose first text it is may be wrong
+            for i in said:
+                slots[i].ambiguous = slots[i].ambiguous or not slots[i].messages
         texts = {}
-        for i in rose:
+        for i in said:
             kinds = np.flatnonzero(batch.warning[i, :, 1])
             texts[i] = [mujoco.mju_warningText(int(k), int(batch.warning[i, k, 0])) for k in kinds]
         for message in messages:
-            owner = next((i for i in rose if any(message.startswith(t) for t in texts[i])), rose[0])
+            owner = next((i for i in said if any(message.startswith(t) for t in texts[i])), said[0])
             slots[owner].messages.append(message)
 
     def _after_block(self, slot: int, run: _Run, batch, error: str | None) -> bool:
@@ -751,6 +799,9 @@ class _BatchRun:
                             signal=kind.name,
                         )
             except SimulationError as exc:
+                if run.ambiguous:  # the MuJoCo text its message would quote might be another run's
+                    self.again.append(run.spec)
+                    return True
                 if run.messages and "(MuJoCo: " not in str(exc):
                     exc.args = (f"{exc.args[0]} (MuJoCo: {run.messages[0]})",)
                 raise
