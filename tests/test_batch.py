@@ -313,41 +313,6 @@ def test_a_simulation_mujoco_resets_is_diverged_with_the_serial_message_and_the_
     assert list(tmp_path.iterdir()) == []
 
 
-def test_two_simulations_that_warn_in_the_same_steps_each_get_their_own_mujoco_text(monkeypatch, tmp_path):
-    """Two runs of one half of the batch (slots 0 and 1 of 3) go unstable in the same block of steps, on different
-    stiff joints (the turret's: MuJoCo's text names DOF 1; the hull's: DOF 0): each run's message quotes its own
-    warning text, as the serial run on its model does (by the warning's text, not the order of the calls)."""
-    import mujoco
-
-    from turret_stab import batch
-    from turret_stab.errors import SimulationError
-    from turret_stab.loop import ClosedLoop
-    from turret_stab.metrics import MetricsAccumulator
-    from turret_stab.scenario import load_model, load_scenario
-
-    monkeypatch.chdir(tmp_path)
-    stiffness = {2: ("turret_yaw", 1e14), 3: ("hull_yaw", 1e22)}
-
-    def stiff(scenario):
-        tm = load_model(scenario, userdata=1, shared=False)
-        joint, k = stiffness[scenario.seed]
-        tm.model.jnt_stiffness[mujoco.mj_name2id(tm.model, mujoco.mjtObj.mjOBJ_JOINT, joint)] = k
-        return tm
-
-    original = batch._BatchRun.model
-    monkeypatch.setattr(batch._BatchRun, "model", lambda self, scenario, validated: (
-        stiff(scenario) if scenario.seed in stiffness else original(self, scenario, validated)))  # fmt: skip
-    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in (2, 3, 1)]
-    got = _batch(specs, slots=3)
-    for seed, words in ((2, "in QACC at DOF 1."), (3, "in QACC at DOF 0.")):
-        scenario = load_scenario(FIG5, {"seed": seed, "sim.backend": "compiled"}, duration=SHORT)
-        with pytest.raises(SimulationError) as serial:
-            ClosedLoop(scenario, turret=stiff(scenario)).run(sinks=[MetricsAccumulator(scenario).add])
-        assert words in str(serial.value)  # the two texts differ
-        assert got[f"seed{seed}"].status == "diverged" and got[f"seed{seed}"].message == str(serial.value), seed
-    assert _same(got["seed1"], perform(specs[2]))
-
-
 def test_a_run_whose_plugin_fails_to_import_is_the_serial_error_and_the_others_run(tmp_path):
     """A run naming a plugin file that is not there is not run: its outcome is perform()'s error naming the file,
     to the byte, and the runs around it (no plugins) give serial runs' outcomes."""
@@ -425,19 +390,13 @@ def test_a_run_whose_block_end_raises_ends_once_as_perform_words_it_and_the_othe
         assert _same(got[s.key], perform(s)), s.key
 
 
-@pytest.mark.parametrize(
-    "order",
-    [(2, 1, 3), pytest.param((2, 3, 1), marks=pytest.mark.xfail(strict=True, reason="two simulations of one half "
-     "warn with the same text in one call: _attribute gives both texts to the first, the second run's message lacks "
-     "MuJoCo's text"))],
-)  # fmt: skip
-def test_runs_mujoco_resets_in_their_first_step_are_diverged_with_the_serial_runs_warning(monkeypatch, tmp_path,
-                                                                                          order):  # fmt: skip
+def test_runs_mujoco_resets_in_their_first_step_are_diverged_with_the_serial_runs_warning(monkeypatch, tmp_path):
     """MuJoCo finds a huge acceleration in a run's first step and resets it before its first control sample ends: a
     hull damping of 1e30 N m s/rad (seed 2), a hull spring of 1e30 N m/rad stretched by 1 rad at the start (seed 3).
     No reset is seen by the loop (no later sample): each is diverged with MuJoCo's BADQACC warning (its DOF, its
     text), the serial run's message on that model to the byte; the third run is the serial one. The two broken runs
-    in two halves, then in one half (the same warning text from both in one call: a known gap, xfail)."""
+    are in two halves (in one, their warnings in one call would send them to be run again alone, on their own
+    models: test_warnings_of_two_simulations_in_one_call_leave_each_diverged_run_its_own_mujoco_text)."""
     import mujoco
 
     from turret_stab import batch
@@ -462,8 +421,8 @@ def test_runs_mujoco_resets_in_their_first_step_are_diverged_with_the_serial_run
     original = batch._BatchRun.model
     monkeypatch.setattr(batch._BatchRun, "model", lambda self, scenario, validated: (
         broken(scenario) if scenario.seed in (2, 3) else original(self, scenario, validated)))  # fmt: skip
-    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in order]
-    got = _batch(specs, slots=3)  # two halves: slots 0 and 1, slot 2
+    specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, SHORT, backend="compiled") for s in (2, 1, 3)]
+    got = _batch(specs, slots=3)  # two halves: slots 0 and 1 (seeds 2 and 1), slot 2 (seed 3)
     for seed in (2, 3):
         scenario = load_scenario(FIG5, {"seed": seed, "sim.backend": "compiled"}, duration=SHORT)
         with pytest.raises(SimulationError) as serial:
