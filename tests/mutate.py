@@ -6,8 +6,8 @@ flipped), each written into a copy of the repository and run against the tests t
 fastest first, stopping at the first failure. Which tests execute which line comes from one coverage
 run of the suite (``-m "not processes"``), kept in ``.mutation/`` until the sources or tests change.
 A line that only runs at import is run against the whole suite. Everything runs on the Python
-backend but the mutants of ``compiled.py`` and ``batch.py``, which run with numba against the backend tests
-and the batch tests (``tests/test_batch.py``; it skips without numba).
+backend but the mutants of ``compiled.py``, ``batch.py`` and ``plan.py``, which run with numba against the
+backend tests, the batch tests and the plan tests (they skip without numba; no map is made for these alone).
 ``--confirm`` re-runs each survivor against the whole suite (tests that reuse a cached run are not
 credited by coverage), then with numba against the tests that start processes (they see the mutant:
 the copy is first on their ``PYTHONPATH``) and the backend tests (what only the compiled backend
@@ -47,7 +47,8 @@ CACHE = ROOT / ".mutation"
 EXCLUDED_MODULES = {"figures.py", "__main__.py"}
 EXCLUDED_FUNCTIONS = ("format", "draw_", "_progress_printer", "_stderr_reporter")  # text and figures: name prefixes
 COMPILED, COMPILED_TESTS = "turret_stab/compiled.py", ["tests/test_backends.py", "tests/test_kernels.py"]
-NUMBA = {COMPILED: COMPILED_TESTS, "turret_stab/batch.py": ["tests/test_batch.py"]}  # modules that run only with numba
+NUMBA = {COMPILED: COMPILED_TESTS, "turret_stab/batch.py": ["tests/test_batch.py"],
+         "turret_stab/plan.py": ["tests/test_plan.py", *COMPILED_TESTS]}  # modules run only with numba  # fmt: skip
 HYPOTHESIS_FILES = ["tests/test_backends.py", "tests/test_fuzz_scenarios.py"]  # coverage credits hypothesis
 PYTEST = ["-m", "pytest", "-x", "-q", "-p", "no:cacheprovider"]
 IN_PROCESS, PROCESSES = ["-m", "not processes"], ["-m", "processes"]  # the second: tests that start processes
@@ -219,7 +220,10 @@ def main() -> int:
     env = {**os.environ, "NUMBA_CACHE_DIR": str(base / "numba"), "PYTHONDONTWRITEBYTECODE": "1",
            "MUTANT_UNDER_TEST": "1"}  # conftest: the Python backend  # fmt: skip
     copies = [_copy(base / f"repo{j}") for j in range(args.jobs)]
-    mapping = coverage_map(copies[0], {**env, "PYTHONPATH": str(copies[0])})
+    if all(m in NUMBA for m in modules):  # their tests are fixed: no map (and no durations) needed
+        mapping: dict = {"lines": {}, "durations": {}}
+    else:
+        mapping = coverage_map(copies[0], {**env, "PYTHONPATH": str(copies[0])})
     every = mutants(modules, mapping["lines"])
     chosen = random.Random(args.seed).sample(every, args.sample) if args.sample else every
     if args.recheck:  # only the survivors of a previous run, on the same sources, against today's tests
