@@ -28,14 +28,14 @@ SHORT = 0.05
 
 
 def _batch(specs: list[RunSpec], workers: int = 2, slots: int | None = None, mode: str = "batch", warn=None) -> dict:
-    got = {}
+    outcomes: list = []
     executor = BatchExecutor(workers, mode, warn=warn, slots=slots)
     try:
-        executor.execute(specs, lambda o: got.__setitem__(o.key, o))
+        executor.execute(specs, outcomes.append)
     finally:
         executor.close()
-    assert len(got) == len(specs)  # each outcome once
-    return got
+    assert sorted(o.key for o in outcomes) == sorted(s.key for s in specs)  # each outcome once
+    return {o.key: o for o in outcomes}
 
 
 def _same(a, b) -> bool:
@@ -345,14 +345,8 @@ def test_a_mujoco_error_in_a_simulations_steps_ends_its_run_once_as_an_error_and
     monkeypatch.setattr(batch._BatchRun, "_step", failing)
     specs = [RunSpec("broken", FIG5, {"seed": 2}, 0.15, backend="compiled")]
     specs += [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.15, backend="compiled") for s in (1, 3, 4)]
-    outcomes: list = []
-    executor = BatchExecutor(1, "batch", slots=2)
-    try:
-        executor.execute(specs, outcomes.append)
-    finally:
-        executor.close()
-    assert sorted(o.key for o in outcomes) == sorted(s.key for s in specs) and failed  # each outcome once
-    got = {o.key: o for o in outcomes}
+    got = _batch(specs, workers=1, slots=2)
+    assert failed
     assert (got["broken"].status, got["broken"].message) == ("error", "MuJoCo: injected failure")
     for s in specs[1:]:
         assert _same(got[s.key], perform(s)), s.key
@@ -375,14 +369,8 @@ def test_a_run_whose_block_end_raises_ends_once_as_perform_words_it_and_the_othe
 
     monkeypatch.setattr(ClosedLoop, "complete_block", failing)
     specs = [RunSpec(f"seed{s}", FIG5, {"seed": s}, 0.15, backend="compiled") for s in (2, 1, 3)]
-    outcomes: list = []
-    executor = BatchExecutor(1, "batch", slots=2)
-    try:
-        executor.execute(specs, outcomes.append)
-    finally:
-        executor.close()
-    assert sorted(o.key for o in outcomes) == ["seed1", "seed2", "seed3"] and raised  # each outcome once
-    got = {o.key: o for o in outcomes}
+    got = _batch(specs, workers=1, slots=2)
+    assert raised
     broken = got["seed2"]
     assert (broken.status, broken.message, broken.metrics) == ("error", "RuntimeError: injected", None)
     monkeypatch.undo()
