@@ -61,8 +61,8 @@ import numpy as np
 
 from . import interrupts
 from .errors import ScenarioError, SimulationError
-from .execution import Outcome, RunSpec, local_executor, perform
-from .plan import BOUND, STATUS_OK, _reset_error, raise_status
+from .execution import Outcome, RunSpec, local_executor, outcome_of, perform
+from .plan import BOUND, INSTABILITY, STATUS_OK, _reset_error, instability_error, quote_mujoco, raise_status
 
 EXECUTORS = ("auto", "batch", "local")
 """``--executor`` values: batch when every run can (auto), batch or a ScenarioError, spawned processes."""
@@ -75,7 +75,6 @@ PHASES = ("prepare", "runs", "blocks", "steps")
 each run's model and loop (noise sources, road, compiled tables), the per-block Python work of every run (noise,
 commands, checks, metrics), all on this thread while the other half steps, and the wait for a half's steps (MuJoCo's
 batch with the compiled callbacks, on the threads) that the rest did not fill."""
-INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
 
 # --- the compiled side -----------------------------------------------------------------------------------
 BATCH = np.dtype(
@@ -297,19 +296,10 @@ def _plugins_load(plugins: tuple[str, ...]) -> Exception | None:
 
     try:
         load_all(list(plugins), "plugin", indexed=False)
-    except Exception as exc:  # as perform: the runs' outcome (_failure) says why
+    except Exception as exc:  # as perform: the runs' outcome (outcome_of) says why
         interrupts.check()
         return exc
     return None
-
-
-def _failure(spec: RunSpec, exc: Exception) -> Outcome:
-    """The outcome :func:`~turret_stab.execution.perform` gives a run that raised ``exc``."""
-    if isinstance(exc, SimulationError):  # (a component's own, in the loop's construction or between blocks)
-        return Outcome(spec.key, "diverged", message=str(exc))
-    if isinstance(exc, ScenarioError):
-        return Outcome(spec.key, "error", message="; ".join(exc.problems))
-    return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
 
 
 def _mujoco_without_batch() -> str | None:
@@ -389,10 +379,10 @@ class Prepared:
                     return None, Outcome(spec.key, "refused", message=self._checks[key])
             return scenario, None
         except ScenarioError as exc:
-            return None, Outcome(spec.key, "error", message="; ".join(exc.problems))
+            return None, outcome_of(spec.key, exc)
         except Exception as exc:  # as perform: any failure of one run is its outcome
             interrupts.check()
-            return None, Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+            return None, outcome_of(spec.key, exc)
 
 
 class BatchExecutor:
@@ -506,7 +496,7 @@ class _Feed:
                     self.plugins[spec.plugins] = _plugins_load(spec.plugins)
                 failed = self.plugins[spec.plugins]
                 if failed is not None:  # its plugins fail to load: perform's outcome says how
-                    self.done(_failure(spec, failed))
+                    self.done(outcome_of(spec.key, failed))
                     continue
             scenario, outcome = self.prepared.scenario(spec)
             if outcome is not None:
@@ -685,11 +675,10 @@ class _BatchRun:
                     over = self._after_block(i, run, batch, half.failed.get(i))
                 except Exception as exc:  # as perform: any failure of one run is its outcome
                     interrupts.check()
-                    self.done(_failure(run.spec, exc))
+                    self.done(outcome_of(run.spec.key, exc))
                     over = True
                 if over:
-                    self.rows[half.first + i] = 0
-                    slots[i] = None
+                    self._empty(half, i)
         clock = self._lap("blocks", clock)
         if self._refill(half):
             batch.set_models(half.models)
@@ -703,14 +692,18 @@ class _BatchRun:
                 loop.prepare_block(run.done)
             except Exception as exc:  # as perform: any failure of one run is its outcome
                 interrupts.check()
-                self.done(_failure(run.spec, exc))
-                self.rows[half.first + i] = 0
-                slots[i] = None
+                self.done(outcome_of(run.spec.key, exc))
+                self._empty(half, i)
                 continue
             run.nstep = min(loop.block_samples * loop.scenario.sim.steps_per_control, loop.n_steps - run.done)
             half.by_nstep.setdefault(run.nstep, []).append(i)
         self._lap("blocks", clock)
         return bool(half.by_nstep)
+
+    def _empty(self, half: _Half, i: int) -> None:
+        """Free ``half``'s slot ``i`` (its run is over): the callbacks run nothing for it."""
+        self.rows[half.first + i] = 0
+        half.slots[i] = None
 
     def _refill(self, half: _Half) -> bool:
         """Start the feed's next runs in ``half``'s free slots; True if any started."""
@@ -734,7 +727,7 @@ class _BatchRun:
                 loop = ClosedLoop(scenario, turret=tm)
             except Exception as exc:  # as perform: any failure of one run is its outcome
                 interrupts.check()
-                self.done(_failure(spec, exc))
+                self.done(outcome_of(spec.key, exc))
                 continue
             batch.reset(ids=[i], stage=mujoco.mjtStage.mjSTAGE_NONE)
             mujoco.mj_getState(tm.model, loop.data, batch.state[i], mujoco.mjtState.mjSTATE_INTEGRATION)
@@ -783,27 +776,19 @@ class _BatchRun:
             try:
                 if plan.status() != STATUS_OK:
                     raise_status(plan.run[0], loop)
-                counts = batch.warning[slot]
+                warning = batch.warning[slot]  # (info, number) per kind
+                counts = [(int(warning[int(k), 1]), int(warning[int(k), 0])) for k in INSTABILITY]
                 last = plan.last_sample()
-                if last > 0 and any(counts[int(k), 1] > 0 for k in INSTABILITY):  # the loop's reset check
+                if last > 0 and any(number > 0 for number, _ in counts):  # the loop's reset check
                     raise _reset_error(last * sim.period)
-                time = float(batch.bind("time")[slot])
-                for kind in INSTABILITY:
-                    number, info = int(counts[int(kind), 1]), int(counts[int(kind), 0])
-                    if number > 0:
-                        said = f" (MuJoCo: {run.messages[0]})" if run.messages else ""
-                        raise SimulationError(
-                            f"MuJoCo warning {kind.name} at t = {time:.6g} s (DOF/element {info}): the simulation "
-                            f"became unstable{said}",
-                            time=time,
-                            signal=kind.name,
-                        )
+                error = instability_error(counts, float(batch.bind("time")[slot]), run.messages)
+                if error is not None:
+                    raise error
             except SimulationError as exc:
                 if run.ambiguous:  # the MuJoCo text its message would quote might be another run's
                     self.again.append(run.spec)
                     return True
-                if run.messages and "(MuJoCo: " not in str(exc):
-                    exc.args = (f"{exc.args[0]} (MuJoCo: {run.messages[0]})",)
+                quote_mujoco(exc, run.messages)
                 raise
             run.done += run.nstep
             block_rows = run.nstep // sim.steps_per_control

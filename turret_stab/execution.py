@@ -119,13 +119,21 @@ def perform(spec: RunSpec) -> Outcome:
             if not check.stable:
                 return Outcome(spec.key, "refused", message=check.message())
         return Outcome(spec.key, "ok", metrics=run(scenario).metrics)
-    except SimulationError as exc:
-        return Outcome(spec.key, "diverged", message=str(exc))
-    except ScenarioError as exc:
-        return Outcome(spec.key, "error", message="; ".join(exc.problems))
     except Exception as exc:  # a study records any failure of one run and goes on
-        interrupts.check()  # ... but not a signal's exception that surfaced wrapped (in an ImportError, say)
-        return Outcome(spec.key, "error", message=f"{type(exc).__name__}: {exc}")
+        if not isinstance(exc, (SimulationError, ScenarioError)):
+            interrupts.check()  # ... but not a signal's exception that surfaced wrapped (in an ImportError, say)
+        return outcome_of(spec.key, exc)
+
+
+def outcome_of(key: str, exc: Exception) -> Outcome:
+    """The outcome of run ``key`` that raised ``exc``: diverged (a SimulationError), or an error saying why."""
+    from .errors import SimulationError
+
+    if isinstance(exc, SimulationError):
+        return Outcome(key, "diverged", message=str(exc))
+    if isinstance(exc, ScenarioError):
+        return Outcome(key, "error", message="; ".join(exc.problems))
+    return Outcome(key, "error", message=f"{type(exc).__name__}: {exc}")
 
 
 class Executor(Protocol):

@@ -44,6 +44,7 @@ from .interrupts import check, deferred
 from .kernels import SIGN_COMMAND, SIGN_MEASURED, SIGN_SMOOTH, compensation_sign, compensation_torque, shaft_torque
 from .model import AxisModel, TurretModel, installed_callbacks
 from .plan import (  # what the loop shares with the compiled backend (which never imports the loop)
+    INSTABILITY,
     RATE_LIMIT,
     SAMPLED_COLUMNS,
     SECANT_LIMIT,
@@ -52,6 +53,8 @@ from .plan import (  # what the loop shares with the compiled backend (which nev
     TORQUE_LIMIT,
     _divergence,
     _reset_error,
+    instability_error,
+    quote_mujoco,
 )
 from .scenario import AxisSpec, Scenario, load_model
 from .sensors import CHANNELS, NoiseSource, gyro_filter_gain
@@ -79,16 +82,10 @@ def check_warnings(d: mujoco.MjData, messages: Sequence[str] = ()) -> None:
 
     ``messages`` are the warning texts MuJoCo sent to the run's handler; the first is quoted.
     """
-    for kind in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS):
-        info = d.warning[int(kind)]
-        if info.number > 0:
-            said = f" (MuJoCo: {messages[0]})" if messages else ""
-            raise SimulationError(
-                f"MuJoCo warning {kind.name} at t = {d.time:.6g} s (DOF/element {info.lastinfo}): "
-                f"the simulation became unstable{said}",
-                time=d.time,
-                signal=kind.name,
-            )
+    counts = [(d.warning[int(kind)].number, d.warning[int(kind)].lastinfo) for kind in INSTABILITY]
+    error = instability_error(counts, d.time, messages)
+    if error is not None:
+        raise error
 
 
 def hull_rates(profile, times: np.ndarray) -> np.ndarray:
@@ -513,8 +510,7 @@ class ClosedLoop:
                         native.check()
                     check_warnings(d, warnings)
                 except SimulationError as exc:
-                    if warnings and "(MuJoCo: " not in str(exc):
-                        exc.args = (f"{exc.args[0]} (MuJoCo: {warnings[0]})",)
+                    quote_mujoco(exc, warnings)
                     written = self._written_in_block()
                     self.complete_block(written)
                     self._flush(sinks, written)

@@ -25,8 +25,10 @@ from __future__ import annotations
 
 import ctypes
 import math
+from collections.abc import Sequence
 from functools import partial
 
+import mujoco
 import numpy as np
 
 from . import kernels
@@ -73,6 +75,37 @@ def _reset_error(time: float) -> SimulationError:
         time=time,
         signal="mujoco reset",
     )
+
+
+INSTABILITY = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQPOS)
+"""MuJoCo's warnings that mean the simulation became unstable."""
+
+
+def instability_error(
+    counts: Sequence[tuple[int, int]], time: float, messages: Sequence[str]
+) -> SimulationError | None:
+    """The error of a run whose MuJoCo warning counters of :data:`INSTABILITY` are ``counts`` ((number, last
+    info) each) at ``time`` s, or None if none rose; ``messages``: MuJoCo's texts for the run, the first quoted."""
+    for kind, (number, info) in zip(INSTABILITY, counts, strict=True):
+        if number > 0:
+            return SimulationError(
+                f"MuJoCo warning {kind.name} at t = {time:.6g} s (DOF/element {info}): "
+                f"the simulation became unstable{quoted(messages)}",
+                time=time,
+                signal=kind.name,
+            )
+    return None
+
+
+def quoted(messages: Sequence[str]) -> str:
+    """The suffix that quotes MuJoCo's first warning text of a run (none: empty)."""
+    return f" (MuJoCo: {messages[0]})" if messages else ""
+
+
+def quote_mujoco(exc: SimulationError, messages: Sequence[str]) -> None:
+    """Add MuJoCo's first warning text of the run to ``exc``'s message, unless it has one already."""
+    if messages and "(MuJoCo: " not in str(exc):
+        exc.args = (f"{exc.args[0]}{quoted(messages)}",)
 
 
 FRICTION_NONE, FRICTION_PAPER, FRICTION_LUGRE, FRICTION_MUJOCO = range(4)
