@@ -131,13 +131,18 @@ def callbacks_batch(jobs: int, nsim: int) -> tuple[float, int]:
     return wall, steps * nsim
 
 
+THIS_THREAD_CPU: list[float] = []
+"""CPU s of this thread (time.thread_time) in each study of :func:`study_wall`: the batch's Python, not its steps."""
+
+
 def study_wall(study, duration: float, executor) -> float:
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.thread_time()
     try:
         rows = run_study(study, duration=duration, executor=executor)
     finally:
         executor.close()
     wall = time.perf_counter() - start
+    THIS_THREAD_CPU.append(time.thread_time() - cpu)
     failures = [f for r in rows for f in r["failures"]]
     if failures:
         raise SystemExit(f"benchmark study had failed runs: {failures[:2]}")
@@ -174,6 +179,7 @@ def main() -> int:
         walls["a3_callbacks_batch_per_step"].append(wall / steps)
         executor = BatchExecutor(args.jobs, "batch")
         walls["b_batch"].append(study_wall(study, args.duration, executor))
+        batch_cpu = THIS_THREAD_CPU[-1]
         if not args.skip_local:
             walls["c_local"].append(study_wall(study, args.duration, LocalPool(args.jobs)))
     bare_rate = 1.0 / statistics.median(walls["a_bare_per_step"])
@@ -204,6 +210,9 @@ def main() -> int:
     phases = {k: v / args.runs for k, v in executor.timings.items()}
     result["batch_phases_s_per_run"] = phases
     print_phases(phases, 0)
+    result["batch_this_thread_cpu_s_per_run"] = batch_cpu / args.runs
+    print(f"  batch: this thread's CPU {1e3 * batch_cpu / args.runs:.1f} ms per run (last repeat; its Python, "
+          "overlapped with the steps)")  # fmt: skip
     if walls["c_local"]:
         ratio = statistics.median(walls["c_local"]) / statistics.median(walls["b_batch"])
         result["batch_speedup_over_local"] = ratio
