@@ -364,6 +364,29 @@ def test_an_unusable_cache_location_compiles_in_memory_and_leaves_no_cache_besid
     assert (sorted(pycache.glob("*.nb?")) if pycache.is_dir() else []) == before
 
 
+@pytest.mark.processes
+def test_a_process_of_two_axis_runs_leaves_the_cache_whole_for_the_next_one(tmp_path, warm_cache):
+    """Every function the compiled backend runs is compiled (or loaded) before the manifest is written, so the
+    runs add no file to the cache: a process of two two-axis runs (the second computes the road's station forces
+    compiled) leaves the cache whole, and the next process loads it without a note (no compilation again)."""
+    from turret_stab.jitcache import _intact
+
+    code = (
+        "import turret_stab as t\n"
+        "s = t.load_scenario('two_axis_terrain', {'sim.backend': 'compiled'}, duration=0.2)\n"
+        "t.run(s); t.run(s)\n"
+        "from turret_stab import jitcache; print(jitcache.load()[1])\n"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(warm_cache)}
+    for attempt in range(2):
+        done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True,
+                              timeout=600)  # fmt: skip
+        assert done.returncode == 0, done.stderr
+        assert done.stdout.strip() == "None", (attempt, done.stdout)  # no note: the cache was whole
+        folders = [m.parent for m in warm_cache.rglob("manifest.json")]
+        assert len(folders) == 1 and _intact(folders[0]), attempt
+
+
 def _flip_first_byte(path) -> None:
     data = path.read_bytes()
     path.write_bytes(bytes([data[0] ^ 0xFF]) + data[1:])
