@@ -3,7 +3,9 @@ torque limits), against values written out by hand."""
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 
 import pytest
 
@@ -63,3 +65,109 @@ def test_observer_update_dispatches_each_kind_to_its_own_update():
         update(p[kind], direct, 0.3, 0.25, -1.0)
         kernels.observer_update(kind, p[kind], dispatched, 0.3, 0.25, -1.0)
         assert repr(dispatched) == repr(direct) != repr(x0[kind]), kind
+
+
+# --- the metrics' reductions: numpy's arithmetic, to the bit ----------------------------------------------
+
+_LENGTHS = [*range(1, 140), 255, 256, 257, 1000, 8191, 8192, 8193, 10_000, 10_001, 20_003]
+
+
+def _columns(rng, n: int) -> list:
+    import numpy as np
+
+    wide = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 4, n)  # magnitudes apart: the order of the sums shows
+    zeros = np.where(rng.random(n) < 0.5, 0.0, -0.0)
+    zeros[rng.integers(n)] = rng.standard_normal() if n > 3 else zeros[0]
+    return [wide, rng.uniform(-1, 1) + 1e-9 * rng.standard_normal(n), zeros, -np.abs(zeros)]
+
+
+def test_the_plain_reductions_are_numpys_to_the_bit_at_every_length_around_its_block_sizes():
+    """kernels.pairwise_sum / _squares / _products (plain Python) against np.sum and np.mean: numpy's pairwise
+    summation (8 running sums up to 128 values, halves above) has other last bits than a sum in order, so a
+    kernel that summed otherwise would differ on these magnitudes."""
+    import numpy as np
+
+    rng = np.random.default_rng(26)
+    in_order_differs = []
+    for n in [n for n in _LENGTHS if n <= 1000]:
+        x, y = _columns(rng, n)[:2]
+        in_order_differs.append(functools.reduce(operator.add, x.tolist(), 0.0) != float(np.sum(x)))
+        mx, my = float(np.mean(x)), float(np.mean(y))
+        assert kernels.pairwise_sum(x, 0, n) == float(np.sum(x)), n
+        assert kernels.pairwise_squares(x, mx, 0, n) == float(np.sum(np.square(x - mx))), n
+        assert kernels.pairwise_products(x, mx, y, my, 0, n) == float(np.sum((x - mx) * (y - my))), n
+    assert sum(in_order_differs) > len(in_order_differs) / 2  # (the data tell the orders of summation apart)
+
+
+def test_the_compiled_block_moments_are_the_numpy_ones_to_the_bit():
+    """turret_stab.compiled.block_moments (what the metrics use when the compiled backend is loaded) against the
+    metrics' numpy path, at lengths around numpy's block sizes, on signed zeros, NaN and infinities."""
+    np = pytest.importorskip("numpy")
+    pytest.importorskip("numba")
+    from turret_stab.jitcache import load
+    from turret_stab.metrics import _add_all, _Moments
+
+    compiled = load()[0]
+    rng = np.random.default_rng(8608)
+    specials = [np.array([0.0, -0.0, 1.0]), np.array([-0.0, 0.0, -1.0]), np.array([-0.0] * 20),
+                np.array([1.0, np.nan, -1.0] * 5), np.array([np.inf, -np.inf, 2.0]),
+                np.array([1.0, np.inf])]  # fmt: skip
+    cases = [c for n in _LENGTHS for c in _columns(rng, n)] + specials
+
+    def numpy_moments(x):  # the block's moments as the metrics' numpy path computes them
+        mean = np.mean(x)
+        return mean, np.sum(np.square(x - mean)), np.min(x) + 0.0, np.max(x) + 0.0
+
+    def merged(x, kernel: bool):  # the metrics' moments after the block, either path
+        moments = _Moments()
+        with pytest.MonkeyPatch.context() as mp:
+            if not kernel:
+                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+            _add_all([(moments, x)])
+        return moments.n, moments.mean, moments.m2, moments.minimum, moments.maximum
+
+    for column in cases:
+        with np.errstate(invalid="ignore"):  # (inf - inf)
+            want = numpy_moments(column)
+            got = compiled.block_moments(column)
+            assert np.array_equal(got, want, equal_nan=True), (len(column), got, want)
+            assert np.signbit(got).tolist() == np.signbit(want).tolist(), (len(column), got, want)
+            assert np.array_equal(merged(column, True), merged(column, False), equal_nan=True), len(column)
+            y = cases[0][: len(column)] if len(cases[0]) >= len(column) else column
+            mx, my = float(np.mean(column)), float(np.mean(y))
+            products = compiled.pairwise_products(column, mx, y, my, 0, len(column))
+            assert np.array_equal(products, np.sum((column - mx) * (y - my)), equal_nan=True), len(column)
+    for column in cases[:300]:  # the plain kernel is the compiled one's source
+        n = len(column)
+        assert np.array_equal(kernels.block_moments(column), compiled.block_moments(column), equal_nan=True), n
+
+
+def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_without():
+    """The metrics of a two-axis run (every section: axes, line of sight with its fitted lines, hull) from its
+    blocks, once with the compiled backend loaded (its reductions) and once through numpy: equal to the bit."""
+    pytest.importorskip("numba")
+    import copy
+
+    from turret_stab import load_scenario
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+
+    # three blocks of 1 s, the window from the middle of the first
+    scenario = load_scenario("two_axis_terrain", {"sim.backend": "compiled", "metrics_start": 0.5}, duration=2.5)
+    loop = ClosedLoop(scenario)
+    blocks = []
+    loop.run(sinks=[lambda block, start: blocks.append((copy.deepcopy(block), start))])
+
+    def metrics(kernel: bool) -> dict:
+        acc = MetricsAccumulator(scenario)
+        with pytest.MonkeyPatch.context() as mp:
+            if not kernel:
+                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+            for block, start in blocks:
+                acc.add(block, start)
+        return acc.result()
+
+    with_kernels = metrics(True)
+    assert len(blocks) == 3
+    assert with_kernels["los"]["traverse_drift_mrad_s"] is not None and with_kernels["axes"]
+    assert with_kernels == metrics(False)

@@ -145,6 +145,18 @@ def _records(typingctx, address, record):
     return sig, codegen
 
 
+def _compile_with_signatures(signatures: dict, inline: tuple[str, ...] = ()) -> dict:
+    """Each kernel of ``signatures`` (callees first) compiled for its signature at import, its callees among them
+    (those named in ``inline`` inlined into their callers)."""
+    namespace = dict(vars(kernels))
+    for name, signature in signatures.items():
+        f = getattr(kernels, name)
+        copy = pytypes.FunctionType(f.__code__, namespace, name, f.__defaults__, f.__closure__)
+        copy.__qualname__ = f.__qualname__
+        namespace[name] = njit(signature, **JIT_OPTIONS, **({"inline": "always"} if name in inline else {}))(copy)
+    return {name: namespace[name] for name in signatures}
+
+
 _F, _V, _I, _M = types.float64, types.float64[:], types.int64[:], types.float64[:, :]
 road_forces = njit(types.void(_V, _F, _V, _I, _V, _F, _M, _M, _M, _F, _F, _F, _V, _V), **JIT_OPTIONS)(
     kernels.road_forces
@@ -153,6 +165,24 @@ road_forces = njit(types.void(_V, _F, _V, _I, _V, _F, _M, _M, _M, _F, _F, _F, _V
 given, so that it compiles (or loads) at import, before :func:`turret_stab.jitcache.load` writes the cache's
 manifest: a function compiled at its first call would add files that the next process takes for a damaged
 cache (and it would compile everything again)."""
+
+_C, _EIGHT = types.float64[::1], types.UniTuple(_F, 8)  # (contiguous: the loops vectorize)
+_MOMENTS = _compile_with_signatures({
+    "_values8": _EIGHT(_C, types.int64),
+    "_products8": _EIGHT(_C, types.int64, _F, _C, _F),
+    "_add8": _EIGHT(_EIGHT, _EIGHT),
+    "_pairwise": _F(_C, types.int64, types.int64, _F, _C, _F, types.boolean),
+    "pairwise_sum": _F(_C, types.int64, types.int64),
+    "pairwise_squares": _F(_C, _F, types.int64, types.int64),
+    "pairwise_products": _F(_C, _F, _C, _F, types.int64, types.int64),
+    "_has_nan": types.boolean(_C),
+    "_extremes": types.UniTuple(_F, 2)(_C),
+    "block_moments": types.UniTuple(_F, 4)(_C),
+}, inline=("_values8", "_products8", "_add8"))  # fmt: skip
+pairwise_sum, pairwise_squares = _MOMENTS["pairwise_sum"], _MOMENTS["pairwise_squares"]
+pairwise_products, block_moments = _MOMENTS["pairwise_products"], _MOMENTS["block_moments"]
+"""The metrics' reductions of a block (:func:`turret_stab.kernels.block_moments` etc.), compiled at import
+like :data:`road_forces`; numpy's own arithmetic to the bit."""
 
 
 @njit(**JIT_OPTIONS)

@@ -18,7 +18,7 @@ State and parameter layouts (``x`` is mutated in place; ``p`` is read only):
 
 from __future__ import annotations
 
-from math import exp, expm1, inf, tanh
+from math import exp, expm1, inf, nan, tanh
 
 SIGN_MEASURED, SIGN_SMOOTH, SIGN_COMMAND = 0, 1, 2
 """Sign sources of the compensation and the observers (``[compensation] sign``)."""
@@ -236,3 +236,102 @@ def road_forces(
                 u = heights[side, q] + (s - grid[q]) * slope
                 du = speed * slope
             out[i * width + j] = spring * (u + preload[j]) + damper * du
+
+
+# Per block, not per step: the metrics' reductions (turret_stab.metrics), as numpy computes them, to the bit.
+
+
+def pairwise_sum(x, lo, n):
+    """``x[lo:lo + n]``'s sum as ``np.add.reduce`` adds a contiguous float64 array, to the bit: numpy's pairwise
+    summation (``pairwise_sum`` in numpy/_core/src/umath/loops_utils.h.src: under 8 values one by one, up to 128 in
+    8 running sums, above that the two halves, the first a multiple of 8 long), added to the identity 0."""
+    return 0.0 + _pairwise(x, lo, n, 0.0, x, 0.0, False)
+
+
+def pairwise_squares(x, mean, lo, n):
+    """``np.sum(np.square(x[lo:lo + n] - mean))``, to the bit (:func:`pairwise_sum` of the squares)."""
+    return 0.0 + _pairwise(x, lo, n, mean, x, mean, True)
+
+
+def pairwise_products(x, mean_x, y, mean_y, lo, n):
+    """``np.sum((x - mean_x) * (y - mean_y))`` over ``[lo, lo + n)``, to the bit."""
+    return 0.0 + _pairwise(x, lo, n, mean_x, y, mean_y, True)
+
+
+def _pairwise(x, lo, n, mean_x, y, mean_y, centred):
+    """numpy's pairwise sum of ``x[i]`` or, ``centred``, of ``(x[i] - mean_x) (y[i] - mean_y)`` over ``[lo, lo + n)``
+    (one loop each: a test inside the loop kept numba from vectorizing it)."""
+    if n > 128:
+        half = n // 2
+        half -= half % 8
+        return _pairwise(x, lo, half, mean_x, y, mean_y, centred) + _pairwise(
+            x, lo + half, n - half, mean_x, y, mean_y, centred
+        )
+    end = lo + n
+    if n < 8:
+        res = 0.0
+        for i in range(lo, end):
+            res += (x[i] - mean_x) * (y[i] - mean_y) if centred else x[i]
+        return res
+    r = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    stop = end - n % 8
+    if centred:
+        r = _products8(x, lo, mean_x, y, mean_y)
+        for i in range(lo + 8, stop, 8):
+            r = _add8(r, _products8(x, i, mean_x, y, mean_y))
+    else:
+        r = _values8(x, lo)
+        for i in range(lo + 8, stop, 8):
+            r = _add8(r, _values8(x, i))
+    res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+    for i in range(stop, end):
+        res += (x[i] - mean_x) * (y[i] - mean_y) if centred else x[i]
+    return res
+
+
+def _values8(x, i):
+    return x[i], x[i + 1], x[i + 2], x[i + 3], x[i + 4], x[i + 5], x[i + 6], x[i + 7]
+
+
+def _products8(x, i, mx, y, my):
+    return ((x[i] - mx) * (y[i] - my), (x[i + 1] - mx) * (y[i + 1] - my), (x[i + 2] - mx) * (y[i + 2] - my),
+            (x[i + 3] - mx) * (y[i + 3] - my), (x[i + 4] - mx) * (y[i + 4] - my), (x[i + 5] - mx) * (y[i + 5] - my),
+            (x[i + 6] - mx) * (y[i + 6] - my), (x[i + 7] - mx) * (y[i + 7] - my))  # fmt: skip
+
+
+def _add8(r, v):
+    return r[0] + v[0], r[1] + v[1], r[2] + v[2], r[3] + v[3], r[4] + v[4], r[5] + v[5], r[6] + v[6], r[7] + v[7]
+
+
+def _extremes(x):
+    """(min, max) of ``x`` (no NaN), in 4 running pairs (the loop vectorizes; which zero wins may differ)."""
+    l0 = l1 = l2 = l3 = h0 = h1 = h2 = h3 = x[0]
+    stop = len(x) - len(x) % 4
+    for i in range(0, stop, 4):
+        a, b, c, d = x[i], x[i + 1], x[i + 2], x[i + 3]
+        l0, l1, l2, l3 = (a if a < l0 else l0), (b if b < l1 else l1), (c if c < l2 else l2), (d if d < l3 else l3)
+        h0, h1, h2, h3 = (a if a > h0 else h0), (b if b > h1 else h1), (c if c > h2 else h2), (d if d > h3 else h3)
+    for i in range(stop, len(x)):
+        v = x[i]
+        l0, h0 = (v if v < l0 else l0), (v if v > h0 else h0)
+    return min(min(l0, l1), min(l2, l3)), max(max(h0, h1), max(h2, h3))
+
+
+def _has_nan(x):
+    for i in range(len(x)):  # noqa: SIM110 (numba compiles no generator into a loop)
+        if x[i] != x[i]:
+            return True
+    return False
+
+
+def block_moments(x):
+    """(mean, M2 = sum of squared deviations, min, max) of the block ``x`` (n > 0 values), as
+    :func:`turret_stab.metrics.numpy_moments` computes them, to the bit: numpy's mean and sum of squares
+    (:func:`pairwise_sum`), NaN for min and max if any value is NaN, and a zero min or max as +0."""
+    n = len(x)
+    mean = pairwise_sum(x, 0, n) / n
+    m2 = pairwise_squares(x, mean, 0, n)
+    low, high = _extremes(x)
+    if mean != mean and _has_nan(x):  # (a NaN makes the sum NaN)
+        return mean, m2, nan, nan
+    return mean, m2, low + 0.0, high + 0.0

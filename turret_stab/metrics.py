@@ -9,6 +9,7 @@ are reported as None.
 from __future__ import annotations
 
 import math
+import sys
 from typing import Any
 
 import numpy as np
@@ -27,10 +28,7 @@ class _Moments:
         self.minimum, self.maximum = math.inf, -math.inf
 
     def add(self, x: np.ndarray) -> None:
-        if len(x) == 0:
-            return
-        mean_b = float(np.mean(x))
-        self.merge(len(x), mean_b, float(np.sum(np.square(x - mean_b))), float(np.min(x)), float(np.max(x)))
+        _add_all([(self, x)])
 
     def merge(self, n_b: int, mean_b: float, m2_b: float, min_b: float, max_b: float) -> None:
         """Merge a block's count, mean, M2, min and max (Chan et al.)."""
@@ -60,16 +58,33 @@ class _Moments:
         return max(abs(self.maximum), abs(self.minimum)) if self.n else math.nan
 
 
+def _compiled(name: str):
+    """The compiled backend's kernel ``name`` if that backend is loaded in this process (:mod:`turret_stab.compiled`:
+    its reductions are numpy's arithmetic to the bit), else None: the metrics are the same numbers either way."""
+    return getattr(sys.modules.get("turret_stab.compiled"), name, None)
+
+
+def _contiguous(*arrays: np.ndarray) -> bool:
+    """Whether every array is a contiguous float64 one (what the compiled reductions take)."""
+    return all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays)
+
+
 def _add_all(pairs: list[tuple[_Moments, np.ndarray]]) -> None:
-    """``moments.add(x)`` for every pair, the blocks (all of one length) reduced together: a handful of numpy
-    calls per block instead of five per column."""
+    """``moments.add(x)`` for every pair (the blocks all of one length): each block's mean, M2 (numpy's pairwise
+    sums), min and max (a zero as +0), merged. Compiled if the compiled backend is loaded, else a handful of numpy
+    calls for all the blocks together; the same numbers (tests/test_metrics.py)."""
     if not pairs or len(pairs[0][1]) == 0:
+        return
+    n_b = len(pairs[0][1])
+    moments_of = _compiled("block_moments")
+    if moments_of is not None and _contiguous(*(column for _, column in pairs)):
+        for moments, column in pairs:
+            moments.merge(n_b, *moments_of(column))
         return
     x = np.stack([column for _, column in pairs])
     means = x.mean(axis=1)
     m2s = np.square(x - means[:, None]).sum(axis=1)
-    lows, highs = x.min(axis=1), x.max(axis=1)
-    n_b = x.shape[1]
+    lows, highs = x.min(axis=1) + 0.0, x.max(axis=1) + 0.0  # (+ 0.0: a zero's sign is not numpy's to choose)
     for (moments, _), mean_b, m2_b, low, high in zip(pairs, means.tolist(), m2s.tolist(), lows.tolist(),
                                                       highs.tolist(), strict=True):  # fmt: skip
         moments.merge(n_b, mean_b, m2_b, low, high)
@@ -90,9 +105,15 @@ class _Line:
             return
         self.x.add(x)
         n_b = len(x)
-        mt_b, mx_b = float(np.mean(t)), float(np.mean(x))
-        mtt_b = float(np.sum(np.square(t - mt_b)))
-        mtx_b = float(np.sum((t - mt_b) * (x - mx_b)))
+        total = _compiled("pairwise_sum")
+        if total is not None and _contiguous(t, x):
+            mt_b, mx_b = total(t, 0, n_b) / n_b, total(x, 0, n_b) / n_b
+            mtt_b = _compiled("pairwise_squares")(t, mt_b, 0, n_b)
+            mtx_b = _compiled("pairwise_products")(t, mt_b, x, mx_b, 0, n_b)
+        else:
+            mt_b, mx_b = float(np.mean(t)), float(np.mean(x))
+            mtt_b = float(np.sum(np.square(t - mt_b)))
+            mtx_b = float(np.sum((t - mt_b) * (x - mx_b)))
         n = self.n + n_b
         dt, dx = mt_b - self.mean_t, mx_b - self.mean_x
         self.mtt += mtt_b + dt * dt * self.n * n_b / n
