@@ -189,27 +189,29 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
     offsets = np.cumsum([0, *sizes])
 
     def step(x: np.ndarray) -> np.ndarray:
+        """The next states of the states ``x`` (one per column: the loop is linear, so all at once)."""
         xp, y_prev, line, z, xo, xc, u_held = (x[offsets[i] : offsets[i + 1]] for i in range(7))
-        reading = float(plant.c[0] @ xp)
+        reading = plant.c[0] @ xp
         y = y_prev[0] + alpha * (reading - y_prev[0]) if filtered else reading
         measured = line[0] if delay else y
-        e = -(float(c_o @ xo) if m else measured)
+        e = -(np.ravel(c_o) @ xo if m else measured)
         u_f = b[0] * e + (z[0] if n else 0.0)
-        z_next = np.zeros(n)
+        z_next = np.zeros((n, x.shape[1]))
         for i in range(n):
             z_next[i] = (z[i + 1] if i + 1 < n else 0.0) + b[i + 1] * e - a[i + 1] * u_f
         u = u_f
         xc_next = xc
         if compensation is not None:  # observers update before the controller, from u[k-1] and v_m[k]
-            u = u_f + float(c_c @ xc + d_cu[0] * u_held[0] + d_cv[0] * measured)
-            xc_next = a_c @ xc + b_cu[:, 0] * u_held[0] + b_cv[:, 0] * measured
-        xo_next = a_o @ xo + (b_u[:, 0] * u + b_v[:, 0] * measured if m else 0.0)
-        line_next = np.concatenate([line[1:], [y]]) if delay else line
-        return np.concatenate([plant.a @ xp + plant.b[:, 0] * u, [y] if filtered else [], line_next, z_next,
-                               np.atleast_1d(xo_next)[:m], xc_next, [u] if held else []])  # fmt: skip
+            u = u_f + np.ravel(c_c) @ xc + np.ravel(d_cu)[0] * u_held[0] + np.ravel(d_cv)[0] * measured
+            xc_next = a_c @ xc + np.outer(b_cu[:, 0], u_held[0]) + np.outer(b_cv[:, 0], measured)
+        xo_next = a_o @ xo + np.outer(b_u[:, 0], u) + np.outer(b_v[:, 0], measured) if m else xo
+        line_next = np.vstack([line[1:], y]) if delay else line
+        none = np.zeros((0, x.shape[1]))
+        return np.vstack([plant.a @ xp + np.outer(plant.b[:, 0], u), y if filtered else none, line_next, z_next,
+                          xo_next, xc_next, u if held else none])  # fmt: skip
 
     size = int(offsets[-1])
-    matrix = np.column_stack([step(col) for col in np.eye(size)])
+    matrix = step(np.eye(size))
     what = plant.description + what_compensation
     if filtered:
         what += f", gyro low-pass {sensors.gyro_bandwidth:g} Hz"
