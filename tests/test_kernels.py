@@ -171,3 +171,42 @@ def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_wi
     assert len(blocks) == 3
     assert with_kernels["los"]["traverse_drift_mrad_s"] is not None and with_kernels["axes"]
     assert with_kernels == metrics(False)
+
+
+def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_compiled_reductions():
+    """A user's ``MetricsAccumulator.add`` of blocks whose columns are read-only (a frozen trace, a read-only
+    memmap, np.broadcast_to): the compiled reductions' signatures take writeable arrays only, so with the compiled
+    backend loaded such columns go through numpy, the same numbers (they raised TypeError "No matching
+    definition"). A two-axis run: the axes', line of sight's (its fitted lines) and hull's reductions."""
+    pytest.importorskip("numba")
+    import copy
+
+    import numpy as np
+
+    from turret_stab import load_scenario
+    from turret_stab.jitcache import load
+    from turret_stab.loop import ClosedLoop
+    from turret_stab.metrics import MetricsAccumulator
+
+    load()
+    scenario = load_scenario("two_axis_terrain", {"sim.backend": "compiled", "metrics_start": 0.1}, duration=0.3)
+    blocks = []
+    ClosedLoop(scenario).run(sinks=[lambda block, start: blocks.append((copy.deepcopy(block), start))])
+    frozen = copy.deepcopy(blocks)
+    for block, _ in frozen:
+        for _, column in block.columns():
+            column.flags.writeable = False
+
+    def metrics(blocks, kernel: bool) -> dict:
+        acc = MetricsAccumulator(scenario)
+        with pytest.MonkeyPatch.context() as mp:
+            if not kernel:
+                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+            for block, start in blocks:
+                acc.add(block, start)
+        return acc.result()
+
+    want = metrics(blocks, False)
+    assert want["los"]["traverse_drift_mrad_s"] is not None
+    assert metrics(frozen, True) == want == metrics(blocks, True)
+    assert not np.shares_memory(frozen[0][0].time, blocks[0][0].time)

@@ -65,8 +65,9 @@ def _compiled(name: str):
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:
-    """Whether every array is a contiguous float64 one (what the compiled reductions take)."""
-    return all(a.dtype == np.float64 and a.flags.c_contiguous for a in arrays)
+    """Whether every array is a contiguous, writeable float64 one (what the compiled reductions take: their
+    signatures are of writeable arrays, a read-only one would be a TypeError)."""
+    return all(a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable for a in arrays)
 
 
 def _add_all(pairs: list[tuple[_Moments, np.ndarray]]) -> None:
