@@ -1114,3 +1114,21 @@ def test_the_compiled_road_forces_are_the_numpy_ones_to_the_bit_and_the_interpol
                 q = int((st - r.grid[0]) / r.SPACING)
                 u, du = np.interp(st, r.grid, h), r.speed * (h[q + 1] - h[q]) / (r.grid[q + 1] - r.grid[q])
             assert forces[i, j] == pytest.approx(1e5 * (u + preload[j]) + 5e3 * du, rel=1e-9), (name, i)
+
+
+def test_a_vehicle_built_in_python_with_whole_number_stations_runs_compiled_as_with_floats():
+    """``VehicleSpec`` station_x as ints (numbers: validation takes them, and TOML's parser makes them floats but
+    Python does not) on the compiled backend: the road's compiled kernel, of a float64 signature, is given the
+    stations as float64, so the run is the floats' run to the bit (it raised TypeError "No matching definition")."""
+    pytest.importorskip("numba")
+    import dataclasses
+
+    from turret_stab.jitcache import load
+
+    load()  # (loaded before the run: the road's forces are then the compiled kernel's from its first block)
+    s = load_scenario("two_axis_terrain", {"sim.backend": "compiled"}, duration=0.05)
+    traces = [run(dataclasses.replace(s, vehicle=dataclasses.replace(s.vehicle, station_x=xs))).trace
+              for xs in ((2, 1, -1, -2), (2.0, 1.0, -1.0, -2.0))]  # fmt: skip
+    assert len(traces[0]) == len(traces[1]) > 0
+    for (name, whole), (_, floats) in zip(traces[0].columns(), traces[1].columns(), strict=True):
+        assert np.array_equal(whole, floats, equal_nan=True), name

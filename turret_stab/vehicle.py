@@ -392,7 +392,7 @@ class RoadInput:
         self.speed = terrain.speed
         self.stations = vehicle.stations()
         # the stations as the compiled kernel reads them (side: row 0 left, 1 right)
-        self.station_x = np.array([x for _, x, _ in self.stations])
+        self.station_x = np.array([x for _, x, _ in self.stations], dtype=float)  # (float64: the kernel's signature)
         self.station_side = np.array([0 if name[8] == "l" else 1 for name, _, _ in self.stations], dtype=np.int64)
 
     def at(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
