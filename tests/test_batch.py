@@ -782,3 +782,31 @@ def test_a_simulation_error_raised_in_a_runs_set_up_or_between_its_blocks_is_div
             assert _same(got[s.key], serial[s.key]), s.key
     finally:
         HULL_PROFILES.pop("batch_cutoff")
+
+
+def test_the_batch_runs_with_one_blas_thread_and_gives_them_back(monkeypatch):
+    """BLAS threads spin on the cores the batch's threads step on: while the batch runs (its set-ups, its blocks),
+    every BLAS library loaded has one thread; after it, as many as before."""
+    import numpy as np
+    import scipy.linalg
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    import turret_stab.batch as batch
+
+    np.dot(np.ones((2, 2)), np.ones((2, 2)))
+    scipy.linalg.expm(np.eye(2))  # (numpy's and scipy's BLAS both loaded)
+    seen: list[list[int]] = []
+    real = batch._BatchRun._refill
+
+    def refill(self, half):
+        seen.append([lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"])
+        return real(self, half)
+
+    monkeypatch.setattr(batch._BatchRun, "_refill", refill)
+    with threadpool_limits(limits=2, user_api="blas"):  # (what a 2-core machine has; CI's may have more)
+        before = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+        outcomes = _batch([RunSpec(f"s{i}", FIG5, {"seed": i}, SHORT, backend="compiled") for i in range(3)])
+        after = [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+    assert {o.status for o in outcomes.values()} == {"ok"}
+    assert before and all(n == 2 for n in before) and after == before
+    assert seen and all(threads == [1] * len(before) for threads in seen)

@@ -421,9 +421,14 @@ class BatchExecutor:
         if self.fallback is not None:
             self.fallback.execute(specs, done)
             return
+        from threadpoolctl import threadpool_limits
+
         from .scenario import model_memo
 
-        with model_memo(userdata=1):  # a run's validation model is its model (with the identity's userdata)
+        # One BLAS thread while the batch runs: BLAS threads (numpy's and scipy's OpenBLAS each have their own) woken
+        # by a set-up's small matrices spin on the cores MuJoCo's threads step on (a study through the API: 6-17%
+        # slower; the CLI sets the same before numpy loads, execution.SINGLE_THREADED). Restored after.
+        with model_memo(userdata=1), threadpool_limits(limits=1, user_api="blas"):
             feed = _Feed(specs, done, self.timings)
             while feed.more():
                 _BatchRun(feed, self.workers, self.slots, done, self.timings).run()
