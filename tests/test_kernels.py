@@ -93,9 +93,9 @@ def test_the_plain_reductions_are_numpys_to_the_bit_at_every_length_around_its_b
         x, y = _columns(rng, n)[:2]
         in_order_differs.append(functools.reduce(operator.add, x.tolist(), 0.0) != float(np.sum(x)))
         mx, my = float(np.mean(x)), float(np.mean(y))
-        assert kernels.pairwise_sum(x, 0, n) == float(np.sum(x)), n
-        assert kernels.pairwise_squares(x, mx, 0, n) == float(np.sum(np.square(x - mx))), n
-        assert kernels.pairwise_products(x, mx, y, my, 0, n) == float(np.sum((x - mx) * (y - my))), n
+        assert kernels.pairwise_sum(x, 0, n, n) == float(np.sum(x)), n  # (one chunk: n < numpy's buffer)
+        assert kernels.pairwise_squares(x, mx, 0, n, n) == float(np.sum(np.square(x - mx))), n
+        assert kernels.pairwise_products(x, mx, y, my, 0, n, n) == float(np.sum((x - mx) * (y - my))), n
     assert sum(in_order_differs) > len(in_order_differs) / 2  # (the data tell the orders of summation apart)
 
 
@@ -105,9 +105,12 @@ def test_the_compiled_block_moments_are_the_numpy_ones_to_the_bit():
     np = pytest.importorskip("numpy")
     pytest.importorskip("numba")
     from turret_stab.jitcache import load
-    from turret_stab.metrics import _add_all, _Moments
+    from turret_stab.metrics import _add_all, _Moments, numpy_chunk
 
     compiled = load()[0]
+    chunk = numpy_chunk(compiled, np.getbufsize())
+    old_numpy = tuple(int(part) for part in np.__version__.split(".")[:2]) < (2, 3)
+    assert chunk == np.getbufsize() if old_numpy else chunk > np.getbufsize()  # (numpy 2.3 stopped chunking)
     rng = np.random.default_rng(8608)
     specials = [np.array([0.0, -0.0, 1.0]), np.array([-0.0, 0.0, -1.0]), np.array([-0.0] * 20),
                 np.array([1.0, np.nan, -1.0] * 5), np.array([np.inf, -np.inf, 2.0]),
@@ -122,24 +125,25 @@ def test_the_compiled_block_moments_are_the_numpy_ones_to_the_bit():
         moments = _Moments()
         with pytest.MonkeyPatch.context() as mp:
             if not kernel:
-                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+                mp.setattr("turret_stab.metrics._reductions", lambda: None)
             _add_all([(moments, x)])
         return moments.n, moments.mean, moments.m2, moments.minimum, moments.maximum
 
     for column in cases:
         with np.errstate(invalid="ignore"):  # (inf - inf)
             want = numpy_moments(column)
-            got = compiled.block_moments(column)
+            got = compiled.block_moments(column, chunk)
             assert np.array_equal(got, want, equal_nan=True), (len(column), got, want)
             assert np.signbit(got).tolist() == np.signbit(want).tolist(), (len(column), got, want)
             assert np.array_equal(merged(column, True), merged(column, False), equal_nan=True), len(column)
             y = cases[0][: len(column)] if len(cases[0]) >= len(column) else column
             mx, my = float(np.mean(column)), float(np.mean(y))
-            products = compiled.pairwise_products(column, mx, y, my, 0, len(column))
+            products = compiled.pairwise_products(column, mx, y, my, 0, len(column), chunk)
             assert np.array_equal(products, np.sum((column - mx) * (y - my)), equal_nan=True), len(column)
     for column in cases[:300]:  # the plain kernel is the compiled one's source
         n = len(column)
-        assert np.array_equal(kernels.block_moments(column), compiled.block_moments(column), equal_nan=True), n
+        assert np.array_equal(kernels.block_moments(column, chunk), compiled.block_moments(column, chunk),
+                              equal_nan=True), n  # fmt: skip
 
 
 def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_without():
@@ -162,7 +166,7 @@ def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_wi
         acc = MetricsAccumulator(scenario)
         with pytest.MonkeyPatch.context() as mp:
             if not kernel:
-                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+                mp.setattr("turret_stab.metrics._reductions", lambda: None)
             for block, start in blocks:
                 acc.add(block, start)
         return acc.result()
@@ -201,7 +205,7 @@ def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_comp
         acc = MetricsAccumulator(scenario)
         with pytest.MonkeyPatch.context() as mp:
             if not kernel:
-                mp.setattr("turret_stab.metrics._compiled", lambda name: None)
+                mp.setattr("turret_stab.metrics._reductions", lambda: None)
             for block, start in blocks:
                 acc.add(block, start)
         return acc.result()
@@ -210,3 +214,22 @@ def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_comp
     assert want["los"]["traverse_drift_mrad_s"] is not None
     assert metrics(frozen, True) == want == metrics(blocks, True)
     assert not np.shares_memory(frozen[0][0].time, blocks[0][0].time)
+
+
+def test_compiled_reductions_that_numpy_does_not_agree_with_are_not_used():
+    """The metrics use the compiled reductions only after a probe finds numpy's numbers with them: a numpy whose
+    sums come out otherwise (here its numpy path perturbed) keeps the metrics on numpy."""
+    pytest.importorskip("numba")
+    from turret_stab import metrics
+    from turret_stab.jitcache import load
+
+    load()
+    assert metrics._reductions() is not None
+    real = metrics.numpy_moments
+    with pytest.MonkeyPatch.context() as mp:
+        perturbed = lambda columns: [(math.nextafter(m, math.inf), *rest) for m, *rest in real(columns)]  # noqa: E731
+        mp.setattr(metrics, "numpy_moments", perturbed)
+        metrics.numpy_chunk.cache_clear()
+        assert metrics._reductions() is None
+    metrics.numpy_chunk.cache_clear()
+    assert metrics._reductions() is not None

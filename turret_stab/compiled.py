@@ -172,12 +172,13 @@ _MOMENTS = _compile_with_signatures({
     "_products8": _EIGHT(_C, types.int64, _F, _C, _F),
     "_add8": _EIGHT(_EIGHT, _EIGHT),
     "_pairwise": _F(_C, types.int64, types.int64, _F, _C, _F, types.boolean),
-    "pairwise_sum": _F(_C, types.int64, types.int64),
-    "pairwise_squares": _F(_C, _F, types.int64, types.int64),
-    "pairwise_products": _F(_C, _F, _C, _F, types.int64, types.int64),
+    "_chunked": _F(_C, types.int64, types.int64, _F, _C, _F, types.boolean, types.int64),
+    "pairwise_sum": _F(_C, types.int64, types.int64, types.int64),
+    "pairwise_squares": _F(_C, _F, types.int64, types.int64, types.int64),
+    "pairwise_products": _F(_C, _F, _C, _F, types.int64, types.int64, types.int64),
     "_has_nan": types.boolean(_C),
     "_extremes": types.UniTuple(_F, 2)(_C),
-    "block_moments": types.UniTuple(_F, 4)(_C),
+    "block_moments": types.UniTuple(_F, 4)(_C, types.int64),
 }, inline=("_values8", "_products8", "_add8"))  # fmt: skip
 pairwise_sum, pairwise_squares = _MOMENTS["pairwise_sum"], _MOMENTS["pairwise_squares"]
 pairwise_products, block_moments = _MOMENTS["pairwise_products"], _MOMENTS["block_moments"]

@@ -241,21 +241,33 @@ def road_forces(
 # Per block, not per step: the metrics' reductions (turret_stab.metrics), as numpy computes them, to the bit.
 
 
-def pairwise_sum(x, lo, n):
+def pairwise_sum(x, lo, n, chunk):
     """``x[lo:lo + n]``'s sum as ``np.add.reduce`` adds a contiguous float64 array, to the bit: numpy's pairwise
     summation (``pairwise_sum`` in numpy/_core/src/umath/loops_utils.h.src: under 8 values one by one, up to 128 in
-    8 running sums, above that the two halves, the first a multiple of 8 long), added to the identity 0."""
-    return 0.0 + _pairwise(x, lo, n, 0.0, x, 0.0, False)
+    8 running sums, above that the two halves, the first a multiple of 8 long) of each ``chunk`` values, added one
+    after the other to the identity 0 (numpy < 2.3 reduces in chunks of its buffer size, 8192; later ones at once:
+    :func:`turret_stab.metrics.numpy_chunk` asks numpy which)."""
+    return _chunked(x, lo, n, 0.0, x, 0.0, False, chunk)
 
 
-def pairwise_squares(x, mean, lo, n):
+def pairwise_squares(x, mean, lo, n, chunk):
     """``np.sum(np.square(x[lo:lo + n] - mean))``, to the bit (:func:`pairwise_sum` of the squares)."""
-    return 0.0 + _pairwise(x, lo, n, mean, x, mean, True)
+    return _chunked(x, lo, n, mean, x, mean, True, chunk)
 
 
-def pairwise_products(x, mean_x, y, mean_y, lo, n):
+def pairwise_products(x, mean_x, y, mean_y, lo, n, chunk):
     """``np.sum((x - mean_x) * (y - mean_y))`` over ``[lo, lo + n)``, to the bit."""
-    return 0.0 + _pairwise(x, lo, n, mean_x, y, mean_y, True)
+    return _chunked(x, lo, n, mean_x, y, mean_y, True, chunk)
+
+
+def _chunked(x, lo, n, mean_x, y, mean_y, centred, chunk):
+    total = 0.0
+    end = lo + n
+    while lo < end:
+        size = min(chunk, end - lo)
+        total += _pairwise(x, lo, size, mean_x, y, mean_y, centred)
+        lo += size
+    return total
 
 
 def _pairwise(x, lo, n, mean_x, y, mean_y, centred):
@@ -324,13 +336,13 @@ def _has_nan(x):
     return False
 
 
-def block_moments(x):
-    """(mean, M2 = sum of squared deviations, min, max) of the block ``x`` (n > 0 values), as
-    :func:`turret_stab.metrics.numpy_moments` computes them, to the bit: numpy's mean and sum of squares
+def block_moments(x, chunk):
+    """(mean, M2 = sum of squared deviations, min, max) of the block ``x`` (n > 0 values), as the metrics' numpy
+    path computes them (:func:`turret_stab.metrics.numpy_moments`), to the bit: numpy's mean and sum of squares
     (:func:`pairwise_sum`), NaN for min and max if any value is NaN, and a zero min or max as +0."""
     n = len(x)
-    mean = pairwise_sum(x, 0, n) / n
-    m2 = pairwise_squares(x, mean, 0, n)
+    mean = pairwise_sum(x, 0, n, chunk) / n
+    m2 = pairwise_squares(x, mean, 0, n, chunk)
     low, high = _extremes(x)
     if mean != mean and _has_nan(x):  # (a NaN makes the sum NaN)
         return mean, m2, nan, nan

@@ -8,6 +8,7 @@ are reported as None.
 
 from __future__ import annotations
 
+import functools
 import math
 import sys
 from typing import Any
@@ -58,10 +59,31 @@ class _Moments:
         return max(abs(self.maximum), abs(self.minimum)) if self.n else math.nan
 
 
-def _compiled(name: str):
-    """The compiled backend's kernel ``name`` if that backend is loaded in this process (:mod:`turret_stab.compiled`:
-    its reductions are numpy's arithmetic to the bit), else None: the metrics are the same numbers either way."""
-    return getattr(sys.modules.get("turret_stab.compiled"), name, None)
+def _reductions() -> tuple[Any, int] | None:
+    """(the compiled backend's module, numpy's reduction chunk) if that backend is loaded in this process
+    (:mod:`turret_stab.compiled`, whose reductions are numpy's arithmetic) and they give this numpy's numbers
+    (:func:`numpy_chunk`), else None: the metrics are the same numbers either way, only faster."""
+    compiled = sys.modules.get("turret_stab.compiled")
+    if compiled is None or not hasattr(compiled, "block_moments"):
+        return None
+    chunk = numpy_chunk(compiled, np.getbufsize())
+    return None if chunk is None else (compiled, chunk)
+
+
+@functools.cache
+def numpy_chunk(compiled: Any, bufsize: int) -> int | None:
+    """How many values numpy's reductions add in one pairwise sum (its buffer size ``bufsize`` before numpy 2.3,
+    all of them from 2.3), asked of numpy: the chunk with which ``compiled``'s reductions give the numpy path's
+    numbers on a probe three buffers long, or None if neither does (the metrics then stay on numpy)."""
+    rng = np.random.default_rng(8608)
+    n = 3 * bufsize + 13
+    x = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 4, n)  # magnitudes apart: orders of summation differ
+    t = np.arange(n) * 1e-4
+    want = numpy_moments([x, t]), _numpy_line(t, x)
+    for chunk in (n, bufsize):
+        if ([compiled.block_moments(c, chunk) for c in (x, t)], _compiled_line(compiled, chunk, t, x)) == want:
+            return chunk
+    return None
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:
@@ -70,25 +92,44 @@ def _contiguous(*arrays: np.ndarray) -> bool:
     return all(a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable for a in arrays)
 
 
+def numpy_moments(columns: list[np.ndarray]) -> list[tuple[float, float, float, float]]:
+    """(mean, M2, min, max) of each of the blocks ``columns`` (all of one length > 0), a handful of numpy calls for
+    all of them: numpy's pairwise sums, a zero min or max as +0 (its sign is not numpy's to choose)."""
+    x = np.stack(columns)
+    means = x.mean(axis=1)
+    m2s = np.square(x - means[:, None]).sum(axis=1)
+    lows, highs = x.min(axis=1) + 0.0, x.max(axis=1) + 0.0
+    return list(zip(means.tolist(), m2s.tolist(), lows.tolist(), highs.tolist(), strict=True))
+
+
 def _add_all(pairs: list[tuple[_Moments, np.ndarray]]) -> None:
-    """``moments.add(x)`` for every pair (the blocks all of one length): each block's mean, M2 (numpy's pairwise
-    sums), min and max (a zero as +0), merged. Compiled if the compiled backend is loaded, else a handful of numpy
-    calls for all the blocks together; the same numbers (tests/test_metrics.py)."""
+    """``moments.add(x)`` for every pair (the blocks all of one length): each block's :func:`numpy_moments`,
+    merged; compiled (:func:`_reductions`) when it can be, the same numbers (tests/test_kernels.py)."""
     if not pairs or len(pairs[0][1]) == 0:
         return
     n_b = len(pairs[0][1])
-    moments_of = _compiled("block_moments")
-    if moments_of is not None and _contiguous(*(column for _, column in pairs)):
-        for moments, column in pairs:
-            moments.merge(n_b, *moments_of(column))
-        return
-    x = np.stack([column for _, column in pairs])
-    means = x.mean(axis=1)
-    m2s = np.square(x - means[:, None]).sum(axis=1)
-    lows, highs = x.min(axis=1) + 0.0, x.max(axis=1) + 0.0  # (+ 0.0: a zero's sign is not numpy's to choose)
-    for (moments, _), mean_b, m2_b, low, high in zip(pairs, means.tolist(), m2s.tolist(), lows.tolist(),
-                                                      highs.tolist(), strict=True):  # fmt: skip
+    columns = [column for _, column in pairs]
+    compiled = _reductions() if _contiguous(*columns) else None
+    if compiled is not None:
+        module, chunk = compiled
+        block = [module.block_moments(column, chunk) for column in columns]
+    else:
+        block = numpy_moments(columns)
+    for (moments, _), (mean_b, m2_b, low, high) in zip(pairs, block, strict=True):
         moments.merge(n_b, mean_b, m2_b, low, high)
+
+
+def _numpy_line(t: np.ndarray, x: np.ndarray) -> tuple[float, float, float, float]:
+    """(mean of t, mean of x, sum of (t - its mean)^2, sum of (t - its mean) (x - its mean)) of a block, numpy."""
+    mt, mx = float(np.mean(t)), float(np.mean(x))
+    return mt, mx, float(np.sum(np.square(t - mt))), float(np.sum((t - mt) * (x - mx)))
+
+
+def _compiled_line(module: Any, chunk: int, t: np.ndarray, x: np.ndarray) -> tuple[float, float, float, float]:
+    """:func:`_numpy_line` with the compiled reductions (the same numbers)."""
+    n = len(t)
+    mt, mx = module.pairwise_sum(t, 0, n, chunk) / n, module.pairwise_sum(x, 0, n, chunk) / n
+    return mt, mx, module.pairwise_squares(t, mt, 0, n, chunk), module.pairwise_products(t, mt, x, mx, 0, n, chunk)
 
 
 class _Line:
@@ -106,15 +147,8 @@ class _Line:
             return
         self.x.add(x)
         n_b = len(x)
-        total = _compiled("pairwise_sum")
-        if total is not None and _contiguous(t, x):
-            mt_b, mx_b = total(t, 0, n_b) / n_b, total(x, 0, n_b) / n_b
-            mtt_b = _compiled("pairwise_squares")(t, mt_b, 0, n_b)
-            mtx_b = _compiled("pairwise_products")(t, mt_b, x, mx_b, 0, n_b)
-        else:
-            mt_b, mx_b = float(np.mean(t)), float(np.mean(x))
-            mtt_b = float(np.sum(np.square(t - mt_b)))
-            mtx_b = float(np.sum((t - mt_b) * (x - mx_b)))
+        compiled = _reductions() if _contiguous(t, x) else None
+        mt_b, mx_b, mtt_b, mtx_b = _numpy_line(t, x) if compiled is None else _compiled_line(*compiled, t, x)
         n = self.n + n_b
         dt, dx = mt_b - self.mean_t, mx_b - self.mean_x
         self.mtt += mtt_b + dt * dt * self.n * n_b / n
