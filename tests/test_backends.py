@@ -133,6 +133,26 @@ def test_a_divergence_raises_the_same_error_with_the_same_partial_trace_on_both_
         assert a.tobytes() == b.tobytes(), name
 
 
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [("paper_fig3", {"sensors__turret_gyro_noise": 2121326473.0}),  # the first sample's torque: 1e10 N m
+     ("paper_fig3_noisefree", {"controller__num": [-89514089484315.0, 15633240000.0]})],
+)  # fmt: skip
+def test_a_divergence_quotes_no_mujoco_warning_that_only_the_steps_after_it_made(name, overrides):
+    """The Python backend's exception ends ``mj_step`` at the divergence; the compiled callbacks cannot stop it,
+    and MuJoCo steps the rest of the block. Left with the torque that diverged, those steps made MuJoCo warn, and the
+    warning was quoted in the compiled backend's message only (found by the fuzzing below): the same error now."""
+    errors = []
+    for backend in ("python", "compiled"):
+        s = scenario(name, duration=0.05, metrics_start=0.0, sim__backend=backend, **overrides)
+        with pytest.raises(SimulationError) as exc:
+            run(s)
+        errors.append(exc.value)
+    python, native = errors
+    assert str(python) == str(native) and "diverged at t = " in str(native), (str(python), str(native))
+    assert python.signal == native.signal and python.time == native.time
+
+
 def test_a_mujoco_reset_is_the_same_error_on_both_backends(tmp_path, monkeypatch):
     """A stiff hull spring under RK4 makes MuJoCo warn and reset the state (test_reliability.py)."""
     from turret_stab.trace import TraceKeeper

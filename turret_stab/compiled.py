@@ -324,6 +324,15 @@ def _record_vehicle(run, j, qvel, qpos, sensors):
 
 
 @njit(**JIT_OPTIONS)
+def _release(run, ctrl):
+    """Every actuator's command set to 0 once the run has failed: the Python backend's exception ends ``mj_step``
+    there, while MuJoCo steps the rest of the block here; left with the torque that diverged, those steps made
+    MuJoCo warn, and its warning was quoted in this backend's error only."""
+    for q in range(run.nu):
+        ctrl[q] = 0.0
+
+
+@njit(**JIT_OPTIONS)
 def control_kernel(data, run):
     """``mjcb_control`` of :class:`turret_stab.loop.ClosedLoop`: hull drives, then the axes' samples."""
     if run.status != STATUS_OK:
@@ -345,6 +354,7 @@ def control_kernel(data, run):
     if k < last:
         run.status = STATUS_RESET
         run.status_k = last
+        _release(run, ctrl)
         return
     run.last_sample = k
     j = k % run.block_samples
@@ -354,6 +364,7 @@ def control_kernel(data, run):
         if not _sample_axis(run, params, state, axes[a], k, j, qpos, ctrl, sensors):
             run.status_axis = a
             run.status_k = k
+            _release(run, ctrl)
             return
     _doubles(run.hull_angle, run.block_samples)[j] = qpos[run.hull_qpos]
     if run.vehicle != VEHICLE_NONE:
