@@ -240,8 +240,8 @@ def test_each_station_sees_the_road_x_over_v_before_the_pitch_axis():
     u, du = r.at(t)
     eps = 1e-7  # du/dt is the exact derivative of the interpolated road (away from the grid's points)
     ahead = (r.at(t + eps)[0][:, front] - u[:, front]) / eps
-    same_segment = np.floor((8.0 * t + 2.25 - r.grid[0]) / r.SPACING) == np.floor(
-        (8.0 * (t + eps) + 2.25 - r.grid[0]) / r.SPACING)  # fmt: skip
+    same_segment = np.searchsorted(r.grid, 8.0 * t + 2.25, "right") == np.searchsorted(
+        r.grid, 8.0 * (t + eps) + 2.25, "right")  # between the same two grid points  # fmt: skip
     np.testing.assert_allclose(du[same_segment, front], ahead[same_segment], rtol=1e-4, atol=1e-9)
     assert np.std(u[:, front]) > 0.01  # a real class E road: centimetres
 
@@ -1082,6 +1082,25 @@ def test_a_passive_turret_picks_up_the_roll_rate_in_proportion_to_the_mass_coupl
     assert np.max(np.abs(tr.axes["azimuth"].rate - leak)) < 0.02 * np.max(np.abs(leak))
 
 
+def test_the_road_kernels_segment_search_is_searchsorted_from_any_start_in_either_direction():
+    """kernels._segment (the road kernel's segment of a point, followed from the previous point's) against
+    np.searchsorted on the grid, clipped: points before and beyond the grid, on its points, moving forward and
+    back, and from a stale segment."""
+    from turret_stab import kernels
+
+    grid = -1.3 + 0.05 * np.arange(-3, 200)
+    last = len(grid) - 2
+    rng = np.random.default_rng(5)
+    points = np.concatenate([grid[::7], grid[::-5], rng.uniform(-3.0, 12.0, 300), [grid[0], grid[-1], -50.0, 50.0]])
+    want = np.clip(np.searchsorted(grid, points, side="right") - 1, 0, last)
+    q = -1
+    for x, expected in zip(points.tolist(), want.tolist(), strict=True):
+        q = kernels._segment(grid, last, x, q)
+        assert q == expected, x
+        assert kernels._segment(grid, last, x, -1) == expected, x  # (from no previous point: the bisection)
+        assert kernels._segment(grid, last, x, int(rng.integers(0, last + 1))) == expected, x
+
+
 @pytest.mark.parametrize("contact_length", [0.0, 1.0])
 def test_the_compiled_road_forces_are_the_numpy_ones_to_the_bit_and_the_interpolation_they_document(contact_length):
     """A class E road, 1 s of steps: the compiled kernel's station forces equal RoadInput.at's to the bit (the
@@ -1111,7 +1130,7 @@ def test_the_compiled_road_forces_are_the_numpy_ones_to_the_bit_and_the_interpol
                 u = np.trapezoid(np.interp(z, r.grid, h), z) / contact_length  # exact: the profile is linear between
                 du = r.speed * (np.interp(st + half, r.grid, h) - np.interp(st - half, r.grid, h)) / contact_length
             else:
-                q = int((st - r.grid[0]) / r.SPACING)
+                q = int(np.searchsorted(r.grid, st, "right")) - 1  # the segment from the last grid point at or before
                 u, du = np.interp(st, r.grid, h), r.speed * (h[q + 1] - h[q]) / (r.grid[q + 1] - r.grid[q])
             assert forces[i, j] == pytest.approx(1e5 * (u + preload[j]) + 5e3 * du, rel=1e-9), (name, i)
 

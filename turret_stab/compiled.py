@@ -158,9 +158,13 @@ def _compile_with_signatures(signatures: dict, inline: tuple[str, ...] = ()) -> 
 
 
 _F, _V, _I, _M = types.float64, types.float64[:], types.int64[:], types.float64[:, :]
-road_forces = njit(types.void(_V, _F, _V, _I, _V, _F, _M, _M, _M, _F, _F, _F, _V, _V), **JIT_OPTIONS)(
-    kernels.road_forces
+_ROAD = _compile_with_signatures(
+    {
+        "_segment": types.int64(_V, types.int64, _F, types.int64),
+        "road_forces": types.void(_V, _F, _V, _I, _V, _F, _M, _M, _M, _F, _F, _F, _V, _V),
+    }
 )
+road_forces = _ROAD["road_forces"]
 """The road's station forces of a block (:func:`turret_stab.kernels.road_forces`), compiled. Its signature is
 given, so that it compiles (or loads) at import, before :func:`turret_stab.jitcache.load` writes the cache's
 manifest: a function compiled at its first call would add files that the next process takes for a damaged

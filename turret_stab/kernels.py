@@ -204,38 +204,57 @@ def road_forces(
     (row-major, a row per time, N): ``spring (u + preload) + damper du/dt`` with u the road under the station
     (m; the moving average over ``contact`` m if it is > 0) and du/dt its rate (m/s), from the profile
     ``heights[side]`` on ``grid`` (m, ``spacing`` apart) with segment ``slopes`` and running ``integrals``
-    (:class:`turret_stab.vehicle.RoadInput`, whose ``at`` is this arithmetic vectorized, to the bit)."""
+    (:class:`turret_stab.vehicle.RoadInput`, whose ``at`` is this arithmetic vectorized, to the bit). A point's
+    segment is the last grid point at or before it (the first and last segments extended), followed from step to
+    step (each station moves a fraction of a segment a step)."""
     width = len(station_x)
     last = len(grid) - 2
-    g0 = grid[0]
     half = 0.5 * contact
-    for i in range(len(times)):
-        t = times[i]
-        for j in range(width):
-            side = station_side[j]
-            s = speed * t + station_x[j]
+    for j in range(width):
+        side = station_side[j]
+        qa = qb = -1
+        for i in range(len(times)):
+            s = speed * times[i] + station_x[j]
             if contact > 0.0:
                 a = s + half
-                q = int((a - g0) / spacing)
-                q = 0 if q < 0 else (last if q > last else q)
-                tau = a - grid[q]
-                h, slope = heights[side, q], slopes[side, q]
-                u_a, i_a = h + tau * slope, integrals[side, q] + tau * (h + 0.5 * tau * slope)
+                qa = _segment(grid, last, a, qa)
+                tau = a - grid[qa]
+                h, slope = heights[side, qa], slopes[side, qa]
+                u_a, i_a = h + tau * slope, integrals[side, qa] + tau * (h + 0.5 * tau * slope)
                 b = s - half
-                q = int((b - g0) / spacing)
-                q = 0 if q < 0 else (last if q > last else q)
-                tau = b - grid[q]
-                h, slope = heights[side, q], slopes[side, q]
-                u_b, i_b = h + tau * slope, integrals[side, q] + tau * (h + 0.5 * tau * slope)
+                qb = _segment(grid, last, b, qb)
+                tau = b - grid[qb]
+                h, slope = heights[side, qb], slopes[side, qb]
+                u_b, i_b = h + tau * slope, integrals[side, qb] + tau * (h + 0.5 * tau * slope)
                 u = (i_a - i_b) / contact
                 du = speed * (u_a - u_b) / contact
             else:
-                q = int((s - g0) / spacing)
-                q = 0 if q < 0 else (last if q > last else q)
-                slope = slopes[side, q]
-                u = heights[side, q] + (s - grid[q]) * slope
+                qa = _segment(grid, last, s, qa)
+                slope = slopes[side, qa]
+                u = heights[side, qa] + (s - grid[qa]) * slope
                 du = speed * slope
             out[i * width + j] = spring * (u + preload[j]) + damper * du
+
+
+def _segment(grid, last, x, q):
+    """The segment of ``x`` on ``grid``: the last q in [0, last] with grid[q] <= x (0 before the grid), searched
+    from ``q`` (a previous point's; -1: none), as ``np.searchsorted(grid, x, "right") - 1`` clipped."""
+    if q < 0:
+        low, high = 0, last + 1  # bisect: grid[low] <= x < grid[high] where they exist
+        if x < grid[0]:
+            return 0
+        while high - low > 1:
+            middle = (low + high) // 2
+            if grid[middle] <= x:
+                low = middle
+            else:
+                high = middle
+        return low
+    while q < last and grid[q + 1] <= x:
+        q += 1
+    while q > 0 and grid[q] > x:
+        q -= 1
+    return q
 
 
 # Per block, not per step: the metrics' reductions (turret_stab.metrics), as numpy computes them, to the bit.

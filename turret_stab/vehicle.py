@@ -430,8 +430,8 @@ class RoadInput:
                rows["slopes"], rows["integrals"], self.contact_length, spring, damper, preload, out)  # fmt: skip
 
     def _segment(self, s: np.ndarray) -> np.ndarray:
-        q = ((s - self.grid[0]) / self.SPACING).astype(np.int64)  # truncated toward zero, as int() is
-        return np.clip(q, 0, len(self.grid) - 2)
+        """Each point's segment: the last grid point at or before it, the first and last segments extended."""
+        return np.clip(np.searchsorted(self.grid, s, side="right") - 1, 0, len(self.grid) - 2)
 
     def _interpolated(self, side: str, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(the interpolated profile in m, its integral from the grid's start in m^2) at ``s`` (on the grid)."""
