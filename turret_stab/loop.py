@@ -30,7 +30,6 @@ observer estimate leaves the documented limits, or a MuJoCo instability, raises
 from __future__ import annotations
 
 import importlib.util
-import inspect
 import math
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
@@ -108,10 +107,10 @@ def _clamped(update):
 
 def build_observer(spec, period: float, inertia: float):
     """``spec.build(period, inertia)``; a user observer whose ``build`` takes only the period gets it alone
-    (and sees the paper's unit inertia)."""
-    if len(inspect.signature(spec.build).parameters) >= 2:
-        return spec.build(period, inertia)
-    return spec.build(period)
+    (and sees the paper's unit inertia: :func:`~turret_stab.observers.with_period`)."""
+    from .observers import with_period
+
+    return with_period(spec.build, period, inertia)
 
 
 def estimate_state(observer) -> tuple[Callable[[float, float, float], None], list[float]]:

@@ -23,6 +23,8 @@ class attribute and ``build(period, inertia=1.0) -> Observer``, decorated with `
 
 from __future__ import annotations
 
+import functools
+import inspect
 import math
 from dataclasses import dataclass
 from functools import partial
@@ -283,3 +285,21 @@ class ExtendedStateObserver(KernelObserver):
     def __init__(self, name: str, bandwidth: float, period: float, inertia: float) -> None:
         super().__init__(name, [2.0 * bandwidth, bandwidth * bandwidth, period, inertia], [0.0, 0.0, 0.0, 0.0],
                          period, inertia)  # fmt: skip
+
+
+def with_period(method, period: float, inertia: float):
+    """``method(period, inertia)`` (an observer spec's ``build`` or ``rate_estimator``; period in s, inertia in
+    kg m^2), or ``method(period)`` for a user component whose method takes only the period: it then sees the
+    paper's unit inertia. Its parameters are read once per function (``inspect.signature`` cost 80 us a call)."""
+    function = getattr(method, "__func__", method)
+    try:
+        count = _parameter_count(function)
+    except TypeError:  # (an unhashable callable)
+        count = len(inspect.signature(function).parameters)
+    bound = hasattr(method, "__self__") and function is not method
+    return method(period, inertia) if count - bound >= 2 else method(period)
+
+
+@functools.cache
+def _parameter_count(function) -> int:
+    return len(inspect.signature(function).parameters)

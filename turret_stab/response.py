@@ -326,7 +326,6 @@ def _discrete_plant(linear: Linear, ctl) -> tuple[Any, Any]:
 def _feedback(linear: Linear, z: np.ndarray, ctl) -> np.ndarray:
     """K(z), the loop's torque per measured rate (``u = -K y_m``): the Tustin C(z) (times J if per unit inertia);
     with v_hat fed back, ``C O_v / (1 + C O_u)`` for the observer's rate dynamics ``v_hat = O_u u + O_v y_m``."""
-    import inspect
 
     controller, period = linear.spec.controller, linear.period
     if controller is None:
@@ -338,9 +337,9 @@ def _feedback(linear: Linear, z: np.ndarray, ctl) -> np.ndarray:
     spec = linear.spec.observer(name) if name is not None else None
     if spec is None or not hasattr(spec, "rate_estimator"):
         return c  # v_m, or an observer without a linear model: treated as measured (as the pre-check does)
-    params = inspect.signature(spec.rate_estimator).parameters
-    a_o, b_u, b_v, c_o = (spec.rate_estimator(period, linear.inertia) if len(params) >= 2
-                          else spec.rate_estimator(period))  # fmt: skip
+    from .observers import with_period
+
+    a_o, b_u, b_v, c_o = with_period(spec.rate_estimator, period, linear.inertia)
     o_u = ctl.ss(a_o, b_u, c_o, 0.0, dt=period)(z)
     o_v = ctl.ss(a_o, b_v, c_o, 0.0, dt=period)(z)
     return c * o_v / (1.0 + c * o_u)

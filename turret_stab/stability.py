@@ -23,12 +23,12 @@ frequency of the least stable mode, ``|arg z| / (2 pi T)``.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .observers import with_period
 from .scenario import Scenario, load_model
 from .sensors import gyro_filter_gain
 
@@ -165,8 +165,7 @@ def closed_loop_matrix(axis, period: float, inertia: float = 1.0, load_inertia: 
     if fb_name is not None:
         spec = axis.observer(fb_name)
         if hasattr(spec, "rate_estimator"):
-            params = inspect.signature(spec.rate_estimator).parameters
-            estimator = spec.rate_estimator(period, inertia) if len(params) >= 2 else spec.rate_estimator(period)
+            estimator = with_period(spec.rate_estimator, period, inertia)
         else:
             feedback += " (treated as measured: this observer kind gives no linear model)"
     a_o, b_u, b_v, c_o = estimator if estimator is not None else (np.zeros((0, 0)),) * 4
