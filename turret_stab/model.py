@@ -382,14 +382,23 @@ class TurretModel:
     def mass_matrix(self) -> np.ndarray:
         """Joint-space mass matrix M (nv x nv; kg m^2 for hinges, kg for slides) at the initial pose (computed
         once per model and its bodies' masses and inertias: a copy each call)."""
+        return self._rest()[0].copy()
+
+    def rest_bias(self) -> np.ndarray:
+        """``qfrc_bias`` at the initial pose at rest (nv; N m, N): gravity's generalized forces (computed with
+        :meth:`mass_matrix`, a copy each call)."""
+        return self._rest()[1].copy()
+
+    def _rest(self) -> tuple[np.ndarray, np.ndarray]:
         m = self.model
-        key = (m.body_mass.tobytes(), m.body_inertia.tobytes(), m.body_ipos.tobytes(), m.dof_armature.tobytes())
-        cached = self.extra.get("_mass_matrix")
+        key = (m.body_mass.tobytes(), m.body_inertia.tobytes(), m.body_ipos.tobytes(), m.dof_armature.tobytes(),
+               m.opt.gravity.tobytes())  # fmt: skip
+        cached = self.extra.get("_rest")
         if cached is None or cached[0] != key:
-            full = np.zeros((m.nv, m.nv))
-            mujoco.mj_fullM(m, self.rest_data(), full)
-            cached = self.extra["_mass_matrix"] = (key, full)
-        return cached[1].copy()
+            full, d = np.zeros((m.nv, m.nv)), self.rest_data()
+            mujoco.mj_fullM(m, d, full)
+            cached = self.extra["_rest"] = (key, full, d.qfrc_bias.copy())
+        return cached[1], cached[2]
 
     def turret_inertia(self) -> float:
         """The first axis's inertia about its hinge axis in kg m^2: the joint-space mass matrix entry."""

@@ -317,8 +317,8 @@ def static_preload(tm, vehicle: VehicleSpec) -> np.ndarray:
     """Per station, the static spring deflection L0_j (m) whose forces k L0_j hold the vehicle at its rest
     pose: ``sum_j J_j k L0_j = qfrc_bias`` (gravity) over bounce, pitch, roll, with L0_j affine in the
     station's coefficients J_j = (1, -x_j, y_j)."""
-    d = tm.rest_data()
-    gravity = np.array([d.qfrc_bias[dof] for dof in tm.vehicle_dofs])
+    bias = tm.rest_bias()
+    gravity = np.array([bias[dof] for dof in tm.vehicle_dofs])
     jac = np.array([[1.0, -x, y] for _, x, y in vehicle.stations()])
     coefficients = np.linalg.lstsq(vehicle.spring * (jac.T @ jac), gravity, rcond=None)[0]
     return jac @ coefficients
