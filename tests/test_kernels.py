@@ -154,7 +154,6 @@ def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_wi
 
     from turret_stab import load_scenario
     from turret_stab.loop import ClosedLoop
-    from turret_stab.metrics import MetricsAccumulator
 
     # three blocks of 1 s, the window from the middle of the first
     scenario = load_scenario("two_axis_terrain", {"sim.backend": "compiled", "metrics_start": 0.5}, duration=2.5)
@@ -162,19 +161,23 @@ def test_a_runs_metrics_are_the_same_numbers_with_the_compiled_reductions_and_wi
     blocks = []
     loop.run(sinks=[lambda block, start: blocks.append((copy.deepcopy(block), start))])
 
-    def metrics(kernel: bool) -> dict:
-        acc = MetricsAccumulator(scenario)
-        with pytest.MonkeyPatch.context() as mp:
-            if not kernel:
-                mp.setattr("turret_stab.metrics._reductions", lambda: None)
-            for block, start in blocks:
-                acc.add(block, start)
-        return acc.result()
-
-    with_kernels = metrics(True)
+    with_kernels = _metrics(scenario, blocks, kernel=True)
     assert len(blocks) == 3
     assert with_kernels["los"]["traverse_drift_mrad_s"] is not None and with_kernels["axes"]
-    assert with_kernels == metrics(False)
+    assert with_kernels == _metrics(scenario, blocks, kernel=False)
+
+
+def _metrics(scenario, blocks, kernel: bool) -> dict:
+    """The run's metrics from its ``blocks`` [(block, start)], with the compiled reductions or through numpy."""
+    from turret_stab.metrics import MetricsAccumulator
+
+    acc = MetricsAccumulator(scenario)
+    with pytest.MonkeyPatch.context() as mp:
+        if not kernel:
+            mp.setattr("turret_stab.metrics._reductions", lambda: None)
+        for block, start in blocks:
+            acc.add(block, start)
+    return acc.result()
 
 
 def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_compiled_reductions():
@@ -190,7 +193,6 @@ def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_comp
     from turret_stab import load_scenario
     from turret_stab.jitcache import load
     from turret_stab.loop import ClosedLoop
-    from turret_stab.metrics import MetricsAccumulator
 
     load()
     scenario = load_scenario("two_axis_terrain", {"sim.backend": "compiled", "metrics_start": 0.1}, duration=0.3)
@@ -201,18 +203,9 @@ def test_read_only_columns_give_the_same_metrics_and_no_type_error_with_the_comp
         for _, column in block.columns():
             column.flags.writeable = False
 
-    def metrics(blocks, kernel: bool) -> dict:
-        acc = MetricsAccumulator(scenario)
-        with pytest.MonkeyPatch.context() as mp:
-            if not kernel:
-                mp.setattr("turret_stab.metrics._reductions", lambda: None)
-            for block, start in blocks:
-                acc.add(block, start)
-        return acc.result()
-
-    want = metrics(blocks, False)
+    want = _metrics(scenario, blocks, kernel=False)
     assert want["los"]["traverse_drift_mrad_s"] is not None
-    assert metrics(frozen, True) == want == metrics(blocks, True)
+    assert _metrics(scenario, frozen, kernel=True) == want == _metrics(scenario, blocks, kernel=True)
     assert not np.shares_memory(frozen[0][0].time, blocks[0][0].time)
 
 
