@@ -810,3 +810,39 @@ def test_the_batch_runs_with_one_blas_thread_and_gives_them_back(monkeypatch):
     assert {o.status for o in outcomes.values()} == {"ok"}
     assert before and all(n == 2 for n in before) and after == before
     assert seen and all(threads == [1] * len(before) for threads in seen)
+
+
+_FRESH_BATCH = """
+import json, sys
+import numpy as np
+from threadpoolctl import threadpool_info
+import turret_stab.batch as batch
+from turret_stab.execution import RunSpec
+
+np.dot(np.ones((2, 2)), np.ones((2, 2)))
+def blas():
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+loaded, before, seen, real = "scipy.linalg" in sys.modules, blas(), [], batch._BatchRun._refill
+def refill(self, half):
+    seen.append(blas())
+    return real(self, half)
+batch._BatchRun._refill = refill
+outcomes = []
+specs = [RunSpec(f"s{i}", sys.argv[1], {"seed": i}, 0.05, backend="compiled") for i in range(3)]
+batch.BatchExecutor(2, mode="batch").execute(specs, outcomes.append)
+print(json.dumps([loaded, "scipy.linalg" in sys.modules, before, seen, blas(), [o.status for o in outcomes]]))
+"""
+
+
+def test_a_blas_library_loaded_by_the_batchs_first_set_up_has_one_thread_too():
+    """Through the API in a fresh process numpy's BLAS is loaded and scipy's is not: the first run's set-up
+    loads it (scipy.linalg, scipy.signal) inside the limit, which threadpoolctl only applies to the libraries
+    loaded when it is entered; scipy's BLAS then ran the batch with all its threads."""
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env["OPENBLAS_NUM_THREADS"] = "2"  # (two BLAS threads before the batch, whatever this machine has)
+    proc = subprocess.run([sys.executable, "-c", _FRESH_BATCH, FIG5], capture_output=True, text=True, env=env,
+                          timeout=600, check=True)  # fmt: skip
+    loaded, loaded_after, before, seen, after, statuses = json.loads(proc.stdout.splitlines()[-1])
+    assert not loaded and loaded_after and before == [2] and statuses == ["ok"] * 3
+    assert seen and all(threads == [1, 1] for threads in seen)  # numpy's and scipy's
+    assert after == [2, 2]

@@ -421,6 +421,7 @@ class BatchExecutor:
         if self.fallback is not None:
             self.fallback.execute(specs, done)
             return
+        import scipy.linalg  # noqa: F401  (scipy's own BLAS loaded before the limit: it limits the loaded ones only)
         from threadpoolctl import threadpool_limits
 
         from .scenario import model_memo
