@@ -226,3 +226,24 @@ def test_compiled_reductions_that_numpy_does_not_agree_with_are_not_used():
         assert metrics._reductions() is None
     metrics.numpy_chunk.cache_clear()
     assert metrics._reductions() is not None
+
+
+def test_a_block_longer_than_the_probe_gives_numpys_moments_with_the_compiled_reductions():
+    """metrics.numpy_chunk's probe is three buffers long (24,589 values); a run's block is up to MAX_BLOCK_STEPS
+    samples (100,000 at a 1e-5 s period). A numpy that reduces at once (2.3 and later) must not have its blocks
+    cut into probe-long chunks: the compiled moments and line of 30,000 and 100,000 values are numpy's, to the bit."""
+    np = pytest.importorskip("numpy")
+    pytest.importorskip("numba")
+    from turret_stab import metrics
+    from turret_stab.jitcache import load
+    from turret_stab.loop import MAX_BLOCK_STEPS
+
+    compiled = load()[0]
+    chunk = metrics.numpy_chunk(compiled, np.getbufsize())
+    rng = np.random.default_rng(3)
+    for n in (3 * np.getbufsize() + 14, 30_000, MAX_BLOCK_STEPS):
+        x = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 4, n)
+        t = np.arange(n) * 1e-5
+        want = (metrics.numpy_moments([x, t]), metrics._numpy_line(t, x))
+        assert ([compiled.block_moments(c, chunk) for c in (x, t)], metrics._compiled_line(compiled, chunk, t, x)) \
+            == want, n  # fmt: skip

@@ -80,10 +80,14 @@ def numpy_chunk(compiled: Any, bufsize: int) -> int | None:
     x = rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 4, n)  # magnitudes apart: orders of summation differ
     t = np.arange(n) * 1e-4
     want = numpy_moments([x, t]), _numpy_line(t, x)
-    for chunk in (n, bufsize):
+    for chunk in (WHOLE, bufsize):  # (WHOLE, not n: a run's block may be longer than the probe, 100,000 samples)
         if ([compiled.block_moments(c, chunk) for c in (x, t)], _compiled_line(compiled, chunk, t, x)) == want:
             return chunk
     return None
+
+
+WHOLE = 2**62
+"""The chunk of a numpy that reduces a contiguous array at once (2.3 and later): longer than any array."""
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:
