@@ -201,3 +201,32 @@ def _has_numba() -> bool:
     from turret_stab.loop import numba_installed
 
     return numba_installed()
+
+
+def test_a_user_build_behind_a_plain_decorator_gets_the_inertia_as_before():
+    """A user's ``build(self, period, inertia=1.0)`` under a decorator without functools.wraps is a bound
+    ``wrapper(*args, **kwargs)``: its signature keeps ``*args`` (inspect takes the object from it), so it was
+    called with the inertia; counting the function's own two parameters less the bound object gave it J = 1."""
+    from turret_stab.observers import with_period
+
+    def plain(f):
+        def wrapper(*args, **kwargs):
+            return f(*args, **kwargs)
+
+        return wrapper
+
+    class Spec:
+        @plain
+        def build(self, period, inertia=1.0):
+            return period, inertia
+
+        def only_period(self, *args):
+            return args
+
+        @classmethod
+        def of_class(cls, period, inertia=1.0):
+            return period, inertia
+
+    assert with_period(Spec().build, 1e-4, 20686.0) == (1e-4, 20686.0)
+    assert with_period(Spec().only_period, 1e-4, 20686.0) == (1e-4,)  # (*args alone: one parameter, the period)
+    assert with_period(Spec.of_class, 1e-4, 20686.0) == (1e-4, 20686.0)

@@ -292,14 +292,19 @@ def with_period(method, period: float, inertia: float):
     kg m^2), or ``method(period)`` for a user component whose method takes only the period: it then sees the
     paper's unit inertia. Its parameters are read once per function (``inspect.signature`` cost 80 us a call)."""
     function = getattr(method, "__func__", method)
-    try:
-        count = _parameter_count(function)
-    except TypeError:  # (an unhashable callable)
-        count = len(inspect.signature(function).parameters)
     bound = hasattr(method, "__self__") and function is not method
-    return method(period, inertia) if count - bound >= 2 else method(period)
+    try:
+        count = _parameter_count(function, bound)
+    except TypeError:  # (an unhashable callable)
+        count = _parameter_count.__wrapped__(function, bound)
+    return method(period, inertia) if count >= 2 else method(period)
 
 
 @functools.cache
-def _parameter_count(function) -> int:
-    return len(inspect.signature(function).parameters)
+def _parameter_count(function, bound: bool) -> int:
+    """How many parameters ``inspect.signature`` gives ``function`` bound to an object if ``bound``: the first one
+    taken by the object unless it is ``*args`` (which goes on taking the rest: a plain decorator's wrapper)."""
+    parameters = list(inspect.signature(function).parameters.values())
+    if bound and parameters and parameters[0].kind != inspect.Parameter.VAR_POSITIONAL:
+        parameters = parameters[1:]
+    return len(parameters)
