@@ -1151,3 +1151,31 @@ def test_a_vehicle_built_in_python_with_whole_number_stations_runs_compiled_as_w
     assert len(traces[0]) == len(traces[1]) > 0
     for (name, whole), (_, floats) in zip(traces[0].columns(), traces[1].columns(), strict=True):
         assert np.array_equal(whole, floats, equal_nan=True), name
+
+
+@pytest.mark.parametrize("edit", ["body_mass", "body_pos", "body_quat", "jnt_pos", "gravity_off"])
+def test_the_static_preload_follows_a_users_edit_of_the_model_between_calls(edit):
+    """The rest pose's gravity forces are cached with M: after a user edits the model (a body's mass, where the
+    turret sits on the hull, a joint's position, gravity switched off), the preload is again the one solved from
+    a fresh MjData's mj_forward at the rest pose, to the bit."""
+    from turret_stab.vehicle import static_preload
+
+    tm, vehicle = load_model(two_axis('kind = "terrain"')), VehicleSpec()
+
+    def fresh() -> np.ndarray:
+        d = mujoco.MjData(tm.model)
+        mujoco.mj_forward(tm.model, d)  # (the rest pose: this model's initial positions are its qpos0)
+        jac = np.array([[1.0, -x, y] for _, x, y in vehicle.stations()])
+        gravity = d.qfrc_bias[list(tm.vehicle_dofs)]
+        return jac @ np.linalg.lstsq(vehicle.spring * (jac.T @ jac), gravity, rcond=None)[0]
+
+    assert not tm.initial_qpos
+    assert static_preload(tm, vehicle).tobytes() == fresh().tobytes()
+    m, body = tm.model, tm.model.nbody - 1
+    if edit == "body_mass":
+        m.body_mass[body] *= 1.3
+    elif edit == "gravity_off":
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
+    else:
+        getattr(m, edit)[-1] += 0.05
+    assert static_preload(tm, vehicle).tobytes() == fresh().tobytes()

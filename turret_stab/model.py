@@ -381,7 +381,7 @@ class TurretModel:
 
     def mass_matrix(self) -> np.ndarray:
         """Joint-space mass matrix M (nv x nv; kg m^2 for hinges, kg for slides) at the initial pose (computed
-        once per model and its bodies' masses and inertias: a copy each call)."""
+        once per model and its bodies' masses, inertias and poses: a copy each call)."""
         return self._rest()[0].copy()
 
     def rest_bias(self) -> np.ndarray:
@@ -391,8 +391,10 @@ class TurretModel:
 
     def _rest(self) -> tuple[np.ndarray, np.ndarray]:
         m = self.model
-        key = (m.body_mass.tobytes(), m.body_inertia.tobytes(), m.body_ipos.tobytes(), m.dof_armature.tobytes(),
-               m.opt.gravity.tobytes())  # fmt: skip
+        # everything of the model the rest pose's M and gravity forces depend on (a user may edit any between calls)
+        fields = (m.body_mass, m.body_inertia, m.body_ipos, m.body_iquat, m.dof_armature, m.opt.gravity, m.body_pos,
+                  m.body_quat, m.jnt_pos, m.jnt_axis, m.qpos0)  # fmt: skip
+        key = (*(a.tobytes() for a in fields), int(m.opt.disableflags), tuple(sorted(self.initial_qpos.items())))
         cached = self.extra.get("_rest")
         if cached is None or cached[0] != key:
             full, d = np.zeros((m.nv, m.nv)), self.rest_data()
