@@ -247,3 +247,31 @@ def test_a_block_longer_than_the_probe_gives_numpys_moments_with_the_compiled_re
         want = (metrics.numpy_moments([x, t]), metrics._numpy_line(t, x))
         assert ([compiled.block_moments(c, chunk) for c in (x, t)], metrics._compiled_line(compiled, chunk, t, x)) \
             == want, n  # fmt: skip
+
+
+def test_unaligned_columns_give_the_same_metrics_with_the_compiled_reductions_and_without():
+    """numpy reduces an unaligned array in chunks of its buffer, so the metrics send such columns (a user's, from
+    a byte buffer) through numpy: the same numbers either way, 30,000 samples (over three buffers)."""
+    pytest.importorskip("numba")
+    import numpy as np
+
+    from turret_stab import metrics
+    from turret_stab.jitcache import load
+
+    load()
+    n = 30_000
+    rng = np.random.default_rng(11)
+    t = np.frombuffer(bytearray(8 * n + 1), dtype=np.float64, count=n, offset=1)
+    x = np.frombuffer(bytearray(8 * n + 1), dtype=np.float64, count=n, offset=1)
+    t[:], x[:] = np.arange(n) * 1e-4, rng.standard_normal(n) * 10.0 ** rng.uniform(-6, 4, n)
+    assert not t.flags.aligned and t.flags.writeable
+
+    def line(kernel: bool) -> tuple:
+        fitted = metrics._Line()
+        with pytest.MonkeyPatch.context() as mp:
+            if not kernel:
+                mp.setattr(metrics, "_reductions", lambda: None)
+            fitted.add(t, x)
+        return fitted.mean_t, fitted.mean_x, fitted.mtt, fitted.mtx, fitted.x.mean, fitted.x.m2
+
+    assert line(True) == line(False)

@@ -91,9 +91,11 @@ WHOLE = 2**62
 
 
 def _contiguous(*arrays: np.ndarray) -> bool:
-    """Whether every array is a contiguous, writeable float64 one (what the compiled reductions take: their
-    signatures are of writeable arrays, a read-only one would be a TypeError)."""
-    return all(a.dtype == np.float64 and a.flags.c_contiguous and a.flags.writeable for a in arrays)
+    """Whether every array is a contiguous, aligned, writeable float64 one: what the compiled reductions take (their
+    signatures are of writeable arrays, a read-only one would be a TypeError) and sum as numpy does (numpy reduces
+    an unaligned array in chunks of its buffer)."""
+    return all(a.dtype == np.float64 and a.flags.c_contiguous and a.flags.aligned and a.flags.writeable
+               for a in arrays)  # fmt: skip
 
 
 def numpy_moments(columns: list[np.ndarray]) -> list[tuple[float, float, float, float]]:
