@@ -89,18 +89,23 @@ _users_cache_dir = numba.config.CACHE_DIR
 numba.config.CACHE_DIR = str(cache_dir())  # for the functions defined below; restored at the end
 
 
-def _compile_kernels() -> dict:
-    """The kernels' compiled versions: each the same code object, resolving its callees among them."""
+def _compile_kernels(signatures: dict, inline: tuple[str, ...] = ()) -> dict:
+    """The kernels named in ``signatures`` (callees before callers), compiled: each the same code object, resolving
+    its callees among them. A kernel with a signature compiles (or loads) at import, before
+    :func:`turret_stab.jitcache.load` writes the cache's manifest (one compiled at its first call after that would
+    add files that the next process takes for a damaged cache); one without, when the callbacks that call it
+    compile. Those named in ``inline`` are inlined into their callers."""
     namespace = dict(vars(kernels))
-    for name in KERNEL_ORDER:
+    for name, signature in signatures.items():
         f = getattr(kernels, name)
         copy = pytypes.FunctionType(f.__code__, namespace, name, f.__defaults__, f.__closure__)
         copy.__qualname__ = f.__qualname__
-        namespace[name] = njit(**JIT_OPTIONS)(copy)
-    return {name: namespace[name] for name in KERNEL_ORDER}
+        options = {**JIT_OPTIONS, **({"inline": "always"} if name in inline else {})}
+        namespace[name] = njit(signature, **options)(copy) if signature is not None else njit(**options)(copy)
+    return {name: namespace[name] for name in signatures}
 
 
-_KERNELS = _compile_kernels()
+_KERNELS = _compile_kernels(dict.fromkeys(KERNEL_ORDER))
 paper_friction = _KERNELS["paper_friction"]
 lugre_friction = _KERNELS["lugre_friction"]
 tdf2_update = _KERNELS["tdf2_update"]
@@ -145,33 +150,18 @@ def _records(typingctx, address, record):
     return sig, codegen
 
 
-def _compile_with_signatures(signatures: dict, inline: tuple[str, ...] = ()) -> dict:
-    """Each kernel of ``signatures`` (callees first) compiled for its signature at import, its callees among them
-    (those named in ``inline`` inlined into their callers)."""
-    namespace = dict(vars(kernels))
-    for name, signature in signatures.items():
-        f = getattr(kernels, name)
-        copy = pytypes.FunctionType(f.__code__, namespace, name, f.__defaults__, f.__closure__)
-        copy.__qualname__ = f.__qualname__
-        namespace[name] = njit(signature, **JIT_OPTIONS, **({"inline": "always"} if name in inline else {}))(copy)
-    return {name: namespace[name] for name in signatures}
-
-
 _F, _V, _I, _M = types.float64, types.float64[:], types.int64[:], types.float64[:, :]
-_ROAD = _compile_with_signatures(
+_ROAD = _compile_kernels(
     {
         "_segment": types.int64(_V, types.int64, _F, types.int64),
-        "road_forces": types.void(_V, _F, _V, _I, _V, _F, _M, _M, _M, _F, _F, _F, _V, _V),
+        "road_forces": types.void(_V, _F, _V, _I, _V, _M, _M, _M, _F, _F, _F, _V, _V),
     }
 )
 road_forces = _ROAD["road_forces"]
-"""The road's station forces of a block (:func:`turret_stab.kernels.road_forces`), compiled. Its signature is
-given, so that it compiles (or loads) at import, before :func:`turret_stab.jitcache.load` writes the cache's
-manifest: a function compiled at its first call would add files that the next process takes for a damaged
-cache (and it would compile everything again)."""
+"""The road's station forces of a block (:func:`turret_stab.kernels.road_forces`), compiled at import."""
 
 _C, _EIGHT = types.float64[::1], types.UniTuple(_F, 8)  # (contiguous: the loops vectorize)
-_MOMENTS = _compile_with_signatures({
+_MOMENTS = _compile_kernels({
     "_values8": _EIGHT(_C, types.int64),
     "_products8": _EIGHT(_C, types.int64, _F, _C, _F),
     "_add8": _EIGHT(_EIGHT, _EIGHT),

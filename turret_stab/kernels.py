@@ -197,13 +197,12 @@ def observer_update(kind: int, p, x, u_prev: float, v_meas: float, s: float) -> 
 
 
 def road_forces(
-    times, speed, station_x, station_side, grid, spacing, heights, slopes, integrals, contact, spring, damper,
-    preload, out,
+    times, speed, station_x, station_side, grid, heights, slopes, integrals, contact, spring, damper, preload, out
 ):  # fmt: skip
     """Per block, not per step: the road's force on every station at ``times`` (s), written to ``out``
     (row-major, a row per time, N): ``spring (u + preload) + damper du/dt`` with u the road under the station
     (m; the moving average over ``contact`` m if it is > 0) and du/dt its rate (m/s), from the profile
-    ``heights[side]`` on ``grid`` (m, ``spacing`` apart) with segment ``slopes`` and running ``integrals``
+    ``heights[side]`` on ``grid`` (m, ascending) with segment ``slopes`` and running ``integrals``
     (:class:`turret_stab.vehicle.RoadInput`, whose ``at`` is this arithmetic vectorized, to the bit). A point's
     segment is the last grid point at or before it (the first and last segments extended), followed from step to
     step (each station moves a fraction of a segment a step)."""
@@ -304,7 +303,6 @@ def _pairwise(x, lo, n, mean_x, y, mean_y, centred):
         for i in range(lo, end):
             res += (x[i] - mean_x) * (y[i] - mean_y) if centred else x[i]
         return res
-    r = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     stop = end - n % 8
     if centred:
         r = _products8(x, lo, mean_x, y, mean_y)

@@ -426,7 +426,7 @@ class RoadInput:
             out[:] = (spring * (u + preload[None, :]) + damper * du).ravel()
             return
         rows = self.rows
-        kernel(times, self.speed, self.station_x, self.station_side, self.grid, self.SPACING, rows["heights"],
+        kernel(times, self.speed, self.station_x, self.station_side, self.grid, rows["heights"],
                rows["slopes"], rows["integrals"], self.contact_length, spring, damper, preload, out)  # fmt: skip
 
     def _segment(self, s: np.ndarray) -> np.ndarray:
